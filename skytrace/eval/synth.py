@@ -1,0 +1,333 @@
+"""Synthetic ground-to-sky drone clips with exact ground truth.
+
+A drone mesh built from the catalog's dimensions (body, arms, motors,
+semi-transparent rotor discs, landing gear where the type has one) flies a
+smooth path through random waypoints in front of a sky with a gradient and
+drifting clouds, seen by a static pinhole camera tilted up by ``pitch_deg``.
+Frames are rendered with 4x supersampling around the drone, get sensor noise
+and are encoded to H.264.
+
+Frames: world is metres, x east, y north, z up; the camera sits at the
+origin looking north, tilted up. Camera frame: x right, y down, z forward.
+Ground truth per frame: position and velocity in both frames, the tight
+pixel box of the rendered drone (coverage ≥ 10 %), and visibility.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from skytrace.geometry.camera import from_hfov, intrinsics_to_metadata
+from skytrace.io.files import VideoWriter, atomic_path, write_table
+from skytrace.label import drones
+from skytrace.types import Intrinsics
+
+SUPERSAMPLE = 4
+
+
+@dataclass(frozen=True, kw_only=True)
+class SceneConfig:
+    drone: str = "dji-mavic-3"
+    width_px: int = 1280
+    height_px: int = 720
+    fps: float = 30.0
+    duration_s: float = 10.0
+    hfov_deg: float = 60.0
+    pitch_deg: float = 10.0  # camera tilt above the horizon
+    min_range_m: float = 8.0
+    max_range_m: float = 40.0
+    max_speed_mps: float = 8.0
+    n_waypoints: int = 5
+    hover_probability: float = 0.25  # chance that a waypoint is a hover of 1-2 s
+    clouds: float = 0.5  # cloud cover, 0 (clear) to 1
+    cloud_drift_px_s: float = 6.0
+    noise_sigma: float = 2.0  # sensor noise, grey levels
+    crf: int = 23
+    seed: int = 0
+
+
+@dataclass
+class GroundTruth:
+    frame: np.ndarray
+    t_s: np.ndarray
+    position_cam_m: np.ndarray  # (T, 3)
+    velocity_cam_mps: np.ndarray
+    position_world_m: np.ndarray
+    box_xyxy_px: np.ndarray  # (T, 4), NaN where not visible
+    visible: np.ndarray
+    yaw_rad: np.ndarray
+    drone: str
+    intrinsics: Intrinsics
+    camera_pitch_deg: float
+    world_from_camera: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    def save(self, path: Path) -> None:
+        """CSV of per-frame truth plus a JSON sidecar with camera and type."""
+        cols = {
+            "frame": self.frame, "time_s": self.t_s,
+            "X": self.position_cam_m[:, 0], "Y": self.position_cam_m[:, 1], "Z": self.position_cam_m[:, 2],
+            "VX": self.velocity_cam_mps[:, 0], "VY": self.velocity_cam_mps[:, 1], "VZ": self.velocity_cam_mps[:, 2],
+            "world_x": self.position_world_m[:, 0], "world_y": self.position_world_m[:, 1],
+            "world_z": self.position_world_m[:, 2],
+            "x_min": self.box_xyxy_px[:, 0], "y_min": self.box_xyxy_px[:, 1],
+            "x_max": self.box_xyxy_px[:, 2], "y_max": self.box_xyxy_px[:, 3],
+            "visible": self.visible.astype(np.int8), "yaw_rad": self.yaw_rad,
+        }
+        write_table(cols, path.with_suffix(".csv"), None)
+        meta = {"drone": self.drone, "intrinsics": self.intrinsics.to_dict(),
+                "camera_pitch_deg": self.camera_pitch_deg,
+                "world_from_camera": self.world_from_camera.tolist()}
+        with atomic_path(path.with_suffix(".json")) as tmp:
+            tmp.write_text(json.dumps(meta, indent=2))
+
+
+def camera_rotation(pitch_deg: float) -> np.ndarray:
+    """R such that p_cam = R @ p_world (camera at the origin, looking north, tilted up)."""
+    p = math.radians(pitch_deg)
+    forward = np.array([0.0, math.cos(p), math.sin(p)])
+    right = np.array([1.0, 0.0, 0.0])
+    down = np.cross(forward, right)
+    return np.stack([right, down, forward])
+
+
+def _trajectory(cfg: SceneConfig, k: Intrinsics, r_cw: np.ndarray, rng: np.random.Generator,
+                t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World positions and velocities (T, 3) along a smooth path through in-view waypoints."""
+    from scipy.interpolate import CubicSpline
+
+    def in_view_point() -> np.ndarray:
+        margin = 0.15
+        u = rng.uniform(margin, 1 - margin) * k.width_px
+        v = rng.uniform(margin, 1 - margin) * k.height_px
+        z = math.exp(rng.uniform(math.log(cfg.min_range_m), math.log(cfg.max_range_m)))
+        cam = np.array([(u - k.cx) / k.fx * z, (v - k.cy) / k.fy * z, z])
+        return r_cw.T @ cam
+
+    pts = [in_view_point()]
+    times = [0.0]
+    while times[-1] < cfg.duration_s:
+        nxt = in_view_point()
+        speed = rng.uniform(0.35, 1.0) * cfg.max_speed_mps
+        dt = max(np.linalg.norm(nxt - pts[-1]) / speed, 1.0)
+        if rng.random() < cfg.hover_probability:
+            pts.append(pts[-1] + rng.normal(0, 0.05, 3))
+            times.append(times[-1] + rng.uniform(1.0, 2.0))
+        pts.append(nxt)
+        times.append(times[-1] + dt)
+    spline = CubicSpline(np.array(times), np.array(pts), bc_type="clamped")
+    return spline(t), spline(t, 1)
+
+
+def _box_parts(center: np.ndarray, size: np.ndarray) -> list[np.ndarray]:
+    """The 6 quads (each (4, 3)) of an axis-aligned box in the body frame."""
+    c = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * size / 2 + center
+    faces = [(0, 1, 3, 2), (4, 5, 7, 6), (0, 1, 5, 4), (2, 3, 7, 6), (0, 2, 6, 4), (1, 3, 7, 5)]
+    return [c[list(f)] for f in faces]
+
+
+def drone_mesh(slug: str) -> list[tuple[np.ndarray, float, float]]:
+    """Polygons of a drone in the body frame: (vertices (N, 3), reflectance, opacity)."""
+    d = drones.get(slug)
+    body_l, body_w = drones.body_dims(d)
+    gear = 0.45 * d.height_m if d.landing_gear else 0.0
+    body_h = d.height_m - gear
+    white = slug.startswith("dji-phantom") or slug.startswith("dji-inspire")
+    albedo = 0.85 if white else 0.22
+    polys: list[tuple[np.ndarray, float, float]] = []
+    for q in _box_parts(np.zeros(3), np.array([body_l, body_w, body_h])):
+        polys.append((q, albedo, 1.0))
+    arm_t = max(0.012, 0.06 * d.diagonal_m)
+    motor = max(0.015, 0.12 * d.prop_m)
+    rotor_z = -body_h / 2
+    for mx, my in d.motor_xy_m:
+        n = math.hypot(mx, my)
+        mid = np.array([mx / 2, my / 2, rotor_z + arm_t])
+        # An arm is a thin box rotated to point at its motor.
+        ang = math.atan2(my, mx)
+        rot = drones.yaw_rotation(ang)
+        for q in _box_parts(np.zeros(3), np.array([n, arm_t, arm_t])):
+            polys.append(((rot @ q.T).T + mid, albedo * 0.8, 1.0))
+        for q in _box_parts(np.array([mx, my, rotor_z]), np.array([motor, motor, motor])):
+            polys.append((q, 0.15, 1.0))
+        theta = np.linspace(0, 2 * np.pi, 20, endpoint=False)
+        disc = np.column_stack([mx + d.prop_m / 2 * np.cos(theta), my + d.prop_m / 2 * np.sin(theta),
+                                np.full(20, rotor_z - 0.005)])
+        polys.append((disc, 0.3, 0.45))
+    if d.landing_gear:
+        for sy in (-1, 1):
+            leg = np.array([[-body_l / 2, sy * d.width_m * 0.35, body_h / 2 + gear],
+                            [body_l / 2, sy * d.width_m * 0.35, body_h / 2 + gear],
+                            [body_l / 2, sy * body_w / 2, body_h / 2],
+                            [-body_l / 2, sy * body_w / 2, body_h / 2]])
+            polys.append((leg, albedo * 0.9, 1.0))
+    return polys
+
+
+def _attitude(yaw: float, velocity_world: np.ndarray, tilt_per_mps_deg: float = 2.0) -> np.ndarray:
+    """Body-to-world rotation: yaw about up, nose pitched down with speed (max 25°)."""
+    speed = float(np.linalg.norm(velocity_world[:2]))
+    tilt = math.radians(min(25.0, tilt_per_mps_deg * speed))
+    # Body frame is FRD; world is ENU. Heading yaw measured from east, counter-clockwise.
+    frd_to_enu = np.array([[math.cos(yaw), math.sin(yaw), 0.0],
+                           [math.sin(yaw), -math.cos(yaw), 0.0],
+                           [0.0, 0.0, -1.0]])
+    c, s = math.cos(tilt), math.sin(tilt)
+    pitch_down = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # nose down about body y
+    return frd_to_enu @ pitch_down
+
+
+class SkyRenderer:
+    """Sky gradient and drifting clouds, and the drone drawn into it."""
+
+    def __init__(self, cfg: SceneConfig, rng: np.random.Generator) -> None:
+        self.cfg = cfg
+        h, w = cfg.height_px, cfg.width_px
+        rows = np.linspace(0.0, 1.0, h, dtype=np.float32)[:, None]
+        top = np.array([70, 120, 200], np.float32)
+        bottom = np.array([175, 200, 230], np.float32)
+        self.base = (top + (bottom - top) * rows[..., None] ** 1.5) * np.ones((1, w, 1), np.float32)
+        big = (h + 64, w + 64 + int(cfg.cloud_drift_px_s * cfg.duration_s) + 8)
+        noise = np.zeros(big, np.float32)
+        for octave, amp in ((64, 1.0), (24, 0.5), (8, 0.25)):
+            small = rng.normal(0, 1, (big[0] // octave + 2, big[1] // octave + 2)).astype(np.float32)
+            noise += amp * cv2.resize(small, (big[1], big[0]), interpolation=cv2.INTER_CUBIC)
+        noise = (noise - noise.mean()) / (noise.std() + 1e-6)
+        cover = np.clip((noise - (1.2 - 2.0 * cfg.clouds)) / 0.8, 0.0, 1.0) if cfg.clouds > 0 else noise * 0
+        self.cloud_alpha = cv2.GaussianBlur(cover, (0, 0), 3.0)
+        self.sun = np.array([0.3, -0.4, 0.87])  # light from above, in world coordinates
+
+    def sky(self, t_s: float) -> np.ndarray:
+        cfg = self.cfg
+        shift = cfg.cloud_drift_px_s * t_s
+        m = np.float32([[1, 0, -shift - 32], [0, 1, -32]])
+        alpha = cv2.warpAffine(self.cloud_alpha, m, (cfg.width_px, cfg.height_px),
+                               flags=cv2.INTER_LINEAR)[..., None]
+        cloud_color = np.float32([235, 238, 242])
+        return self.base * (1 - 0.85 * alpha) + cloud_color * 0.85 * alpha
+
+    def draw_drone(self, image: np.ndarray, polys_cam: list[tuple[np.ndarray, float, float]],
+                   normals_world: list[np.ndarray], k: Intrinsics) -> np.ndarray | None:
+        """Composite the drone into ``image`` (float32 RGB, in place); return its tight box or None."""
+        all_pts = np.concatenate([p for p, _, _ in polys_cam])
+        if np.any(all_pts[:, 2] <= 0.1):
+            return None
+        uv = np.column_stack([k.fx * all_pts[:, 0] / all_pts[:, 2] + k.cx,
+                              k.fy * all_pts[:, 1] / all_pts[:, 2] + k.cy])
+        x0 = int(math.floor(uv[:, 0].min())) - 2
+        y0 = int(math.floor(uv[:, 1].min())) - 2
+        x1 = int(math.ceil(uv[:, 0].max())) + 2
+        y1 = int(math.ceil(uv[:, 1].max())) + 2
+        h, w = image.shape[:2]
+        if x1 <= 0 or y1 <= 0 or x0 >= w or y0 >= h:
+            return None
+        ss = SUPERSAMPLE
+        pw, ph = (x1 - x0) * ss, (y1 - y0) * ss
+        color = np.zeros((ph, pw), np.float32)
+        cover = np.zeros((ph, pw), np.float32)
+        depth = [float(p[:, 2].mean()) for p, _, _ in polys_cam]
+        for i in np.argsort(depth)[::-1]:  # painter's algorithm, far to near
+            pts, albedo, opacity = polys_cam[i]
+            puv = np.column_stack([k.fx * pts[:, 0] / pts[:, 2] + k.cx - x0,
+                                   k.fy * pts[:, 1] / pts[:, 2] + k.cy - y0]) * ss
+            mask = np.zeros((ph, pw), np.uint8)
+            hull = cv2.convexHull(np.round(puv * 16).astype(np.int32))
+            cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
+            shade = albedo * (0.35 + 0.65 * abs(float(normals_world[i] @ self.sun)))
+            a = mask.astype(np.float32) * opacity
+            color = color * (1 - a) + shade * 255.0 * a
+            cover = cover * (1 - a) + a
+        cover_px = cv2.resize(cover, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+        color_px = cv2.resize(color, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+        # Clip the patch to the image.
+        ix0, iy0, ix1, iy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        sub = (slice(iy0 - y0, iy1 - y0), slice(ix0 - x0, ix1 - x0))
+        a = cover_px[sub][..., None]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c = np.where(a > 1e-6, color_px[sub][..., None] / np.maximum(a, 1e-6), 0.0)
+        region = image[iy0:iy1, ix0:ix1]
+        region[:] = region * (1 - a) + c * a
+        ys, xs = np.nonzero(cover_px[sub] >= 0.10)
+        if len(xs) == 0:
+            return None
+        return np.array([xs.min() + ix0, ys.min() + iy0, xs.max() + ix0 + 1, ys.max() + iy0 + 1], float)
+
+
+def render(path: str | Path, cfg: SceneConfig = SceneConfig()) -> GroundTruth:
+    """Render ``cfg`` to an mp4 at ``path``; write ``<path>.truth.csv/json``; return the truth."""
+    rng = np.random.default_rng(cfg.seed)
+    k = from_hfov(cfg.width_px, cfg.height_px, cfg.hfov_deg)
+    k = Intrinsics(k.fx, k.fy, k.cx, k.cy, k.width_px, k.height_px, "given")
+    r_cw = camera_rotation(cfg.pitch_deg)
+    n = int(round(cfg.duration_s * cfg.fps))
+    t = np.arange(n) / cfg.fps
+    pos_w, vel_w = _trajectory(cfg, k, r_cw, rng, t)
+    # Yaw follows the direction of travel with a 1 s lag; while hovering it keeps its last value.
+    yaw = np.zeros(n)
+    yaw[0] = rng.uniform(-np.pi, np.pi)
+    alpha = 1.0 - math.exp(-1.0 / cfg.fps)
+    for i in range(1, n):
+        if np.linalg.norm(vel_w[i, :2]) > 0.5:
+            target = math.atan2(vel_w[i, 1], vel_w[i, 0])
+            err = (target - yaw[i - 1] + np.pi) % (2 * np.pi) - np.pi
+            yaw[i] = yaw[i - 1] + alpha * err
+        else:
+            yaw[i] = yaw[i - 1]
+    mesh = drone_mesh(cfg.drone)
+    normals_body = []
+    for pts, _, _ in mesh:
+        nrm = np.cross(pts[1] - pts[0], pts[2] - pts[0])
+        normals_body.append(nrm / (np.linalg.norm(nrm) + 1e-12))
+    sky = SkyRenderer(cfg, rng)
+    boxes = np.full((n, 4), np.nan)
+    visible = np.zeros(n, bool)
+    out = Path(path)
+    writer = VideoWriter(out, cfg.width_px, cfg.height_px, cfg.fps, crf=cfg.crf,
+                         metadata=intrinsics_to_metadata(k))
+    with writer:
+        for i in range(n):
+            image = sky.sky(t[i])
+            body_to_world = _attitude(yaw[i], vel_w[i])
+            polys = [(((r_cw @ (body_to_world @ p.T)).T + r_cw @ pos_w[i]), a, o) for p, a, o in mesh]
+            normals = [body_to_world @ nb for nb in normals_body]
+            box = sky.draw_drone(image, polys, normals, k)
+            if box is not None:
+                boxes[i], visible[i] = box, True
+            image += rng.normal(0.0, cfg.noise_sigma, image.shape[:2]).astype(np.float32)[..., None]
+            writer.write(np.clip(image, 0, 255).astype(np.uint8))
+    pos_c = pos_w @ r_cw.T
+    vel_c = vel_w @ r_cw.T
+    world_from_camera = np.eye(4)
+    world_from_camera[:3, :3] = r_cw.T
+    truth = GroundTruth(np.arange(n), t, pos_c, vel_c, pos_w, boxes, visible, yaw, cfg.drone, k,
+                        cfg.pitch_deg, world_from_camera)
+    truth.save(truth_path(out))
+    with atomic_path(truth_path(out).with_suffix(".scene.json")) as tmp:
+        tmp.write_text(json.dumps(asdict(cfg), indent=2))
+    return truth
+
+
+def truth_path(video: Path) -> Path:
+    return video.with_name(video.stem + ".truth")
+
+
+def load_truth(video: str | Path) -> GroundTruth:
+    import pyarrow.csv as pacsv
+
+    base = truth_path(Path(video))
+    table = pacsv.read_csv(base.with_suffix(".csv"))
+    col = {name: table[name].to_numpy(zero_copy_only=False) for name in table.column_names}
+    meta = json.loads(base.with_suffix(".json").read_text())
+    ki = meta["intrinsics"]
+    k = Intrinsics(ki["fx"], ki["fy"], ki["cx"], ki["cy"], ki["width_px"], ki["height_px"], "given")
+    f = lambda *names: np.column_stack([np.asarray(col[n], float) for n in names])  # noqa: E731
+    return GroundTruth(col["frame"].astype(int), col["time_s"].astype(float), f("X", "Y", "Z"),
+                       f("VX", "VY", "VZ"), f("world_x", "world_y", "world_z"),
+                       f("x_min", "y_min", "x_max", "y_max"), col["visible"].astype(bool),
+                       col["yaw_rad"].astype(float), meta["drone"], k, meta["camera_pitch_deg"],
+                       np.asarray(meta["world_from_camera"]))

@@ -1,0 +1,128 @@
+"""The ``Expert`` protocol and helpers shared by the offline experts.
+
+An expert turns the frames of one clip into per-frame ``Detections``; it may
+keep state across frames (a background model, a tracker). Experts run in
+lock-step: frame t of every expert is produced before frame t+1 of any, and
+``consensus.latest()`` then holds the fused box of the frames before t, which
+lets a tracker re-initialise from what the other experts agree on.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from skytrace.io.video import Frame
+from skytrace.types import Detections, FusedBox
+
+
+class ConsensusFeed(Protocol):
+    def latest(self) -> FusedBox | None:
+        """The most recent fused box with support, or None."""
+        ...
+
+
+class NoConsensus:
+    def latest(self) -> FusedBox | None:
+        return None
+
+
+class Expert(Protocol):
+    name: str
+
+    def detect(self, frames: Iterable[Frame], consensus: ConsensusFeed) -> Iterator[Detections]:
+        """One ``Detections`` per frame, in order, every row stamped with ``self.name``."""
+        ...
+
+
+def robust_sigma(values: np.ndarray, stride: int = 7) -> float:
+    """Noise standard deviation from the median absolute deviation of a subsample."""
+    sample = values.reshape(-1)[::stride].astype(np.float32)
+    mad = float(np.median(np.abs(sample - np.median(sample))))
+    return max(1.4826 * mad, 0.5)
+
+
+def blobs_from_mask(mask: np.ndarray, score_image: np.ndarray, *, min_area_px: int,
+                    max_area_frac: float, max_blobs: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Boxes (N, 4) xyxy, mean score and area of the connected components of ``mask``.
+
+    ``score_image`` is any per-pixel strength (a contrast SNR); the mean over
+    the component is returned. Components smaller than ``min_area_px`` or
+    covering more than ``max_area_frac`` of the frame are dropped; at most
+    ``max_blobs`` of the strongest come back.
+    """
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64)
+    stats = stats[1:]
+    area = stats[:, cv2.CC_STAT_AREA]
+    keep = (area >= min_area_px) & (area <= max_area_frac * mask.size)
+    # Slivers along the frame edge are encoder and filter border effects, not targets.
+    h, w = mask.shape
+    touches = ((stats[:, 0] == 0) | (stats[:, 1] == 0) | (stats[:, 0] + stats[:, 2] >= w)
+               | (stats[:, 1] + stats[:, 3] >= h))
+    keep &= ~(touches & (np.minimum(stats[:, 2], stats[:, 3]) <= 2))
+    if not keep.any():
+        return np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64)
+    sums = np.bincount(labels.reshape(-1), weights=score_image.reshape(-1), minlength=n)[1:]
+    mean_score = (sums / np.maximum(area, 1))[keep]
+    s = stats[keep]
+    boxes = np.column_stack([s[:, 0], s[:, 1], s[:, 0] + s[:, 2], s[:, 1] + s[:, 3]]).astype(np.float32)
+    order = np.argsort(-mean_score * np.sqrt(area[keep]))[:max_blobs]
+    return boxes[order], mean_score[order].astype(np.float32), area[keep][order]
+
+
+def grow_boxes(boxes: np.ndarray, extent_mask: np.ndarray, margin: float = 0.5) -> np.ndarray:
+    """Grow each box over the ``extent_mask`` components that touch it, within a bounded window.
+
+    The window (the box enlarged by ``margin`` of its size) keeps a blob from
+    merging with unrelated texture at the low threshold; requiring the
+    components to touch the box keeps stray noise pixels out. Faint parts
+    joined to the target (rotor discs) are taken in.
+    """
+    out = boxes.copy()
+    h, w = extent_mask.shape
+    for i, (x0, y0, x1, y1) in enumerate(boxes):
+        mx, my = (x1 - x0) * margin + 2, (y1 - y0) * margin + 2
+        wx0, wy0 = int(max(x0 - mx, 0)), int(max(y0 - my, 0))
+        wx1, wy1 = int(min(x1 + mx, w)), int(min(y1 + my, h))
+        window = extent_mask[wy0:wy1, wx0:wx1].astype(np.uint8)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(window, connectivity=8)
+        if n <= 1:
+            continue
+        inner = labels[int(y0) - wy0:int(np.ceil(y1)) - wy0, int(x0) - wx0:int(np.ceil(x1)) - wx0]
+        touching = np.unique(inner[inner > 0])
+        if len(touching) == 0:
+            continue
+        st = stats[touching]
+        out[i] = [min(x0, st[:, 0].min() + wx0), min(y0, st[:, 1].min() + wy0),
+                  max(x1, (st[:, 0] + st[:, 2]).max() + wx0), max(y1, (st[:, 1] + st[:, 3]).max() + wy0)]
+    return out
+
+
+def merge_overlapping(boxes: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Replace groups of intersecting boxes by their union, keeping the best score."""
+    boxes, scores = boxes.copy(), scores.copy()
+    alive = np.ones(len(boxes), bool)
+    changed = True
+    while changed:
+        changed = False
+        for i in np.flatnonzero(alive):
+            b = boxes[i]
+            hit = alive & (boxes[:, 0] < b[2]) & (boxes[:, 2] > b[0]) & (boxes[:, 1] < b[3]) & (boxes[:, 3] > b[1])
+            hit[i] = False
+            if hit.any():
+                group = np.flatnonzero(hit)
+                boxes[i] = [min(b[0], boxes[group, 0].min()), min(b[1], boxes[group, 1].min()),
+                            max(b[2], boxes[group, 2].max()), max(b[3], boxes[group, 3].max())]
+                scores[i] = max(scores[i], scores[group].max())
+                alive[group] = False
+                changed = True
+    return boxes[alive], scores[alive]
+
+
+def logistic(x: np.ndarray, midpoint: float, scale: float) -> np.ndarray:
+    return (1.0 / (1.0 + np.exp(-(np.asarray(x, dtype=np.float64) - midpoint) / scale))).astype(np.float32)

@@ -1,0 +1,83 @@
+"""Motion expert: change detection for a static camera.
+
+The background at frame t is the per-pixel median of three earlier frames
+(t-5, t-10, t-15 by default). A drone that moves more than its own size in
+five frames is in at most one of them, so the median is clean sky: no ghost
+trail, no slow absorption, and memory fixed at a 16-frame ring buffer. A
+pixel counts as changed when it differs from the background by more than
+``k_sigma`` noise levels plus what a shift of ``clutter_shift_px`` of the
+background's own texture could explain (|∇B|·shift): drifting clouds and
+swaying leaves move a pixel or two over the window and are suppressed. A
+hovering drone is not seen by this expert; the other two cover it.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from skytrace.experts.base import (
+    ConsensusFeed,
+    blobs_from_mask,
+    grow_boxes,
+    logistic,
+    merge_overlapping,
+    robust_sigma,
+)
+from skytrace.io.video import Frame
+from skytrace.types import Detections
+
+
+@dataclass(frozen=True, kw_only=True)
+class MotionConfig:
+    lags_frames: tuple[int, int, int] = (5, 10, 15)  # frames whose median is the background
+    k_sigma: float = 5.0  # seed threshold in noise sigmas
+    k_sigma_extent: float = 2.5  # extent threshold (box growth)
+    min_abs_diff: float = 8.0  # grey levels
+    clutter_shift_px: float = 3.0  # apparent texture motion tolerated over the window
+    min_area_px: int = 3
+    max_area_frac: float = 0.01
+    max_blobs: int = 6
+    confidence_mid_snr: float = 8.0  # SNR at which confidence is 0.5
+    confidence_scale_snr: float = 2.0
+
+
+def median3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Per-pixel median of three images (min/max only: a few cheap passes)."""
+    return cv2.max(cv2.min(a, b), cv2.min(cv2.max(a, b), c))
+
+
+@dataclass
+class MotionExpert:
+    config: MotionConfig = field(default_factory=MotionConfig)
+    name: str = "motion"
+
+    def detect(self, frames: Iterable[Frame], consensus: ConsensusFeed) -> Iterator[Detections]:
+        cfg = self.config
+        history: deque[np.ndarray] = deque(maxlen=max(cfg.lags_frames) + 1)
+        kernel = np.ones((3, 3), np.uint8)
+        for frame in frames:
+            gray = frame.image if frame.image.ndim == 2 else cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
+            history.append(gray)
+            if len(history) <= max(cfg.lags_frames):
+                yield Detections.empty(frame.index, frame.t_s)
+                continue
+            background = median3(*(history[-1 - lag] for lag in cfg.lags_frames))
+            diff = cv2.absdiff(gray, background)
+            sigma = robust_sigma(diff)
+            gx = cv2.Sobel(background, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+            gy = cv2.Sobel(background, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+            clutter = cfg.clutter_shift_px * cv2.magnitude(gx, gy)
+            thresh = max(cfg.k_sigma * sigma, cfg.min_abs_diff)
+            diff_f = diff.astype(np.float32)
+            seeds = cv2.morphologyEx((diff_f > thresh + clutter).astype(np.uint8), cv2.MORPH_CLOSE, kernel)
+            boxes, score, _ = blobs_from_mask(seeds, diff_f / sigma, min_area_px=cfg.min_area_px,
+                                              max_area_frac=cfg.max_area_frac, max_blobs=cfg.max_blobs)
+            boxes = grow_boxes(boxes, diff_f > thresh * cfg.k_sigma_extent / cfg.k_sigma + clutter)
+            boxes, score = merge_overlapping(boxes, score)
+            conf = logistic(score, cfg.confidence_mid_snr, cfg.confidence_scale_snr)
+            yield Detections.from_boxes(boxes, conf, self.name, frame.index, frame.t_s)

@@ -1,0 +1,107 @@
+"""Sky-contrast expert: a single-frame small-target detector.
+
+A drone against the sky is a compact patch darker (or brighter) than its
+surroundings. Morphological black-hat (closing minus image) responds to dark
+features smaller than the structuring element and top-hat (image minus
+opening) to bright ones, while step edges such as cloud borders pass through
+closing and opening unchanged and give no response. Two scales (full and
+quarter resolution) cover targets from a few pixels to about 60 px. Blobs in
+textured surroundings (trees, buildings, broken cloud) are down-weighted by
+how much of their neighbourhood also responds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from skytrace.experts.base import (
+    ConsensusFeed,
+    blobs_from_mask,
+    grow_boxes,
+    logistic,
+    merge_overlapping,
+    robust_sigma,
+)
+from skytrace.io.video import Frame
+from skytrace.types import Detections
+
+
+@dataclass(frozen=True, kw_only=True)
+class SkyContrastConfig:
+    kernel_px: int = 15  # structuring element at each scale
+    scales: tuple[int, ...] = (1, 4)  # downscale factors; 4 covers targets up to ~60 px
+    bright_weight: float = 0.8  # bright targets (white drones) count slightly less than dark
+    k_sigma: float = 5.0  # seed threshold
+    k_sigma_extent: float = 2.5  # extent threshold (hysteresis)
+    min_abs_diff: float = 8.0  # grey levels
+    min_area_px: int = 3
+    max_area_frac: float = 0.03
+    max_blobs: int = 6
+    clutter_window: float = 3.0  # neighbourhood, in box sizes, checked for texture
+    confidence_mid_snr: float = 7.0
+    confidence_scale_snr: float = 2.0
+
+
+def _contrast(gray: np.ndarray, factor: int, kernel: np.ndarray, bright_weight: float) -> np.ndarray:
+    h, w = gray.shape
+    img = gray if factor == 1 else cv2.resize(gray, (max(w // factor, 1), max(h // factor, 1)),
+                                              interpolation=cv2.INTER_AREA)
+    dark = cv2.morphologyEx(img, cv2.MORPH_BLACKHAT, kernel)
+    bright = cv2.morphologyEx(img, cv2.MORPH_TOPHAT, kernel)
+    resp = cv2.max(dark, cv2.convertScaleAbs(bright, alpha=bright_weight))
+    return resp if factor == 1 else cv2.resize(resp, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+@dataclass
+class SkyContrastExpert:
+    config: SkyContrastConfig = field(default_factory=SkyContrastConfig)
+    name: str = "sky-contrast"
+
+    def detect_frame(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Boxes (N, 4) xyxy pixels and confidences (N,) in one grey frame."""
+        cfg = self.config
+        kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (cfg.kernel_px, cfg.kernel_px))
+        diffs = [_contrast(gray, f, kernel, cfg.bright_weight) for f in cfg.scales]
+        diff = diffs[0]
+        for d in diffs[1:]:
+            diff = cv2.max(diff, d)
+        sigma = robust_sigma(diff)
+        thresh = max(cfg.k_sigma * sigma, cfg.min_abs_diff)
+        seeds = cv2.morphologyEx((diff > thresh).astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) > 0
+        boxes, score, area = blobs_from_mask(seeds, diff.astype(np.float32) / sigma,
+                                             min_area_px=cfg.min_area_px,
+                                             max_area_frac=cfg.max_area_frac,
+                                             max_blobs=4 * cfg.max_blobs)
+        if len(boxes) == 0:
+            return boxes, score
+        boxes = grow_boxes(boxes, diff > thresh * cfg.k_sigma_extent / cfg.k_sigma)
+        clutter = self._clutter(seeds, boxes, area)
+        conf = logistic(score, cfg.confidence_mid_snr, cfg.confidence_scale_snr) * (1.0 - clutter)
+        boxes, conf = merge_overlapping(boxes, conf)
+        order = np.argsort(-conf)[: cfg.max_blobs]
+        return boxes[order], conf[order].astype(np.float32)
+
+    def _clutter(self, mask: np.ndarray, boxes: np.ndarray, area: np.ndarray) -> np.ndarray:
+        """Fraction of above-threshold pixels around each blob that are not the blob itself."""
+        integral = cv2.integral(mask.astype(np.uint8))
+        h, w = mask.shape
+        cx, cy = (boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2
+        half = np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]) * self.config.clutter_window / 2 + 4
+        x0 = np.clip(cx - half, 0, w).astype(int)
+        x1 = np.clip(cx + half, 0, w).astype(int)
+        y0 = np.clip(cy - half, 0, h).astype(int)
+        y1 = np.clip(cy + half, 0, h).astype(int)
+        count = integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0]
+        window = np.maximum((x1 - x0) * (y1 - y0), 1)
+        others = np.clip(count - area, 0, None)
+        return np.clip(4.0 * others / window, 0.0, 1.0).astype(np.float32)
+
+    def detect(self, frames: Iterable[Frame], consensus: ConsensusFeed) -> Iterator[Detections]:
+        for frame in frames:
+            gray = frame.image if frame.image.ndim == 2 else cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
+            boxes, conf = self.detect_frame(gray)
+            yield Detections.from_boxes(boxes, conf, self.name, frame.index, frame.t_s)

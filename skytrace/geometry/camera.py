@@ -1,0 +1,145 @@
+"""Pinhole camera model, its Jacobian, and where intrinsics come from.
+
+Camera frame: metres, x right, y down, z forward. Pixels: u right, v down.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+
+from skytrace.types import Intrinsics, SkytraceError
+
+log = logging.getLogger(__name__)
+
+#: Default horizontal field of view when nothing better is known, degrees.
+#: A phone's main camera in 16:9 video mode is about 26 mm equivalent, i.e.
+#: 2·atan(18/26) ≈ 69°; consumer camcorders and drone-spotting rigs zoom in
+#: further. 65° sits between and keeps the depth bias of a wrong guess within
+#: about ±20 % over the 50–80° range seen in practice.
+DEFAULT_HFOV_DEG = 65.0
+
+#: Container tag under which skytrace (and users) can store intrinsics.
+METADATA_KEY = "skytrace_intrinsics"
+
+
+def project(points_cam_m: np.ndarray, k: Intrinsics) -> np.ndarray:
+    """Project (N, 3) camera-frame points to (N, 2) pixels."""
+    p = np.asarray(points_cam_m, dtype=np.float64)
+    z = p[..., 2]
+    return np.stack([k.cx + k.fx * p[..., 0] / z, k.cy + k.fy * p[..., 1] / z], axis=-1)
+
+
+def backproject(uv_px: np.ndarray, depth_m: np.ndarray, k: Intrinsics) -> np.ndarray:
+    """Camera-frame points (N, 3) at ``depth_m`` (z, metres) behind pixels ``uv_px`` (N, 2)."""
+    uv = np.asarray(uv_px, dtype=np.float64)
+    z = np.asarray(depth_m, dtype=np.float64)
+    return np.stack([(uv[..., 0] - k.cx) * z / k.fx, (uv[..., 1] - k.cy) * z / k.fy, z], axis=-1)
+
+
+def project_jacobian(point_cam_m: np.ndarray, k: Intrinsics) -> np.ndarray:
+    """d(u, v)/d(X, Y, Z) at one camera-frame point, (2, 3)."""
+    x, y, z = (float(c) for c in point_cam_m)
+    return np.array([[k.fx / z, 0.0, -k.fx * x / z**2], [0.0, k.fy / z, -k.fy * y / z**2]])
+
+
+def from_hfov(width_px: int, height_px: int, hfov_deg: float = DEFAULT_HFOV_DEG) -> Intrinsics:
+    """Square-pixel intrinsics with the principal point at the image centre."""
+    if not 1.0 < hfov_deg < 179.0:
+        raise SkytraceError(f"--hfov must be between 1 and 179 degrees, got {hfov_deg}")
+    f = width_px / (2.0 * math.tan(math.radians(hfov_deg) / 2.0))
+    return Intrinsics(f, f, width_px / 2.0, height_px / 2.0, width_px, height_px, "fov-prior")
+
+
+def parse_intrinsics(text: str, width_px: int, height_px: int) -> Intrinsics:
+    """Parse ``fx,fy,cx,cy`` (pixels) as given on the command line."""
+    try:
+        fx, fy, cx, cy = (float(x) for x in text.split(","))
+    except ValueError:
+        raise SkytraceError(
+            f"--intrinsics must be four numbers 'fx,fy,cx,cy' in pixels, got {text!r}"
+        ) from None
+    return Intrinsics(fx, fy, cx, cy, width_px, height_px, "given")
+
+
+def load_intrinsics_file(path: str | Path, width_px: int, height_px: int) -> Intrinsics:
+    """Read intrinsics from JSON: ``{"fx":..,"fy":..,"cx":..,"cy":..}`` or ``{"K": 3x3}``.
+
+    An optional ``width``/``height`` is the image size the values were
+    calibrated at; they are rescaled to the video's size.
+    """
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise SkytraceError(f"intrinsics file {p} does not exist") from None
+    except json.JSONDecodeError as exc:
+        raise SkytraceError(f"intrinsics file {p} is not valid JSON: {exc}") from None
+    try:
+        if "K" in data:
+            kmat = np.asarray(data["K"], dtype=float).reshape(3, 3)
+            fx, fy, cx, cy = kmat[0, 0], kmat[1, 1], kmat[0, 2], kmat[1, 2]
+        else:
+            fx, fy, cx, cy = (float(data[key]) for key in ("fx", "fy", "cx", "cy"))
+    except (KeyError, ValueError, TypeError):
+        raise SkytraceError(f"intrinsics file {p} needs fx, fy, cx, cy or a 3x3 K") from None
+    sx = width_px / float(data.get("width", width_px))
+    sy = height_px / float(data.get("height", height_px))
+    return Intrinsics(fx * sx, fy * sy, cx * sx, cy * sy, width_px, height_px, "file")
+
+
+_FOCAL_35MM_KEYS = ("com.apple.quicktime.camera.focal_length.35mm_equivalent",
+                    "focal_length_35mm", "FocalLengthIn35mmFormat")
+
+
+def from_metadata(metadata: dict[str, str], width_px: int, height_px: int) -> Intrinsics | None:
+    """Intrinsics from container tags, when a video carries them.
+
+    Understood: ``skytrace_intrinsics=fx,fy,cx,cy`` (possibly inside
+    ``comment``), and a 35 mm-equivalent focal length as phones write it
+    (converted through the 43.27 mm full-frame diagonal).
+    """
+    for key in (METADATA_KEY, "comment", "description"):
+        value = metadata.get(key, "")
+        m = re.search(METADATA_KEY + r"\s*=\s*([-0-9.e+]+(?:\s*,\s*[-0-9.e+]+){3})", value)
+        if m:
+            k = parse_intrinsics(m.group(1), width_px, height_px)
+            return Intrinsics(k.fx, k.fy, k.cx, k.cy, width_px, height_px, "metadata")
+        if key == METADATA_KEY and value:
+            k = parse_intrinsics(value, width_px, height_px)
+            return Intrinsics(k.fx, k.fy, k.cx, k.cy, width_px, height_px, "metadata")
+    for key in _FOCAL_35MM_KEYS:
+        if key in metadata:
+            try:
+                f35 = float(str(metadata[key]).split()[0])
+            except ValueError:
+                continue
+            f = f35 * math.hypot(width_px, height_px) / 43.27
+            return Intrinsics(f, f, width_px / 2, height_px / 2, width_px, height_px, "metadata")
+    return None
+
+
+def intrinsics_to_metadata(k: Intrinsics) -> dict[str, str]:
+    return {"comment": f"{METADATA_KEY}={k.fx:.4f},{k.fy:.4f},{k.cx:.4f},{k.cy:.4f}"}
+
+
+def resolve_intrinsics(*, width_px: int, height_px: int, metadata: dict[str, str],
+                       given: str | None = None, file: str | Path | None = None,
+                       hfov_deg: float | None = None) -> Intrinsics:
+    """Pick intrinsics in order: given on the command line, file, video metadata, FOV prior."""
+    if given:
+        return parse_intrinsics(given, width_px, height_px)
+    if file:
+        return load_intrinsics_file(file, width_px, height_px)
+    if hfov_deg is None:
+        from_meta = from_metadata(metadata, width_px, height_px)
+        if from_meta is not None:
+            return from_meta
+    hfov = DEFAULT_HFOV_DEG if hfov_deg is None else hfov_deg
+    log.info("no intrinsics given; using a %.1f° horizontal field-of-view prior", hfov)
+    return from_hfov(width_px, height_px, hfov)

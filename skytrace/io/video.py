@@ -1,0 +1,176 @@
+"""Streaming video reading with PyAV.
+
+Frames are decoded one at a time, handed on and dropped, so memory does not
+grow with video length. Timestamps come from the stream (presentation time in
+seconds), which keeps variable-frame-rate phone videos honest; the display
+rotation flag of phone videos is applied, so ``width``/``height`` and every
+frame are as a viewer sees them.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from skytrace.types import SkytraceError
+
+log = logging.getLogger(__name__)
+
+PixelFormat = Literal["gray", "rgb24"]
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One decoded frame: ``image`` is (H, W) uint8 gray or (H, W, 3) uint8 RGB."""
+
+    index: int
+    t_s: float
+    image: np.ndarray
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    path: str
+    width: int  # pixels, after rotation
+    height: int
+    fps: float  # nominal (average) frame rate
+    duration_s: float
+    frame_count: int  # from the container when it knows, else estimated from duration
+    rotation_deg: int  # display rotation applied to frames, counter-clockwise
+    codec: str
+    metadata: dict[str, str] = field(default_factory=dict)
+
+
+class VideoError(SkytraceError):
+    """A video that cannot be opened or decoded."""
+
+
+def _open(path: str | os.PathLike[str]):  # type: ignore[no-untyped-def]
+    import av
+
+    p = Path(path)
+    if not p.exists():
+        raise VideoError(f"{p}: no such file")
+    if p.is_dir():
+        raise VideoError(f"{p}: is a folder, not a video file")
+    if p.stat().st_size == 0:
+        raise VideoError(f"{p}: file is empty")
+    try:
+        container = av.open(str(p), metadata_errors="ignore")
+    except (av.error.InvalidDataError, av.error.ValueError) as exc:  # type: ignore[attr-defined]
+        raise VideoError(f"{p}: not a readable video ({exc.strerror or exc})") from None
+    except av.error.FFmpegError as exc:  # type: ignore[attr-defined]
+        raise VideoError(f"{p}: cannot open ({exc})") from None
+    if not container.streams.video:
+        container.close()
+        raise VideoError(f"{p}: has no video stream")
+    return container
+
+
+def _rotation_of(stream, first_frame=None) -> int:  # type: ignore[no-untyped-def]
+    """Display rotation in degrees (0, 90, 180, 270), counter-clockwise as FFmpeg reports it."""
+    rot = 0.0
+    if first_frame is not None and getattr(first_frame, "rotation", None) is not None:
+        rot = float(first_frame.rotation)
+    elif "rotate" in stream.metadata:  # legacy tag written by old muxers
+        rot = -float(stream.metadata["rotate"])
+    return int(round(rot / 90.0)) % 4 * 90
+
+
+def _apply_rotation(image: np.ndarray, rotation_deg: int) -> np.ndarray:
+    # FFmpeg's display-matrix angle is counter-clockwise; a viewer undoes it by
+    # rotating the decoded picture by the same angle counter-clockwise.
+    k = rotation_deg // 90
+    return np.ascontiguousarray(np.rot90(image, k=k)) if k else image
+
+
+def probe(path: str | os.PathLike[str]) -> VideoInfo:
+    """Read a video's size, rate, duration and metadata, decoding at most one frame."""
+    import av
+
+    container = _open(path)
+    try:
+        stream = container.streams.video[0]
+        first = None
+        try:
+            first = next(container.decode(stream))
+        except (StopIteration, av.error.FFmpegError):  # type: ignore[attr-defined]
+            pass
+        if first is None:
+            raise VideoError(f"{path}: no decodable video frame")
+        rotation = _rotation_of(stream, first)
+        w, h = first.width, first.height
+        if rotation in (90, 270):
+            w, h = h, w
+        fps = float(stream.average_rate or stream.guessed_rate or 0) or 30.0
+        if stream.duration is not None and stream.time_base is not None:
+            duration = float(stream.duration * stream.time_base)
+        elif container.duration is not None:
+            duration = container.duration / 1_000_000
+        else:
+            duration = 0.0
+        frames = int(stream.frames) if stream.frames else int(round(duration * fps))
+        meta = {str(k): str(v) for k, v in {**container.metadata, **stream.metadata}.items()}
+        return VideoInfo(str(path), w, h, fps, duration, frames, rotation,
+                         stream.codec_context.name, meta)
+    finally:
+        container.close()
+
+
+def iter_frames(
+    path: str | os.PathLike[str],
+    pixel_format: PixelFormat = "gray",
+    *,
+    start_s: float = 0.0,
+    end_s: float | None = None,
+) -> Iterator[Frame]:
+    """Yield frames of ``path`` in presentation order, from ``start_s`` to ``end_s``.
+
+    Decoding errors after the first frame (a truncated download, say) end the
+    stream with a warning instead of an exception: what was decoded is kept.
+    ``index`` counts decoded frames from the start of the video.
+    """
+    import av
+
+    container = _open(path)
+    try:
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"
+        time_base = float(stream.time_base) if stream.time_base else 1.0 / 30
+        t0: float | None = None
+        rotation: int | None = None
+        index = -1
+        decoder = container.decode(stream)
+        while True:
+            try:
+                frame = next(decoder)
+            except StopIteration:
+                break
+            except av.error.FFmpegError as exc:  # type: ignore[attr-defined]
+                if index < 0:
+                    raise VideoError(f"{path}: cannot decode ({exc})") from None
+                log.warning("%s: decoding stopped after frame %d: %s", path, index, exc)
+                break
+            index += 1
+            pts = frame.pts if frame.pts is not None else frame.dts
+            t_abs = pts * time_base if pts is not None else index / float(stream.average_rate or 30)
+            if t0 is None:
+                t0 = t_abs
+                rotation = _rotation_of(stream, frame)
+            t_s = t_abs - t0
+            if t_s < start_s - 1e-9:
+                continue
+            if end_s is not None and t_s >= end_s:
+                break
+            image = frame.to_ndarray(format=pixel_format)
+            yield Frame(index, float(t_s), _apply_rotation(image, rotation or 0))
+        if index < 0:
+            raise VideoError(f"{path}: no decodable video frame")
+    finally:
+        container.close()

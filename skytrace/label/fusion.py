@@ -1,0 +1,89 @@
+"""Per-frame fusion of expert boxes (paper Sec. III-B).
+
+Boxes whose IoU is at least τ' are linked and the connected groups form
+clusters; a cluster is kept only when at least two distinct experts support
+it; among kept clusters the one with the highest mean confidence wins and its
+boxes are averaged into the fused box.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from skytrace.types import Detections, FusedBox
+
+
+@dataclass(frozen=True, kw_only=True)
+class FusionConfig:
+    iou_threshold: float = 0.5  # τ' (paper Sec. IV-A)
+    min_support: int = 2  # |C| ≥ 2 distinct experts
+
+
+def iou_matrix(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
+    """(N, M) intersection over union of boxes (N, 4) and (M, 4), xyxy pixels.
+
+    Degenerate (zero-area) pairs give 0, not NaN.
+    """
+    a = np.asarray(a_xyxy, dtype=np.float64)[:, None, :]
+    b = np.asarray(b_xyxy, dtype=np.float64)[None, :, :]
+    iw = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0, None)
+    ih = np.clip(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0, None)
+    inter = iw * ih
+    area_a = np.clip(a[..., 2] - a[..., 0], 0, None) * np.clip(a[..., 3] - a[..., 1], 0, None)
+    area_b = np.clip(b[..., 2] - b[..., 0], 0, None) * np.clip(b[..., 3] - b[..., 1], 0, None)
+    union = area_a + area_b - inter
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(union > 0, inter / union, 0.0)
+
+
+def cluster_labels(xyxy_px: np.ndarray, iou_threshold: float) -> np.ndarray:
+    """Connected components of the graph "IoU ≥ threshold"; (N,) labels 0..C-1."""
+    n = len(xyxy_px)
+    labels = np.arange(n)
+    if n < 2:
+        return labels
+    linked = iou_matrix(xyxy_px, xyxy_px) >= iou_threshold
+    # Label propagation to the minimum index converges in at most n steps and
+    # stays vectorized; n is the number of boxes in one frame (tens at most).
+    for _ in range(n):
+        new = np.where(linked, labels[None, :], n).min(axis=1)
+        if np.array_equal(new, labels):
+            break
+        labels = new
+    _, dense = np.unique(labels, return_inverse=True)
+    return dense
+
+
+def fuse_frame(dets: Detections, config: FusionConfig = FusionConfig()) -> FusedBox:
+    """The fused box of one frame, or an empty ``FusedBox`` when no cluster has enough support.
+
+    Within a cluster each expert contributes its most confident box, so one
+    expert firing twice cannot inflate support or weight. Ties in mean
+    confidence go to the larger support, then to the earliest box.
+    """
+    none = FusedBox(dets.frame_index, dets.t_s, np.full(4, np.nan), 0.0, 0)
+    if len(dets) < config.min_support:
+        return none
+    labels = cluster_labels(dets.xyxy_px, config.iou_threshold)
+    best: tuple[float, int, int] | None = None
+    best_box = None
+    for c in range(labels.max() + 1):
+        idx = np.flatnonzero(labels == c)
+        experts = dets.expert[idx]
+        unique = np.unique(experts)
+        if len(unique) < config.min_support:
+            continue
+        # Most confident box of each expert in this cluster (first on ties).
+        chosen = [idx[experts == e][np.argmax(dets.confidence[idx[experts == e]])] for e in unique]
+        chosen = np.sort(np.asarray(chosen))
+        score = float(dets.confidence[chosen].mean())
+        key = (score, len(unique), -int(chosen[0]))
+        if best is None or key > best:
+            best = key
+            best_box = (dets.xyxy_px[chosen].astype(np.float64).mean(axis=0), score, len(unique))
+    if best_box is None:
+        return none
+    box, score, support = best_box
+    return FusedBox(dets.frame_index, dets.t_s, box, score, support)

@@ -1,0 +1,53 @@
+"""Find pluggable parts (experts, ...) by name.
+
+Built-in parts are registered by dotted path so that nothing is imported
+until it is asked for; third-party parts come from Python entry points in the
+group ``skytrace.<kind>`` (for example ``skytrace.experts``), read lazily on
+the first lookup of an unknown name.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from importlib import metadata
+from typing import Any
+
+from skytrace.types import SkytraceError
+
+_BUILTIN: dict[str, dict[str, str]] = {
+    "experts": {
+        "motion": "skytrace.experts.motion:MotionExpert",
+        "sky-contrast": "skytrace.experts.sky_contrast:SkyContrastExpert",
+        "tracker": "skytrace.experts.tracker:CorrelationTrackerExpert",
+    },
+}
+
+
+def _entry_points(kind: str) -> dict[str, metadata.EntryPoint]:
+    return {ep.name: ep for ep in metadata.entry_points(group=f"skytrace.{kind}")}
+
+
+def available(kind: str) -> list[str]:
+    """Names of every part of ``kind``: built-in first, then entry points."""
+    names = list(_BUILTIN.get(kind, {}))
+    names += [n for n in _entry_points(kind) if n not in names]
+    return names
+
+
+def resolve(kind: str, name: str) -> Callable[..., Any]:
+    """The factory (usually a class) registered under ``name``."""
+    target = _BUILTIN.get(kind, {}).get(name)
+    if target is not None:
+        module, _, attr = target.partition(":")
+        return getattr(importlib.import_module(module), attr)  # type: ignore[no-any-return]
+    ep = _entry_points(kind).get(name)
+    if ep is None:
+        raise SkytraceError(
+            f"unknown {kind[:-1]} {name!r}; available: {', '.join(available(kind))}"
+        )
+    return ep.load()  # type: ignore[no-any-return]
+
+
+def create(kind: str, name: str, **kwargs: Any) -> Any:
+    return resolve(kind, name)(**kwargs)

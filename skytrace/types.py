@@ -1,0 +1,227 @@
+"""Plain value types passed between pipeline stages.
+
+Conventions used everywhere in skytrace:
+
+* Image coordinates are pixels, origin at the top-left pixel corner, u to the
+  right and v down. Boxes are ``xyxy`` (x_min, y_min, x_max, y_max).
+* The camera frame is metres, x right, y down, z forward (OpenCV convention).
+* Times are seconds from the start of the video (``t_s``).
+
+This module imports numpy and nothing heavier.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+IntrinsicsSource = Literal["given", "file", "metadata", "fov-prior"]
+
+
+class SkytraceError(Exception):
+    """An error the user can fix; the CLI prints it as one line and exits with code 2."""
+
+
+def _check_shape(name: str, array: np.ndarray, shape: tuple[int | None, ...]) -> None:
+    if array.ndim != len(shape) or any(
+        want is not None and got != want for got, want in zip(array.shape, shape, strict=True)
+    ):
+        raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics in pixels for an image of ``width_px`` x ``height_px``."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width_px: int
+    height_px: int
+    source: IntrinsicsSource = "given"
+
+    def __post_init__(self) -> None:
+        if not (self.fx > 0 and self.fy > 0):
+            raise SkytraceError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
+        if self.width_px <= 0 or self.height_px <= 0:
+            raise SkytraceError("image size must be positive")
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """The 3x3 camera matrix K."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def hfov_deg(self) -> float:
+        return float(np.degrees(2.0 * np.arctan(self.width_px / (2.0 * self.fx))))
+
+    def to_dict(self) -> dict[str, float | int | str]:
+        return {
+            "fx": self.fx,
+            "fy": self.fy,
+            "cx": self.cx,
+            "cy": self.cy,
+            "width_px": self.width_px,
+            "height_px": self.height_px,
+            "hfov_deg": round(self.hfov_deg, 3),
+            "source": self.source,
+        }
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Boxes found in one frame by one or more experts, one row per box.
+
+    ``xyxy_px`` is (N, 4) float32 in pixels, ``confidence`` (N,) float32 in
+    [0, 1] and ``expert`` (N,) the name of the expert that produced each row,
+    so fusion can count how many distinct experts support a cluster.
+    """
+
+    xyxy_px: np.ndarray
+    confidence: np.ndarray
+    expert: np.ndarray
+    frame_index: int = -1
+    t_s: float = float("nan")
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "xyxy_px", np.asarray(self.xyxy_px, dtype=np.float32).reshape(-1, 4))
+        object.__setattr__(self, "confidence", np.asarray(self.confidence, dtype=np.float32).reshape(-1))
+        object.__setattr__(self, "expert", np.asarray(self.expert, dtype=object).reshape(-1))
+        n = len(self.xyxy_px)
+        if len(self.confidence) != n or len(self.expert) != n:
+            raise ValueError(
+                f"Detections fields disagree in length: xyxy {n}, confidence "
+                f"{len(self.confidence)}, expert {len(self.expert)}"
+            )
+
+    @classmethod
+    def empty(cls, frame_index: int = -1, t_s: float = float("nan")) -> Detections:
+        return cls(np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, object),
+                   frame_index, t_s)
+
+    @classmethod
+    def from_boxes(cls, xyxy_px: np.ndarray, confidence: np.ndarray, expert: str,
+                   frame_index: int = -1, t_s: float = float("nan")) -> Detections:
+        """Boxes of a single expert; ``expert`` is stamped on every row."""
+        xyxy = np.asarray(xyxy_px, dtype=np.float32).reshape(-1, 4)
+        return cls(xyxy, confidence, np.full(len(xyxy), expert, dtype=object), frame_index, t_s)
+
+    @classmethod
+    def concat(cls, parts: Sequence[Detections]) -> Detections:
+        if not parts:
+            return cls.empty()
+        return cls(
+            np.concatenate([p.xyxy_px for p in parts]),
+            np.concatenate([p.confidence for p in parts]),
+            np.concatenate([p.expert for p in parts]),
+            parts[0].frame_index,
+            parts[0].t_s,
+        )
+
+    def __len__(self) -> int:
+        return len(self.xyxy_px)
+
+    def __getitem__(self, index: np.ndarray | slice | int) -> Detections:
+        if isinstance(index, int | np.integer):
+            index = slice(int(index), int(index) + 1)
+        return Detections(self.xyxy_px[index], self.confidence[index], self.expert[index],
+                          self.frame_index, self.t_s)
+
+    @property
+    def centers_px(self) -> np.ndarray:
+        return np.stack([(self.xyxy_px[:, 0] + self.xyxy_px[:, 2]) / 2,
+                         (self.xyxy_px[:, 1] + self.xyxy_px[:, 3]) / 2], axis=1)
+
+
+@dataclass(frozen=True)
+class FusedBox:
+    """The consensus box of one frame, or none (``xyxy_px`` all NaN, ``support`` 0)."""
+
+    frame_index: int
+    t_s: float
+    xyxy_px: np.ndarray  # (4,) float64, pixels
+    confidence: float
+    support: int  # distinct experts in the winning cluster
+
+    @property
+    def found(self) -> bool:
+        return self.support > 0
+
+
+@dataclass(frozen=True)
+class Track2D:
+    """A per-frame 2D track of one drone.
+
+    All arrays have length T (frames of the clip). Frames without an accepted
+    box hold NaN in the box columns and ``support`` 0. ``center_px`` (T, 2) is
+    the B-spline-smoothed box centre where a spline segment covers the frame.
+    """
+
+    frame_index: np.ndarray  # (T,) int
+    t_s: np.ndarray  # (T,) float, seconds
+    xyxy_px: np.ndarray  # (T, 4) fused box, pixels
+    confidence: np.ndarray  # (T,)
+    support: np.ndarray  # (T,) int
+    center_px: np.ndarray  # (T, 2) smoothed centre, pixels
+    size_px: np.ndarray  # (T, 2) smoothed (w, h), pixels
+
+    def __post_init__(self) -> None:
+        t = len(self.frame_index)
+        _check_shape("xyxy_px", self.xyxy_px, (t, 4))
+        _check_shape("center_px", self.center_px, (t, 2))
+        _check_shape("size_px", self.size_px, (t, 2))
+
+    def __len__(self) -> int:
+        return len(self.frame_index)
+
+    @property
+    def measured(self) -> np.ndarray:
+        return self.support > 0
+
+
+@dataclass(frozen=True)
+class Track3D:
+    """A 3D trajectory in the camera frame (metres, x right, y down, z forward).
+
+    ``state`` is (T, 6) [X, Y, Z, VX, VY, VZ] (m, m/s), ``covariance`` (T, 6, 6).
+    ``measured`` marks frames whose measurement was used by the filter (not
+    missing and not gated out); other frames are predictions.
+    """
+
+    frame_index: np.ndarray
+    t_s: np.ndarray
+    state: np.ndarray
+    covariance: np.ndarray
+    measured: np.ndarray
+    raw_depth_m: np.ndarray  # (T,) the unfiltered cue z = f_y H / h, NaN where no box
+
+    def __post_init__(self) -> None:
+        t = len(self.frame_index)
+        _check_shape("state", self.state, (t, 6))
+        _check_shape("covariance", self.covariance, (t, 6, 6))
+
+    def __len__(self) -> int:
+        return len(self.frame_index)
+
+    @property
+    def position_m(self) -> np.ndarray:
+        return self.state[:, :3]
+
+    @property
+    def sigma_m(self) -> np.ndarray:
+        """(T, 3) one-sigma position uncertainty per axis, metres."""
+        return np.sqrt(np.maximum(np.diagonal(self.covariance, axis1=1, axis2=2)[:, :3], 0.0))
+
+
+@dataclass(frozen=True)
+class ClipLabel:
+    """The drone type given to a clip and where it came from."""
+
+    drone_class: str
+    confidence: float
+    source: Literal["given", "classifier", "prior"]
+    votes: dict[str, int] = field(default_factory=dict)

@@ -200,6 +200,7 @@ class SkyRenderer:
         noise = (noise - noise.mean()) / (noise.std() + 1e-6)
         cover = np.clip((noise - (1.2 - 2.0 * cfg.clouds)) / 0.8, 0.0, 1.0) if cfg.clouds > 0 else noise * 0
         self.cloud_alpha = cv2.GaussianBlur(cover, (0, 0), 3.0)
+        self._cloud_minus_base = np.float32([235, 238, 242]) - self.base
         self.sun = np.array([0.3, -0.4, 0.87])  # light from above, in world coordinates
 
     def sky(self, t_s: float) -> np.ndarray:
@@ -207,9 +208,11 @@ class SkyRenderer:
         shift = cfg.cloud_drift_px_s * t_s
         m = np.float32([[1, 0, -shift - 32], [0, 1, -32]])
         alpha = cv2.warpAffine(self.cloud_alpha, m, (cfg.width_px, cfg.height_px),
-                               flags=cv2.INTER_LINEAR)[..., None]
-        cloud_color = np.float32([235, 238, 242])
-        return self.base * (1 - 0.85 * alpha) + cloud_color * 0.85 * alpha
+                               flags=cv2.INTER_LINEAR)
+        alpha = cv2.merge([alpha * 0.85] * 3)
+        # base·(1-a) + cloud·a, with cv2's vectorised arithmetic (numpy's
+        # broadcasting makes several full-frame temporaries).
+        return cv2.add(self.base, cv2.multiply(self._cloud_minus_base, alpha))
 
     def draw_drone(self, image: np.ndarray, polys_cam: list[tuple[np.ndarray, float, float]],
                    normals_world: list[np.ndarray], k: Intrinsics) -> np.ndarray | None:
@@ -284,6 +287,8 @@ def render(path: str | Path, cfg: SceneConfig = SceneConfig()) -> GroundTruth:
         nrm = np.cross(pts[1] - pts[0], pts[2] - pts[0])
         normals_body.append(nrm / (np.linalg.norm(nrm) + 1e-12))
     sky = SkyRenderer(cfg, rng)
+    cv2.setRNGSeed(cfg.seed)  # sensor noise comes from cv2.randn, seeded for reproducibility
+    noise = np.zeros((cfg.height_px, cfg.width_px), np.float32)
     boxes = np.full((n, 4), np.nan)
     visible = np.zeros(n, bool)
     out = Path(path)
@@ -298,8 +303,9 @@ def render(path: str | Path, cfg: SceneConfig = SceneConfig()) -> GroundTruth:
             box = sky.draw_drone(image, polys, normals, k)
             if box is not None:
                 boxes[i], visible[i] = box, True
-            image += rng.normal(0.0, cfg.noise_sigma, image.shape[:2]).astype(np.float32)[..., None]
-            writer.write(np.clip(image, 0, 255).astype(np.uint8))
+            cv2.randn(noise, 0.0, cfg.noise_sigma)
+            image = cv2.add(image, cv2.merge([noise] * 3))
+            writer.write(cv2.convertScaleAbs(image))  # rounds and saturates to uint8
     pos_c = pos_w @ r_cw.T
     vel_c = vel_w @ r_cw.T
     world_from_camera = np.eye(4)

@@ -75,8 +75,15 @@ def blobs_from_mask(mask: np.ndarray, score_image: np.ndarray, *, min_area_px: i
     return boxes[order], mean_score[order].astype(np.float32), area[keep][order]
 
 
-def grow_boxes(boxes: np.ndarray, extent_mask: np.ndarray, margin: float = 0.5) -> np.ndarray:
-    """Grow each box over the ``extent_mask`` components that touch it, within a bounded window.
+def grow_boxes(boxes: np.ndarray, strength: np.ndarray, floor: float | np.ndarray,
+               relative: float = 0.3, margin: float = 0.5) -> np.ndarray:
+    """Grow each box over the strong-enough pixels connected to it, within a bounded window.
+
+    A pixel is part of the object when its ``strength`` (a contrast image)
+    exceeds both ``floor`` (a noise threshold, scalar or per-pixel) and
+    ``relative`` times the peak strength inside the box. The relative test
+    makes the extent independent of contrast: blur and compression halos
+    around a high-contrast target do not widen its box.
 
     The window (the box enlarged by ``margin`` of its size) keeps a blob from
     merging with unrelated texture at the low threshold; requiring the
@@ -84,22 +91,27 @@ def grow_boxes(boxes: np.ndarray, extent_mask: np.ndarray, margin: float = 0.5) 
     joined to the target (rotor discs) are taken in.
     """
     out = boxes.copy()
-    h, w = extent_mask.shape
+    h, w = strength.shape
     for i, (x0, y0, x1, y1) in enumerate(boxes):
         mx, my = (x1 - x0) * margin + 2, (y1 - y0) * margin + 2
         wx0, wy0 = int(max(x0 - mx, 0)), int(max(y0 - my, 0))
         wx1, wy1 = int(min(x1 + mx, w)), int(min(y1 + my, h))
-        window = extent_mask[wy0:wy1, wx0:wx1].astype(np.uint8)
+        sub = strength[wy0:wy1, wx0:wx1]
+        iy0, iy1 = int(y0) - wy0, int(np.ceil(y1)) - wy0
+        ix0, ix1 = int(x0) - wx0, int(np.ceil(x1)) - wx0
+        peak = float(sub[iy0:iy1, ix0:ix1].max()) if iy1 > iy0 and ix1 > ix0 else 0.0
+        fl = floor[wy0:wy1, wx0:wx1] if isinstance(floor, np.ndarray) else floor
+        window = ((sub > fl) & (sub > relative * peak)).astype(np.uint8)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(window, connectivity=8)
         if n <= 1:
             continue
-        inner = labels[int(y0) - wy0:int(np.ceil(y1)) - wy0, int(x0) - wx0:int(np.ceil(x1)) - wx0]
+        inner = labels[iy0:iy1, ix0:ix1]
         touching = np.unique(inner[inner > 0])
         if len(touching) == 0:
             continue
         st = stats[touching]
-        out[i] = [min(x0, st[:, 0].min() + wx0), min(y0, st[:, 1].min() + wy0),
-                  max(x1, (st[:, 0] + st[:, 2]).max() + wx0), max(y1, (st[:, 1] + st[:, 3]).max() + wy0)]
+        out[i] = [st[:, 0].min() + wx0, st[:, 1].min() + wy0,
+                  (st[:, 0] + st[:, 2]).max() + wx0, (st[:, 1] + st[:, 3]).max() + wy0]
     return out
 
 

@@ -36,7 +36,8 @@ from skytrace.types import Detections
 class MotionConfig:
     lags_frames: tuple[int, int, int] = (5, 10, 15)  # frames whose median is the background
     k_sigma: float = 5.0  # seed threshold in noise sigmas
-    k_sigma_extent: float = 2.5  # extent threshold (box growth)
+    k_sigma_extent: float = 2.5  # extent threshold (box growth), noise sigmas
+    extent_relative: float = 0.15  # ... and this fraction of the blob's peak contrast
     min_abs_diff: float = 8.0  # grey levels
     clutter_shift_px: float = 3.0  # apparent texture motion tolerated over the window
     min_area_px: int = 3
@@ -77,7 +78,8 @@ class MotionExpert:
             seeds = cv2.morphologyEx((diff_f > thresh + clutter).astype(np.uint8), cv2.MORPH_CLOSE, kernel)
             boxes, score, _ = blobs_from_mask(seeds, diff_f / sigma, min_area_px=cfg.min_area_px,
                                               max_area_frac=cfg.max_area_frac, max_blobs=cfg.max_blobs)
-            boxes = grow_boxes(boxes, diff_f > thresh * cfg.k_sigma_extent / cfg.k_sigma + clutter)
+            boxes = grow_boxes(boxes, diff_f, thresh * cfg.k_sigma_extent / cfg.k_sigma + clutter,
+                               relative=cfg.extent_relative)
             boxes, score = merge_overlapping(boxes, score)
             conf = logistic(score, cfg.confidence_mid_snr, cfg.confidence_scale_snr)
             yield Detections.from_boxes(boxes, conf, self.name, frame.index, frame.t_s)

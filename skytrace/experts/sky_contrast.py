@@ -36,7 +36,8 @@ class SkyContrastConfig:
     scales: tuple[int, ...] = (1, 4)  # downscale factors; 4 covers targets up to ~60 px
     bright_weight: float = 0.8  # bright targets (white drones) count slightly less than dark
     k_sigma: float = 5.0  # seed threshold
-    k_sigma_extent: float = 2.5  # extent threshold (hysteresis)
+    k_sigma_extent: float = 2.5  # extent threshold (box growth), noise sigmas
+    extent_relative: float = 0.3  # ... and this fraction of the blob's peak contrast
     min_abs_diff: float = 8.0  # grey levels
     min_area_px: int = 3
     max_area_frac: float = 0.03
@@ -78,7 +79,8 @@ class SkyContrastExpert:
                                              max_blobs=4 * cfg.max_blobs)
         if len(boxes) == 0:
             return boxes, score
-        boxes = grow_boxes(boxes, diff > thresh * cfg.k_sigma_extent / cfg.k_sigma)
+        boxes = grow_boxes(boxes, diff, thresh * cfg.k_sigma_extent / cfg.k_sigma,
+                           relative=cfg.extent_relative)
         clutter = self._clutter(seeds, boxes, area)
         conf = logistic(score, cfg.confidence_mid_snr, cfg.confidence_scale_snr) * (1.0 - clutter)
         boxes, conf = merge_overlapping(boxes, conf)

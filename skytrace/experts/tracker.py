@@ -1,11 +1,16 @@
-"""Correlation-filter tracker expert (KCF from OpenCV contrib).
+"""Correlation tracker expert: normalised cross-correlation in a search window.
 
 Stands in for the anti-UAV benchmark tracker of the paper. It starts from
-the consensus box of the other experts, follows it frame to frame, and
-re-initialises whenever a newer consensus disagrees with it or has not been
-taken for ``reinit_every_frames``. KCF reports no score, so the confidence
-is the normalised cross-correlation between the patch it lands on and the
-patch it was initialised with, mapped to [0, 1].
+the consensus box of the other experts, follows it frame to frame by
+matching a template (the box with context, at least ``min_template_px``)
+inside a window around the last position with OpenCV's ``matchTemplate``,
+and re-initialises whenever a newer consensus disagrees with it or has not
+been taken for ``reinit_every_frames``. The peak normalised
+cross-correlation is the confidence.
+
+OpenCV 5.1's KCF tracker raises on its second ``update`` call and CSRT costs
+about 20 ms a frame on 2 cores, so neither is used; plain NCC is exact,
+fast and gives a score KCF does not.
 """
 
 from __future__ import annotations
@@ -28,7 +33,9 @@ class TrackerConfig:
     reinit_every_frames: int = 10
     reinit_iou: float = 0.5  # re-initialise when the consensus overlaps less than this
     max_coast_frames: int = 45  # stop after this long without a consensus
-    min_ncc: float = 0.2  # below this the track is dropped
+    min_ncc: float = 0.5  # below this the track is dropped
+    search_factor: float = 1.5  # search window half-size, in template sizes, plus a margin
+    search_margin_px: int = 16
 
 
 def _padded(box: np.ndarray, min_size: float, shape: tuple[int, int]) -> tuple[int, int, int, int]:
@@ -52,9 +59,10 @@ class CorrelationTrackerExpert:
 
     def detect(self, frames: Iterable[Frame], consensus: ConsensusFeed) -> Iterator[Detections]:
         cfg = self.config
-        tracker = None
         template: np.ndarray | None = None
+        offset = np.zeros(2)  # box centre minus template top-left, pixels
         box_wh = np.zeros(2)
+        top_left = np.zeros(2)
         last_box: np.ndarray | None = None
         init_frame = -10**9
         prev_gray: np.ndarray | None = None
@@ -65,37 +73,37 @@ class CorrelationTrackerExpert:
             if fresh:
                 stale = frame.index - init_frame >= cfg.reinit_every_frames
                 disagree = last_box is None or iou_matrix(last_box[None], fused.xyxy_px[None])[0, 0] < cfg.reinit_iou
-                if tracker is None or stale or disagree:
+                if template is None or stale or disagree:
                     rect = _padded(fused.xyxy_px, cfg.min_template_px, gray.shape)
-                    tracker = cv2.TrackerKCF_create()
-                    tracker.init(prev_gray, rect)
                     template = _patch(prev_gray, rect).copy()
+                    top_left = np.array(rect[:2], float)
                     box_wh = fused.xyxy_px[2:] - fused.xyxy_px[:2]
+                    offset = (fused.xyxy_px[:2] + fused.xyxy_px[2:]) / 2 - top_left
                     init_frame = frame.index - 1
-            elif tracker is not None and (fused is None or frame.index - fused.frame_index > cfg.max_coast_frames):
-                tracker, last_box = None, None
+            elif template is not None and (fused is None or frame.index - fused.frame_index > cfg.max_coast_frames):
+                template, last_box = None, None
             prev_gray = gray
-            if tracker is None or template is None:
+            if template is None or template.std() < 1e-3:
                 yield Detections.empty(frame.index, frame.t_s)
                 continue
-            try:
-                ok, rect = tracker.update(gray)
-            except cv2.error:  # KCF fails on windows pushed off the image edge
-                ok, rect = False, (0, 0, 0, 0)
-            if not ok:
-                tracker, last_box = None, None
+            th, tw = template.shape
+            mx = int(cfg.search_factor * tw) + cfg.search_margin_px
+            my = int(cfg.search_factor * th) + cfg.search_margin_px
+            x0, y0 = int(max(top_left[0] - mx, 0)), int(max(top_left[1] - my, 0))
+            x1 = int(min(top_left[0] + tw + mx, gray.shape[1]))
+            y1 = int(min(top_left[1] + th + my, gray.shape[0]))
+            window = gray[y0:y1, x0:x1]
+            if window.shape[0] < th or window.shape[1] < tw:
+                template, last_box = None, None
                 yield Detections.empty(frame.index, frame.t_s)
                 continue
-            x, y, w, h = (float(v) for v in rect)
-            patch = _patch(gray, (int(round(x)), int(round(y)), template.shape[1], template.shape[0]))
-            if patch.shape != template.shape or template.std() < 1e-3:
+            scores = cv2.matchTemplate(window, template, cv2.TM_CCOEFF_NORMED)
+            _, peak, _, (px, py) = cv2.minMaxLoc(scores)
+            if not np.isfinite(peak) or peak < cfg.min_ncc:
+                template, last_box = None, None
                 yield Detections.empty(frame.index, frame.t_s)
                 continue
-            ncc = float(cv2.matchTemplate(patch, template, cv2.TM_CCOEFF_NORMED)[0, 0])
-            if ncc < cfg.min_ncc:
-                tracker, last_box = None, None
-                yield Detections.empty(frame.index, frame.t_s)
-                continue
-            cx, cy = x + w / 2, y + h / 2
-            last_box = np.array([cx - box_wh[0] / 2, cy - box_wh[1] / 2, cx + box_wh[0] / 2, cy + box_wh[1] / 2])
-            yield Detections.from_boxes(last_box, [np.clip(ncc, 0.0, 1.0)], self.name, frame.index, frame.t_s)
+            top_left = np.array([x0 + px, y0 + py], float)
+            c = top_left + offset
+            last_box = np.concatenate([c - box_wh / 2, c + box_wh / 2])
+            yield Detections.from_boxes(last_box, [float(peak)], self.name, frame.index, frame.t_s)

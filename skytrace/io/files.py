@@ -81,8 +81,9 @@ class VideoWriter:
     def __init__(self, path: str | os.PathLike[str], width: int, height: int, fps: float = 30.0,
                  *, crf: int = 23, preset: str = "veryfast", metadata: dict[str, str] | None = None,
                  rotation_deg: int = 0, bitrate: int | None = None) -> None:
-        import av
         from fractions import Fraction
+
+        import av
 
         self._cm = atomic_path(path)
         self._tmp = self._cm.__enter__()

@@ -289,6 +289,8 @@ def refine(track: Track2D, k: Intrinsics, drone_slug: str, fps: float,
     t_len = len(track)
     zs = observations(track, config.observation)
     depth_cue = raw_depth(track, k, drone_slug, config.observation)
+    if config.method == "none":
+        return unfiltered(track, k, depth_cue, fps)
     model = make_model(config.observation, k, drone_slug, config)
     from scipy.stats import chi2
 
@@ -334,6 +336,19 @@ def refine(track: Track2D, k: Intrinsics, drone_slug: str, fps: float,
     if config.method == "rts":
         means, covs = rts_smooth(means, covs, pred_means, pred_covs, fs, starts)
     return Track3D(track.frame_index.copy(), track.t_s.copy(), means, covs, used, depth_cue)
+
+
+def unfiltered(track: Track2D, k: Intrinsics, depth_cue: np.ndarray, fps: float) -> Track3D:
+    """The raw 3D cue: each box back-projected at ẑ, velocity by finite differences, no covariance."""
+    uv = np.where(np.isfinite(track.center_px), track.center_px,
+                  (track.xyxy_px[:, :2] + track.xyxy_px[:, 2:]) / 2)
+    pos = backproject(uv, depth_cue, k)
+    dt = np.gradient(track.t_s) if len(track) > 1 else np.full(len(track), 1.0 / fps)
+    vel = np.gradient(pos, axis=0) / dt[:, None] if len(track) > 1 else np.zeros_like(pos)
+    state = np.column_stack([pos, vel])
+    cov = np.full((len(track), 6, 6), np.nan)
+    return Track3D(track.frame_index.copy(), track.t_s.copy(), state, cov,
+                   np.isfinite(depth_cue), depth_cue)
 
 
 def rts_smooth(means: np.ndarray, covs: np.ndarray, pred_means: np.ndarray,

@@ -1,0 +1,110 @@
+"""2D scoring on real footage laid out like the Halmstad drone dataset.
+
+A folder with ``clips.csv`` (clip, sensor, class, distance_bin, ...),
+``videos/<clip>.mp4`` and ``labels/<clip>_LABELS.csv`` (frame, label, x, y,
+width, height; pixels, top-left corner). Hand-drawn boxes are loose, so the
+scores are about centres: the fused centre inside the labelled box (recall),
+the median centre distance, and fused boxes that miss the labelled box
+entirely (false boxes).
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from skytrace.eval.metrics import center_in_box_rate
+from skytrace.run.label import LabelConfig, label_video
+from skytrace.types import SkytraceError
+
+
+@dataclass(frozen=True)
+class ClipScore:
+    clip: str
+    cls: str
+    distance_bin: str
+    drone_type: str
+    frames: int
+    labelled_frames: int
+    fused_frames: int
+    center_in_box: float  # over labelled frames (a frame without a fused box counts as a miss)
+    median_center_error_px: float  # over frames with both
+    false_box_rate: float  # fused boxes with no overlap with the label, over fused frames
+    fps: float
+    median_depth_m: float
+
+
+def read_clips(root: Path) -> list[dict[str, str]]:
+    index = root / "clips.csv"
+    if not index.exists():
+        raise SkytraceError(f"{root} has no clips.csv; expected the Halmstad layout (see its README)")
+    with index.open() as fh:
+        return list(csv.DictReader(fh))
+
+
+def read_labels(path: Path, n_frames: int) -> np.ndarray:
+    """(n_frames, 4) xyxy pixels, NaN where the frame has no labelled object."""
+    boxes = np.full((n_frames, 4), np.nan)
+    with path.open() as fh:
+        for row in csv.DictReader(fh):
+            f = int(row["frame"])
+            if 0 <= f < n_frames and row.get("x"):
+                x, y, w, h = (float(row[k]) for k in ("x", "y", "width", "height"))
+                boxes[f] = [x, y, x + w, y + h]
+    return boxes
+
+
+def score_clip(root: Path, meta: dict[str, str], config: LabelConfig) -> ClipScore:
+    clip = meta["clip"]
+    result = label_video(root / "videos" / f"{clip}.mp4", config)
+    t2 = result.track2d
+    labels = read_labels(root / "labels" / f"{clip}_LABELS.csv", len(t2))
+    centers = np.where(np.isfinite(t2.center_px), t2.center_px, (t2.xyxy_px[:, :2] + t2.xyxy_px[:, 2:]) / 2)
+    centers = np.where(t2.measured[:, None], centers, np.nan)
+    labelled = np.all(np.isfinite(labels), axis=1)
+    fused = t2.measured
+    inside = np.zeros(len(t2), bool)
+    both = labelled & fused
+    if both.any():
+        c, b = centers[both], labels[both]
+        inside[both] = (c[:, 0] >= b[:, 0]) & (c[:, 0] <= b[:, 2]) & (c[:, 1] >= b[:, 1]) & (c[:, 1] <= b[:, 3])
+    lc = (labels[:, :2] + labels[:, 2:]) / 2
+    err = np.linalg.norm(centers - lc, axis=1)
+    fb = t2.xyxy_px
+    overlap = ((np.minimum(fb[:, 2], labels[:, 2]) > np.maximum(fb[:, 0], labels[:, 0]))
+               & (np.minimum(fb[:, 3], labels[:, 3]) > np.maximum(fb[:, 1], labels[:, 1])))
+    false_box = fused & ~(labelled & overlap)
+    z = result.track3d.position_m[:, 2]
+    return ClipScore(
+        clip, meta["class"], meta["distance_bin"], meta.get("drone_type_or_source", ""),
+        len(t2), int(labelled.sum()), int(fused.sum()),
+        float(inside[labelled].mean()) if labelled.any() else float("nan"),
+        float(np.median(err[both])) if both.any() else float("nan"),
+        float(false_box.sum() / fused.sum()) if fused.any() else 0.0,
+        result.frames / result.seconds["total"],
+        float(np.nanmedian(z)) if np.isfinite(z).any() else float("nan"),
+    )
+
+
+def static_drone_clips(rows: list[dict[str, str]]) -> list[dict[str, str]]:
+    """Drone clips filmed by a static camera (the README names the two that move)."""
+    moving = {"V_DRONE_005", "V_DRONE_043"}
+    return [r for r in rows if r["class"] == "DRONE" and r["clip"] not in moving]
+
+
+def overall(scores: list[ClipScore]) -> dict[str, float]:
+    """Frame-weighted totals over clips."""
+    lab = sum(s.labelled_frames for s in scores)
+    fused = sum(s.fused_frames for s in scores)
+    return {
+        "center_in_box": sum(s.center_in_box * s.labelled_frames for s in scores if s.labelled_frames) / max(lab, 1),
+        "median_center_error_px": float(np.nanmedian([s.median_center_error_px for s in scores])),
+        "false_box_rate": sum(s.false_box_rate * s.fused_frames for s in scores) / max(fused, 1),
+        "labelled_frames": lab, "fused_frames": fused,
+    }
+
+
+__all__ = ["ClipScore", "center_in_box_rate", "overall", "read_clips", "score_clip", "static_drone_clips"]

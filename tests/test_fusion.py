@@ -1,0 +1,100 @@
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from skytrace.label.fusion import FusionConfig, cluster_labels, fuse_frame, iou_matrix
+from skytrace.types import Detections
+
+
+def dets(rows):
+    """rows: (x0, y0, x1, y1, confidence, expert)."""
+    if not rows:
+        return Detections.empty(0, 0.0)
+    arr = np.array([r[:5] for r in rows], float)
+    return Detections(arr[:, :4], arr[:, 4], [r[5] for r in rows], 0, 0.0)
+
+
+def test_two_experts_agreeing_are_averaged():
+    f = fuse_frame(dets([(10, 10, 20, 20, 0.8, "a"), (11, 11, 21, 21, 0.6, "b")]))
+    assert f.support == 2
+    np.testing.assert_allclose(f.xyxy_px, [10.5, 10.5, 20.5, 20.5])
+    assert np.isclose(f.confidence, 0.7)
+
+
+def test_one_expert_alone_never_fuses_even_with_many_boxes():
+    f = fuse_frame(dets([(10, 10, 20, 20, 0.9, "a"), (10, 10, 20, 20, 0.9, "a")]))
+    assert not f.found and f.support == 0 and np.isnan(f.xyxy_px).all()
+
+
+def test_empty_frame():
+    assert not fuse_frame(dets([])).found
+
+
+def test_iou_below_threshold_does_not_cluster():
+    # IoU of these two is 1/3 < 0.5.
+    f = fuse_frame(dets([(0, 0, 10, 10, 0.9, "a"), (5, 0, 15, 10, 0.9, "b")]))
+    assert not f.found
+
+
+def test_highest_mean_confidence_cluster_wins():
+    rows = [(0, 0, 10, 10, 0.9, "a"), (0, 0, 10, 10, 0.9, "b"),  # mean 0.9, support 2
+            (50, 50, 60, 60, 0.8, "a"), (50, 50, 60, 60, 0.8, "b"), (50, 50, 60, 60, 0.8, "c")]
+    f = fuse_frame(dets(rows))
+    np.testing.assert_allclose(f.xyxy_px, [0, 0, 10, 10])
+
+
+def test_tie_in_confidence_goes_to_larger_support_then_earlier_box():
+    rows = [(0, 0, 10, 10, 0.5, "a"), (0, 0, 10, 10, 0.5, "b"),
+            (50, 50, 60, 60, 0.5, "a"), (50, 50, 60, 60, 0.5, "b"), (50, 50, 60, 60, 0.5, "c")]
+    assert fuse_frame(dets(rows)).support == 3
+    rows = [(0, 0, 10, 10, 0.5, "a"), (0, 0, 10, 10, 0.5, "b"),
+            (50, 50, 60, 60, 0.5, "a"), (50, 50, 60, 60, 0.5, "b")]
+    np.testing.assert_allclose(fuse_frame(dets(rows)).xyxy_px, [0, 0, 10, 10])
+
+
+def test_an_expert_contributes_its_best_box_once():
+    rows = [(0, 0, 10, 10, 0.9, "a"), (1, 1, 11, 11, 0.1, "a"), (0, 0, 10, 10, 0.7, "b")]
+    f = fuse_frame(dets(rows))
+    assert f.support == 2 and np.isclose(f.confidence, 0.8)
+    np.testing.assert_allclose(f.xyxy_px, [0, 0, 10, 10])
+
+
+def test_min_support_is_configurable():
+    f = fuse_frame(dets([(0, 0, 10, 10, 0.9, "a")]), FusionConfig(min_support=1))
+    assert f.support == 1
+
+
+boxes = st.lists(st.tuples(st.floats(0, 100), st.floats(0, 100), st.floats(1, 50), st.floats(1, 50)),
+                 min_size=1, max_size=8).map(
+    lambda rs: np.array([[x, y, x + w, y + h] for x, y, w, h in rs]))
+
+
+@given(boxes, boxes)
+@settings(max_examples=60, deadline=None)
+def test_iou_symmetric_and_bounded(a, b):
+    m = iou_matrix(a, b)
+    np.testing.assert_allclose(m, iou_matrix(b, a).T, atol=1e-12)
+    assert np.all((m >= 0) & (m <= 1 + 1e-12))
+    np.testing.assert_allclose(np.diag(iou_matrix(a, a)), 1.0)
+
+
+@given(boxes, st.lists(st.sampled_from("abc"), min_size=8, max_size=8),
+       st.lists(st.floats(0, 1), min_size=8, max_size=8))
+@settings(max_examples=80, deadline=None)
+def test_fusion_never_invents_a_box_two_experts_do_not_support(b, experts, conf):
+    n = len(b)
+    d = Detections(b, conf[:n], experts[:n], 0, 0.0)
+    f = fuse_frame(d)
+    if not f.found:
+        return
+    labels = cluster_labels(d.xyxy_px, 0.5)
+    # The fused box is the mean of boxes from one linked cluster with >= 2 distinct experts.
+    members = [np.flatnonzero(labels == c) for c in range(labels.max() + 1)]
+    ok = False
+    for idx in members:
+        if len(set(d.expert[idx])) >= 2:
+            lo, hi = d.xyxy_px[idx].min(axis=0), d.xyxy_px[idx].max(axis=0)
+            ok |= bool(np.all(f.xyxy_px >= lo - 1e-3) and np.all(f.xyxy_px <= hi + 1e-3))
+    assert ok and f.support >= 2

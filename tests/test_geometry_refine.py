@@ -1,0 +1,155 @@
+"""Projection, Jacobians, and the EKF/RTS against filterpy on the same model and noise."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from skytrace.geometry.camera import (
+    from_hfov,
+    from_metadata,
+    intrinsics_to_metadata,
+    project,
+    project_jacobian,
+)
+from skytrace.refine.ekf import (
+    BoxShapeModel,
+    Gaussian,
+    PaperHeightModel,
+    RefineConfig,
+    predict,
+    process_noise,
+    refine,
+    rts_smooth,
+    transition,
+    update,
+)
+from skytrace.types import Intrinsics, Track2D
+
+K = Intrinsics(1100.0, 1090.0, 640.0, 360.0, 1280, 720, "given")
+
+
+def test_projection_matches_cv2(rng):
+    pts = rng.uniform([-5, -3, 5], [5, 3, 50], (50, 3))
+    ours = project(pts, K)
+    ref, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K.matrix, None)
+    np.testing.assert_allclose(ours, ref[:, 0], atol=1e-9)
+
+
+def test_projection_jacobian_matches_finite_differences(rng):
+    for p in rng.uniform([-5, -3, 5], [5, 3, 50], (10, 3)):
+        j = project_jacobian(p, K)
+        num = np.column_stack([(project(p + e, K) - project(p - e, K)) / 2e-6 for e in np.eye(3) * 1e-6])
+        np.testing.assert_allclose(j, num, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("model_cls", ["paper", "box"])
+def test_measurement_jacobians_match_finite_differences(model_cls, rng):
+    cfg = RefineConfig(camera_pitch_deg=10.0)
+    model = PaperHeightModel(K, 0.2, cfg) if model_cls == "paper" else BoxShapeModel(K, "dji-mavic-3", cfg)
+    for _ in range(5):
+        x = np.concatenate([rng.uniform([-3, -3, 8], [3, 3, 40]), rng.uniform(-6, 6, 3)])
+        num = np.column_stack([(model.h(x + e) - model.h(x - e)) / 2e-5 for e in np.eye(6) * 1e-5])
+        np.testing.assert_allclose(model.jacobian(x), num, rtol=2e-2, atol=2e-3)
+
+
+def test_intrinsics_round_trip_through_metadata():
+    k = from_hfov(1280, 720, 60.0)
+    back = from_metadata(intrinsics_to_metadata(k), 1280, 720)
+    assert back is not None and back.source == "metadata"
+    np.testing.assert_allclose([back.fx, back.fy, back.cx, back.cy], [k.fx, k.fy, k.cx, k.cy], rtol=1e-6)
+    assert abs(k.hfov_deg - 60.0) < 1e-9
+
+
+def _simulated_track(rng, n=120, fps=30.0):
+    t = np.arange(n) / fps
+    pos = np.column_stack([-2 + 3 * t, -1 + 0.5 * t, 25 - 4 * t])
+    uv = project(pos, K)
+    h = 0.2 * K.fy / pos[:, 2]
+    uv_n = uv + rng.normal(0, 0.5, uv.shape)
+    h_n = h + rng.normal(0, 1.0, n)
+    xyxy = np.column_stack([uv_n[:, 0] - h_n, uv_n[:, 1] - h_n / 2, uv_n[:, 0] + h_n, uv_n[:, 1] + h_n / 2])
+    support = np.full(n, 2)
+    support[40:46] = 0  # a gap: predicted, not measured
+    xyxy[support == 0] = np.nan
+    center = np.where(support[:, None] > 0, uv_n, np.nan)
+    track = Track2D(np.arange(n), t, xyxy, np.ones(n), support, center, xyxy[:, 2:] - xyxy[:, :2])
+    return track, pos, uv_n, h_n, support
+
+
+def test_ekf_and_rts_match_filterpy(rng):
+    from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter
+
+    cfg = RefineConfig(method="ekf", observation="paper", gate_probability=1.0)
+    track, _, uv, h, support = _simulated_track(rng)
+    from skytrace.refine import ekf as ekf_mod
+
+    ours = refine(track, K, "generic", 30.0, cfg)
+    model = PaperHeightModel(K, ekf_mod.size_prior_m("generic", "paper"), cfg)
+    z0 = np.array([uv[0, 0], uv[0, 1], h[0]])
+    init = ekf_mod._initial_state(z0, K.fy * model.size_m / h[0], K, cfg)
+    f = ExtendedKalmanFilter(dim_x=6, dim_z=3)
+    f.x, f.P = init.mean.copy(), init.cov.copy()
+    f.F, f.Q, f.R = transition(1 / 30.0), process_noise(cfg), model.R
+    xs, ps, fs, qs = [f.x.copy()], [f.P.copy()], [np.eye(6)], [np.zeros((6, 6))]
+    for i in range(1, len(track)):
+        f.predict()
+        if support[i]:
+            f.update(np.array([uv[i, 0], uv[i, 1], h[i]]), model.jacobian, model.h)
+        xs.append(f.x.copy())
+        ps.append(f.P.copy())
+        fs.append(f.F.copy())
+        qs.append(f.Q.copy())
+    np.testing.assert_allclose(ours.state, np.array(xs), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(ours.covariance, np.array(ps), rtol=1e-5, atol=1e-9)
+    assert not ours.measured[40:46].any() and ours.measured[46]
+    # filterpy's smoother indexes F and Q of the step *into* k+1 at k+1: shift accordingly.
+    kf = KalmanFilter(dim_x=6, dim_z=3)
+    sm, sp, _, _ = kf.rts_smoother(np.array(xs), np.array(ps), np.array(fs[1:] + [fs[-1]]), np.array(qs[1:] + [qs[-1]]))
+    ours_rts = refine(track, K, "generic", 30.0, RefineConfig(method="rts", observation="paper", gate_probability=1.0))
+    np.testing.assert_allclose(ours_rts.state, sm, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ours_rts.covariance, sp, rtol=1e-4, atol=1e-8)
+
+
+@given(st.floats(0.2, 5.0), st.integers(0, 10_000))
+@settings(max_examples=25, deadline=None)
+def test_covariances_stay_symmetric_positive_definite(gamma, seed):
+    rng = np.random.default_rng(seed)
+    g = Gaussian(np.array([1.0, 0.5, 20.0, 0.0, 0.0, 0.0]), np.diag([1, 1, 25, 4, 4, 4.0]))
+    cfg = RefineConfig(gamma_q_z=gamma, gamma_r_h=gamma)
+    model = PaperHeightModel(K, 0.2, cfg)
+    for _ in range(50):
+        g = predict(g, transition(1 / 30), process_noise(cfg))
+        z = model.h(g.mean) + rng.normal(0, [0.5, 0.5, 5 * gamma])
+        g, _ = update(g, z, model)
+        np.testing.assert_allclose(g.cov, g.cov.T, atol=1e-12)
+        assert np.linalg.eigvalsh(g.cov).min() > 0
+
+
+def test_refinement_recovers_depth_better_than_the_raw_cue(rng):
+    from skytrace.refine import ekf as ekf_mod
+
+    # The paper's R (σ_h = 5 px) suits boxes tens of pixels tall: an M300 at 15-25 m.
+    n, fps = 240, 30.0
+    size = ekf_mod.size_prior_m("dji-m300", "paper")
+    t = np.arange(n) / fps
+    pos = np.column_stack([-2 + 0.5 * t, -1 + 0.2 * t, 25 - 1.2 * t])
+    uv = project(pos, K) + rng.normal(0, 0.5, (n, 2))
+    h = size * K.fy / pos[:, 2] + rng.normal(0, 3.0, n)
+    xyxy = np.column_stack([uv[:, 0] - h, uv[:, 1] - h / 2, uv[:, 0] + h, uv[:, 1] + h / 2])
+    track = Track2D(np.arange(n), t, xyxy, np.ones(n), np.full(n, 2), uv, xyxy[:, 2:] - xyxy[:, :2])
+    raw = K.fy * size / h
+    for method in ("ekf", "rts"):
+        est = refine(track, K, "dji-m300", fps, RefineConfig(method=method, observation="paper"))
+        assert np.abs(est.state[:, 2] - pos[:, 2]).mean() < 0.6 * np.abs(raw - pos[:, 2]).mean()
+
+
+def test_rts_never_links_across_a_restart():
+    means = np.zeros((3, 6))
+    covs = np.stack([np.eye(6)] * 3)
+    sm, _ = rts_smooth(means + [[0, 0, 0, 0, 0, 0], [0, 0, 5, 0, 0, 0], [0, 0, 9, 0, 0, 0]], covs,
+                       means, covs * 2, np.stack([np.eye(6)] * 3), np.array([True, True, False]))
+    assert sm[0, 2] == 0.0  # frame 1 restarted the filter, so frame 0 is not smoothed with it

@@ -63,8 +63,10 @@ def write_table(columns: dict[str, np.ndarray], csv_path: Path | None, parquet_p
             arrays[name] = pa.array(values)
     table = pa.table(arrays)
     if csv_path is not None:
-        with atomic_path(csv_path) as tmp:
-            pacsv.write_csv(table, tmp, pacsv.WriteOptions(quoting_style="none"))
+        # pyarrow quotes header names whatever quoting_style says; plain names read better.
+        with atomic_path(csv_path) as tmp, tmp.open("wb") as fh:
+            fh.write((",".join(table.column_names) + "\n").encode())
+            pacsv.write_csv(table, fh, pacsv.WriteOptions(include_header=False, quoting_style="none"))
     if parquet_path is not None:
         with atomic_path(parquet_path) as tmp:
             pq.write_table(table, tmp)

@@ -63,7 +63,7 @@ def _open(path: str | os.PathLike[str]):  # type: ignore[no-untyped-def]
         raise VideoError(f"{p}: file is empty")
     try:
         container = av.open(str(p), metadata_errors="ignore")
-    except (av.error.InvalidDataError, av.error.ValueError) as exc:  # type: ignore[attr-defined]
+    except av.error.InvalidDataError as exc:  # type: ignore[attr-defined]
         raise VideoError(f"{p}: not a readable video ({exc.strerror or exc})") from None
     except av.error.FFmpegError as exc:  # type: ignore[attr-defined]
         raise VideoError(f"{p}: cannot open ({exc})") from None

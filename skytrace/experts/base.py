@@ -38,6 +38,11 @@ class Expert(Protocol):
         ...
 
 
+def as_gray(image: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 grey view of a grey or RGB frame."""
+    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+
+
 def robust_sigma(values: np.ndarray, stride: int = 7) -> float:
     """Noise standard deviation from the median absolute deviation of a subsample."""
     sample = values.reshape(-1)[::stride].astype(np.float32)

@@ -22,6 +22,7 @@ import numpy as np
 
 from skytrace.experts.base import (
     ConsensusFeed,
+    as_gray,
     blobs_from_mask,
     grow_boxes,
     logistic,
@@ -62,7 +63,7 @@ class MotionExpert:
         history: deque[np.ndarray] = deque(maxlen=max(cfg.lags_frames) + 1)
         kernel = np.ones((3, 3), np.uint8)
         for frame in frames:
-            gray = frame.image if frame.image.ndim == 2 else cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
+            gray = as_gray(frame.image)
             history.append(gray)
             if len(history) <= max(cfg.lags_frames):
                 yield Detections.empty(frame.index, frame.t_s)

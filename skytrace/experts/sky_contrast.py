@@ -20,6 +20,7 @@ import numpy as np
 
 from skytrace.experts.base import (
     ConsensusFeed,
+    as_gray,
     blobs_from_mask,
     grow_boxes,
     logistic,
@@ -104,6 +105,6 @@ class SkyContrastExpert:
 
     def detect(self, frames: Iterable[Frame], consensus: ConsensusFeed) -> Iterator[Detections]:
         for frame in frames:
-            gray = frame.image if frame.image.ndim == 2 else cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
+            gray = as_gray(frame.image)
             boxes, conf = self.detect_frame(gray)
             yield Detections.from_boxes(boxes, conf, self.name, frame.index, frame.t_s)

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from skytrace.experts.base import ConsensusFeed
+from skytrace.experts.base import ConsensusFeed, as_gray
 from skytrace.io.video import Frame
 from skytrace.label.fusion import iou_matrix
 from skytrace.types import Detections
@@ -67,7 +67,7 @@ class CorrelationTrackerExpert:
         init_frame = -10**9
         prev_gray: np.ndarray | None = None
         for frame in frames:
-            gray = frame.image if frame.image.ndim == 2 else cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
+            gray = as_gray(frame.image)
             fused = consensus.latest()
             fresh = fused is not None and fused.frame_index == frame.index - 1 and prev_gray is not None
             if fresh:

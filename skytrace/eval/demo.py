@@ -14,17 +14,19 @@ from pathlib import Path
 from skytrace.eval.metrics import trajectory_errors
 from skytrace.eval.synth import SceneConfig, load_truth, render
 from skytrace.refine.ekf import RefineConfig
-from skytrace.run.label import LabelConfig, label_video, write_outputs
+from skytrace.run.label import LabelConfig, LabelResult, label_video, write_outputs
 
 DEMO_SCENE = SceneConfig(drone="dji-mavic-3", width_px=1280, height_px=720, fps=30.0,
                          duration_s=10.0, min_range_m=8.0, max_range_m=40.0, seed=7)
 
 
-def evaluate(video: Path, configs: dict[str, LabelConfig]) -> dict[str, dict[str, float | int]]:
+def evaluate(video: Path, configs: dict[str, LabelConfig]
+             ) -> tuple[dict[str, dict[str, float | int]], dict[str, LabelResult]]:
+    """Errors against the truth per configuration, and the results they came from."""
     truth = load_truth(video)
-    rows = {}
+    rows, results = {}, {}
     for name, cfg in configs.items():
-        result = label_video(video, cfg)
+        result = results[name] = label_video(video, cfg)
         errors = trajectory_errors(result.track3d.position_m, truth.position_cam_m)
         rows[name] = {**errors.as_dict(), "fps": result.frames / result.seconds["total"],
                       "box_rate": float(result.track2d.measured.mean())}
@@ -46,9 +48,8 @@ def run_demo(out: Path, duration_s: float = 10.0, echo: Callable[[str], None] = 
         "default (box model + RTS)": base,
     }
     echo("labelling (intrinsics from the video's metadata, class given) ...")
-    rows = evaluate(video, configs)
-    result = label_video(video, base)
-    paths = write_outputs(result, base, out / "label")
+    rows, results = evaluate(video, configs)
+    paths = write_outputs(results["default (box model + RTS)"], base, out / "label")
     header = f"{'configuration':28s} {'D_x':>6s} {'D_y':>6s} {'D_z':>6s} {'e3D':>6s} {'e3D/range':>9s} {'boxes':>6s} {'fps':>6s}"
     echo(header)
     echo("-" * len(header))

@@ -16,7 +16,6 @@ from pathlib import Path
 
 import numpy as np
 
-from skytrace.eval.metrics import center_in_box_rate
 from skytrace.run.label import LabelConfig, label_video
 from skytrace.types import SkytraceError
 
@@ -107,4 +106,4 @@ def overall(scores: list[ClipScore]) -> dict[str, float]:
     }
 
 
-__all__ = ["ClipScore", "center_in_box_rate", "overall", "read_clips", "score_clip", "static_drone_clips"]
+__all__ = ["ClipScore", "overall", "read_clips", "score_clip", "static_drone_clips"]

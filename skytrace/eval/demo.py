@@ -30,7 +30,7 @@ def evaluate(video: Path, configs: dict[str, LabelConfig]
         errors = trajectory_errors(result.track3d.position_m, truth.position_cam_m)
         rows[name] = {**errors.as_dict(), "fps": result.frames / result.seconds["total"],
                       "box_rate": float(result.track2d.measured.mean())}
-    return rows
+    return rows, results
 
 
 def run_demo(out: Path, duration_s: float = 10.0, echo: Callable[[str], None] = print) -> None:

@@ -112,6 +112,114 @@ def demo(out: Path = typer.Option(Path("demo_out"), "--out"),
     run_demo(out, duration_s=duration, echo=typer.echo)
 
 
+@app.command()
+def acquire(
+    out: Path = typer.Option(..., "--out", "-o", help="Dataset folder (created; re-run to resume)."),
+    folder: list[Path] = typer.Option([], "--folder", help="A folder of videos (repeatable)."),
+    urls: list[Path] = typer.Option([], "--urls", help="A file with one URL per line (any yt-dlp site)."),
+    topic: str | None = typer.Option(None, "--topic", "--query", help="What to search for, e.g. 'DJI Mavic 3'."),
+    platform: str | None = typer.Option(None, "--platform", help="youtube | bilibili (with --topic)."),
+    target_seconds: float | None = typer.Option(None, "--target-seconds", help="Stop searching once this many accepted seconds are cut."),
+    max_rounds: int = typer.Option(5, "--max-rounds", help="Query rounds of the search agent."),
+    per_query: int = typer.Option(10, "--per-query", help="Search results taken per query."),
+    max_duration: float = typer.Option(1800.0, "--max-duration", help="Skip videos longer than this (s)."),
+    max_filesize: float = typer.Option(2000.0, "--max-filesize", help="Skip downloads larger than this (MB)."),
+    max_height: int = typer.Option(2160, "--max-height", help="Download at most this resolution (px)."),
+    min_height: int = typer.Option(240, "--min-height", help="Reject videos smaller than this (px)."),
+    min_clip: float = typer.Option(3.0, "--min-clip", help="Shortest static-view clip to keep (s)."),
+    scorer: str = typer.Option("offline", "--scorer", help="offline | clip | open-clip"),
+    scorer_model: str | None = typer.Option(None, "--scorer-model", help="Model id or folder for clip/open-clip."),
+    chat_model: str | None = typer.Option(None, "--chat-model", help="Chat model deciding accept/reject and proposing queries (offline rules if unset)."),
+    chat_base_url: str | None = typer.Option(None, "--chat-base-url", help="OpenAI-compatible endpoint, e.g. http://localhost:11434/v1."),
+    chat_key_env: str = typer.Option("OPENAI_API_KEY", "--chat-key-env", help="Environment variable holding the API key."),
+    sleep: float = typer.Option(2.0, "--sleep", help="Seconds between downloads (politeness)."),
+    retries: int = typer.Option(3, "--retries", help="Retries for transient download errors, with backoff."),
+    label_clips: bool = typer.Option(False, "--label", help="Label every accepted clip (skytrace label)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
+    """Find drone videos, keep the static-view segments with a visible drone, cut them into clips."""
+    from skytrace.acquire.aggregate import FilterConfig
+    from skytrace.acquire.sources import DownloadLimits, DownloadPolicy, FolderSource, UrlListSource
+    from skytrace.models.chat import ChatConfig
+    from skytrace.run.acquire import AcquireConfig
+    from skytrace.run.acquire import acquire as run_acquire
+
+    if not (folder or urls or topic):
+        _fail("say where videos come from: --folder DIR, --urls FILE or --topic TEXT --platform NAME")
+    policy = DownloadPolicy(retries=retries, sleep_between_s=sleep,
+                            limits=DownloadLimits(max_duration_s=max_duration, max_filesize_mb=max_filesize,
+                                                  max_height_px=max_height, min_height_px=min_height))
+    options = (("model", scorer_model),) if scorer_model else ()
+    chat = ChatConfig(model=chat_model, base_url=chat_base_url, api_key_env=chat_key_env) if chat_model else None
+    cfg = AcquireConfig(filter=FilterConfig(min_clip_s=min_clip), policy=policy, scorer=scorer,
+                        scorer_options=options, chat=chat, target_seconds=target_seconds,
+                        max_rounds=max_rounds, per_query=per_query, label=label_clips)
+    sources = [FolderSource(f) for f in folder] + [UrlListSource(u, policy) for u in urls]
+    with _progress(quiet, "acquiring") as bar:
+        def progress(what: str, done: int, total: int) -> None:
+            if bar is not None:
+                bar(done, total, what)
+        report = run_acquire(out, sources, cfg, topic=topic, platform=platform, progress=progress)
+    if not quiet:
+        counts = ", ".join(f"{k} {v}" for k, v in report.counts.items() if v)
+        typer.echo(f"{out}: {counts or 'empty'}; {report.clips} clip(s), {report.accepted_seconds:.1f} s accepted "
+                   f"({report.new_videos} new video(s)). See: skytrace catalog {out}")
+
+
+@app.command()
+def catalog(
+    dataset: Path = typer.Argument(..., help="Dataset folder written by 'skytrace acquire'."),
+    as_json: bool = typer.Option(False, "--json", help="One JSON object per video, one per line."),
+) -> None:
+    """Counts by state, failures with reasons, and every decision of a dataset."""
+    import json
+
+    from skytrace.acquire.catalog import Catalog, iter_json_rows
+
+    path = dataset / "catalog.sqlite" if dataset.is_dir() else dataset
+    if not path.exists():
+        _fail(f"{dataset}: no catalog here (expected {path}); run 'skytrace acquire --out {dataset}' first")
+    with Catalog(path) as cat:
+        if as_json:
+            for row in iter_json_rows(cat):
+                typer.echo(json.dumps(row, ensure_ascii=False))
+            return
+        from rich.console import Console
+        from rich.table import Table
+
+        console = Console()
+        counts = cat.counts()
+        console.print("videos by state: " + ", ".join(f"{k} {v}" for k, v in counts.items() if v)
+                      + f"; accepted clips {cat.accepted_seconds():.1f} s")
+        failed = cat.videos("failed")
+        if failed:
+            table = Table(title="failures")
+            for col in ("id", "video", "reason"):
+                table.add_column(col)
+            for v in failed:
+                table.add_row(str(v.id), _video_name(v), v.reason or "")
+            console.print(table)
+        table = Table(title="decisions")
+        for col in ("id", "video", "decision", "by", "relevance", "static", "clips"):
+            table.add_column(col, no_wrap=True)
+        table.add_column("reason", min_width=30)
+        for v in cat.videos():
+            d = cat.decision(v.id)
+            if d is None:
+                continue
+            scores = d["inputs"].get("scores", {})
+            rel, sta = scores.get("relevance"), scores.get("static_confidence")
+            clips = [c for c in cat.clips(v.id) if c["state"] in ("cut", "labelled")]
+            table.add_row(str(v.id), _video_name(v), d["decision"], d["decider"] + (" (fallback)" if d["fallback"] else ""),
+                          "" if rel is None else f"{rel:.2f}", "" if sta is None else f"{sta:+.2f}",
+                          f"{len(clips)} / {sum(c['end_s'] - c['start_s'] for c in clips):.1f} s", d["reason"])
+        console.print(table)
+
+
+def _video_name(v) -> str:  # type: ignore[no-untyped-def]
+    return Path(v.path).name if v.path else (v.url or v.source_key)
+
+
 def _progress(quiet: bool, description: str):  # type: ignore[no-untyped-def]
     import contextlib
 
@@ -125,8 +233,9 @@ def _progress(quiet: bool, description: str):  # type: ignore[no-untyped-def]
                       TimeRemainingColumn(), transient=True) as p:
             task = p.add_task(description, total=None)
 
-            def update(done: int, total: int) -> None:
-                p.update(task, completed=done, total=total or None)
+            def update(done: int, total: int, what: str | None = None) -> None:
+                p.update(task, completed=done, total=total or None,
+                         description=description if what is None else f"{description}: {what}")
 
             yield update
 

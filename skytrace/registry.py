@@ -21,6 +21,11 @@ _BUILTIN: dict[str, dict[str, str]] = {
         "sky-contrast": "skytrace.experts.sky_contrast:SkyContrastExpert",
         "tracker": "skytrace.experts.tracker:CorrelationTrackerExpert",
     },
+    "scorers": {
+        "offline": "skytrace.models.scorers:OfflineScorer",
+        "clip": "skytrace.models.scorers:HFClipScorer",
+        "open-clip": "skytrace.models.scorers:OpenClipScorer",
+    },
 }
 
 

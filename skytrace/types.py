@@ -225,3 +225,23 @@ class ClipLabel:
     confidence: float
     source: Literal["given", "classifier", "prior"]
     votes: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class FrameScore:
+    """What a frame scorer says about one sampled frame (all scores in [0, 1] unless noted).
+
+    ``relevance`` is the winning visibility prompt's share (softmax over the
+    visibility prompts, or the offline scorer's equivalent), ``drone_visible``
+    whether that prompt describes a visible drone, ``visibility_margin`` the
+    max − min share over the prompts (the paper's confidence; a frame with a
+    margin below τ is dropped). ``static_confidence`` in [-1, 1] is the
+    static-view share minus the dynamic-view share.
+    """
+
+    t_s: float
+    relevance: float
+    drone_visible: bool
+    visibility_margin: float
+    static_confidence: float
+    extra: dict[str, float] = field(default_factory=dict)

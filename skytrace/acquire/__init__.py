@@ -1,1 +1,1 @@
-"""skytrace.acquire"""
+"""Acquisition: sources, the catalog, score aggregation and segment selection."""

@@ -50,6 +50,15 @@ class SceneConfig:
     noise_sigma: float = 2.0  # sensor noise, grey levels
     crf: int = 23
     seed: int = 0
+    # Camera motion, for clips the acquisition filter must reject: "static" (a tripod),
+    # "pan" (a slow sweep of ±pan_deg), "shake" (hand-held jitter of about shake_deg),
+    # "fpv" (an onboard camera: large yaw/pitch/roll swings and forward flight).
+    camera_motion: str = "static"
+    pan_deg: float = 20.0
+    pan_period_s: float = 8.0
+    shake_deg: float = 1.5
+    horizon: bool = False  # ground, buildings and trees below elevation 0
+    draw_drone: bool = True  # False renders the same scene with no drone (truth: never visible)
 
 
 @dataclass
@@ -66,6 +75,11 @@ class GroundTruth:
     intrinsics: Intrinsics
     camera_pitch_deg: float
     world_from_camera: np.ndarray = field(default_factory=lambda: np.eye(4))
+    camera_deg: np.ndarray | None = None  # (T, 3) yaw, pitch offset, roll of a moving camera
+
+    @property
+    def camera_static(self) -> bool:
+        return self.camera_deg is None or not np.any(self.camera_deg)
 
     def save(self, path: Path) -> None:
         """CSV of per-frame truth plus a JSON sidecar with camera and type."""
@@ -79,6 +93,9 @@ class GroundTruth:
             "x_max": self.box_xyxy_px[:, 2], "y_max": self.box_xyxy_px[:, 3],
             "visible": self.visible.astype(np.int8), "yaw_rad": self.yaw_rad,
         }
+        if self.camera_deg is not None:
+            for j, name in enumerate(("camera_yaw_deg", "camera_pitch_offset_deg", "camera_roll_deg")):
+                cols[name] = self.camera_deg[:, j]
         write_table(cols, path.with_suffix(".csv"), None)
         meta = {"drone": self.drone, "intrinsics": self.intrinsics.to_dict(),
                 "camera_pitch_deg": self.camera_pitch_deg,
@@ -87,13 +104,53 @@ class GroundTruth:
             tmp.write_text(json.dumps(meta, indent=2))
 
 
-def camera_rotation(pitch_deg: float) -> np.ndarray:
-    """R such that p_cam = R @ p_world (camera at the origin, looking north, tilted up)."""
-    p = math.radians(pitch_deg)
-    forward = np.array([0.0, math.cos(p), math.sin(p)])
-    right = np.array([1.0, 0.0, 0.0])
+def camera_rotation(pitch_deg: float, yaw_deg: float = 0.0, roll_deg: float = 0.0) -> np.ndarray:
+    """R such that p_cam = R @ p_world.
+
+    The camera sits at the origin looking north (yaw 0, positive turns east),
+    tilted up by ``pitch_deg`` and rolled clockwise by ``roll_deg`` about its
+    optical axis.
+    """
+    p, y, r = (math.radians(a) for a in (pitch_deg, yaw_deg, roll_deg))
+    forward = np.array([math.sin(y) * math.cos(p), math.cos(y) * math.cos(p), math.sin(p)])
+    right = np.array([math.cos(y), -math.sin(y), 0.0])
     down = np.cross(forward, right)
+    if r:
+        right, down = math.cos(r) * right + math.sin(r) * down, -math.sin(r) * right + math.cos(r) * down
     return np.stack([right, down, forward])
+
+
+def camera_path(cfg: SceneConfig, t: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Camera (yaw, pitch offset, roll) in degrees per frame, (T, 3), for ``cfg.camera_motion``."""
+    n = len(t)
+    out = np.zeros((n, 3))
+    if cfg.camera_motion == "static":
+        return out
+
+    def smooth_noise(amplitude_deg: float, corner_hz: float) -> np.ndarray:
+        # White noise low-passed to ``corner_hz``, scaled to the wanted RMS.
+        raw = rng.normal(0, 1, n + 64)
+        sigma = cfg.fps / (2 * math.pi * corner_hz)
+        x = np.arange(-64, 65)
+        kernel = np.exp(-0.5 * (x / max(sigma, 1e-3)) ** 2)
+        sm = np.convolve(raw, kernel / kernel.sum(), mode="same")[32:32 + n]
+        return amplitude_deg * sm / (sm.std() + 1e-12)
+
+    if cfg.camera_motion == "pan":
+        phase = rng.uniform(0, 2 * math.pi)
+        out[:, 0] = cfg.pan_deg * np.sin(2 * math.pi * t / cfg.pan_period_s + phase)
+        out[:, 1] = 0.15 * cfg.pan_deg * np.sin(2 * math.pi * t / (1.7 * cfg.pan_period_s))
+    elif cfg.camera_motion == "shake":
+        out[:, 0] = smooth_noise(cfg.shake_deg, 2.0)
+        out[:, 1] = smooth_noise(cfg.shake_deg, 2.0)
+        out[:, 2] = smooth_noise(0.5 * cfg.shake_deg, 1.0)
+    elif cfg.camera_motion == "fpv":
+        out[:, 0] = smooth_noise(15.0, 0.4) + 8.0 * t
+        out[:, 1] = smooth_noise(8.0, 0.5)
+        out[:, 2] = smooth_noise(20.0, 0.5)
+    else:
+        raise ValueError(f"camera_motion must be static, pan, shake or fpv, got {cfg.camera_motion!r}")
+    return out
 
 
 def _trajectory(cfg: SceneConfig, k: Intrinsics, r_cw: np.ndarray, rng: np.random.Generator,
@@ -202,6 +259,15 @@ class SkyRenderer:
         self.cloud_alpha = cv2.GaussianBlur(cover, (0, 0), 3.0)
         self._cloud_minus_base = np.float32([235, 238, 242]) - self.base
         self.sun = np.array([0.3, -0.4, 0.87])  # light from above, in world coordinates
+        self.panorama: _Panorama | None = None
+        if cfg.camera_motion != "static" or cfg.horizon:
+            self.panorama = _Panorama(cfg, rng)
+
+    def view(self, t_s: float, camera_deg: np.ndarray) -> np.ndarray:
+        """The background seen at ``t_s`` by a camera turned by (yaw, pitch, roll) degrees."""
+        if self.panorama is None:
+            return self.sky(t_s)
+        return self.panorama.view(t_s, camera_deg)
 
     def sky(self, t_s: float) -> np.ndarray:
         cfg = self.cfg
@@ -261,6 +327,95 @@ class SkyRenderer:
         return np.array([xs.min() + ix0, ys.min() + iy0, xs.max() + ix0 + 1, ys.max() + iy0 + 1], float)
 
 
+class _Panorama:
+    """Sky, clouds and an optional skyline in angular coordinates, for moving cameras.
+
+    Columns are azimuth and rows elevation, at the camera's focal length in
+    pixels per radian; a camera pose becomes an affine warp (the small-angle
+    approximation, good to a few pixels within ±30° of the centre). Ground,
+    buildings and trees sit below and on the horizon (elevation 0).
+    """
+
+    def __init__(self, cfg: SceneConfig, rng: np.random.Generator) -> None:
+        k = from_hfov(cfg.width_px, cfg.height_px, cfg.hfov_deg)
+        self.cfg, self.fx, self.fy = cfg, k.fx, k.fy
+        self.cx, self.cy = k.cx, k.cy
+        reach = {"static": 0.0, "pan": 1.3 * cfg.pan_deg, "shake": 5 * cfg.shake_deg,
+                 "fpv": 60.0 + 8.0 * cfg.duration_s}[cfg.camera_motion]
+        half_az = math.radians(min(cfg.hfov_deg * 0.75 + reach, 179.0))
+        vfov = 2 * math.atan(cfg.height_px / 2 / k.fy)
+        el_lo = math.radians(cfg.pitch_deg) - vfov * 0.75 - math.radians(reach * 0.6)
+        el_hi = math.radians(cfg.pitch_deg) + vfov * 0.75 + math.radians(reach * 0.6)
+        w = int(2 * half_az * self.fx) + 2
+        h = int((el_hi - el_lo) * self.fy) + 2
+        self.col0 = half_az * self.fx  # column of azimuth 0
+        self.row0 = el_hi * self.fy  # row of elevation 0
+        el = (self.row0 - np.arange(h, dtype=np.float32)) / self.fy  # radians, per row
+        top = np.array([70, 120, 200], np.float32)
+        bottom = np.array([175, 200, 230], np.float32)
+        frac = np.clip(1.0 - (el - math.radians(-2.0)) / math.radians(50.0), 0.0, 1.0) ** 1.5
+        self.sky = (top + (bottom - top) * frac[:, None, None]) * np.ones((1, w, 1), np.float32)
+        drift = int(cfg.cloud_drift_px_s * cfg.duration_s) + 8
+        noise = np.zeros((h, w + drift), np.float32)
+        for octave, amp in ((64, 1.0), (24, 0.5), (8, 0.25)):
+            small = rng.normal(0, 1, (h // octave + 2, (w + drift) // octave + 2)).astype(np.float32)
+            noise += amp * cv2.resize(small, (w + drift, h), interpolation=cv2.INTER_CUBIC)
+        noise = (noise - noise.mean()) / (noise.std() + 1e-6)
+        cover = np.clip((noise - (1.2 - 2.0 * cfg.clouds)) / 0.8, 0.0, 1.0) if cfg.clouds > 0 else noise * 0
+        self.cloud_alpha = cv2.GaussianBlur(cover, (0, 0), 3.0) * 0.85
+        self.ground_rgba = np.zeros((h, w, 4), np.float32)
+        if cfg.horizon:
+            self._skyline(rng, h, w)
+
+    def _skyline(self, rng: np.random.Generator, h: int, w: int) -> None:
+        g = self.ground_rgba
+        r0 = int(self.row0)
+        tex = cv2.resize(rng.normal(0, 1, (h // 6 + 2, w // 6 + 2)).astype(np.float32), (w, h))
+        ground = np.array([95, 105, 70], np.float32) + 18.0 * tex[..., None]
+        g[r0:, :, :3] = ground[r0:]
+        g[r0:, :, 3] = 1.0
+        x = 0
+        while x < w:  # buildings: grey boxes up to ~5° above the horizon
+            bw = int(rng.uniform(0.01, 0.05) * self.fx)
+            bh = int(math.radians(rng.uniform(0.5, 5.0)) * self.fy)
+            if rng.random() < 0.6:
+                shade = rng.uniform(90, 170)
+                g[max(r0 - bh, 0):r0 + 1, x:x + bw, :3] = np.float32([shade, shade * 0.97, shade * 0.93])
+                g[max(r0 - bh, 0):r0 + 1, x:x + bw, 3] = 1.0
+            x += bw + int(rng.uniform(0.0, 0.04) * self.fx)
+        for _ in range(int(w / self.fx * 25)):  # trees: dark ellipses on the horizon
+            cx = int(rng.uniform(0, w))
+            rx = int(math.radians(rng.uniform(0.4, 1.5)) * self.fx)
+            ry = int(rx * rng.uniform(1.0, 1.8))
+            colour = tuple(float(c) for c in np.float32([40, 70, 35]) * rng.uniform(0.7, 1.2)) + (1.0,)
+            cv2.ellipse(g, (cx, r0 - ry // 2), (rx, ry), 0, 0, 360, colour, -1)
+
+    def view(self, t_s: float, camera_deg: np.ndarray) -> np.ndarray:
+        cfg = self.cfg
+        yaw, pitch_off, roll = (math.radians(float(a)) for a in camera_deg)
+        pitch = math.radians(cfg.pitch_deg) + pitch_off
+        zoom = 1.0 + (0.04 * t_s if cfg.camera_motion == "fpv" else 0.0)  # flying forward
+        c, s = math.cos(roll) / zoom, math.sin(roll) / zoom
+        col = self.col0 + self.fx * yaw
+        row = self.row0 - self.fy * pitch
+        # Image pixel (u, v) -> panorama (col, row): rotate the offset from the centre by the roll.
+        m = np.float32([[c, -s, col - c * self.cx + s * self.cy],
+                        [s, c, row - s * self.cx - c * self.cy]])
+        size = (cfg.width_px, cfg.height_px)
+        flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+        sky = cv2.warpAffine(self.sky, m, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
+        mc = m.copy()
+        mc[0, 2] += cfg.cloud_drift_px_s * t_s  # clouds drift against the sky
+        alpha = cv2.warpAffine(self.cloud_alpha, mc, size, flags=flags, borderMode=cv2.BORDER_REFLECT)
+        cloud = np.float32([235, 238, 242])
+        image = sky + (cloud - sky) * alpha[..., None]
+        if cfg.horizon:
+            fg = cv2.warpAffine(self.ground_rgba, m, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
+            a = fg[..., 3:4]
+            image = image * (1 - a) + fg[..., :3] * a
+        return image
+
+
 def render(path: str | Path, cfg: SceneConfig = SceneConfig()) -> GroundTruth:
     """Render ``cfg`` to an mp4 at ``path``; write ``<path>.truth.csv/json``; return the truth."""
     rng = np.random.default_rng(cfg.seed)
@@ -270,6 +425,7 @@ def render(path: str | Path, cfg: SceneConfig = SceneConfig()) -> GroundTruth:
     n = int(round(cfg.duration_s * cfg.fps))
     t = np.arange(n) / cfg.fps
     pos_w, vel_w = _trajectory(cfg, k, r_cw, rng, t)
+    cam_deg = camera_path(cfg, t, np.random.default_rng([cfg.seed, 1]))
     # Yaw follows the direction of travel with a 1 s lag; while hovering it keeps its last value.
     yaw = np.zeros(n)
     yaw[0] = rng.uniform(-np.pi, np.pi)
@@ -291,27 +447,35 @@ def render(path: str | Path, cfg: SceneConfig = SceneConfig()) -> GroundTruth:
     noise = np.zeros((cfg.height_px, cfg.width_px), np.float32)
     boxes = np.full((n, 4), np.nan)
     visible = np.zeros(n, bool)
+    moving = None
+    if cfg.camera_motion != "static":
+        moving = np.stack([camera_rotation(cfg.pitch_deg + p, y, r) for y, p, r in cam_deg])
     out = Path(path)
     writer = VideoWriter(out, cfg.width_px, cfg.height_px, cfg.fps, crf=cfg.crf,
                          metadata=intrinsics_to_metadata(k))
     with writer:
         for i in range(n):
-            image = sky.sky(t[i])
+            image = sky.view(t[i], cam_deg[i])
+            r_i = r_cw if moving is None else moving[i]
             body_to_world = _attitude(yaw[i], vel_w[i])
-            polys = [(((r_cw @ (body_to_world @ p.T)).T + r_cw @ pos_w[i]), a, o) for p, a, o in mesh]
+            polys = [(((r_i @ (body_to_world @ p.T)).T + r_i @ pos_w[i]), a, o) for p, a, o in mesh]
             normals = [body_to_world @ nb for nb in normals_body]
-            box = sky.draw_drone(image, polys, normals, k)
+            box = sky.draw_drone(image, polys, normals, k) if cfg.draw_drone else None
             if box is not None:
                 boxes[i], visible[i] = box, True
             cv2.randn(noise, 0.0, cfg.noise_sigma)
             image = cv2.add(image, cv2.merge([noise] * 3))
             writer.write(cv2.convertScaleAbs(image))  # rounds and saturates to uint8
-    pos_c = pos_w @ r_cw.T
-    vel_c = vel_w @ r_cw.T
+    if moving is None:
+        pos_c = pos_w @ r_cw.T
+        vel_c = vel_w @ r_cw.T
+    else:  # the camera frame turns with the camera; velocity is the drone's own, in that frame
+        pos_c = np.einsum("tij,tj->ti", moving, pos_w)
+        vel_c = np.einsum("tij,tj->ti", moving, vel_w)
     world_from_camera = np.eye(4)
     world_from_camera[:3, :3] = r_cw.T
     truth = GroundTruth(np.arange(n), t, pos_c, vel_c, pos_w, boxes, visible, yaw, cfg.drone, k,
-                        cfg.pitch_deg, world_from_camera)
+                        cfg.pitch_deg, world_from_camera, cam_deg)
     truth.save(truth_path(out))
     with atomic_path(truth_path(out).with_suffix(".scene.json")) as tmp:
         tmp.write_text(json.dumps(asdict(cfg), indent=2))
@@ -336,4 +500,6 @@ def load_truth(video: str | Path) -> GroundTruth:
                        f("VX", "VY", "VZ"), f("world_x", "world_y", "world_z"),
                        f("x_min", "y_min", "x_max", "y_max"), col["visible"].astype(bool),
                        col["yaw_rad"].astype(float), meta["drone"], k, meta["camera_pitch_deg"],
-                       np.asarray(meta["world_from_camera"]))
+                       np.asarray(meta["world_from_camera"]),
+                       f("camera_yaw_deg", "camera_pitch_offset_deg", "camera_roll_deg")
+                       if "camera_yaw_deg" in col else None)

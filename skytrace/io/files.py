@@ -82,7 +82,7 @@ class VideoWriter:
 
     def __init__(self, path: str | os.PathLike[str], width: int, height: int, fps: float = 30.0,
                  *, crf: int = 23, preset: str = "veryfast", metadata: dict[str, str] | None = None,
-                 rotation_deg: int = 0, bitrate: int | None = None) -> None:
+                 rotation_deg: int = 0, bitrate: int | None = None, keyint: int | None = None) -> None:
         from fractions import Fraction
 
         import av
@@ -103,6 +103,8 @@ class VideoWriter:
         else:
             options["crf"] = str(crf)
         self._stream.options = options
+        if keyint:  # frames between keyframes (x264's default is 250)
+            self._stream.codec_context.gop_size = keyint
         if rotation_deg:
             self._stream.set_display_rotation(rotation_deg)
         self._av = av

@@ -1,0 +1,154 @@
+"""From frame scores to video statistics and static-view segments (paper III-A, IV-A).
+
+A frame is *kept* when its winning visibility prompt says a drone is
+visible and its margin is at least τ (0.3): frames aligned with "no drone"
+go first, then ambiguous ones. A *segment* is a maximal run of samples whose
+static confidence is at least the threshold (0.3), trimmed to start and end
+on kept frames; it qualifies when it is long enough, its mean relevance over
+kept frames is ≥ 0.7 and its mean static confidence ≥ 0.3 (the paper's
+thresholds), and — skytrace's addition, since a video of sky with one bird
+frame would otherwise pass — when kept frames cover at least
+``min_visible_fraction`` of its samples.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from skytrace.types import FrameScore
+
+
+@dataclass(frozen=True, kw_only=True)
+class FilterConfig:
+    sample_hz: float = 2.0  # frames scored per second (paper: 2 Hz)
+    tau_margin: float = 0.3  # τ: frames with a visibility margin below it are dropped
+    min_relevance: float = 0.7  # clip-level UAV relevance
+    min_static_confidence: float = 0.3  # clip-level static-view confidence
+    min_visible_fraction: float = 0.5  # share of a segment's samples that must be kept frames
+    min_clip_s: float = 3.0
+    max_clip_s: float = 120.0  # longer static runs are cut into pieces of at most this length
+
+
+@dataclass(frozen=True)
+class Segment:
+    start_s: float
+    end_s: float
+    samples: int
+    kept: int
+    relevance: float  # mean over kept frames
+    static_confidence: float  # mean over all samples of the segment
+    qualifies: bool
+    why_not: str | None = None
+
+    @property
+    def duration_s(self) -> float:
+        return self.end_s - self.start_s
+
+    @property
+    def visible_fraction(self) -> float:
+        return self.kept / max(self.samples, 1)
+
+
+@dataclass(frozen=True)
+class VideoSummary:
+    """The aggregated scores the decider sees (besides the metadata)."""
+
+    samples: int
+    kept: int
+    relevance: float | None  # mean over kept frames; None when no frame is kept
+    static_confidence: float | None  # mean over kept frames
+    static_fraction: float  # share of all samples that look static
+    visible_fraction: float
+    segments: tuple[Segment, ...] = field(default_factory=tuple)
+
+    @property
+    def qualifying(self) -> tuple[Segment, ...]:
+        return tuple(s for s in self.segments if s.qualifies)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["segments"] = [asdict(s) | {"duration_s": round(s.duration_s, 3)} for s in self.segments]
+        return _rounded(d)
+
+
+def _rounded(obj: Any) -> Any:
+    if isinstance(obj, float):
+        return round(obj, 4)
+    if isinstance(obj, dict):
+        return {k: _rounded(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_rounded(v) for v in obj]
+    return obj
+
+
+def is_kept(score: FrameScore, cfg: FilterConfig) -> bool:
+    return bool(score.drone_visible and score.visibility_margin >= cfg.tau_margin)
+
+
+def summarize(scores: Sequence[FrameScore], cfg: FilterConfig = FilterConfig()) -> VideoSummary:
+    if not scores:
+        return VideoSummary(0, 0, None, None, 0.0, 0.0, ())
+    scores = sorted(scores, key=lambda s: s.t_s)
+    t = np.array([s.t_s for s in scores])
+    kept = np.array([is_kept(s, cfg) for s in scores])
+    rel = np.array([s.relevance for s in scores])
+    stat = np.array([s.static_confidence for s in scores])
+    static = stat >= cfg.min_static_confidence
+    half = 0.5 / cfg.sample_hz
+    segments = []
+    for a, b in _runs(static):
+        idx = np.flatnonzero(kept[a:b]) + a
+        if len(idx) == 0:
+            continue
+        a, b = int(idx[0]), int(idx[-1]) + 1
+        for lo in range(a, b, max(int(cfg.max_clip_s * cfg.sample_hz), 1)):
+            hi = min(lo + int(cfg.max_clip_s * cfg.sample_hz), b)
+            k = kept[lo:hi]
+            seg_rel = float(rel[lo:hi][k].mean()) if k.any() else 0.0
+            seg_stat = float(stat[lo:hi].mean())
+            start, end = max(float(t[lo]) - half, 0.0), float(t[hi - 1]) + half
+            why = None
+            if end - start < cfg.min_clip_s:
+                why = f"shorter than {cfg.min_clip_s:g} s"
+            elif k.mean() < cfg.min_visible_fraction:
+                why = f"drone seen in {k.mean():.0%} of samples (< {cfg.min_visible_fraction:.0%})"
+            elif seg_rel < cfg.min_relevance:
+                why = f"relevance {seg_rel:.2f} < {cfg.min_relevance}"
+            elif seg_stat < cfg.min_static_confidence:
+                why = f"static confidence {seg_stat:.2f} < {cfg.min_static_confidence}"
+            segments.append(Segment(start, end, hi - lo, int(k.sum()), seg_rel, seg_stat, why is None, why))
+    return VideoSummary(
+        samples=len(scores), kept=int(kept.sum()),
+        relevance=float(rel[kept].mean()) if kept.any() else None,
+        static_confidence=float(stat[kept].mean()) if kept.any() else None,
+        static_fraction=float(static.mean()), visible_fraction=float(kept.mean()),
+        segments=tuple(segments))
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) index pairs of the True runs of a boolean array."""
+    padded = np.concatenate([[False], mask, [False]])
+    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
+
+
+def rule_decision(summary: VideoSummary, cfg: FilterConfig = FilterConfig()) -> tuple[str, str]:
+    """The offline policy: accept when at least one segment qualifies. Returns (decision, reason)."""
+    good = summary.qualifying
+    if good:
+        secs = sum(s.duration_s for s in good)
+        return "accept", (f"{len(good)} static-view segment(s), {secs:.1f} s, relevance "
+                          f"{min(s.relevance for s in good):.2f}+, static {min(s.static_confidence for s in good):.2f}+")
+    if summary.samples == 0:
+        return "reject", "no frame could be sampled"
+    if summary.kept == 0:
+        return "reject", "no frame shows a drone with confidence (margin ≥ τ)"
+    if not summary.segments:
+        return "reject", (f"camera not static where the drone is seen (static in "
+                          f"{summary.static_fraction:.0%} of samples)")
+    best = max(summary.segments, key=lambda s: s.duration_s)
+    return "reject", f"no qualifying segment; longest: {best.duration_s:.1f} s, {best.why_not}"

@@ -1,0 +1,303 @@
+"""The SQLite catalog of an acquisition dataset: every video, score, decision and clip.
+
+One file, ``DATASET/catalog.sqlite``, in WAL mode. A video moves through
+
+    discovered → downloaded → scored → accepted | rejected → labelled
+                       ↘ failed (with a reason) from any step
+
+and each step commits its outputs together with the state change in one
+transaction, so a killed run leaves every video in the last state it fully
+reached and a re-run picks up from there. Rows are keyed by where a video
+came from (``source_key``), so discovering the same video twice adds nothing.
+Secrets never enter the catalog: callers store metadata and scores only.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from skytrace.types import SkytraceError
+
+SCHEMA_VERSION = 1
+
+STATES = ("discovered", "downloaded", "scored", "accepted", "rejected", "labelled", "failed")
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS videos (
+    id INTEGER PRIMARY KEY,
+    source_key TEXT NOT NULL UNIQUE,      -- platform:id, or file:/abs/path
+    source TEXT NOT NULL,                 -- folder | urls | youtube | bilibili | ...
+    platform TEXT, remote_id TEXT, url TEXT, uploader TEXT, license TEXT,
+    upload_date TEXT, title TEXT, query TEXT,
+    path TEXT,                            -- the local file once downloaded
+    content_hash TEXT,                    -- sha256 of the file, for de-duplication
+    duration_s REAL, width INTEGER, height INTEGER, fps REAL,
+    state TEXT NOT NULL DEFAULT 'discovered',
+    reason TEXT,                          -- why it failed or was rejected
+    attempts INTEGER NOT NULL DEFAULT 0,
+    created_at REAL NOT NULL, updated_at REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS videos_state ON videos(state);
+CREATE INDEX IF NOT EXISTS videos_hash ON videos(content_hash);
+CREATE TABLE IF NOT EXISTS scores (
+    video_id INTEGER NOT NULL REFERENCES videos(id),
+    scorer TEXT NOT NULL,
+    t_s REAL NOT NULL,                    -- sample time in the video, seconds
+    relevance REAL, visibility_margin REAL, drone_visible INTEGER,
+    static_confidence REAL, kept INTEGER NOT NULL,
+    PRIMARY KEY (video_id, scorer, t_s)
+);
+CREATE TABLE IF NOT EXISTS decisions (
+    id INTEGER PRIMARY KEY,
+    video_id INTEGER NOT NULL REFERENCES videos(id),
+    decider TEXT NOT NULL,                -- rules | chat:<model> | limits | dedup
+    decision TEXT NOT NULL,               -- accept | reject
+    reason TEXT NOT NULL,
+    fallback INTEGER NOT NULL DEFAULT 0,  -- 1: the chat model failed and the rules decided
+    inputs TEXT NOT NULL,                 -- JSON: the summary the decider saw
+    created_at REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS clips (
+    id INTEGER PRIMARY KEY,
+    video_id INTEGER NOT NULL REFERENCES videos(id),
+    start_s REAL NOT NULL, end_s REAL NOT NULL,   -- in the source video
+    path TEXT, method TEXT,               -- copy | reencode
+    state TEXT NOT NULL DEFAULT 'pending',  -- pending | cut | labelled | failed
+    reason TEXT, label_dir TEXT,
+    UNIQUE (video_id, start_s)
+);
+CREATE TABLE IF NOT EXISTS queries (
+    id INTEGER PRIMARY KEY,
+    text TEXT NOT NULL, platform TEXT NOT NULL, proposer TEXT NOT NULL,
+    results INTEGER, created_at REAL NOT NULL,
+    UNIQUE (text, platform)
+);
+"""
+
+
+class CatalogError(SkytraceError):
+    """The catalog file cannot be used."""
+
+
+@dataclass(frozen=True)
+class VideoRow:
+    id: int
+    source_key: str
+    source: str
+    platform: str | None
+    remote_id: str | None
+    url: str | None
+    uploader: str | None
+    license: str | None
+    upload_date: str | None
+    title: str | None
+    query: str | None
+    path: str | None
+    content_hash: str | None
+    duration_s: float | None
+    width: int | None
+    height: int | None
+    fps: float | None
+    state: str
+    reason: str | None
+    attempts: int
+    created_at: float
+    updated_at: float
+
+
+_VIDEO_COLUMNS = tuple(VideoRow.__dataclass_fields__)
+
+
+class Catalog:
+    """A handle on ``catalog.sqlite``. Holds the connection (real state); use as a context manager."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self._db = sqlite3.connect(str(self.path), timeout=30.0, isolation_level=None)
+            self._db.row_factory = sqlite3.Row
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=NORMAL")
+            self._db.execute("PRAGMA foreign_keys=ON")
+            self._db.executescript(_SCHEMA)
+            found = self._db.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+            if found is None:
+                self._db.execute("INSERT INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+            elif int(found[0]) > SCHEMA_VERSION:
+                raise CatalogError(f"{self.path}: written by a newer skytrace (schema {found[0]}); upgrade skytrace")
+        except sqlite3.DatabaseError as exc:
+            raise CatalogError(f"{self.path}: not a usable skytrace catalog ({exc}); "
+                               "move it aside or choose another --out") from None
+
+    def close(self) -> None:
+        self._db.close()
+
+    def __enter__(self) -> Catalog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- transactions ---------------------------------------------------------------
+
+    def transaction(self) -> _Transaction:
+        return _Transaction(self._db)
+
+    def _exec(self, sql: str, args: Sequence[Any] = ()) -> sqlite3.Cursor:
+        return self._db.execute(sql, tuple(args))
+
+    # -- videos -----------------------------------------------------------------------
+
+    def add_video(self, *, source_key: str, source: str, **fields: Any) -> tuple[int, bool]:
+        """Insert a discovered video unless its ``source_key`` is known. Returns (id, new)."""
+        now = time.time()
+        cols = ["source_key", "source", "created_at", "updated_at", *fields]
+        cur = self._exec(
+            f"INSERT OR IGNORE INTO videos ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})",
+            [source_key, source, now, now, *fields.values()])
+        if cur.rowcount:
+            return int(cur.lastrowid or 0), True
+        row = self._exec("SELECT id FROM videos WHERE source_key=?", [source_key]).fetchone()
+        return int(row[0]), False
+
+    def update_video(self, video_id: int, **fields: Any) -> None:
+        if "state" in fields and fields["state"] not in STATES:
+            raise ValueError(f"unknown state {fields['state']!r}")
+        fields["updated_at"] = time.time()
+        sets = ", ".join(f"{k}=?" for k in fields)
+        self._exec(f"UPDATE videos SET {sets} WHERE id=?", [*fields.values(), video_id])
+
+    def fail(self, video_id: int, reason: str) -> None:
+        self.update_video(video_id, state="failed", reason=reason)
+
+    def video(self, video_id: int) -> VideoRow:
+        row = self._exec(f"SELECT {', '.join(_VIDEO_COLUMNS)} FROM videos WHERE id=?", [video_id]).fetchone()
+        if row is None:
+            raise KeyError(video_id)
+        return VideoRow(*row)
+
+    def videos(self, state: str | None = None) -> list[VideoRow]:
+        sql = f"SELECT {', '.join(_VIDEO_COLUMNS)} FROM videos"
+        rows = self._exec(sql + " WHERE state=? ORDER BY id", [state]) if state else self._exec(sql + " ORDER BY id")
+        return [VideoRow(*r) for r in rows]
+
+    def find_hash(self, content_hash: str, not_id: int) -> int | None:
+        row = self._exec("SELECT id FROM videos WHERE content_hash=? AND id<>? AND state<>'failed' "
+                         "ORDER BY id LIMIT 1", [content_hash, not_id]).fetchone()
+        return None if row is None else int(row[0])
+
+    def counts(self) -> dict[str, int]:
+        out = dict.fromkeys(STATES, 0)
+        for state, n in self._exec("SELECT state, COUNT(*) FROM videos GROUP BY state"):
+            out[state] = int(n)
+        return out
+
+    # -- scores, decisions, clips -------------------------------------------------------
+
+    def replace_scores(self, video_id: int, scorer: str, rows: Sequence[dict[str, Any]]) -> None:
+        self._exec("DELETE FROM scores WHERE video_id=? AND scorer=?", [video_id, scorer])
+        self._db.executemany(
+            "INSERT INTO scores VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            [(video_id, scorer, r["t_s"], r["relevance"], r["visibility_margin"], int(r["drone_visible"]),
+              r["static_confidence"], int(r["kept"])) for r in rows])
+
+    def scores(self, video_id: int) -> list[dict[str, Any]]:
+        rows = self._exec("SELECT * FROM scores WHERE video_id=? ORDER BY scorer, t_s", [video_id])
+        return [dict(r) for r in rows]
+
+    def add_decision(self, video_id: int, *, decider: str, decision: str, reason: str,
+                     inputs: dict[str, Any], fallback: bool = False) -> None:
+        self._exec("DELETE FROM decisions WHERE video_id=?", [video_id])  # one decision per video
+        self._exec("INSERT INTO decisions (video_id, decider, decision, reason, fallback, inputs, created_at) "
+                   "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                   [video_id, decider, decision, reason, int(fallback), json.dumps(inputs, sort_keys=True),
+                    time.time()])
+
+    def decision(self, video_id: int) -> dict[str, Any] | None:
+        row = self._exec("SELECT * FROM decisions WHERE video_id=?", [video_id]).fetchone()
+        if row is None:
+            return None
+        out = dict(row)
+        out["inputs"] = json.loads(out["inputs"])
+        out["fallback"] = bool(out["fallback"])
+        return out
+
+    def decisions(self) -> list[dict[str, Any]]:
+        return [dict(r) for r in self._exec("SELECT * FROM decisions ORDER BY video_id")]
+
+    def add_clip(self, video_id: int, start_s: float, end_s: float) -> int:
+        self._exec("INSERT OR IGNORE INTO clips (video_id, start_s, end_s) VALUES (?, ?, ?)",
+                   [video_id, round(start_s, 3), round(end_s, 3)])
+        row = self._exec("SELECT id FROM clips WHERE video_id=? AND start_s=?",
+                         [video_id, round(start_s, 3)]).fetchone()
+        return int(row[0])
+
+    def update_clip(self, clip_id: int, **fields: Any) -> None:
+        sets = ", ".join(f"{k}=?" for k in fields)
+        self._exec(f"UPDATE clips SET {sets} WHERE id=?", [*fields.values(), clip_id])
+
+    def clips(self, video_id: int | None = None, state: str | None = None) -> list[dict[str, Any]]:
+        sql, args = "SELECT * FROM clips WHERE 1=1", []
+        if video_id is not None:
+            sql, args = sql + " AND video_id=?", [*args, video_id]
+        if state is not None:
+            sql, args = sql + " AND state=?", [*args, state]
+        return [dict(r) for r in self._exec(sql + " ORDER BY video_id, start_s", args)]
+
+    def add_query(self, text: str, platform: str, proposer: str) -> bool:
+        cur = self._exec("INSERT OR IGNORE INTO queries (text, platform, proposer, created_at) VALUES (?, ?, ?, ?)",
+                         [text, platform, proposer, time.time()])
+        return bool(cur.rowcount)
+
+    def set_query_results(self, text: str, platform: str, results: int) -> None:
+        self._exec("UPDATE queries SET results=? WHERE text=? AND platform=?", [results, text, platform])
+
+    def queries(self) -> list[dict[str, Any]]:
+        return [dict(r) for r in self._exec("SELECT * FROM queries ORDER BY id")]
+
+    def accepted_seconds(self) -> float:
+        row = self._exec("SELECT COALESCE(SUM(end_s - start_s), 0) FROM clips WHERE state IN ('cut', 'labelled')")
+        return float(row.fetchone()[0])
+
+
+class _Transaction:
+    """``with catalog.transaction():`` — BEGIN IMMEDIATE … COMMIT, or ROLLBACK on error."""
+
+    def __init__(self, db: sqlite3.Connection) -> None:
+        self._db = db
+
+    def __enter__(self) -> None:
+        self._db.execute("BEGIN IMMEDIATE")
+
+    def __exit__(self, exc_type: object, *rest: object) -> None:
+        self._db.execute("COMMIT" if exc_type is None else "ROLLBACK")
+
+
+def iter_json_rows(catalog: Catalog) -> Iterator[dict[str, Any]]:
+    """One JSON-ready object per video: id, source, state, decision, reason, scores summary, clips."""
+    for v in catalog.videos():
+        decision = catalog.decision(v.id)
+        scores = catalog.scores(v.id)
+        kept = [s for s in scores if s["kept"]]
+        yield {
+            "id": v.id, "source": v.source, "source_key": v.source_key, "platform": v.platform,
+            "url": v.url, "title": v.title, "uploader": v.uploader, "license": v.license,
+            "upload_date": v.upload_date, "path": v.path, "duration_s": v.duration_s,
+            "state": v.state, "reason": v.reason,
+            "decision": None if decision is None else {
+                k: decision[k] for k in ("decider", "decision", "reason", "fallback", "inputs")},
+            "scores": {"samples": len(scores), "kept": len(kept),
+                       "per_sample": [{k: s[k] for k in ("t_s", "relevance", "visibility_margin",
+                                                         "drone_visible", "static_confidence", "kept")}
+                                      for s in scores]},
+            "clips": [{k: c[k] for k in ("id", "start_s", "end_s", "path", "method", "state", "label_dir")}
+                      for c in catalog.clips(v.id)],
+        }

@@ -32,3 +32,32 @@ def write_video(path: Path, frames: list[np.ndarray], fps: float = 30.0, rotatio
         for f in frames:
             writer.write(f)
     return path
+
+
+def render_small(path: Path, **scene: object) -> Path:
+    """A 640x360, 6 s rendered clip (Mavic 3 at 10-30 m unless told otherwise), with truth sidecars."""
+    from skytrace.eval.synth import SceneConfig, render
+
+    cfg = {"drone": "dji-mavic-3", "width_px": 640, "height_px": 360, "duration_s": 6.0, "min_range_m": 10.0,
+           "max_range_m": 30.0, "horizon": True, "pitch_deg": 8.0} | scene
+    render(path, SceneConfig(**cfg))  # type: ignore[arg-type]
+    return path
+
+
+@pytest.fixture(scope="session")
+def acquisition_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Rendered clips, good and bad, plus a non-video file and a corrupt mp4.
+
+    good: static camera with a drone (2); bad: panning camera, hand-held shake,
+    static view with no drone, a drone too small to see (300-400 m).
+    """
+    folder = tmp_path_factory.mktemp("acq")
+    render_small(folder / "good_a.mp4", seed=11)
+    render_small(folder / "good_b.mp4", seed=12, drone="dji-air-3", horizon=False, clouds=0.3)
+    render_small(folder / "pan.mp4", seed=13, camera_motion="pan")
+    render_small(folder / "shake.mp4", seed=14, camera_motion="shake")
+    render_small(folder / "empty_sky.mp4", seed=15, draw_drone=False)
+    render_small(folder / "tiny.mp4", seed=16, drone="dji-mini-2", min_range_m=300.0, max_range_m=400.0)
+    (folder / "notes.txt").write_text("not a video\n")
+    (folder / "broken.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42" + bytes(range(256)) * 20)
+    return folder

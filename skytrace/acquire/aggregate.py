@@ -85,8 +85,11 @@ def _rounded(obj: Any) -> Any:
     return obj
 
 
+_EPS = 1e-9  # a mean that equals a threshold passes it, whatever rounding did to it
+
+
 def is_kept(score: FrameScore, cfg: FilterConfig) -> bool:
-    return bool(score.drone_visible and score.visibility_margin >= cfg.tau_margin)
+    return bool(score.drone_visible and score.visibility_margin >= cfg.tau_margin - _EPS)
 
 
 def summarize(scores: Sequence[FrameScore], cfg: FilterConfig = FilterConfig()) -> VideoSummary:
@@ -97,7 +100,7 @@ def summarize(scores: Sequence[FrameScore], cfg: FilterConfig = FilterConfig()) 
     kept = np.array([is_kept(s, cfg) for s in scores])
     rel = np.array([s.relevance for s in scores])
     stat = np.array([s.static_confidence for s in scores])
-    static = stat >= cfg.min_static_confidence
+    static = stat >= cfg.min_static_confidence - _EPS
     half = 0.5 / cfg.sample_hz
     segments = []
     for a, b in _runs(static):
@@ -112,13 +115,13 @@ def summarize(scores: Sequence[FrameScore], cfg: FilterConfig = FilterConfig()) 
             seg_stat = float(stat[lo:hi].mean())
             start, end = max(float(t[lo]) - half, 0.0), float(t[hi - 1]) + half
             why = None
-            if end - start < cfg.min_clip_s:
+            if end - start < cfg.min_clip_s - _EPS:
                 why = f"shorter than {cfg.min_clip_s:g} s"
-            elif k.mean() < cfg.min_visible_fraction:
+            elif k.mean() < cfg.min_visible_fraction - _EPS:
                 why = f"drone seen in {k.mean():.0%} of samples (< {cfg.min_visible_fraction:.0%})"
-            elif seg_rel < cfg.min_relevance:
+            elif seg_rel < cfg.min_relevance - _EPS:
                 why = f"relevance {seg_rel:.2f} < {cfg.min_relevance}"
-            elif seg_stat < cfg.min_static_confidence:
+            elif seg_stat < cfg.min_static_confidence - _EPS:
                 why = f"static confidence {seg_stat:.2f} < {cfg.min_static_confidence}"
             segments.append(Segment(start, end, hi - lo, int(k.sum()), seg_rel, seg_stat, why is None, why))
     return VideoSummary(

@@ -96,11 +96,11 @@ class GroundTruth:
         if self.camera_deg is not None:
             for j, name in enumerate(("camera_yaw_deg", "camera_pitch_offset_deg", "camera_roll_deg")):
                 cols[name] = self.camera_deg[:, j]
-        write_table(cols, path.with_suffix(".csv"), None)
+        write_table(cols, sidecar(path, ".csv"), None)
         meta = {"drone": self.drone, "intrinsics": self.intrinsics.to_dict(),
                 "camera_pitch_deg": self.camera_pitch_deg,
                 "world_from_camera": self.world_from_camera.tolist()}
-        with atomic_path(path.with_suffix(".json")) as tmp:
+        with atomic_path(sidecar(path, ".json")) as tmp:
             tmp.write_text(json.dumps(meta, indent=2))
 
 
@@ -477,9 +477,14 @@ def render(path: str | Path, cfg: SceneConfig = SceneConfig()) -> GroundTruth:
     truth = GroundTruth(np.arange(n), t, pos_c, vel_c, pos_w, boxes, visible, yaw, cfg.drone, k,
                         cfg.pitch_deg, world_from_camera, cam_deg)
     truth.save(truth_path(out))
-    with atomic_path(truth_path(out).with_suffix(".scene.json")) as tmp:
+    with atomic_path(sidecar(truth_path(out), ".scene.json")) as tmp:
         tmp.write_text(json.dumps(asdict(cfg), indent=2))
     return truth
+
+
+def sidecar(base: Path, ext: str) -> Path:
+    """``clip.truth`` + ``.csv`` → ``clip.truth.csv`` (``with_suffix`` would drop ``.truth``)."""
+    return base.with_name(base.name + ext)
 
 
 def truth_path(video: Path) -> Path:
@@ -490,9 +495,9 @@ def load_truth(video: str | Path) -> GroundTruth:
     import pyarrow.csv as pacsv
 
     base = truth_path(Path(video))
-    table = pacsv.read_csv(base.with_suffix(".csv"))
+    table = pacsv.read_csv(sidecar(base, ".csv"))
     col = {name: table[name].to_numpy(zero_copy_only=False) for name in table.column_names}
-    meta = json.loads(base.with_suffix(".json").read_text())
+    meta = json.loads(sidecar(base, ".json").read_text())
     ki = meta["intrinsics"]
     k = Intrinsics(ki["fx"], ki["fy"], ki["cx"], ki["cy"], ki["width_px"], ki["height_px"], "given")
     f = lambda *names: np.column_stack([np.asarray(col[n], float) for n in names])  # noqa: E731

@@ -102,9 +102,9 @@ class VideoWriter:
             self._stream.bit_rate = bitrate
         else:
             options["crf"] = str(crf)
+        if keyint:  # a keyframe exactly every `keyint` frames (x264's default: up to 250, at scene cuts)
+            options["x264-params"] = f"keyint={keyint}:min-keyint={keyint}:scenecut=0"
         self._stream.options = options
-        if keyint:  # frames between keyframes (x264's default is 250)
-            self._stream.codec_context.gop_size = keyint
         if rotation_deg:
             self._stream.set_display_rotation(rotation_deg)
         self._av = av

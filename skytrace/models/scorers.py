@@ -32,7 +32,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from skytrace.io.video import Burst
-from skytrace.types import FrameScore, SkytraceError
+from skytrace.types import Detections, FrameScore, SkytraceError
 
 
 class FrameScorer(Protocol):
@@ -77,7 +77,7 @@ def _softmax(x: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True, kw_only=True)
 class OfflineScorerConfig:
-    motion_lags_frames: tuple[int, int, int] = (3, 6, 9)  # short: a burst is lags[-1] + 1 frames
+    history_samples: int = 3  # background = median of the previous 3 samples (0.5, 1.0, 1.5 s back at 2 Hz)
     analysis_width_px: int = 320  # camera motion is measured at this width
     hfov_deg: float = 65.0  # to turn pixels into degrees when the camera is unknown
     static_below_deg_s: float = 1.0  # camera rotation at which p(static) = 0.5
@@ -85,61 +85,85 @@ class OfflineScorerConfig:
     residual_grey: float = 6.0  # mean change left after aligning at which p(static) = 0.5
     min_texture: float = 1.5  # Laplacian RMS (grey levels) below which motion cannot be measured
     textureless_p_static: float = 0.7  # a featureless sky shows no motion: assume a static camera
-    max_gap_s: float = 1.5  # samples further apart are not compared
+    max_gap_s: float = 1.5  # samples further apart than this are not compared
+    min_response: float = 0.3  # phase-correlation peak below which a measured shift is not trusted
+    clutter_shift_px: float = 6.0  # cloud drift tolerated by the motion cue over 1.5 s
+    # The two cues agree when one box's centre lies inside the other (grown by this margin).
+    # Looser than labelling's IoU ≥ τ': this only asks "is a drone there", and against cloud a
+    # sky-contrast box often covers only the drone's dark body.
+    agreement_margin_px: float = 2.0
+    max_blobs: int = 20  # per cue: cloud edges must not crowd the drone out
 
 
 @dataclass
 class OfflineScorer:
-    """Visibility from the offline experts' consensus, static view from measured image motion."""
+    """Visibility from the offline experts' consensus, static view from measured image motion.
+
+    Needs one frame per sample: the motion cue's background is the median of
+    the previous samples' frames (a drone that moves its own size in half a
+    second is in at most one of them), and camera motion is the image shift
+    between consecutive samples. The first samples of a video (no history
+    yet) can only be ambiguous or "no drone".
+    """
 
     config: OfflineScorerConfig = field(default_factory=OfflineScorerConfig)
     name: str = "offline"
-
-    @property
-    def burst_frames(self) -> int:
-        return max(self.config.motion_lags_frames) + 1
+    burst_frames: int = 1
 
     def score(self, bursts: Iterable[Burst]) -> Iterator[FrameScore]:
         import cv2
 
         from skytrace.experts.base import NoConsensus, as_gray
         from skytrace.experts.motion import MotionConfig, MotionExpert
-        from skytrace.experts.sky_contrast import SkyContrastExpert
-        from skytrace.label.fusion import fuse_frame
-        from skytrace.types import Detections
-
+        from skytrace.experts.sky_contrast import SkyContrastConfig, SkyContrastExpert
         cfg = self.config
-        sky = SkyContrastExpert()
-        previous: tuple[float, np.ndarray] | None = None
+        lags = tuple(range(1, cfg.history_samples + 1))
+        sky = SkyContrastExpert(SkyContrastConfig(max_blobs=cfg.max_blobs))
+        history: list[tuple[float, np.ndarray, np.ndarray]] = []  # (t, full grey, small float grey)
+        fx_small = cfg.analysis_width_px / (2 * math.tan(math.radians(cfg.hfov_deg) / 2))
         for burst in bursts:
-            grays = [as_gray(f.image) for f in burst.frames]
-            last = burst.frames[-1]
-            frames = [type(last)(f.index, f.t_s, g) for f, g in zip(burst.frames, grays, strict=True)]
-            motion = MotionExpert(MotionConfig(lags_frames=cfg.motion_lags_frames))
-            motion_dets = list(motion.detect(frames, NoConsensus()))[-1] if len(frames) > 1 else None
-            sky_dets = next(iter(sky.detect(frames[-1:], NoConsensus())))
-            parts = [d for d in (motion_dets, sky_dets) if d is not None]
-            fused = fuse_frame(Detections.concat(parts))
-            p_drone = _visibility(fused.found, fused.confidence, [len(d) > 0 for d in parts])
-
-            h, w = grays[-1].shape
-            scale = cfg.analysis_width_px / w
-            small = [cv2.resize(g, (cfg.analysis_width_px, max(int(round(h * scale)), 8)),
-                                interpolation=cv2.INTER_AREA).astype(np.float32) for g in (grays[0], grays[-1])]
-            fx_small = cfg.analysis_width_px / (2 * math.tan(math.radians(cfg.hfov_deg) / 2))
-            measures = []
-            if len(grays) > 1:
-                measures.append(_camera_motion(small[0], small[1], burst.frames[-1].t_s - burst.frames[0].t_s,
-                                               fx_small, cfg))
-            if previous is not None and 0 < burst.t_s - previous[0] <= cfg.max_gap_s:
-                measures.append(_camera_motion(previous[1], small[1], burst.t_s - previous[0], fx_small, cfg))
-            previous = (burst.t_s, small[1])
-            known = [m for m in measures if m is not None]
-            p_static = min(p for p, _ in known) if known else cfg.textureless_p_static
-            speed = max((s for _, s in known), default=float("nan"))
+            frame = burst.frames[-1]
+            gray = as_gray(frame.image)
+            h, w = gray.shape
+            small = cv2.resize(gray, (cfg.analysis_width_px, max(int(round(h * cfg.analysis_width_px / w)), 8)),
+                               interpolation=cv2.INTER_AREA).astype(np.float32)
+            if history and not 0 < burst.t_s - history[-1][0] <= cfg.max_gap_s:
+                history = []  # a gap (a seek, a dropped sample): start over
+            as_frame = type(frame)
+            sky_dets = next(iter(sky.detect([as_frame(frame.index, frame.t_s, gray)], NoConsensus())))
+            motion_dets = None
+            if len(history) == cfg.history_samples:
+                motion = MotionExpert(MotionConfig(lags_frames=lags, clutter_shift_px=cfg.clutter_shift_px,
+                                                   max_blobs=cfg.max_blobs))
+                seq = [as_frame(frame.index, t, g) for t, g, _ in history] + [as_frame(frame.index, frame.t_s, gray)]
+                motion_dets = list(motion.detect(seq, NoConsensus()))[-1]
+            agreed = _agreement(sky_dets, motion_dets, cfg.agreement_margin_px)
+            fired = [len(sky_dets) > 0, motion_dets is not None and len(motion_dets) > 0]
+            p_drone = _visibility(agreed is not None, agreed or 0.0, fired)
+            measured = _camera_motion(history[-1][2], small, burst.t_s - history[-1][0], fx_small, cfg) \
+                if history else None
+            p_static, speed = measured if measured is not None else (cfg.textureless_p_static, float("nan"))
+            history = [*history, (burst.t_s, gray, small)][-cfg.history_samples:]
             yield FrameScore(burst.t_s, relevance=max(p_drone, 1 - p_drone), drone_visible=p_drone > 0.5,
                              visibility_margin=abs(2 * p_drone - 1), static_confidence=2 * p_static - 1,
-                             extra={"camera_deg_s": speed, "support": float(fused.support)})
+                             extra={"camera_deg_s": speed, "agreed": float(agreed is not None)})
+
+
+def _agreement(a: Detections, b: Detections | None, margin_px: float) -> float | None:
+    """Mean confidence of the best pair of boxes, one from each cue, that agree; None if none do."""
+    if b is None or not len(a) or not len(b):
+        return None
+    ca, cb = a.centers_px, b.centers_px  # (N, 2), (M, 2)
+
+    def inside(c: np.ndarray, boxes: np.ndarray) -> np.ndarray:  # (N, M): centre n inside box m
+        return ((c[:, None, 0] >= boxes[None, :, 0] - margin_px) & (c[:, None, 0] <= boxes[None, :, 2] + margin_px)
+                & (c[:, None, 1] >= boxes[None, :, 1] - margin_px) & (c[:, None, 1] <= boxes[None, :, 3] + margin_px))
+
+    ok = inside(ca, b.xyxy_px) | inside(cb, a.xyxy_px).T
+    if not ok.any():
+        return None
+    conf = (a.confidence[:, None] + b.confidence[None, :]) / 2
+    return float(conf[ok].max())
 
 
 def _visibility(consensus: bool, confidence: float, fired: list[bool]) -> float:
@@ -160,14 +184,18 @@ def _camera_motion(a: np.ndarray, b: np.ndarray, dt_s: float, fx_px: float,
     if texture < cfg.min_texture or dt_s <= 0:
         return None
     window = cv2.createHanningWindow((a.shape[1], a.shape[0]), cv2.CV_32F)
-    (dx, dy), _response = cv2.phaseCorrelate(a, b, window)
+    (dx, dy), response = cv2.phaseCorrelate(a, b, window)
+    if response < cfg.min_response:
+        # No coherent shift (a spurious peak): judge by what changed between the unshifted frames.
+        dx = dy = 0.0
     speed = math.degrees(math.hypot(dx, dy) / fx_px) / dt_s
     # What a pure shift cannot explain (roll, zoom, parallax) shows up as change left after aligning.
     m = np.float32([[1, 0, dx], [0, 1, dy]])
     aligned = cv2.warpAffine(a, m, (a.shape[1], a.shape[0]), borderMode=cv2.BORDER_REPLICATE)
     inner = (slice(a.shape[0] // 8, -a.shape[0] // 8), slice(a.shape[1] // 8, -a.shape[1] // 8))
     residual = float(np.mean(np.abs(aligned[inner] - b[inner])))
-    p_rotation = _sigmoid((cfg.static_below_deg_s - speed) / cfg.static_scale_deg_s)
+    p_rotation = _sigmoid((cfg.static_below_deg_s - speed) / cfg.static_scale_deg_s) \
+        if response >= cfg.min_response else 1.0
     p_residual = _sigmoid((cfg.residual_grey - residual) / (0.25 * cfg.residual_grey))
     return min(p_rotation, p_residual), speed
 

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from skytrace import registry
-from skytrace.acquire.aggregate import FilterConfig, rule_decision, summarize
+from skytrace.acquire.aggregate import FilterConfig, is_kept, rule_decision, summarize
 from skytrace.acquire.catalog import Catalog, VideoRow
 from skytrace.acquire.queries import ChatQueries, QueryProposer, TemplateQueries
 from skytrace.acquire.sources import (
@@ -256,7 +256,7 @@ def score_step(paths: DatasetPaths, catalog: Catalog, cfg: AcquireConfig, video:
         return
     rows = [{"t_s": s.t_s, "relevance": s.relevance, "visibility_margin": s.visibility_margin,
              "drone_visible": s.drone_visible, "static_confidence": s.static_confidence,
-             "kept": s.drone_visible and s.visibility_margin >= cfg.filter.tau_margin} for s in scores]
+             "kept": is_kept(s, cfg.filter)} for s in scores]
     with catalog.transaction():
         catalog.replace_scores(video.id, scorer.name, rows)
         catalog.update_video(video.id, state="scored" if rows else "failed",

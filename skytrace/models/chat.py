@@ -65,7 +65,7 @@ class OpenAIChat:
         try:
             import openai
         except ImportError:
-            raise SkytraceError("the chat model needs openai: pip install 'skytrace[acquire]'") from None
+            raise SkytraceError("the chat model needs the openai package: pip install openai") from None
         key = os.environ.get(config.api_key_env)
         if not key:
             if config.base_url and _LOCAL.match(config.base_url):

@@ -283,19 +283,20 @@ class _Prep:
     crop: bool
 
     def __call__(self, rgb: np.ndarray) -> np.ndarray:
-        import cv2
+        from PIL import Image  # CLIP was trained on PIL's (antialiased) bicubic resize; match it
 
         h, w = rgb.shape[:2]
+        img = Image.fromarray(rgb)
         if self.crop:
-            s = self.size / min(h, w)
-            img = cv2.resize(rgb, (max(self.size, round(w * s)), max(self.size, round(h * s))),
-                             interpolation=cv2.INTER_CUBIC)
-            y0 = (img.shape[0] - self.size) // 2
-            x0 = (img.shape[1] - self.size) // 2
-            img = img[y0:y0 + self.size, x0:x0 + self.size]
+            short, long = (h, w) if h <= w else (w, h)
+            new_long = int(self.size * long / short)
+            img = img.resize((new_long, self.size) if h <= w else (self.size, new_long), Image.BICUBIC)
+            x0 = (img.width - self.size) // 2
+            y0 = (img.height - self.size) // 2
+            img = img.crop((x0, y0, x0 + self.size, y0 + self.size))
         else:
-            img = cv2.resize(rgb, (self.size, self.size), interpolation=cv2.INTER_CUBIC)
-        x = (img.astype(np.float32) / 255.0 - np.float32(self.mean)) / np.float32(self.std)
+            img = img.resize((self.size, self.size), Image.BICUBIC)
+        x = (np.asarray(img, np.float32) / 255.0 - np.float32(self.mean)) / np.float32(self.std)
         return np.ascontiguousarray(x.transpose(2, 0, 1))
 
 

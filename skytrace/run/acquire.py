@@ -122,8 +122,12 @@ def make_scorer(cfg: AcquireConfig) -> Any:
 
 def acquire(root: str | Path, sources: Sequence[Source], cfg: AcquireConfig = AcquireConfig(), *,
             topic: str | None = None, platform: str | None = None,
+            search: Callable[[str], Source] | None = None,
             progress: Progress | None = None) -> AcquireReport:
-    """Run acquisition into ``root``. With ``topic``/``platform`` the query agent searches too."""
+    """Run acquisition into ``root``. With ``topic``/``platform`` the query agent searches too.
+
+    ``search`` turns one query into a source (default: yt-dlp search on ``platform``).
+    """
     chat: ChatModel | None = OpenAIChat(cfg.chat) if cfg.chat else None
     with open_dataset(root) as (paths, catalog):
         before = len(catalog.videos())
@@ -136,7 +140,8 @@ def acquire(root: str | Path, sources: Sequence[Source], cfg: AcquireConfig = Ac
             if not (topic and platform):
                 raise SkytraceError("the query agent needs both --topic/--query and --platform")
             proposer: QueryProposer = ChatQueries(chat) if chat else TemplateQueries()
-            run_agent(paths, catalog, cfg, scorer, chat, proposer, topic, platform, progress)
+            search = search or (lambda q: PlatformSearchSource(platform, (q,), cfg.per_query, cfg.policy))
+            run_agent(paths, catalog, cfg, scorer, chat, proposer, topic, platform, search, progress)
         return AcquireReport(catalog.counts(), catalog.accepted_seconds(),
                              len(catalog.clips(state="cut")) + len(catalog.clips(state="labelled")),
                              len(catalog.videos()) - before)
@@ -152,7 +157,8 @@ def discover_into(catalog: Catalog, source: Source) -> int:
 
 
 def run_agent(paths: DatasetPaths, catalog: Catalog, cfg: AcquireConfig, scorer: Any, chat: ChatModel | None,
-              proposer: QueryProposer, topic: str, platform: str, progress: Progress | None) -> None:
+              proposer: QueryProposer, topic: str, platform: str, search: Callable[[str], Source],
+              progress: Progress | None) -> None:
     """Propose queries, search, filter; stop at the target seconds, the round limit, or when no query is new."""
     for round_no in range(cfg.max_rounds):
         if cfg.target_seconds is not None and catalog.accepted_seconds() >= cfg.target_seconds:
@@ -165,12 +171,12 @@ def run_agent(paths: DatasetPaths, catalog: Catalog, cfg: AcquireConfig, scorer:
             log.info("no new queries after %d round(s)", round_no)
             return
         for q in queries:
-            source = PlatformSearchSource(platform, (q,), cfg.per_query, cfg.policy)
+            source = search(q)
             try:
                 catalog.set_query_results(q, platform, discover_into(catalog, source))
             except SourceError as exc:
                 raise SkytraceError(str(exc)) from None
-            process_pending(paths, catalog, cfg, scorer, chat, {}, progress)
+            process_pending(paths, catalog, cfg, scorer, chat, {source.name: source}, progress)
 
 
 _ACTIVE = ("discovered", "downloaded", "scored", "accepted")

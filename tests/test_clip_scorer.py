@@ -1,0 +1,118 @@
+"""The CLIP scorer end to end on a tiny CLIP built from a config with random weights (no download)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from skytrace.acquire.catalog import Catalog
+from skytrace.acquire.sources import FolderSource
+from skytrace.io.video import sample_bursts
+from skytrace.models.scorers import HFClipScorer, Prompts
+from skytrace.run.acquire import AcquireConfig, acquire
+
+torch = pytest.importorskip("torch")  # a test dependency (make test installs it); here for a clear message
+transformers = pytest.importorskip("transformers")
+
+
+def _bytes_to_unicode() -> list[str]:
+    """GPT-2/CLIP's printable stand-ins for the 256 byte values."""
+    keep = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(range(ord("®"), ord("ÿ") + 1))
+    chars, n = [], 0
+    for b in range(256):
+        if b in keep:
+            chars.append(chr(b))
+        else:
+            chars.append(chr(256 + n))
+            n += 1
+    return chars
+
+
+@pytest.fixture(scope="module")
+def tiny_clip(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from transformers import CLIPConfig, CLIPModel, CLIPTokenizer
+
+    folder = tmp_path_factory.mktemp("tiny-clip")
+    chars = _bytes_to_unicode()
+    tokens = ["<|startoftext|>", "<|endoftext|>"] + chars + [c + "</w>" for c in chars]
+    vocab = {t: i for i, t in enumerate(tokens)}
+    tokenizer = CLIPTokenizer(vocab=vocab, merges=[])
+    torch.manual_seed(0)
+    config = CLIPConfig(
+        text_config={"vocab_size": len(vocab), "hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2,
+                     "num_attention_heads": 4, "max_position_embeddings": 77, "bos_token_id": 0,
+                     "eos_token_id": 1, "pad_token_id": 1},
+        vision_config={"image_size": 32, "patch_size": 8, "hidden_size": 32, "intermediate_size": 64,
+                       "num_hidden_layers": 2, "num_attention_heads": 4},
+        projection_dim=16)
+    CLIPModel(config).save_pretrained(folder)
+    tokenizer.save_pretrained(folder)
+    (folder / "preprocessor_config.json").write_text(json.dumps({
+        "image_mean": [0.48145466, 0.4578275, 0.40821073], "image_std": [0.26862954, 0.26130258, 0.27577711],
+        "do_center_crop": True, "size": {"shortest_edge": 32}}))
+    return folder
+
+
+def test_clip_scorer_matches_an_independent_forward_pass(tiny_clip, acquisition_folder):
+    from transformers import CLIPModel, CLIPTokenizer
+
+    prompts = Prompts()
+    scorer = HFClipScorer(model=str(tiny_clip), prompts=prompts, local_files_only=True, batch_size=3)
+    bursts = list(sample_bursts(acquisition_folder / "good_a.mp4", 2.0))
+    scores = list(scorer.score(bursts))
+    assert len(scores) == len(bursts) == 12
+
+    # The same numbers by hand: CLIP's own embeddings, cosine × logit scale, softmax per prompt set.
+    net = CLIPModel.from_pretrained(tiny_clip).eval()
+    tok = CLIPTokenizer.from_pretrained(tiny_clip)
+    texts = [*prompts.present, *prompts.absent, *prompts.static, *prompts.dynamic]
+    with torch.no_grad():
+        t = net.get_text_features(**tok(texts, padding=True, return_tensors="pt"))
+        t = getattr(t, "pooler_output", t)
+        pixels = torch.stack([torch.from_numpy(_reference_preprocess(b.frames[-1].image)) for b in bursts])
+        i = net.get_image_features(pixel_values=pixels)
+        i = getattr(i, "pooler_output", i)
+    t = t / t.norm(dim=-1, keepdim=True)
+    i = i / i.norm(dim=-1, keepdim=True)
+    logits = (net.logit_scale.exp() * i @ t.T).detach().numpy()
+    n_vis = len(prompts.present) + len(prompts.absent)
+    vis = np.exp(logits[:, :n_vis]) / np.exp(logits[:, :n_vis]).sum(1, keepdims=True)
+    view = np.exp(logits[:, n_vis:]) / np.exp(logits[:, n_vis:]).sum(1, keepdims=True)
+    for k, s in enumerate(scores):
+        assert s.relevance == pytest.approx(vis[k].max(), abs=1e-4)
+        assert s.visibility_margin == pytest.approx(vis[k].max() - vis[k].min(), abs=1e-4)
+        assert s.drone_visible == (int(np.argmax(vis[k])) < len(prompts.present))
+        assert s.static_confidence == pytest.approx(view[k, 0] - view[k, 1], abs=1e-4)
+        assert s.t_s == pytest.approx(bursts[k].t_s)
+
+
+def _reference_preprocess(rgb: np.ndarray) -> np.ndarray:
+    """transformers' own CLIP image processor (PIL backend), as the reference for our preprocessing."""
+    from transformers.models.clip.image_processing_pil_clip import CLIPImageProcessorPil
+
+    proc = CLIPImageProcessorPil(size={"shortest_edge": 32}, crop_size={"height": 32, "width": 32})
+    return proc(images=[rgb], return_tensors="np")["pixel_values"][0].astype(np.float32)
+
+
+def test_clip_scorer_runs_inside_acquisition(tiny_clip, acquisition_folder, tmp_path):
+    folder = tmp_path / "in"
+    folder.mkdir()
+    (folder / "good_a.mp4").symlink_to(acquisition_folder / "good_a.mp4")
+    cfg = AcquireConfig(scorer="clip", scorer_options=(("model", str(tiny_clip)), ("local_files_only", True)))
+    acquire(tmp_path / "ds", [FolderSource(folder)], cfg)
+    with Catalog(tmp_path / "ds" / "catalog.sqlite") as cat:
+        (video,) = cat.videos()
+        scores = cat.scores(video.id)
+        assert len(scores) == 12 and {s["scorer"] for s in scores} == {"clip"}
+        assert video.state in ("accepted", "rejected") and cat.decision(video.id) is not None
+
+
+def test_missing_model_is_a_clear_error(tmp_path):
+    from skytrace.types import SkytraceError
+
+    scorer = HFClipScorer(model=str(tmp_path / "no-such-model"), local_files_only=True)
+    with pytest.raises(SkytraceError, match="cannot load CLIP model"):
+        list(scorer.score([]))

@@ -135,6 +135,8 @@ def acquire(
     sleep: float = typer.Option(2.0, "--sleep", help="Seconds between downloads (politeness)."),
     retries: int = typer.Option(3, "--retries", help="Retries for transient download errors, with backoff."),
     label_clips: bool = typer.Option(False, "--label", help="Label every accepted clip (skytrace label)."),
+    drone_class: str | None = typer.Option(None, "--drone-class", help="With --label: the drone type of every clip, if known."),
+    camera_pitch: float = typer.Option(0.0, "--camera-pitch", help="With --label: camera tilt above the horizon, degrees."),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Find drone videos, keep the static-view segments with a visible drone, cut them into clips."""
@@ -151,9 +153,18 @@ def acquire(
                                                   max_height_px=max_height, min_height_px=min_height))
     options = (("model", scorer_model),) if scorer_model else ()
     chat = ChatConfig(model=chat_model, base_url=chat_base_url, api_key_env=chat_key_env) if chat_model else None
+    label_cfg = None
+    if drone_class or camera_pitch:
+        from skytrace.label import drones as catalog
+        from skytrace.refine.ekf import RefineConfig
+        from skytrace.run.label import LabelConfig
+
+        if drone_class:
+            catalog.get(drone_class)
+        label_cfg = LabelConfig(drone_class=drone_class, refine=RefineConfig(camera_pitch_deg=camera_pitch))
     cfg = AcquireConfig(filter=FilterConfig(min_clip_s=min_clip), policy=policy, scorer=scorer,
                         scorer_options=options, chat=chat, target_seconds=target_seconds,
-                        max_rounds=max_rounds, per_query=per_query, label=label_clips)
+                        max_rounds=max_rounds, per_query=per_query, label=label_clips, label_config=label_cfg)
     sources = [FolderSource(f) for f in folder] + [UrlListSource(u, policy) for u in urls]
     with _progress(quiet, "acquiring") as bar:
         def progress(what: str, done: int, total: int) -> None:

@@ -4,7 +4,7 @@ A frame is *kept* when its winning visibility prompt says a drone is
 visible and its margin is at least τ (0.3): frames aligned with "no drone"
 go first, then ambiguous ones. A *segment* is a maximal run of samples whose
 static confidence is at least the threshold (0.3), trimmed to start and end
-on kept frames; it qualifies when it is long enough, its mean relevance over
+on kept frames or on discarded (ambiguous) ones next to them; it qualifies when it is long enough, its mean relevance over
 kept frames is ≥ 0.7 and its mean static confidence ≥ 0.3 (the paper's
 thresholds), and — skytrace's addition, since a video of sky with one bird
 frame would otherwise pass — when kept frames cover at least
@@ -47,10 +47,6 @@ class Segment:
     @property
     def duration_s(self) -> float:
         return self.end_s - self.start_s
-
-    @property
-    def visible_fraction(self) -> float:
-        return self.kept / max(self.samples, 1)
 
 
 @dataclass(frozen=True)
@@ -103,22 +99,31 @@ def summarize(scores: Sequence[FrameScore], cfg: FilterConfig = FilterConfig()) 
     static = stat >= cfg.min_static_confidence - _EPS
     half = 0.5 / cfg.sample_hz
     segments = []
-    for a, b in _runs(static):
-        idx = np.flatnonzero(kept[a:b]) + a
+    ambiguous = np.array([s.visibility_margin < cfg.tau_margin - _EPS for s in scores])
+    for run_a, run_b in _runs(static):
+        idx = np.flatnonzero(kept[run_a:run_b]) + run_a
         if len(idx) == 0:
             continue
         a, b = int(idx[0]), int(idx[-1]) + 1
+        # Discarded (ambiguous) samples at the ends join the segment; "no drone" samples do not.
+        while a > run_a and ambiguous[a - 1]:
+            a -= 1
+        while b < run_b and ambiguous[b]:
+            b += 1
         for lo in range(a, b, max(int(cfg.max_clip_s * cfg.sample_hz), 1)):
             hi = min(lo + int(cfg.max_clip_s * cfg.sample_hz), b)
             k = kept[lo:hi]
             seg_rel = float(rel[lo:hi][k].mean()) if k.any() else 0.0
             seg_stat = float(stat[lo:hi].mean())
             start, end = max(float(t[lo]) - half, 0.0), float(t[hi - 1]) + half
+            # Coverage counts between the first and last kept sample, not over the discarded ends.
+            core = np.flatnonzero(k)
+            seen = k.sum() / (core[-1] - core[0] + 1) if len(core) else 0.0
             why = None
             if end - start < cfg.min_clip_s - _EPS:
                 why = f"shorter than {cfg.min_clip_s:g} s"
-            elif k.mean() < cfg.min_visible_fraction - _EPS:
-                why = f"drone seen in {k.mean():.0%} of samples (< {cfg.min_visible_fraction:.0%})"
+            elif seen < cfg.min_visible_fraction - _EPS:
+                why = f"drone seen in {seen:.0%} of samples (< {cfg.min_visible_fraction:.0%})"
             elif seg_rel < cfg.min_relevance - _EPS:
                 why = f"relevance {seg_rel:.2f} < {cfg.min_relevance}"
             elif seg_stat < cfg.min_static_confidence - _EPS:

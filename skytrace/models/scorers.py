@@ -88,11 +88,20 @@ class OfflineScorerConfig:
     max_gap_s: float = 1.5  # samples further apart than this are not compared
     min_response: float = 0.3  # phase-correlation peak below which a measured shift is not trusted
     clutter_shift_px: float = 6.0  # cloud drift tolerated by the motion cue over 1.5 s
-    # The two cues agree when one box's centre lies inside the other (grown by this margin).
-    # Looser than labelling's IoU ≥ τ': this only asks "is a drone there", and against cloud a
-    # sky-contrast box often covers only the drone's dark body.
-    agreement_margin_px: float = 2.0
-    max_blobs: int = 20  # per cue: cloud edges must not crowd the drone out
+    # The two cues agree when their boxes overlap by IoU ≥ this. On the rendered filter suite, a
+    # drone's pairs had IoU 0.54-0.89 (10th-90th percentile) and drifting-cloud pairs 0.02-0.30.
+    consensus_iou: float = 0.4
+    # Drones are hard-edged, clouds soft (see edge_sharpness): rendered drones 0.39-0.51
+    # (5th-90th percentile), cloud puffs 0.15-0.25.
+    min_sharpness: float = 0.3
+    continuation_s: float = 2.0  # how long one cue alone keeps a drone "visible" after both agreed
+    continuation_p: float = 0.7  # p(drone) of such a sample: kept (margin 0.4 ≥ τ), below a consensus
+    continuation_sizes: float = 3.0  # search radius per 0.5 s, in box sizes ...
+    continuation_frac: float = 0.04  # ... or this fraction of the image width, whichever is larger
+    sky_scales: tuple[int, ...] = (1, 4)  # as the labelling expert: targets up to ~60 px
+    large_scale: int = 8  # a second sky-contrast pass at 1/8 resolution for drones of 40-120 px (0: off)
+    large_min_px: float = 40.0
+    max_blobs: int = 60  # per cue: cloud edges must not crowd the drone out
 
 
 @dataclass
@@ -118,8 +127,11 @@ class OfflineScorer:
         from skytrace.experts.sky_contrast import SkyContrastConfig, SkyContrastExpert
         cfg = self.config
         lags = tuple(range(1, cfg.history_samples + 1))
-        sky = SkyContrastExpert(SkyContrastConfig(max_blobs=cfg.max_blobs))
+        sky = SkyContrastExpert(SkyContrastConfig(max_blobs=cfg.max_blobs, scales=cfg.sky_scales))
+        sky_large = SkyContrastExpert(SkyContrastConfig(max_blobs=cfg.max_blobs, scales=(cfg.large_scale,))) \
+            if cfg.large_scale else None
         history: list[tuple[float, np.ndarray, np.ndarray]] = []  # (t, full grey, small float grey)
+        track: tuple[float, np.ndarray, float] | None = None  # (last agreement t, box, last seen t)
         fx_small = cfg.analysis_width_px / (2 * math.tan(math.radians(cfg.hfov_deg) / 2))
         for burst in bursts:
             frame = burst.frames[-1]
@@ -128,42 +140,104 @@ class OfflineScorer:
             small = cv2.resize(gray, (cfg.analysis_width_px, max(int(round(h * cfg.analysis_width_px / w)), 8)),
                                interpolation=cv2.INTER_AREA).astype(np.float32)
             if history and not 0 < burst.t_s - history[-1][0] <= cfg.max_gap_s:
-                history = []  # a gap (a seek, a dropped sample): start over
+                history, track = [], None  # a gap (a seek, a dropped sample): start over
             as_frame = type(frame)
-            sky_dets = next(iter(sky.detect([as_frame(frame.index, frame.t_s, gray)], NoConsensus())))
+            one = [as_frame(frame.index, frame.t_s, gray)]
+            sky_dets = next(iter(sky.detect(one, NoConsensus())))
+            if sky_large is not None:  # close, large drones (> 60 px) in a second, coarse pass
+                large = next(iter(sky_large.detect(one, NoConsensus())))
+                sizes = np.maximum(large.xyxy_px[:, 2] - large.xyxy_px[:, 0], large.xyxy_px[:, 3] - large.xyxy_px[:, 1])
+                sky_dets = Detections.concat([sky_dets, large[sizes >= cfg.large_min_px]])
             motion_dets = None
             if len(history) == cfg.history_samples:
                 motion = MotionExpert(MotionConfig(lags_frames=lags, clutter_shift_px=cfg.clutter_shift_px,
                                                    max_blobs=cfg.max_blobs))
                 seq = [as_frame(frame.index, t, g) for t, g, _ in history] + [as_frame(frame.index, frame.t_s, gray)]
                 motion_dets = list(motion.detect(seq, NoConsensus()))[-1]
-            agreed = _agreement(sky_dets, motion_dets, cfg.agreement_margin_px)
+            agreed = _agreement(sky_dets, motion_dets, gray, cfg)
             fired = [len(sky_dets) > 0, motion_dets is not None and len(motion_dets) > 0]
-            p_drone = _visibility(agreed is not None, agreed or 0.0, fired)
+            p_drone = _visibility(agreed is not None, agreed[0] if agreed else 0.0, fired)
+            if agreed is not None:
+                track = (burst.t_s, agreed[1], burst.t_s)
+            elif track is not None and burst.t_s - track[0] <= cfg.continuation_s:
+                # A drone both cues agreed on moments ago, still seen by one of them nearby
+                # (a hover hides it from the motion cue, a cloud behind it from sky contrast).
+                near = _nearest(sky_dets, motion_dets, track[1], burst.t_s - track[2], w, cfg)
+                if near is not None:
+                    p_drone = cfg.continuation_p
+                    track = (track[0], near, burst.t_s)
             measured = _camera_motion(history[-1][2], small, burst.t_s - history[-1][0], fx_small, cfg) \
                 if history else None
             p_static, speed = measured if measured is not None else (cfg.textureless_p_static, float("nan"))
             history = [*history, (burst.t_s, gray, small)][-cfg.history_samples:]
             yield FrameScore(burst.t_s, relevance=max(p_drone, 1 - p_drone), drone_visible=p_drone > 0.5,
                              visibility_margin=abs(2 * p_drone - 1), static_confidence=2 * p_static - 1,
-                             extra={"camera_deg_s": speed, "agreed": float(agreed is not None)})
+                             extra={"camera_deg_s": speed, "agreed": float(agreed is not None),
+                                    "box_size_px": float(max(agreed[1][2] - agreed[1][0], agreed[1][3] - agreed[1][1]))
+                                    if agreed else float("nan")})
 
 
-def _agreement(a: Detections, b: Detections | None, margin_px: float) -> float | None:
-    """Mean confidence of the best pair of boxes, one from each cue, that agree; None if none do."""
+def _agreement(a: Detections, b: Detections | None, gray: np.ndarray,
+               cfg: OfflineScorerConfig) -> tuple[float, np.ndarray] | None:
+    """(mean confidence, box) of the best pair of boxes, one per cue, that agree on a sharp object.
+
+    Agree: IoU ≥ ``consensus_iou``. Sharp: see :func:`edge_sharpness`; a small cloud puff
+    drifting against blue sky passes both cues but not this one.
+    """
+    from skytrace.label.fusion import iou_matrix
+
     if b is None or not len(a) or not len(b):
         return None
-    ca, cb = a.centers_px, b.centers_px  # (N, 2), (M, 2)
+    ok = iou_matrix(a.xyxy_px, b.xyxy_px) >= cfg.consensus_iou
+    conf = np.where(ok, (a.confidence[:, None] + b.confidence[None, :]) / 2, -1.0)
+    for flat in np.argsort(conf, axis=None)[::-1][: int(ok.sum())]:
+        i, j = np.unravel_index(int(flat), conf.shape)
+        box = (a.xyxy_px[i] + b.xyxy_px[j]) / 2
+        if edge_sharpness(gray, box) >= cfg.min_sharpness:
+            return float(conf[i, j]), box
+    return None
 
-    def inside(c: np.ndarray, boxes: np.ndarray) -> np.ndarray:  # (N, M): centre n inside box m
-        return ((c[:, None, 0] >= boxes[None, :, 0] - margin_px) & (c[:, None, 0] <= boxes[None, :, 2] + margin_px)
-                & (c[:, None, 1] >= boxes[None, :, 1] - margin_px) & (c[:, None, 1] <= boxes[None, :, 3] + margin_px))
 
-    ok = inside(ca, b.xyxy_px) | inside(cb, a.xyxy_px).T
+def edge_sharpness(gray: np.ndarray, box: np.ndarray) -> float:
+    """Steepest edge around ``box`` per unit of its contrast (1/pixels).
+
+    The largest grey-level gradient (per pixel) in and around the box divided by
+    the largest departure of the box from the local background (the median of a
+    margin around it). A hard-edged object — a drone, a bird — reaches its full
+    contrast within a pixel or two (≈ 0.4-0.5 on rendered clips); a soft cloud puff
+    over several (≈ 0.15-0.25).
+    """
+    import cv2
+
+    x0, y0, x1, y1 = (float(v) for v in box)
+    m = int(max(x1 - x0, y1 - y0)) + 4
+    h, w = gray.shape
+    ys, xs = slice(max(int(y0) - m, 0), min(int(np.ceil(y1)) + m, h)), slice(max(int(x0) - m, 0), min(int(np.ceil(x1)) + m, w))
+    patch = gray[ys, xs].astype(np.float32)
+    inner = gray[max(int(y0), 0):max(int(np.ceil(y1)), int(y0) + 1), max(int(x0), 0):max(int(np.ceil(x1)), int(x0) + 1)]
+    if patch.size < 9 or inner.size == 0:
+        return 0.0
+    contrast = float(np.max(np.abs(inner.astype(np.float32) - np.median(patch))))
+    gx = cv2.Sobel(patch, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(patch, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    return float(np.max(cv2.magnitude(gx, gy))) / max(contrast, 1.0)
+
+
+def _nearest(a: Detections, b: Detections | None, box: np.ndarray, dt_s: float, width_px: int,
+             cfg: OfflineScorerConfig) -> np.ndarray | None:
+    """The box of either cue nearest ``box``, within the distance a drone can move in ``dt_s``."""
+    boxes = a.xyxy_px if b is None else np.concatenate([a.xyxy_px, b.xyxy_px])
+    if not len(boxes):
+        return None
+    size = max(box[2] - box[0], box[3] - box[1], 1.0)
+    centres = (boxes[:, :2] + boxes[:, 2:]) / 2
+    d = np.hypot(*(centres - (box[:2] + box[2:]) / 2).T)
+    sizes = np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
+    ok = (d <= max(cfg.continuation_sizes * size, cfg.continuation_frac * width_px) * max(dt_s, 0.5) / 0.5) \
+        & (sizes <= 3 * size) & (sizes >= size / 3)
     if not ok.any():
         return None
-    conf = (a.confidence[:, None] + b.confidence[None, :]) / 2
-    return float(conf[ok].max())
+    return boxes[int(np.argmin(np.where(ok, d, np.inf)))]
 
 
 def _visibility(consensus: bool, confidence: float, fired: list[bool]) -> float:

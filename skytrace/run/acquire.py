@@ -22,7 +22,7 @@ import shutil
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from skytrace import registry
 from skytrace.acquire.aggregate import FilterConfig, is_kept, rule_decision, summarize
@@ -40,6 +40,9 @@ from skytrace.io.video import SampleStats, VideoError, probe, sample_bursts
 from skytrace.models.chat import ChatConfig, ChatModel, OpenAIChat, decide_with_chat
 from skytrace.types import FrameScore, SkytraceError
 
+if TYPE_CHECKING:
+    from skytrace.run.label import LabelConfig
+
 log = logging.getLogger(__name__)
 
 Progress = Callable[[str, int, int], None]  # (what, done, total)
@@ -56,7 +59,8 @@ class AcquireConfig:
     queries_per_round: int = 4
     max_rounds: int = 5
     per_query: int = 10
-    label: bool = False  # label every cut clip (skytrace label, default configuration)
+    label: bool = False  # label every cut clip (skytrace label)
+    label_config: LabelConfig | None = None  # None: skytrace label's defaults
 
 
 @dataclass(frozen=True)
@@ -335,7 +339,7 @@ def label_step(paths: DatasetPaths, catalog: Catalog, cfg: AcquireConfig, video:
         return
     from skytrace.run.label import LabelConfig, label_video, write_outputs
 
-    label_cfg = LabelConfig()
+    label_cfg = cfg.label_config or LabelConfig()
     for clip in catalog.clips(video.id, state="cut"):
         out = paths.labels / Path(clip["path"]).stem
         try:

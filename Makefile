@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: demo test lint bench halmstad clean
+.PHONY: demo test lint bench halmstad filter-bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -27,6 +27,9 @@ bench: $(STAMP)
 
 halmstad: $(STAMP)
 	$(PY) benchmarks/halmstad.py
+
+filter-bench: $(STAMP)
+	$(PY) benchmarks/acquire_filter.py
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache

@@ -59,6 +59,14 @@ class SceneConfig:
     shake_deg: float = 1.5
     horizon: bool = False  # ground, buildings and trees below elevation 0
     draw_drone: bool = True  # False renders the same scene with no drone (truth: never visible)
+    # Distractors and optics (all off by default).
+    birds: int = 0  # birds crossing the view: small dark flapping shapes
+    insects: int = 0  # insects close to the lens: large, defocused, fast
+    haze: float = 0.0  # 0-1, whitening towards the bottom of the view
+    sun_glare: float = 0.0  # 0-1, a bright glow from a sun just outside the view
+    motion_blur: bool = False  # blur the drone along its image motion over a 1/60 s exposure
+    exposure_flicker: float = 0.0  # relative amplitude of slow auto-exposure changes
+    bitrate_kbps: int | None = None  # encode at a fixed bitrate (phones: ~8000 at 1080p) instead of CRF
 
 
 @dataclass
@@ -281,17 +289,23 @@ class SkyRenderer:
         return cv2.add(self.base, cv2.multiply(self._cloud_minus_base, alpha))
 
     def draw_drone(self, image: np.ndarray, polys_cam: list[tuple[np.ndarray, float, float]],
-                   normals_world: list[np.ndarray], k: Intrinsics) -> np.ndarray | None:
-        """Composite the drone into ``image`` (float32 RGB, in place); return its tight box or None."""
+                   normals_world: list[np.ndarray], k: Intrinsics,
+                   blur_px: np.ndarray | None = None) -> np.ndarray | None:
+        """Composite the drone into ``image`` (float32 RGB, in place); return its tight box or None.
+
+        ``blur_px`` (2,) smears the drone along that image displacement (motion blur);
+        the returned box is the unblurred projection's, as a labeller would draw it.
+        """
         all_pts = np.concatenate([p for p, _, _ in polys_cam])
         if np.any(all_pts[:, 2] <= 0.1):
             return None
         uv = np.column_stack([k.fx * all_pts[:, 0] / all_pts[:, 2] + k.cx,
                               k.fy * all_pts[:, 1] / all_pts[:, 2] + k.cy])
-        x0 = int(math.floor(uv[:, 0].min())) - 2
-        y0 = int(math.floor(uv[:, 1].min())) - 2
-        x1 = int(math.ceil(uv[:, 0].max())) + 2
-        y1 = int(math.ceil(uv[:, 1].max())) + 2
+        pad = 2 + (int(math.ceil(float(np.abs(blur_px).max()))) if blur_px is not None else 0)
+        x0 = int(math.floor(uv[:, 0].min())) - pad
+        y0 = int(math.floor(uv[:, 1].min())) - pad
+        x1 = int(math.ceil(uv[:, 0].max())) + pad
+        y1 = int(math.ceil(uv[:, 1].max())) + pad
         h, w = image.shape[:2]
         if x1 <= 0 or y1 <= 0 or x0 >= w or y0 >= h:
             return None
@@ -313,6 +327,11 @@ class SkyRenderer:
             cover = cover * (1 - a) + a
         cover_px = cv2.resize(cover, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
         color_px = cv2.resize(color, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+        sharp_cover = cover_px
+        if blur_px is not None and float(np.hypot(*blur_px)) > 0.5:
+            kernel = _line_kernel(blur_px)
+            cover_px = cv2.filter2D(cover_px, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+            color_px = cv2.filter2D(color_px, -1, kernel, borderType=cv2.BORDER_CONSTANT)
         # Clip the patch to the image.
         ix0, iy0, ix1, iy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
         sub = (slice(iy0 - y0, iy1 - y0), slice(ix0 - x0, ix1 - x0))
@@ -321,10 +340,81 @@ class SkyRenderer:
             c = np.where(a > 1e-6, color_px[sub][..., None] / np.maximum(a, 1e-6), 0.0)
         region = image[iy0:iy1, ix0:ix1]
         region[:] = region * (1 - a) + c * a
-        ys, xs = np.nonzero(cover_px[sub] >= 0.10)
+        ys, xs = np.nonzero(sharp_cover[sub] >= 0.10)
         if len(xs) == 0:
             return None
         return np.array([xs.min() + ix0, ys.min() + iy0, xs.max() + ix0 + 1, ys.max() + iy0 + 1], float)
+
+
+def _line_kernel(d_px: np.ndarray) -> np.ndarray:
+    """A normalised line of length |d| along d, centred: a box-shutter motion blur."""
+    n = int(math.ceil(float(np.hypot(*d_px)))) | 1
+    k = np.zeros((n, n), np.float32)
+    c = n // 2
+    for s in np.linspace(-0.5, 0.5, 4 * n):
+        k[int(round(c + s * d_px[1])), int(round(c + s * d_px[0]))] += 1.0
+    return k / k.sum()
+
+
+class _Distractors:
+    """Birds, insects near the lens, sun glare, haze and auto-exposure changes: image effects
+    with no truth of their own (they are what a drone detector must not report)."""
+
+    def __init__(self, cfg: SceneConfig, rng: np.random.Generator) -> None:
+        self.cfg = cfg
+        w, h = cfg.width_px, cfg.height_px
+        self.birds = []
+        for _ in range(cfg.birds):
+            y = rng.uniform(0.05, 0.7) * h
+            speed = rng.uniform(0.05, 0.25) * w * rng.choice([-1, 1])  # px/s
+            x0 = rng.uniform(-0.2, 1.2) * w
+            self.birds.append((x0, y, speed, rng.uniform(-0.05, 0.05) * h, rng.uniform(2.5, 7.0) * w / 1280,
+                               rng.uniform(3.0, 6.0), rng.uniform(0, 2 * math.pi)))
+        self.insects = [(rng.uniform(0, w), rng.uniform(0, h), rng.normal(0, 0.6 * w, 2), rng.uniform(15, 45) * w / 1280,
+                         rng.uniform(0, 2 * math.pi)) for _ in range(cfg.insects)]
+        self.glare = None
+        if cfg.sun_glare > 0:
+            gx, gy = rng.uniform(-0.2, 1.2) * w, rng.uniform(-0.3, 0.1) * h
+            yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+            r = np.hypot(xx - gx, yy - gy) / (0.6 * w)
+            self.glare = (cfg.sun_glare * 120.0 * np.exp(-(r**2)))[..., None].astype(np.float32)
+        self.haze = None
+        if cfg.haze > 0:
+            rows = np.linspace(0.0, 1.0, h, dtype=np.float32)
+            self.haze = (cfg.haze * rows**2)[:, None, None].astype(np.float32)
+        self.flicker_phase = rng.uniform(0, 2 * math.pi)
+
+    def apply(self, image: np.ndarray, t_s: float) -> np.ndarray:
+        cfg = self.cfg
+        w, h = cfg.width_px, cfg.height_px
+        for x0, y0, vx, vy, size, flap_hz, phase in self.birds:
+            x = (x0 + vx * t_s) % (1.4 * w) - 0.2 * w
+            y = y0 + vy * t_s
+            lift = math.sin(2 * math.pi * flap_hz * t_s + phase)  # wing beat
+            span = size * (0.6 + 0.4 * abs(lift))
+            for side in (-1, 1):
+                tip = (int(round((x + side * span) * 16)), int(round((y - lift * 0.6 * size) * 16)))
+                cv2.line(image, (int(round(x * 16)), int(round(y * 16))), tip, (45.0, 42.0, 40.0),
+                         max(1, int(round(size / 3))), cv2.LINE_AA, shift=4)
+        for ix, iy, vel, radius, phase in self.insects:
+            x = (ix + vel[0] * t_s + 0.05 * w * math.sin(5 * t_s + phase)) % w
+            y = (iy + vel[1] * t_s + 0.05 * h * math.cos(7 * t_s + phase)) % h
+            r = int(radius * 2.5)
+            x0, y0, x1, y1 = max(int(x) - r, 0), max(int(y) - r, 0), min(int(x) + r, w), min(int(y) + r, h)
+            if x1 <= x0 or y1 <= y0:
+                continue
+            yy, xx = np.mgrid[y0:y1, x0:x1].astype(np.float32)
+            a = 0.55 * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * radius**2))[..., None]
+            image[y0:y1, x0:x1] = image[y0:y1, x0:x1] * (1 - a) + 30.0 * a
+        if self.glare is not None:
+            image = image + self.glare
+        if self.haze is not None:
+            image = image * (1 - self.haze) + 225.0 * self.haze
+        if cfg.exposure_flicker:
+            gain = 1.0 + cfg.exposure_flicker * (0.7 * math.sin(2 * math.pi * t_s / 2.7 + self.flicker_phase)
+                                                 + 0.3 * math.sin(2 * math.pi * t_s / 0.9))
+            image = image * gain
+        return image
 
 
 class _Panorama:
@@ -451,8 +541,10 @@ def render(path: str | Path, cfg: SceneConfig = SceneConfig()) -> GroundTruth:
     if cfg.camera_motion != "static":
         moving = np.stack([camera_rotation(cfg.pitch_deg + p, y, r) for y, p, r in cam_deg])
     out = Path(path)
+    effects = _Distractors(cfg, np.random.default_rng([cfg.seed, 2]))
     writer = VideoWriter(out, cfg.width_px, cfg.height_px, cfg.fps, crf=cfg.crf,
-                         metadata=intrinsics_to_metadata(k))
+                         metadata=intrinsics_to_metadata(k),
+                         bitrate=cfg.bitrate_kbps * 1000 if cfg.bitrate_kbps else None)
     with writer:
         for i in range(n):
             image = sky.view(t[i], cam_deg[i])
@@ -460,9 +552,16 @@ def render(path: str | Path, cfg: SceneConfig = SceneConfig()) -> GroundTruth:
             body_to_world = _attitude(yaw[i], vel_w[i])
             polys = [(((r_i @ (body_to_world @ p.T)).T + r_i @ pos_w[i]), a, o) for p, a, o in mesh]
             normals = [body_to_world @ nb for nb in normals_body]
-            box = sky.draw_drone(image, polys, normals, k) if cfg.draw_drone else None
+            blur = None
+            if cfg.motion_blur:  # image motion of the drone's centre over half a frame (1/60 s at 30 fps)
+                c0 = r_i @ pos_w[i]
+                c1 = r_i @ (pos_w[i] + vel_w[i] / cfg.fps * 0.5)
+                blur = np.array([k.fx * (c1[0] / c1[2] - c0[0] / c0[2]), k.fy * (c1[1] / c1[2] - c0[1] / c0[2])]) \
+                    if c0[2] > 0.1 and c1[2] > 0.1 else None
+            box = sky.draw_drone(image, polys, normals, k, blur) if cfg.draw_drone else None
             if box is not None:
                 boxes[i], visible[i] = box, True
+            image = effects.apply(image, t[i])
             cv2.randn(noise, 0.0, cfg.noise_sigma)
             image = cv2.add(image, cv2.merge([noise] * 3))
             writer.write(cv2.convertScaleAbs(image))  # rounds and saturates to uint8
@@ -480,6 +579,27 @@ def render(path: str | Path, cfg: SceneConfig = SceneConfig()) -> GroundTruth:
     with atomic_path(sidecar(truth_path(out), ".scene.json")) as tmp:
         tmp.write_text(json.dumps(asdict(cfg), indent=2))
     return truth
+
+
+def save_mmaud(truth: GroundTruth, folder: Path, *, t0_s: float = 1.7e9, rate_hz: float = 10.0) -> None:
+    """The truth in MMAUD's challenge layout, as a Leica total station would have recorded it.
+
+    ``ground_truth/<t>.npy`` (world XYZ, metres) and ``class/<t>.npy`` at ``rate_hz``,
+    ``extrinsics.json`` (``T_leica_camera``, the camera at the first frame), ``leica.csv``
+    (the same positions as a V1 rosbag export) and ``frames.csv`` (each video frame's
+    absolute timestamp), so the MMAUD loader reads rendered sequences like real ones.
+    """
+    from skytrace.eval.mmaud import TruthTrack, write_challenge, write_leica_csv
+
+    step = max(int(round(1.0 / (rate_hz * (truth.t_s[1] - truth.t_s[0])))), 1) if len(truth.t_s) > 1 else 1
+    idx = np.arange(0, len(truth.t_s), step)
+    class_id = drones.MMAUD_TYPES.index(truth.drone) if truth.drone in drones.MMAUD_TYPES else -1
+    track = TruthTrack(t0_s + truth.t_s[idx], truth.position_world_m[idx], "leica",
+                       np.full(len(idx), class_id))
+    write_challenge(folder, track)
+    write_leica_csv(folder / "leica.csv", track)
+    (folder / "extrinsics.json").write_text(json.dumps({"T_leica_camera": truth.world_from_camera.tolist()}))
+    write_table({"frame": truth.frame, "t_s": t0_s + truth.t_s}, folder / "frames.csv", None)
 
 
 def sidecar(base: Path, ext: str) -> Path:

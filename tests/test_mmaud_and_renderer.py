@@ -1,0 +1,156 @@
+"""The MMAUD loader on fixtures in both published layouts, and the renderer's truth against itself."""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import pytest
+from conftest import render_small
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from skytrace.eval import mmaud
+from skytrace.eval.synth import load_truth, save_mmaud
+from skytrace.io.video import iter_frames
+
+
+def _track(n: int = 50, seed: int = 0) -> mmaud.TruthTrack:
+    rng = np.random.default_rng(seed)
+    t = 1692845357.0 + np.cumsum(rng.uniform(0.08, 0.12, n))
+    return mmaud.TruthTrack(t, rng.normal(0, 10, (n, 3)), "leica", rng.integers(0, 4, n))
+
+
+def test_challenge_layout_round_trips(tmp_path):
+    track = _track()
+    mmaud.write_challenge(tmp_path / "Mavic2", track)
+    back = mmaud.read_challenge(tmp_path / "Mavic2")
+    np.testing.assert_allclose(back.t_s, track.t_s, atol=1e-6)
+    np.testing.assert_array_equal(back.xyz_m, track.xyz_m)
+    np.testing.assert_array_equal(back.class_id, track.class_id)
+
+
+def test_leica_csv_round_trips_and_reads_rostopic_exports(tmp_path):
+    track = _track()
+    mmaud.write_leica_csv(tmp_path / "leica.csv", track)
+    back = mmaud.read_leica_csv(tmp_path / "leica.csv")
+    np.testing.assert_allclose(back.t_s, track.t_s, atol=1e-6)
+    np.testing.assert_allclose(back.xyz_m, track.xyz_m, atol=1e-12)
+    # `rostopic echo -p /leica/position` output, nanosecond stamps and extra columns.
+    (tmp_path / "echo.csv").write_text(
+        "%time,field.header.seq,field.header.stamp,field.header.frame_id,field.point.x,field.point.y,field.point.z\n"
+        "1692845357500000000,1,1692845357500000000,leica,1.0,2.0,3.0\n"
+        "1692845357400000000,0,1692845357400000000,leica,0.0,0.0,0.0\n")
+    echo = mmaud.read_leica_csv(tmp_path / "echo.csv")
+    np.testing.assert_allclose(echo.t_s, [1692845357.4, 1692845357.5])
+    np.testing.assert_allclose(echo.xyz_m[1], [1.0, 2.0, 3.0])
+    (tmp_path / "bad.csv").write_text("a,b\n1,2\n")
+    with pytest.raises(mmaud.MmaudError, match="need a time column"):
+        mmaud.read_leica_csv(tmp_path / "bad.csv")
+
+
+def test_association_interpolates_and_respects_gaps():
+    t = np.array([0.0, 0.1, 0.2, 1.0, 1.1])
+    xyz = np.column_stack([t * 10, t * 0, t * 0 + 5])
+    track = mmaud.TruthTrack(t, xyz)
+    got = mmaud.associate(np.array([-0.1, 0.0, 0.05, 0.15, 0.5, 1.05, 1.1, 1.2]), track, max_gap_s=0.25)
+    np.testing.assert_allclose(got[[1, 2, 3, 5, 6], 0], [0.0, 0.5, 1.5, 10.5, 11.0])
+    assert np.all(np.isnan(got[[0, 4, 7]]))  # before, across the 0.8 s gap, after
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(0.2, 5.0), st.integers(0, 10_000))
+def test_umeyama_recovers_a_similarity_transform(scale, seed):
+    rng = np.random.default_rng(seed)
+    src = rng.normal(0, 5, (40, 3))
+    rot = Rotation.random(random_state=seed).as_matrix()
+    shift = rng.normal(0, 20, 3)
+    dst = scale * src @ rot.T + shift
+    s, r, t = mmaud.umeyama(src, dst)
+    assert s == pytest.approx(scale, rel=1e-9)
+    np.testing.assert_allclose(r, rot, atol=1e-9)
+    np.testing.assert_allclose(mmaud.align(src, dst), dst, atol=1e-8)
+    # Rigid case against an independent reference (scipy's Kabsch on centred points).
+    _, r_rigid, _ = mmaud.umeyama(src, src @ rot.T + shift, with_scale=False)
+    ref, _ = Rotation.align_vectors(src @ rot.T - (src @ rot.T).mean(0), src - src.mean(0))
+    np.testing.assert_allclose(r_rigid, ref.as_matrix(), atol=1e-8)
+
+
+def test_extrinsics_are_validated(tmp_path):
+    good = np.eye(4)
+    good[:3, 3] = [1, 2, 3]
+    np.save(tmp_path / "T.npy", good)
+    np.testing.assert_array_equal(mmaud.read_extrinsics(tmp_path / "T.npy"), good)
+    (tmp_path / "T.txt").write_text(" ".join(map(str, (2 * np.eye(4)).ravel())))
+    with pytest.raises(mmaud.MmaudError, match="not a rigid transform"):
+        mmaud.read_extrinsics(tmp_path / "T.txt")
+
+
+# -- the renderer's truth ------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tilted_clip(tmp_path_factory):
+    path = tmp_path_factory.mktemp("truth") / "m300.mp4"
+    render_small(path, drone="dji-m300", seed=5, pitch_deg=25.0, hfov_deg=75.0, min_range_m=5.0,
+                 max_range_m=50.0, birds=2, haze=0.3, sun_glare=0.5, motion_blur=True, exposure_flicker=0.1)
+    return path
+
+
+def test_truth_projects_inside_its_box_and_shrinks_as_one_over_z(tilted_clip):
+    truth = load_truth(tilted_clip)
+    k = truth.intrinsics
+    vis = truth.visible
+    assert vis.mean() > 0.8
+    p = truth.position_cam_m[vis]
+    u, v = k.fx * p[:, 0] / p[:, 2] + k.cx, k.fy * p[:, 1] / p[:, 2] + k.cy
+    b = truth.box_xyxy_px[vis]
+    inside = (u >= b[:, 0] - 1) & (u <= b[:, 2] + 1) & (v >= b[:, 1] - 1) & (v <= b[:, 3] + 1)
+    assert inside.mean() > 0.98
+    # Box size ∝ 1/Z: the metric size a box implies, diagonal·Z/f, stays within the drone's own
+    # extent over a 5-50 m flight (it varies with attitude and elevation, not with range).
+    from skytrace.label import drones
+
+    d = drones.get("dji-m300")
+    diag = np.hypot(b[:, 2] - b[:, 0], b[:, 3] - b[:, 1])
+    # Near the image centre: off-axis, a pinhole stretches objects (by 1/cos² of the angle).
+    far = (np.abs(u - k.cx) < 0.3 * k.width_px) & (np.abs(v - k.cy) < 0.3 * k.height_px)
+    implied = diag[far] * p[far, 2] / k.fx
+    extent = np.sqrt((d.diagonal_m + d.prop_m) ** 2 + d.height_m**2)
+    assert far.sum() > 20 and p[far, 2].max() / p[far, 2].min() > 1.5  # a real range of distances
+    # A box around a shape of extent E has a diagonal of at most √2·E.
+    assert implied.min() > d.height_m and implied.max() < np.sqrt(2) * extent, (implied.min(), implied.max())
+    zr = p[far, 2].max() / p[far, 2].min()
+    assert implied.max() / implied.min() < 0.8 * zr  # a box that did not shrink as 1/Z would spread by zr
+    assert np.corrcoef(np.log(p[far, 2]), np.log(diag[far]))[0, 1] < -0.9
+    # World and camera frames agree through the stored extrinsics (static camera).
+    np.testing.assert_allclose(mmaud.camera_to_world(truth.position_cam_m, truth.world_from_camera),
+                               truth.position_world_m, atol=1e-9)
+
+
+def test_rendered_truth_reads_back_through_the_mmaud_loader(tilted_clip, tmp_path):
+    truth = load_truth(tilted_clip)
+    save_mmaud(truth, tmp_path / "seq")
+    track = mmaud.read_challenge(tmp_path / "seq")
+    assert set(track.class_id.tolist()) == {4}  # dji-m300 in MMAUD_TYPES order
+    t_frames = 1.7e9 + truth.t_s
+    world = mmaud.associate(t_frames, track, max_gap_s=0.2)
+    est_world = mmaud.camera_to_world(truth.position_cam_m, mmaud.read_extrinsics(tmp_path / "seq" / "extrinsics.json"))
+    err = np.linalg.norm(world - est_world, axis=1)
+    assert np.nanmax(err) < 0.1 and np.isfinite(err).mean() > 0.9  # 10 Hz interpolation only
+    csv_track = mmaud.read_leica_csv(tmp_path / "seq" / "leica.csv")
+    np.testing.assert_allclose(csv_track.xyz_m, track.xyz_m, atol=1e-9)
+
+
+def test_a_seed_reproduces_a_clip_bit_for_bit(tmp_path):
+    a = render_small(tmp_path / "a.mp4", seed=9, duration_s=1.0, birds=1, motion_blur=True)
+    b = render_small(tmp_path / "b.mp4", seed=9, duration_s=1.0, birds=1, motion_blur=True)
+    digest = [hashlib.sha256(p.read_bytes()).hexdigest() for p in (a, b)]
+    frames = [[f.image for f in iter_frames(p, "rgb24")] for p in (a, b)]
+    assert all(np.array_equal(x, y) for x, y in zip(*frames, strict=True))
+    assert digest[0] == digest[1]
+    ta, tb = (p.with_name(p.stem + ".truth.csv").read_bytes() for p in (a, b))
+    assert ta == tb
+    c = render_small(tmp_path / "c.mp4", seed=10, duration_s=1.0)
+    assert hashlib.sha256(c.read_bytes()).hexdigest() != digest[0]

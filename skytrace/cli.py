@@ -231,6 +231,85 @@ def _video_name(v) -> str:  # type: ignore[no-untyped-def]
     return Path(v.path).name if v.path else (v.url or v.source_key)
 
 
+@app.command()
+def bench(
+    suite_name: str = typer.Option("quick", "--suite", help="quick | standard | hard | halmstad"),
+    json_path: Path | None = typer.Option(None, "--json", help="Write every number as JSON here."),
+    work: Path | None = typer.Option(None, "--work", help="Cache of rendered sequences and detections (default bench_work/<suite>-<seed>)."),
+    seed: int = typer.Option(0, "--seed", help="Suite seed (recorded in the JSON)."),
+    folder: Path | None = typer.Option(None, "--folder", help="For --suite halmstad: a folder in that layout."),
+    workers: int = typer.Option(2, "--workers", help="Processes rendering and detecting in parallel."),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
+    """Score skytrace on a rendered suite with exact truth, shaped like the paper's Table I."""
+    import json
+    import time
+
+    from skytrace import __version__
+    from skytrace.io.files import write_json
+
+    t0 = time.perf_counter()
+    if suite_name == "halmstad":
+        from skytrace.eval import halmstad
+
+        root = folder or Path(__file__).resolve().parents[2] / "shared" / "data" / "halmstad"
+        if not root.is_dir():
+            _fail(f"{root}: no such folder; pass --folder DIR in the Halmstad layout")
+        result = halmstad.suite(root)
+        typer.echo(halmstad.format_suite(result))
+        doc = {"suite": "halmstad", "folder": str(root), **result}
+    else:
+        from skytrace.eval import bench as b
+        from skytrace.run.label import DEFAULT_EXPERTS
+
+        seqs = b.suite(suite_name, seed)
+        work_dir = work or Path("bench_work") / f"{suite_name}-{seed}"
+        with _progress(quiet, f"suite {suite_name}") as bar:
+            runs = b.run_suite(seqs, work_dir, DEFAULT_EXPERTS, workers,
+                               progress=(lambda d, n, name: bar(d, n, name)) if bar else None)
+        result = b.table(runs, b.TABLE_I_METHODS)
+        typer.echo(b.format_table(result, f"suite {suite_name} (seed {seed}): {len(seqs)} sequences, "
+                                          f"{sum(len(r.fused) for r in runs)} frames"))
+        doc = {"suite": suite_name, "seed": seed, "work": str(work_dir),
+               "sequences": [{"name": s.name, "drone": s.drone, "difficulty": s.difficulty,
+                              "scene": s.scene.__dict__} for s in seqs],
+               "paper_table_i_ours": b.PAPER_OURS, "methods": result}
+    doc.update(skytrace_version=__version__, seconds=round(time.perf_counter() - t0, 1))
+    if json_path:
+        write_json(json_path, json.loads(json.dumps(doc, default=float)))
+        if not quiet:
+            typer.echo(f"wrote {json_path}")
+
+
+@app.command()
+def study(
+    name: str = typer.Argument(..., help="experts | refinement | sensitivity | intrinsics | distance | stages | all"),
+    suite_name: str = typer.Option("quick", "--suite", help="quick | standard | hard"),
+    out: Path = typer.Option(Path("bench_studies"), "--out", help="Folder for the tables, JSON and PNGs."),
+    work: Path | None = typer.Option(None, "--work", help="The bench cache (shared with 'skytrace bench')."),
+    seed: int = typer.Option(0, "--seed"),
+    workers: int = typer.Option(2, "--workers"),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
+    """One study over a bench suite: a table (and a figure) plus JSON in --out."""
+    from skytrace.eval import bench as b
+    from skytrace.eval import studies
+    from skytrace.run.label import DEFAULT_EXPERTS
+
+    names = studies.STUDIES if name == "all" else (name,)
+    for n in names:
+        if n not in studies.STUDIES:
+            _fail(f"unknown study {n!r}; choose {', '.join(studies.STUDIES)} or all")
+    seqs = b.suite(suite_name, seed)
+    work_dir = work or Path("bench_work") / f"{suite_name}-{seed}"
+    with _progress(quiet, f"suite {suite_name}") as bar:
+        runs = b.run_suite(seqs, work_dir, DEFAULT_EXPERTS, workers,
+                           progress=(lambda d, n, s: bar(d, n, s)) if bar else None)
+    for n in names:
+        typer.echo(studies.run(n, runs, out / suite_name))
+        typer.echo(f"  -> {out / suite_name}/study_{n}.*\n")
+
+
 def _progress(quiet: bool, description: str):  # type: ignore[no-untyped-def]
     import contextlib
 

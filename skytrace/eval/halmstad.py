@@ -106,4 +106,66 @@ def overall(scores: list[ClipScore]) -> dict[str, float]:
     }
 
 
-__all__ = ["ClipScore", "overall", "read_clips", "score_clip", "static_drone_clips"]
+
+
+# The dataset's drone types, by the names clips.csv gives them, as catalog slugs.
+HALMSTAD_TYPES = {"F450": "dji-f450", "HUBSAN": "hubsan-h107d", "PHANTOM": "dji-phantom-4"}
+DISTANCE_BINS = ("CLOSE", "MEDIUM", "DISTANT")
+
+
+def drone_slug(meta: dict[str, str]) -> str | None:
+    name = meta.get("drone_type_or_source", "").upper()
+    return next((slug for key, slug in HALMSTAD_TYPES.items() if key in name), None)
+
+
+def suite(root: Path, config: LabelConfig | None = None) -> dict[str, object]:
+    """Every clip of a folder in the Halmstad layout: per clip, per distance bin, depth ordering.
+
+    Drone clips are labelled with their type's size prior (the FOV prior for
+    intrinsics: the dataset has no calibration). Depth consistency: for each
+    drone type, the median estimated distance should grow CLOSE < MEDIUM < DISTANT.
+    """
+    from dataclasses import asdict, replace
+
+    rows = read_clips(root)
+    base = config or LabelConfig()
+    scores = []
+    for r in rows:
+        slug = drone_slug(r) if r["class"] == "DRONE" else None
+        scores.append(score_clip(root, r, replace(base, drone_class=slug) if slug else base))
+    static_names = {r["clip"] for r in static_drone_clips(rows)}
+    static = [s for s in scores if s.clip in static_names]
+    bins = {b: overall([s for s in static if s.distance_bin == b]) for b in DISTANCE_BINS
+            if any(s.distance_bin == b for s in static)}
+    ordering: dict[str, dict[str, object]] = {}
+    for slug in sorted({drone_slug(r) for r in rows if r["class"] == "DRONE"} - {None}):
+        med = {}
+        for b in DISTANCE_BINS:
+            z = [s.median_depth_m for s, r in zip(scores, rows, strict=True)
+                 if r["clip"] in static_names and drone_slug(r) == slug and s.distance_bin == b]
+            if z:
+                med[b] = float(np.median(z))
+        vals = [med[b] for b in DISTANCE_BINS if b in med]
+        ordering[slug] = {"median_depth_m": med, "ordered": bool(len(vals) >= 2 and np.all(np.diff(vals) > 0))}
+    negatives = [s for s in scores if s.cls != "DRONE"]
+    return {"clips": [asdict(s) for s in scores], "static_drone_overall": overall(static), "per_bin": bins,
+            "depth_ordering": ordering,
+            "negatives_box_rate": {s.clip: s.fused_frames / max(s.frames, 1) for s in negatives}}
+
+
+def format_suite(result: dict[str, object]) -> str:
+    lines = [f"{'clip':18s} {'class':10s} {'bin':8s} {'in-box':>7s} {'med px':>7s} {'false':>6s} {'boxes':>6s} {'Z med':>6s}"]
+    for s in result["clips"]:  # type: ignore[attr-defined]
+        lines.append(f"{s['clip']:18s} {s['cls']:10s} {s['distance_bin']:8s} {s['center_in_box']:7.3f} "
+                     f"{s['median_center_error_px']:7.1f} {s['false_box_rate']:6.3f} "
+                     f"{s['fused_frames'] / max(s['frames'], 1):6.0%} {s['median_depth_m']:6.1f}")
+    tot = result["static_drone_overall"]
+    lines.append(f"static drone clips: centre in box {tot['center_in_box']:.3f}, median centre error "  # type: ignore[index]
+                 f"{tot['median_center_error_px']:.1f} px, false boxes {tot['false_box_rate']:.3f}")  # type: ignore[index]
+    for b, r in result["per_bin"].items():  # type: ignore[attr-defined]
+        lines.append(f"  {b:8s} centre in box {r['center_in_box']:.3f}, median {r['median_center_error_px']:.1f} px, "
+                     f"false {r['false_box_rate']:.3f}")
+    for slug, o in result["depth_ordering"].items():  # type: ignore[attr-defined]
+        meds = ", ".join(f"{b} {z:.1f} m" for b, z in o["median_depth_m"].items())
+        lines.append(f"  depth ordering {slug}: {meds} -> {'ordered' if o['ordered'] else 'NOT ordered'}")
+    return "\n".join(lines)

@@ -14,10 +14,8 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from skytrace.io.files import VideoWriter, atomic_path
-from skytrace.io.video import _open, iter_frames, probe
+from skytrace.io.video import _open, iter_frames, keyframe_times, probe
 
 log = logging.getLogger(__name__)
 
@@ -29,26 +27,6 @@ class CutResult:
     end_s: float
     method: str  # "copy" | "reencode"
     frames: int
-
-
-def keyframe_times(path: str | os.PathLike[str]) -> np.ndarray:
-    """Presentation times (s, from the first frame) of the video stream's keyframes; demux only."""
-    container = _open(path)
-    try:
-        stream = container.streams.video[0]
-        tb = float(stream.time_base)
-        t0 = None
-        out = []
-        for packet in container.demux(stream):
-            if packet.pts is None:
-                continue
-            t = packet.pts * tb
-            t0 = t if t0 is None else min(t0, t)
-            if packet.is_keyframe:
-                out.append(t)
-        return np.array(sorted(out)) - (t0 or 0.0)
-    finally:
-        container.close()
 
 
 def cut_clip(src: str | os.PathLike[str], dst: str | os.PathLike[str], start_s: float, end_s: float,

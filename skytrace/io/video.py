@@ -176,6 +176,26 @@ def iter_frames(
         container.close()
 
 
+def keyframe_times(path: str | os.PathLike[str]) -> np.ndarray:
+    """Presentation times (s, from the first frame) of the video stream's keyframes; demux only."""
+    container = _open(path)
+    try:
+        stream = container.streams.video[0]
+        tb = float(stream.time_base)
+        t0 = None
+        out = []
+        for packet in container.demux(stream):
+            if packet.pts is None:
+                continue
+            t = packet.pts * tb
+            t0 = t if t0 is None else min(t0, t)
+            if packet.is_keyframe:
+                out.append(t)
+        return np.array(sorted(out)) - (t0 or 0.0)
+    finally:
+        container.close()
+
+
 @dataclass(frozen=True)
 class Burst:
     """``frames``: consecutive frames ending at the sample time ``t_s`` (the last one)."""
@@ -201,20 +221,27 @@ def sample_bursts(
     pixel_format: PixelFormat = "rgb24",
     start_s: float = 0.0,
     end_s: float | None = None,
-    seek_gap_s: float = 2.0,
     stats: SampleStats | None = None,
 ) -> Iterator[Burst]:
     """Frames at ``rate_hz`` (each with the ``burst_frames - 1`` frames before it), by seeking.
 
-    When the next burst starts more than ``seek_gap_s`` ahead, the reader
-    seeks to the keyframe before it instead of decoding the gap, so a long
-    video costs about (samples × (GOP/2 + burst)) decoded frames, not all of
-    them. Only burst frames are converted to arrays. Times are seconds from
-    the first frame, as in :func:`iter_frames`.
+    A keyframe index is read first (demuxing only, no decoding). When a
+    keyframe lies between the current position and the next burst, the reader
+    seeks to the last keyframe before the burst instead of decoding the gap;
+    otherwise it decodes forward (H.264 cannot decode a frame without the
+    frames since its keyframe). So sparse sampling of a long video decodes
+    about samples × (GOP/2 + burst) frames, and only burst frames are
+    converted to arrays. Times are seconds from the first frame, as in
+    :func:`iter_frames`.
     """
     import av
 
     stats = stats if stats is not None else SampleStats()
+
+    try:
+        keyframes = keyframe_times(path)
+    except av.error.FFmpegError:  # type: ignore[attr-defined]
+        keyframes = np.zeros(0)  # a damaged index: decode forward, as far as the file goes
     container = _open(path)
     try:
         stream = container.streams.video[0]
@@ -238,7 +265,8 @@ def sample_bursts(
         index = -1
         while target < stop + 1e-9:
             want_from = target - span - 0.5 / fps
-            if decoder is None or want_from - position > seek_gap_s or want_from < position - 1e-6 and not window:
+            skippable = np.any((keyframes > position + 1e-6) & (keyframes <= want_from + 1e-6))
+            if decoder is None or skippable or (want_from < position - 1e-6 and not window):
                 container.seek(int(max(want_from, 0.0) / time_base + t0 / time_base), stream=stream,
                                backward=True, any_frame=False)
                 stats.seeks += 1

@@ -85,8 +85,13 @@ def build_experts(names: Sequence[str]) -> list[Expert]:
 
 def detect_and_fuse(frames: Iterator[Frame], experts: Sequence[Expert], fusion: FusionConfig,
                     progress: Progress | None = None, total: int = 0,
+                    record: list[Detections] | None = None,
                     ) -> tuple[list[FusedBox], dict[str, int]]:
-    """Run the experts in lock-step over ``frames`` and fuse each frame's boxes."""
+    """Run the experts in lock-step over ``frames`` and fuse each frame's boxes.
+
+    With ``record``, every frame's raw detections (all experts) are appended to it,
+    so studies can re-fuse subsets of experts without running them again.
+    """
     slot = _Slot()
     consensus = _LatestConsensus()
     streams = [e.detect(slot.stream(), consensus) for e in experts]
@@ -98,7 +103,10 @@ def detect_and_fuse(frames: Iterator[Frame], experts: Sequence[Expert], fusion: 
             parts = [next(s) for s in streams]
             for e, d in zip(experts, parts, strict=True):
                 counts[e.name] += len(d)
-            box = fuse_frame(Detections.concat(parts), fusion)
+            raw = Detections.concat(parts)
+            if record is not None:
+                record.append(raw)
+            box = fuse_frame(raw, fusion)
             box = FusedBox(frame.index, frame.t_s, box.xyxy_px, box.confidence, box.support)
             if box.found:
                 consensus.box = box

@@ -1,0 +1,208 @@
+"""Studies over a cached bench suite, each a table plus JSON and, where it helps, a PNG.
+
+- ``experts``: every subset of the experts, re-fused from the cached detections
+  (paper Table III). A single expert cannot reach support 2, so single-expert
+  rows use support 1. The tracker's detections were made with the full
+  consensus, so its subsets are approximate.
+- ``refinement``: raw depth cue vs EKF vs RTS, per axis, for both observation models.
+- ``sensitivity``: e_3D over γ_Q,z × γ_R,h in [0.5, 2] (the paper's heatmap), paper model + EKF.
+- ``intrinsics``: the true intrinsics vs the 65° field-of-view prior.
+- ``distance``: depth error against range and against box height, beside the
+  Cramér–Rao bound of depth from box size, σ_Z ≥ Z·σ_h/h (one frame, σ_h measured).
+- ``stages``: where the error comes from: truth boxes, truth centres, truth sizes.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from skytrace.eval.bench import Method, SequenceRun, aggregate, score_method
+from skytrace.refine.ekf import RefineConfig
+
+STUDIES = ("experts", "refinement", "sensitivity", "intrinsics", "distance", "stages")
+
+
+def _rows(runs: list[SequenceRun], methods: list[Method]) -> dict[str, dict[str, Any]]:
+    return {m.name: aggregate([score_method(r, m) for r in runs]) for m in methods}
+
+
+def _fmt(rows: dict[str, dict[str, Any]], title: str, extra: str = "box_rate") -> str:
+    head = f"{'':36s} {'D_x':>6s} {'D_y':>6s} {'D_z':>6s} {'e3D':>6s} {'RMSE':>6s} {extra:>9s}"
+    out = [title, head]
+    for name, r in rows.items():
+        out.append(f"{name:36s} {r['D_x_m']:6.2f} {r['D_y_m']:6.2f} {r['D_z_m']:6.2f} {r['e3d_mean_m']:6.2f} "
+                   f"{r['e3d_rmse_m']:6.2f} {r[extra]:9.2f}")
+    return "\n".join(out)
+
+
+def experts(runs: list[SequenceRun], out: Path) -> str:
+    names = sorted({e for r in runs for d in r.raw for e in d.expert}) or ["motion", "sky-contrast", "tracker"]
+    methods = [Method(name=" + ".join(c), experts=c) for k in range(1, len(names) + 1)
+               for c in itertools.combinations(names, k)]
+    rows = _rows(runs, methods)
+    _bar(rows, out / "study_experts.png", "Expert ablation: mean 3D error (m), default refinement",
+         "e3d_mean_m")
+    return _save(out, "experts", rows, _fmt(rows, "expert ablation (paper Table III shape)"))
+
+
+def refinement(runs: list[SequenceRun], out: Path) -> str:
+    methods = [Method(name=f"{obs} / {meth}", refine=RefineConfig(method=meth, observation=obs))
+               for obs in ("paper", "box") for meth in ("none", "ekf", "rts")]
+    rows = _rows(runs, methods)
+    _bar(rows, out / "study_refinement.png", "Refinement ablation: D_z (m)", "D_z_m")
+    return _save(out, "refinement", rows, _fmt(rows, "refinement ablation (observation / method)"))
+
+
+def sensitivity(runs: list[SequenceRun], out: Path) -> str:
+    grid = np.round(np.geomspace(0.5, 2.0, 5), 3)
+    e = np.zeros((len(grid), len(grid)))
+    for i, gq in enumerate(grid):
+        for j, gr in enumerate(grid):
+            m = Method(name="", refine=RefineConfig(method="ekf", observation="paper", gamma_q_z=float(gq),
+                                                     gamma_r_h=float(gr)))
+            e[i, j] = aggregate([score_method(r, m) for r in runs])["e3d_mean_m"]
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.2, 4.2))
+    im = ax.imshow(e, origin="lower", cmap="viridis")
+    ax.set_xticks(range(len(grid)), [f"{g:g}" for g in grid])
+    ax.set_yticks(range(len(grid)), [f"{g:g}" for g in grid])
+    ax.set_xlabel("γ_R,h (box-size measurement noise scale)")
+    ax.set_ylabel("γ_Q,z (depth process noise scale)")
+    for i in range(len(grid)):
+        for j in range(len(grid)):
+            ax.text(j, i, f"{e[i, j]:.2f}", ha="center", va="center", color="w", fontsize=8)
+    fig.colorbar(im, label="mean 3D error (m)")
+    ax.set_title("Sensitivity, paper model (h) + EKF")
+    fig.tight_layout()
+    fig.savefig(out / "study_sensitivity.png", dpi=120)
+    plt.close(fig)
+    best = np.unravel_index(int(np.nanargmin(e)), e.shape)
+    text = ["sensitivity: mean e3D (m), rows γ_Q,z, columns γ_R,h",
+            "        " + " ".join(f"{g:6g}" for g in grid)]
+    text += [f"{gq:6g}  " + " ".join(f"{v:6.2f}" for v in e[i]) for i, gq in enumerate(grid)]
+    text.append(f"best: γ_Q,z {grid[best[0]]:g}, γ_R,h {grid[best[1]]:g} -> {e[best]:.2f} m "
+                f"(paper default 1, 1 -> {e[2, 2]:.2f} m)")
+    return _save(out, "sensitivity", {"gamma": grid.tolist(), "e3d_mean_m": e.tolist()}, "\n".join(text))
+
+
+def intrinsics(runs: list[SequenceRun], out: Path) -> str:
+    rows = _rows(runs, [Method(name="true intrinsics"), Method(name="65° FOV prior", intrinsics="fov-prior")])
+    hfov = [r.seq.scene.hfov_deg for r in runs]
+    text = _fmt(rows, f"intrinsics given vs estimated from the FOV prior (true HFOV {min(hfov):.0f}-{max(hfov):.0f}°)")
+    return _save(out, "intrinsics", rows, text)
+
+
+def stages(runs: list[SequenceRun], out: Path) -> str:
+    methods = [Method(name="fused boxes (as run)"), Method(name="truth centres, fused sizes", oracle="centres"),
+               Method(name="fused centres, truth sizes", oracle="sizes"), Method(name="truth boxes", oracle="boxes")]
+    rows = _rows(runs, methods)
+    return _save(out, "stages", rows, _fmt(rows, "stage attribution (default refinement)"))
+
+
+def distance(runs: list[SequenceRun], out: Path) -> str:
+    z_true, z_est, z_cue, h_est, h_true = [], [], [], [], []
+    m = Method(name="default")
+    for r in runs:
+        s = score_method(r, m)
+        tb = r.truth.box_xyxy_px
+        z_true.append(r.truth.position_cam_m[:, 2])
+        z_est.append(s["z_est"])
+        z_cue.append(s["z_cue"])
+        h_est.append(s["h_est"])
+        h_true.append(tb[:, 3] - tb[:, 1])
+    zt, ze, zc, he, ht = (np.concatenate(a) for a in (z_true, z_est, z_cue, h_est, h_true))
+    ok = np.isfinite(zt) & np.isfinite(ze) & np.isfinite(ht) & (ht > 0)
+    box_ok = ok & np.isfinite(he)
+    sigma_h = float(np.nanstd(he[box_ok] - ht[box_ok])) if box_ok.any() else float("nan")
+    edges_z = np.quantile(zt[ok], np.linspace(0, 1, 9))
+    edges_h = np.quantile(ht[ok], np.linspace(0, 1, 9))
+
+    def binned(x: np.ndarray, edges: np.ndarray) -> dict[str, list[float]]:
+        idx = np.clip(np.digitize(x, edges[1:-1]), 0, len(edges) - 2)
+        res: dict[str, list[float]] = {"centre": [], "refined": [], "raw_cue": [], "crb": [], "n": []}
+        for b in range(len(edges) - 1):
+            sel = ok & (idx == b)
+            res["centre"].append(float(np.median(x[sel])) if sel.any() else float("nan"))
+            res["refined"].append(float(np.mean(np.abs(ze[sel] - zt[sel]))) if sel.any() else float("nan"))
+            sc = sel & np.isfinite(zc)
+            res["raw_cue"].append(float(np.mean(np.abs(zc[sc] - zt[sc]))) if sc.any() else float("nan"))
+            # One-frame CRB of Z = f H / h with σ_h noise: σ_Z = Z σ_h / h; E|error| = σ √(2/π).
+            res["crb"].append(float(np.mean(zt[sel] * sigma_h / ht[sel])) * np.sqrt(2 / np.pi) if sel.any()
+                              else float("nan"))
+            res["n"].append(int(sel.sum()))
+        return res
+
+    by_z, by_h = binned(zt, edges_z), binned(ht, edges_h)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, res, label in ((axes[0], by_z, "true range Z (m)"), (axes[1], by_h, "true box height (px)")):
+        ax.plot(res["centre"], res["raw_cue"], "o-", label="raw cue f·H/h")
+        ax.plot(res["centre"], res["refined"], "s-", label="refined (box model + RTS)")
+        ax.plot(res["centre"], res["crb"], "k--", label=f"one-frame CRB (σ_h = {sigma_h:.1f} px)")
+        ax.set_xlabel(label)
+        ax.set_ylabel("mean |Z error| (m)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[1].set_xscale("log")
+    fig.suptitle("Depth error against distance and box size")
+    fig.tight_layout()
+    fig.savefig(out / "study_distance.png", dpi=120)
+    plt.close(fig)
+    text = [f"depth error by range and by box height (σ_h of fused box heights = {sigma_h:.2f} px)",
+            f"{'Z bin (m)':>10s} {'raw cue':>8s} {'refined':>8s} {'CRB 1-fr':>8s} {'frames':>7s}"]
+    text += [f"{c:10.1f} {a:8.2f} {b:8.2f} {d:8.2f} {n:7d}" for c, a, b, d, n in
+             zip(by_z["centre"], by_z["raw_cue"], by_z["refined"], by_z["crb"], by_z["n"], strict=True)]
+    text += [f"{'h bin (px)':>10s} {'raw cue':>8s} {'refined':>8s} {'CRB 1-fr':>8s} {'frames':>7s}"]
+    text += [f"{c:10.1f} {a:8.2f} {b:8.2f} {d:8.2f} {n:7d}" for c, a, b, d, n in
+             zip(by_h["centre"], by_h["raw_cue"], by_h["refined"], by_h["crb"], by_h["n"], strict=True)]
+    return _save(out, "distance", {"sigma_h_px": sigma_h, "by_range": by_z, "by_box_height": by_h}, "\n".join(text))
+
+
+def _bar(rows: dict[str, dict[str, Any]], path: Path, title: str, key: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(rows)
+    fig, ax = plt.subplots(figsize=(7, 0.45 * len(names) + 1.2))
+    ax.barh(names, [rows[n][key] for n in names], color="#4c72b0")
+    for i, n in enumerate(names):
+        ax.text(rows[n][key], i, f" {rows[n][key]:.2f}", va="center", fontsize=8)
+    ax.invert_yaxis()
+    ax.set_title(title)
+    ax.set_xlabel(key.replace("_m", " (m)"))
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _save(out: Path, name: str, data: Any, text: str) -> str:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"study_{name}.json").write_text(json.dumps(data, indent=2, default=float))
+    (out / f"study_{name}.txt").write_text(text + "\n")
+    return text
+
+
+def run(name: str, runs: list[SequenceRun], out: Path) -> str:
+    fn = {"experts": experts, "refinement": refinement, "sensitivity": sensitivity, "intrinsics": intrinsics,
+          "distance": distance, "stages": stages}.get(name)
+    if fn is None:
+        from skytrace.types import SkytraceError
+
+        raise SkytraceError(f"unknown study {name!r}; choose {', '.join(STUDIES)}")
+    out.mkdir(parents=True, exist_ok=True)
+    return fn(runs, out)

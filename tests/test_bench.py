@@ -110,3 +110,14 @@ def test_halmstad_suite_takes_any_folder_in_that_layout(tmp_path):
     order = doc["depth_ordering"]["dji-f450"]
     assert set(order["median_depth_m"]) == {"CLOSE", "MEDIUM", "DISTANT"} and isinstance(order["ordered"], bool)
     assert "depth ordering dji-f450" in proc.stdout
+
+
+def test_a_suite_sequence_reproduces_bit_for_bit(quick, tmp_path):
+    work, _ = quick
+    seq = bench.suite("quick", 0)[0]
+    bench.run_sequence(seq, tmp_path, ("motion", "sky-contrast", "tracker"))
+    for suffix in (".mp4", ".truth.csv"):
+        assert (tmp_path / f"{seq.name}{suffix}").read_bytes() == (work / "cache" / f"{seq.name}{suffix}").read_bytes()
+    a, b = (np.load(d / f"{seq.name}.npz") for d in (tmp_path, work / "cache"))
+    for key in ("frame", "xyxy", "conf", "expert"):
+        np.testing.assert_array_equal(a[key], b[key])

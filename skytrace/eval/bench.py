@@ -246,13 +246,24 @@ def score_method(run: SequenceRun, method: Method) -> dict[str, Any]:
     err = trajectory_errors(t3.position_m, run.truth.position_cam_m)
     vis = run.truth.visible
     n = len(track)
+    on = _on_target(track, run.truth.box_xyxy_px)
     return {**err.as_dict(), "frames": n, "box_rate": float(track.measured[vis].mean()) if vis.any() else 0.0,
+            "on_target_rate": float(on.sum() / max(track.measured.sum(), 1)),
             "fps_trajectory": n / max(traj_s, 1e-9), "fps_end_to_end": n / max(traj_s + run.detect_s, 1e-9),
             "z_est": t3.position_m[:, 2], "z_cue": t3.raw_depth_m,
-            "h_est": np.where(track.measured, track.xyxy_px[:, 3] - track.xyxy_px[:, 1], np.nan)}
+            "h_est": np.where(track.measured, track.xyxy_px[:, 3] - track.xyxy_px[:, 1], np.nan),
+            "on_target": on}
 
 
-_ARRAYS = ("z_est", "z_cue", "h_est")
+def _on_target(track, truth_xyxy: np.ndarray) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """(T,) the fused box's centre lies inside the true box (the experts found the drone, not a bird)."""
+    c = (track.xyxy_px[:, :2] + track.xyxy_px[:, 2:]) / 2
+    with np.errstate(invalid="ignore"):
+        return (track.measured & (c[:, 0] >= truth_xyxy[:, 0]) & (c[:, 0] <= truth_xyxy[:, 2])
+                & (c[:, 1] >= truth_xyxy[:, 1]) & (c[:, 1] <= truth_xyxy[:, 3]))
+
+
+_ARRAYS = ("z_est", "z_cue", "h_est", "on_target")
 _ERR_KEYS = ("D_x_m", "D_y_m", "D_z_m", "e3d_mean_m", "e3d_rmse_m", "e3d_paper_m2")
 
 
@@ -262,7 +273,8 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
     if w.sum() == 0:
         return {k: float("nan") for k in (*_ERR_KEYS, "fps_trajectory", "fps_end_to_end")} | {"frames_scored": 0}
     out: dict[str, Any] = {}
-    for k in ("D_x_m", "D_y_m", "D_z_m", "e3d_mean_m", "e3d_paper_m2", "depth_rel", "mean_range_m", "box_rate"):
+    for k in ("D_x_m", "D_y_m", "D_z_m", "e3d_mean_m", "e3d_paper_m2", "depth_rel", "mean_range_m", "box_rate",
+              "on_target_rate"):
         v = np.array([r[k] for r in rows], float)
         ok = np.isfinite(v) & (w > 0)
         out[k] = float((v[ok] * w[ok]).sum() / w[ok].sum()) if ok.any() else float("nan")

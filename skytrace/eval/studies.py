@@ -45,8 +45,7 @@ def experts(runs: list[SequenceRun], out: Path) -> str:
     methods = [Method(name=" + ".join(c), experts=c) for k in range(1, len(names) + 1)
                for c in itertools.combinations(names, k)]
     rows = _rows(runs, methods)
-    _bar(rows, out / "study_experts.png", "Expert ablation: mean 3D error (m), default refinement",
-         "e3d_mean_m")
+    _bar(rows, out / "study_experts.png", "Expert ablation (default refinement)", "e3d_mean_m")
     return _save(out, "experts", rows, _fmt(rows, "expert ablation (paper Table III shape)"))
 
 
@@ -54,7 +53,7 @@ def refinement(runs: list[SequenceRun], out: Path) -> str:
     methods = [Method(name=f"{obs} / {meth}", refine=RefineConfig(method=meth, observation=obs))
                for obs in ("paper", "box") for meth in ("none", "ekf", "rts")]
     rows = _rows(runs, methods)
-    _bar(rows, out / "study_refinement.png", "Refinement ablation: D_z (m)", "D_z_m")
+    _bar(rows, out / "study_refinement.png", "Refinement ablation (observation / method)", "D_z_m")
     return _save(out, "refinement", rows, _fmt(rows, "refinement ablation (observation / method)"))
 
 
@@ -109,7 +108,7 @@ def stages(runs: list[SequenceRun], out: Path) -> str:
 
 
 def distance(runs: list[SequenceRun], out: Path) -> str:
-    z_true, z_est, z_cue, h_est, h_true = [], [], [], [], []
+    z_true, z_est, z_cue, h_est, h_true, on = [], [], [], [], [], []
     m = Method(name="default")
     for r in runs:
         s = score_method(r, m)
@@ -119,20 +118,27 @@ def distance(runs: list[SequenceRun], out: Path) -> str:
         z_cue.append(s["z_cue"])
         h_est.append(s["h_est"])
         h_true.append(tb[:, 3] - tb[:, 1])
+        on.append(s["on_target"])
     zt, ze, zc, he, ht = (np.concatenate(a) for a in (z_true, z_est, z_cue, h_est, h_true))
+    target = np.concatenate(on)
     ok = np.isfinite(zt) & np.isfinite(ze) & np.isfinite(ht) & (ht > 0)
-    box_ok = ok & np.isfinite(he)
-    sigma_h = float(np.nanstd(he[box_ok] - ht[box_ok])) if box_ok.any() else float("nan")
+    # The bound needs the noise of boxes that are on the drone; boxes on a bird are another failure.
+    box_ok = ok & np.isfinite(he) & target
+    dh = he[box_ok] - ht[box_ok]
+    sigma_h = float(1.4826 * np.median(np.abs(dh - np.median(dh)))) if box_ok.any() else float("nan")
     edges_z = np.quantile(zt[ok], np.linspace(0, 1, 9))
     edges_h = np.quantile(ht[ok], np.linspace(0, 1, 9))
 
     def binned(x: np.ndarray, edges: np.ndarray) -> dict[str, list[float]]:
         idx = np.clip(np.digitize(x, edges[1:-1]), 0, len(edges) - 2)
-        res: dict[str, list[float]] = {"centre": [], "refined": [], "raw_cue": [], "crb": [], "n": []}
+        res: dict[str, list[float]] = {"centre": [], "refined": [], "refined_on_drone": [], "raw_cue": [],
+                                       "crb": [], "n": []}
         for b in range(len(edges) - 1):
             sel = ok & (idx == b)
             res["centre"].append(float(np.median(x[sel])) if sel.any() else float("nan"))
             res["refined"].append(float(np.mean(np.abs(ze[sel] - zt[sel]))) if sel.any() else float("nan"))
+            st = sel & target
+            res["refined_on_drone"].append(float(np.mean(np.abs(ze[st] - zt[st]))) if st.any() else float("nan"))
             sc = sel & np.isfinite(zc)
             res["raw_cue"].append(float(np.mean(np.abs(zc[sc] - zt[sc]))) if sc.any() else float("nan"))
             # One-frame CRB of Z = f H / h with σ_h noise: σ_Z = Z σ_h / h; E|error| = σ √(2/π).
@@ -150,7 +156,8 @@ def distance(runs: list[SequenceRun], out: Path) -> str:
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for ax, res, label in ((axes[0], by_z, "true range Z (m)"), (axes[1], by_h, "true box height (px)")):
         ax.plot(res["centre"], res["raw_cue"], "o-", label="raw cue f·H/h")
-        ax.plot(res["centre"], res["refined"], "s-", label="refined (box model + RTS)")
+        ax.plot(res["centre"], res["refined"], "s-", label="refined (box model + RTS), all frames")
+        ax.plot(res["centre"], res["refined_on_drone"], "^-", label="refined, frames whose box is on the drone")
         ax.plot(res["centre"], res["crb"], "k--", label=f"one-frame CRB (σ_h = {sigma_h:.1f} px)")
         ax.set_xlabel(label)
         ax.set_ylabel("mean |Z error| (m)")
@@ -161,13 +168,13 @@ def distance(runs: list[SequenceRun], out: Path) -> str:
     fig.tight_layout()
     fig.savefig(out / "study_distance.png", dpi=120)
     plt.close(fig)
-    text = [f"depth error by range and by box height (σ_h of fused box heights = {sigma_h:.2f} px)",
-            f"{'Z bin (m)':>10s} {'raw cue':>8s} {'refined':>8s} {'CRB 1-fr':>8s} {'frames':>7s}"]
-    text += [f"{c:10.1f} {a:8.2f} {b:8.2f} {d:8.2f} {n:7d}" for c, a, b, d, n in
-             zip(by_z["centre"], by_z["raw_cue"], by_z["refined"], by_z["crb"], by_z["n"], strict=True)]
-    text += [f"{'h bin (px)':>10s} {'raw cue':>8s} {'refined':>8s} {'CRB 1-fr':>8s} {'frames':>7s}"]
-    text += [f"{c:10.1f} {a:8.2f} {b:8.2f} {d:8.2f} {n:7d}" for c, a, b, d, n in
-             zip(by_h["centre"], by_h["raw_cue"], by_h["refined"], by_h["crb"], by_h["n"], strict=True)]
+    text = [f"depth error by range and by box height (σ_h of fused box heights on the drone, robust = "
+            f"{sigma_h:.2f} px; boxes on the drone in {target[ok].mean():.0%} of frames)"]
+    for label, res in (("Z bin (m)", by_z), ("h bin (px)", by_h)):
+        text.append(f"{label:>10s} {'raw cue':>8s} {'refined':>8s} {'on drone':>8s} {'CRB 1-fr':>8s} {'frames':>7s}")
+        text += [f"{c:10.1f} {a:8.2f} {b:8.2f} {e:8.2f} {d:8.2f} {n:7d}" for c, a, b, e, d, n in
+                 zip(res["centre"], res["raw_cue"], res["refined"], res["refined_on_drone"], res["crb"], res["n"],
+                     strict=True)]
     return _save(out, "distance", {"sigma_h_px": sigma_h, "by_range": by_z, "by_box_height": by_h}, "\n".join(text))
 
 
@@ -184,7 +191,7 @@ def _bar(rows: dict[str, dict[str, Any]], path: Path, title: str, key: str) -> N
         ax.text(rows[n][key], i, f" {rows[n][key]:.2f}", va="center", fontsize=8)
     ax.invert_yaxis()
     ax.set_title(title)
-    ax.set_xlabel(key.replace("_m", " (m)"))
+    ax.set_xlabel({"e3d_mean_m": "mean 3D error (m)", "D_z_m": "mean |Z error|, D_z (m)"}.get(key, key))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

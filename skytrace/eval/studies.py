@@ -31,12 +31,14 @@ def _rows(runs: list[SequenceRun], methods: list[Method]) -> dict[str, dict[str,
     return {m.name: aggregate([score_method(r, m) for r in runs]) for m in methods}
 
 
-def _fmt(rows: dict[str, dict[str, Any]], title: str, extra: str = "box_rate") -> str:
-    head = f"{'':36s} {'D_x':>6s} {'D_y':>6s} {'D_z':>6s} {'e3D':>6s} {'RMSE':>6s} {extra:>9s}"
+def _fmt(rows: dict[str, dict[str, Any]], title: str) -> str:
+    """Errors in metres; boxes: share of frames with the drone visible that got a box; on drone: share
+    of those boxes whose centre lies inside the true box (the rest are on birds, clouds, insects)."""
+    head = f"{'':36s} {'D_x':>6s} {'D_y':>6s} {'D_z':>6s} {'e3D':>6s} {'RMSE':>6s} {'boxes':>6s} {'on drone':>8s}"
     out = [title, head]
     for name, r in rows.items():
         out.append(f"{name:36s} {r['D_x_m']:6.2f} {r['D_y_m']:6.2f} {r['D_z_m']:6.2f} {r['e3d_mean_m']:6.2f} "
-                   f"{r['e3d_rmse_m']:6.2f} {r[extra]:9.2f}")
+                   f"{r['e3d_rmse_m']:6.2f} {r['box_rate']:6.2f} {r['on_target_rate']:8.2f}")
     return "\n".join(out)
 
 

@@ -270,12 +270,16 @@ _ERR_KEYS = ("D_x_m", "D_y_m", "D_z_m", "e3d_mean_m", "e3d_rmse_m", "e3d_paper_m
 def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Frame-weighted means of the per-sequence errors (RMSE and paper MSE pooled correctly)."""
     w = np.array([r["frames_scored"] for r in rows], float)
-    if w.sum() == 0:
-        return {k: float("nan") for k in (*_ERR_KEYS, "fps_trajectory", "fps_end_to_end")} | {"frames_scored": 0}
+    if w.sum() == 0:  # the drone was never found: every column present, none made up
+        nan = float("nan")
+        return {k: nan for k in (*_ERR_KEYS, "depth_rel", "mean_range_m", "fps_trajectory", "fps_end_to_end")} | {
+            "frames_scored": 0, "accuracy": "n/a",
+            "box_rate": float(np.mean([r.get("box_rate", 0.0) for r in rows])) if rows else 0.0,
+            "on_target_rate": 0.0}
     out: dict[str, Any] = {}
     for k in ("D_x_m", "D_y_m", "D_z_m", "e3d_mean_m", "e3d_paper_m2", "depth_rel", "mean_range_m", "box_rate",
               "on_target_rate"):
-        v = np.array([r[k] for r in rows], float)
+        v = np.array([r.get(k, np.nan) for r in rows], float)
         ok = np.isfinite(v) & (w > 0)
         out[k] = float((v[ok] * w[ok]).sum() / w[ok].sum()) if ok.any() else float("nan")
     out["e3d_rmse_m"] = float(np.sqrt(out["e3d_paper_m2"]))  # RMSE² is the mean squared norm

@@ -277,11 +277,13 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "box_rate": float(np.mean([r.get("box_rate", 0.0) for r in rows])) if rows else 0.0,
             "on_target_rate": 0.0}
     out: dict[str, Any] = {}
+    frames_w = np.array([r["frames"] for r in rows], float)
     for k in ("D_x_m", "D_y_m", "D_z_m", "e3d_mean_m", "e3d_paper_m2", "depth_rel", "mean_range_m", "box_rate",
               "on_target_rate"):
         v = np.array([r.get(k, np.nan) for r in rows], float)
-        ok = np.isfinite(v) & (w > 0)
-        out[k] = float((v[ok] * w[ok]).sum() / w[ok].sum()) if ok.any() else float("nan")
+        wk = frames_w if k in ("box_rate", "on_target_rate") else w  # detection rates: per frame of video
+        ok = np.isfinite(v) & (wk > 0)
+        out[k] = float((v[ok] * wk[ok]).sum() / wk[ok].sum()) if ok.any() else float("nan")
     out["e3d_rmse_m"] = float(np.sqrt(out["e3d_paper_m2"]))  # RMSE² is the mean squared norm
     frames = sum(r["frames"] for r in rows)
     traj = sum(r["frames"] / r["fps_trajectory"] for r in rows)

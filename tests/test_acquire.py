@@ -269,3 +269,20 @@ def test_rotated_and_tiny_videos_are_handled(tmp_path):
     write_video(tmp_path / "rot.mp4", [sky] * 10, rotation_deg=90)
     bursts = list(sample_bursts(tmp_path / "rot.mp4", 2.0))
     assert bursts and bursts[0].frames[0].image.shape[:2] == (128, 96)
+
+
+def test_edge_sharpness_separates_hard_edges_from_soft_clouds():
+    import cv2
+
+    from skytrace.models.scorers import OfflineScorerConfig, edge_sharpness
+
+    sky = np.full((120, 160), 170, np.uint8)
+    drone = sky.copy()
+    drone[50:58, 60:76] = 60  # a dark, hard-edged body
+    cloud = sky.astype(np.float32)
+    cloud[45:65, 55:80] += 50
+    cloud = cv2.GaussianBlur(cloud, (0, 0), 3.0).clip(0, 255).astype(np.uint8)  # a soft puff
+    box = np.array([58.0, 48.0, 78.0, 60.0])
+    threshold = OfflineScorerConfig().min_sharpness
+    assert edge_sharpness(drone, box) >= threshold > edge_sharpness(cloud, np.array([55.0, 45.0, 80.0, 65.0]))
+    assert edge_sharpness(sky, box) == 0.0  # no contrast, no object

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from skytrace.eval.metrics import trajectory_errors
+from skytrace.eval.metrics import center_in_box, trajectory_errors
 from skytrace.eval.synth import GroundTruth, SceneConfig, load_truth, render, save_mmaud
 from skytrace.geometry.camera import from_hfov
 from skytrace.label import drones
@@ -257,10 +257,7 @@ def score_method(run: SequenceRun, method: Method) -> dict[str, Any]:
 
 def _on_target(track, truth_xyxy: np.ndarray) -> np.ndarray:  # type: ignore[no-untyped-def]
     """(T,) the fused box's centre lies inside the true box (the experts found the drone, not a bird)."""
-    c = (track.xyxy_px[:, :2] + track.xyxy_px[:, 2:]) / 2
-    with np.errstate(invalid="ignore"):
-        return (track.measured & (c[:, 0] >= truth_xyxy[:, 0]) & (c[:, 0] <= truth_xyxy[:, 2])
-                & (c[:, 1] >= truth_xyxy[:, 1]) & (c[:, 1] <= truth_xyxy[:, 3]))
+    return track.measured & center_in_box((track.xyxy_px[:, :2] + track.xyxy_px[:, 2:]) / 2, truth_xyxy)
 
 
 _ARRAYS = ("z_est", "z_cue", "h_est", "on_target")

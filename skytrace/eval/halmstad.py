@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from skytrace.eval.metrics import center_in_box
 from skytrace.run.label import LabelConfig, label_video
 from skytrace.types import SkytraceError
 
@@ -68,8 +69,7 @@ def score_clip(root: Path, meta: dict[str, str], config: LabelConfig) -> ClipSco
     inside = np.zeros(len(t2), bool)
     both = labelled & fused
     if both.any():
-        c, b = centers[both], labels[both]
-        inside[both] = (c[:, 0] >= b[:, 0]) & (c[:, 0] <= b[:, 2]) & (c[:, 1] >= b[:, 1]) & (c[:, 1] <= b[:, 3])
+        inside[both] = center_in_box(centers[both], labels[both])
     lc = (labels[:, :2] + labels[:, 2:]) / 2
     err = np.linalg.norm(centers - lc, axis=1)
     fb = t2.xyxy_px

@@ -60,11 +60,16 @@ def clip_accuracy(predicted: Sequence[str], truth: Sequence[str], clip_frames: i
     return correct / total if total else float("nan")
 
 
+def center_in_box(centers_px: np.ndarray, boxes_xyxy_px: np.ndarray) -> np.ndarray:
+    """(N,) whether centre n (N, 2) lies inside box n (N, 4), pixels; False where either is NaN."""
+    c, b = np.asarray(centers_px, float), np.asarray(boxes_xyxy_px, float)
+    with np.errstate(invalid="ignore"):
+        return (c[:, 0] >= b[:, 0]) & (c[:, 0] <= b[:, 2]) & (c[:, 1] >= b[:, 1]) & (c[:, 1] <= b[:, 3])
+
+
 def center_in_box_rate(centers_px: np.ndarray, boxes_xyxy_px: np.ndarray) -> float:
     """Fraction of rows whose centre (N, 2) lies inside the box (N, 4); NaN rows left out."""
     ok = np.all(np.isfinite(centers_px), axis=1) & np.all(np.isfinite(boxes_xyxy_px), axis=1)
     if not ok.any():
         return float("nan")
-    c, b = centers_px[ok], boxes_xyxy_px[ok]
-    inside = (c[:, 0] >= b[:, 0]) & (c[:, 0] <= b[:, 2]) & (c[:, 1] >= b[:, 1]) & (c[:, 1] <= b[:, 3])
-    return float(inside.mean())
+    return float(center_in_box(centers_px[ok], boxes_xyxy_px[ok]).mean())

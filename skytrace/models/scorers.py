@@ -142,7 +142,8 @@ class OfflineScorer:
             if history and not 0 < burst.t_s - history[-1][0] <= cfg.max_gap_s:
                 history, track = [], None  # a gap (a seek, a dropped sample): start over
             as_frame = type(frame)
-            one = [as_frame(frame.index, frame.t_s, gray)]
+            current = as_frame(frame.index, frame.t_s, gray)
+            one = [current]
             sky_dets = next(iter(sky.detect(one, NoConsensus())))
             if sky_large is not None:  # close, large drones (> 60 px) in a second, coarse pass
                 large = next(iter(sky_large.detect(one, NoConsensus())))
@@ -152,7 +153,7 @@ class OfflineScorer:
             if len(history) == cfg.history_samples:
                 motion = MotionExpert(MotionConfig(lags_frames=lags, clutter_shift_px=cfg.clutter_shift_px,
                                                    max_blobs=cfg.max_blobs))
-                seq = [as_frame(frame.index, t, g) for t, g, _ in history] + [as_frame(frame.index, frame.t_s, gray)]
+                seq = [as_frame(frame.index, t, g) for t, g, _ in history] + [current]
                 motion_dets = list(motion.detect(seq, NoConsensus()))[-1]
             agreed = _agreement(sky_dets, motion_dets, gray, cfg)
             fired = [len(sky_dets) > 0, motion_dets is not None and len(motion_dets) > 0]

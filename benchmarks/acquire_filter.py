@@ -26,11 +26,24 @@ from skytrace.eval import filter_bench
 from skytrace.run.acquire import AcquireConfig, acquire
 
 HALMSTAD = Path(__file__).resolve().parents[2] / "shared" / "data" / "halmstad"
-COUNTS = {"good": 12, "pan": 6, "shake": 6, "fpv": 6, "no-drone": 7, "too-small": 7}  # 44 clips, 12 good
+COUNTS = {
+    "good": 12,
+    "pan": 6,
+    "shake": 6,
+    "fpv": 6,
+    "no-drone": 7,
+    "too-small": 7,
+}  # 44 clips, 12 good
 
 # Table II of the paper: 200 audited clips (50 good); clips retained after each criterion.
-PAPER_TABLE_II = {"truth": (130, 50), "CLIP (ViT-B/32)": (65, 25), "OpenCLIP (ViT-B/32)": (60, 21),
-                  "SigLIP (ViT-B/32)": (63, 23), "EVA-CLIP (ViT-B/32)": (67, 27), "MetaCLIP (ViT-B/32)": (64, 26)}
+PAPER_TABLE_II = {
+    "truth": (130, 50),
+    "CLIP (ViT-B/32)": (65, 25),
+    "OpenCLIP (ViT-B/32)": (60, 21),
+    "SigLIP (ViT-B/32)": (63, 23),
+    "EVA-CLIP (ViT-B/32)": (67, 27),
+    "MetaCLIP (ViT-B/32)": (64, 26),
+}
 
 
 def decisions_of(dataset: Path) -> dict[str, dict]:
@@ -41,9 +54,13 @@ def decisions_of(dataset: Path) -> dict[str, dict]:
             d = cat.decision(v.id)
             scores = cat.scores(v.id)
             clips = [c for c in cat.clips(v.id) if c["state"] in ("cut", "labelled")]
-            out[name] = {"decision": d["decision"] if d else "failed", "reason": (d or {}).get("reason", v.reason),
-                         "kept": sum(s["kept"] for s in scores), "samples": len(scores),
-                         "clips": [(c["start_s"], c["end_s"]) for c in clips]}
+            out[name] = {
+                "decision": d["decision"] if d else "failed",
+                "reason": (d or {}).get("reason", v.reason),
+                "kept": sum(s["kept"] for s in scores),
+                "samples": len(scores),
+                "clips": [(c["start_s"], c["end_s"]) for c in clips],
+            }
     return out
 
 
@@ -57,13 +74,18 @@ def run_acquire(folder: Path, dataset: Path) -> float:
 def rendered_suite(work: Path, seed: int) -> dict:
     clips = filter_bench.plan(COUNTS, seed)
     t = time.perf_counter()
-    filter_bench.render_suite(work / "clips", clips,
-                              progress=lambda d, n: print(f"  rendered {d}/{n}", end="\r", flush=True))
+    filter_bench.render_suite(
+        work / "clips",
+        clips,
+        progress=lambda d, n: print(f"  rendered {d}/{n}", end="\r", flush=True),
+    )
     print(f"rendered {len(clips)} clips in {time.perf_counter() - t:.0f} s (cached when unchanged)")
     seconds = run_acquire(work / "clips", work / "dataset")
     res = filter_bench.score(clips, decisions_of(work / "dataset"))
-    print(f"\nfilter on {len(clips)} rendered clips ({res.good_truth} good), {seconds:.1f} s "
-          f"({seconds / len(clips):.2f} s per 8 s clip):")
+    print(
+        f"\nfilter on {len(clips)} rendered clips ({res.good_truth} good), {seconds:.1f} s "
+        f"({seconds / len(clips):.2f} s per 8 s clip):"
+    )
     print(f"  precision {res.precision:.3f}  recall {res.recall:.3f}   (goal: both >= 0.9)")
     print("\n  category    accept  reject  failed")
     for cat, row in res.confusion.items():
@@ -78,11 +100,22 @@ def rendered_suite(work: Path, seed: int) -> dict:
     if wrong:
         print("\n  mistakes:")
         for r in wrong:
-            print(f"    {r['clip']:<14} {r['decision']:<7} kept {r['kept']:>2}/{r['samples']:<3} {r['reason']}")
-    return {"seed": seed, "counts": COUNTS, "precision": res.precision, "recall": res.recall,
-            "visible_truth": res.visible_truth, "visible_passed": res.visible_passed,
-            "good_truth": res.good_truth, "accepted": res.accepted, "confusion": res.confusion,
-            "seconds": seconds, "per_clip": res.per_clip}
+            print(
+                f"    {r['clip']:<14} {r['decision']:<7} kept {r['kept']:>2}/{r['samples']:<3} {r['reason']}"
+            )
+    return {
+        "seed": seed,
+        "counts": COUNTS,
+        "precision": res.precision,
+        "recall": res.recall,
+        "visible_truth": res.visible_truth,
+        "visible_passed": res.visible_passed,
+        "good_truth": res.good_truth,
+        "accepted": res.accepted,
+        "confusion": res.confusion,
+        "seconds": seconds,
+        "per_clip": res.per_clip,
+    }
 
 
 def halmstad(work: Path) -> dict:
@@ -93,8 +126,11 @@ def halmstad(work: Path) -> dict:
     table: dict[str, dict[str, int]] = {}
     for clip, d in decisions.items():
         m = meta[clip]
-        key = m["class"] + (" (moving camera)" if clip in ("V_DRONE_005", "V_DRONE_043") else "") + \
-            (" IR" if m["sensor"] == "IR" else "")
+        key = (
+            m["class"]
+            + (" (moving camera)" if clip in ("V_DRONE_005", "V_DRONE_043") else "")
+            + (" IR" if m["sensor"] == "IR" else "")
+        )
         row = table.setdefault(key, {"accept": 0, "reject": 0, "failed": 0})
         row[d["decision"] if d["decision"] in row else "failed"] += 1
     print(f"\nHalmstad, {len(decisions)} real clips, {seconds:.1f} s:")
@@ -106,8 +142,10 @@ def halmstad(work: Path) -> dict:
     for clip in sorted(decisions):
         d = decisions[clip]
         segs = ", ".join(f"{a:.1f}-{b:.1f} s" for a, b in d["clips"]) or "-"
-        print(f"    {clip:<18} {meta[clip]['class']:<10} {meta[clip]['distance_bin']:<8} {d['decision']:<7} "
-              f"kept {d['kept']:>2}/{d['samples']:<3} clips {segs}  | {d['reason']}")
+        print(
+            f"    {clip:<18} {meta[clip]['class']:<10} {meta[clip]['distance_bin']:<8} {d['decision']:<7} "
+            f"kept {d['kept']:>2}/{d['samples']:<3} clips {segs}  | {d['reason']}"
+        )
     return {"seconds": seconds, "confusion": table, "per_clip": decisions}
 
 

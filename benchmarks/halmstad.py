@@ -1,6 +1,6 @@
 """Score `label` on real ground-to-sky clips (Halmstad layout) against hand-drawn boxes.
 
-    python benchmarks/halmstad.py [--root ../shared/data/halmstad] [--json out.json]
+python benchmarks/halmstad.py [--root ../shared/data/halmstad] [--json out.json]
 """
 
 from __future__ import annotations
@@ -22,16 +22,26 @@ def main() -> None:
     args = ap.parse_args()
     rows = read_clips(args.root)
     scores = [score_clip(args.root, r, LabelConfig()) for r in rows]
-    print(f"{'clip':18s} {'class':10s} {'bin':8s} {'in-box':>7s} {'med px':>7s} {'false':>6s} {'boxes':>6s} {'fps':>6s} {'Z med':>6s}")
+    print(
+        f"{'clip':18s} {'class':10s} {'bin':8s} {'in-box':>7s} {'med px':>7s} {'false':>6s} {'boxes':>6s} {'fps':>6s} {'Z med':>6s}"
+    )
     for s in scores:
-        print(f"{s.clip:18s} {s.cls:10s} {s.distance_bin:8s} {s.center_in_box:7.3f} {s.median_center_error_px:7.1f} "
-              f"{s.false_box_rate:6.3f} {s.fused_frames / s.frames:6.0%} {s.fps:6.1f} {s.median_depth_m:6.1f}")
-    static = [s for s in scores if s.clip in {r['clip'] for r in static_drone_clips(rows)}]
+        print(
+            f"{s.clip:18s} {s.cls:10s} {s.distance_bin:8s} {s.center_in_box:7.3f} {s.median_center_error_px:7.1f} "
+            f"{s.false_box_rate:6.3f} {s.fused_frames / s.frames:6.0%} {s.fps:6.1f} {s.median_depth_m:6.1f}"
+        )
+    static = [s for s in scores if s.clip in {r["clip"] for r in static_drone_clips(rows)}]
     tot = overall(static)
-    print(f"static drone clips ({len(static)}): centre in box {tot['center_in_box']:.3f} (goal >= 0.9), "
-          f"median centre error {tot['median_center_error_px']:.1f} px, false boxes {tot['false_box_rate']:.3f} (goal <= 0.05)")
+    print(
+        f"static drone clips ({len(static)}): centre in box {tot['center_in_box']:.3f} (goal >= 0.9), "
+        f"median centre error {tot['median_center_error_px']:.1f} px, false boxes {tot['false_box_rate']:.3f} (goal <= 0.05)"
+    )
     if args.json:
-        args.json.write_text(json.dumps({"clips": [asdict(s) for s in scores], "static_drone_overall": tot}, indent=2))
+        args.json.write_text(
+            json.dumps(
+                {"clips": [asdict(s) for s in scores], "static_drone_overall": tot}, indent=2
+            )
+        )
 
 
 if __name__ == "__main__":

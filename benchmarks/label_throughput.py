@@ -34,8 +34,9 @@ print(json.dumps({"frames": n, "seconds": dt, "fps": n / dt,
 
 
 def measure(mode: str, path: Path) -> dict[str, float]:
-    out = subprocess.run([sys.executable, "-c", CHILD, mode, str(path)], capture_output=True, text=True,
-                         check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", CHILD, mode, str(path)], capture_output=True, text=True, check=True
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -55,10 +56,14 @@ def main() -> None:
             print(f"rendering {seconds:.0f} s clip -> {clip}", flush=True)
             render(clip, SceneConfig(duration_s=seconds, seed=3))
         dec, lab = measure("decode", clip), measure("label", clip)
-        rows.append({"clip_s": seconds, "decode": dec, "label": lab, "ratio": lab["fps"] / dec["fps"]})
-        print(f"{seconds:6.0f} s clip: decode {dec['fps']:7.1f} fps ({dec['peak_rss_mb']:.0f} MB)  "
-              f"label {lab['fps']:6.1f} fps ({lab['peak_rss_mb']:.0f} MB)  label/decode {lab['fps'] / dec['fps']:.3f}",
-              flush=True)
+        rows.append(
+            {"clip_s": seconds, "decode": dec, "label": lab, "ratio": lab["fps"] / dec["fps"]}
+        )
+        print(
+            f"{seconds:6.0f} s clip: decode {dec['fps']:7.1f} fps ({dec['peak_rss_mb']:.0f} MB)  "
+            f"label {lab['fps']:6.1f} fps ({lab['peak_rss_mb']:.0f} MB)  label/decode {lab['fps'] / dec['fps']:.3f}",
+            flush=True,
+        )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))
 

@@ -13,8 +13,11 @@ import typer
 
 from skytrace.types import SkytraceError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="Turn videos of flying drones into 3D trajectories and drone-type labels.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Turn videos of flying drones into 3D trajectories and drone-type labels.",
+)
 
 
 def _fail(message: str) -> None:
@@ -26,13 +29,25 @@ def _fail(message: str) -> None:
 def label(
     video: Path = typer.Argument(..., help="Video file (any container/codec FFmpeg reads)."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder."),
-    drone_class: str | None = typer.Option(None, "--drone-class", help="Drone type slug (see 'skytrace drones')."),
-    intrinsics: str | None = typer.Option(None, "--intrinsics", help="fx,fy,cx,cy in pixels, or a JSON file."),
-    hfov: float | None = typer.Option(None, "--hfov", help="Horizontal field of view prior in degrees (default 65)."),
+    drone_class: str | None = typer.Option(
+        None, "--drone-class", help="Drone type slug (see 'skytrace drones')."
+    ),
+    intrinsics: str | None = typer.Option(
+        None, "--intrinsics", help="fx,fy,cx,cy in pixels, or a JSON file."
+    ),
+    hfov: float | None = typer.Option(
+        None, "--hfov", help="Horizontal field of view prior in degrees (default 65)."
+    ),
     refine_method: str = typer.Option("rts", "--refine", help="ekf | rts | none"),
-    observation: str = typer.Option("box", "--observation", help="box (w,h from 3D shape) | paper (h only) | width"),
-    camera_pitch: float = typer.Option(0.0, "--camera-pitch", help="Camera tilt above the horizon, degrees."),
-    experts: str = typer.Option("motion,sky-contrast,tracker", "--experts", help="Comma-separated expert names."),
+    observation: str = typer.Option(
+        "box", "--observation", help="box (w,h from 3D shape) | paper (h only) | width"
+    ),
+    camera_pitch: float = typer.Option(
+        0.0, "--camera-pitch", help="Camera tilt above the horizon, degrees."
+    ),
+    experts: str = typer.Option(
+        "motion,sky-contrast,tracker", "--experts", help="Comma-separated expert names."
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Label one video: per-frame box and 3D trajectory (trajectory.csv/.parquet, label.json)."""
@@ -45,21 +60,31 @@ def label(
         _fail(f"--observation must be box, paper or width, got {observation!r}")
     given, file = (None, None)
     if intrinsics:
-        (file, given) = (intrinsics, None) if Path(intrinsics).suffix == ".json" else (None, intrinsics)
+        (file, given) = (
+            (intrinsics, None) if Path(intrinsics).suffix == ".json" else (None, intrinsics)
+        )
     cfg = LabelConfig(
         experts=tuple(e.strip() for e in experts.split(",") if e.strip()),
-        drone_class=drone_class, intrinsics=given, intrinsics_file=file, hfov_deg=hfov,
-        refine=RefineConfig(method=refine_method,  # type: ignore[arg-type]
-                            observation=observation, camera_pitch_deg=camera_pitch),  # type: ignore[arg-type]
+        drone_class=drone_class,
+        intrinsics=given,
+        intrinsics_file=file,
+        hfov_deg=hfov,
+        refine=RefineConfig(
+            method=refine_method,  # type: ignore[arg-type]
+            observation=observation,
+            camera_pitch_deg=camera_pitch,
+        ),  # type: ignore[arg-type]
     )
     with _progress(quiet, f"labelling {video.name}") as progress:
         result = label_video(video, cfg, progress=progress)
     paths = write_outputs(result, cfg, out)
     n, found = result.frames, int(result.track2d.measured.sum())
     if not quiet:
-        typer.echo(f"{video.name}: {n} frames, box in {found} ({found / max(n, 1):.0%}), "
-                   f"{n / max(result.seconds['total'], 1e-9):.1f} frames/s; intrinsics from "
-                   f"{result.intrinsics.source}, class {result.label.drone_class} ({result.label.source})")
+        typer.echo(
+            f"{video.name}: {n} frames, box in {found} ({found / max(n, 1):.0%}), "
+            f"{n / max(result.seconds['total'], 1e-9):.1f} frames/s; intrinsics from "
+            f"{result.intrinsics.source}, class {result.label.drone_class} ({result.label.source})"
+        )
         for p in paths.values():
             typer.echo(f"  wrote {p}")
 
@@ -76,8 +101,15 @@ def drones() -> None:
     for col in ("slug", "name", "length", "width", "height", "diagonal", "prop"):
         table.add_column(col)
     for d in catalog.catalog():
-        table.add_row(d.slug, d.name, f"{d.length_m:.3f}", f"{d.width_m:.3f}", f"{d.height_m:.3f}",
-                      f"{d.diagonal_m:.3f}", f"{d.prop_m:.3f}")
+        table.add_row(
+            d.slug,
+            d.name,
+            f"{d.length_m:.3f}",
+            f"{d.width_m:.3f}",
+            f"{d.height_m:.3f}",
+            f"{d.diagonal_m:.3f}",
+            f"{d.prop_m:.3f}",
+        )
     Console().print(table)
 
 
@@ -98,14 +130,26 @@ def render(
     from skytrace.label import drones as catalog
 
     catalog.get(drone)
-    do_render(out, SceneConfig(drone=drone, duration_s=duration, seed=seed, width_px=width,
-                               height_px=height, min_range_m=min_range, max_range_m=max_range))
+    do_render(
+        out,
+        SceneConfig(
+            drone=drone,
+            duration_s=duration,
+            seed=seed,
+            width_px=width,
+            height_px=height,
+            min_range_m=min_range,
+            max_range_m=max_range,
+        ),
+    )
     typer.echo(f"wrote {out} and its ground truth")
 
 
 @app.command()
-def demo(out: Path = typer.Option(Path("demo_out"), "--out"),
-         duration: float = typer.Option(10.0, "--duration")) -> None:
+def demo(
+    out: Path = typer.Option(Path("demo_out"), "--out"),
+    duration: float = typer.Option(10.0, "--duration"),
+) -> None:
     """Render a Mavic 3 clip with known truth, label it, print its errors (offline, no GPU)."""
     from skytrace.eval.demo import run_demo
 
@@ -114,29 +158,67 @@ def demo(out: Path = typer.Option(Path("demo_out"), "--out"),
 
 @app.command()
 def acquire(
-    out: Path = typer.Option(..., "--out", "-o", help="Dataset folder (created; re-run to resume)."),
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="Dataset folder (created; re-run to resume)."
+    ),
     folder: list[Path] = typer.Option([], "--folder", help="A folder of videos (repeatable)."),
-    urls: list[Path] = typer.Option([], "--urls", help="A file with one URL per line (any yt-dlp site)."),
-    topic: str | None = typer.Option(None, "--topic", "--query", help="What to search for, e.g. 'DJI Mavic 3'."),
-    platform: str | None = typer.Option(None, "--platform", help="youtube | bilibili (with --topic)."),
-    target_seconds: float | None = typer.Option(None, "--target-seconds", help="Stop searching once this many accepted seconds are cut."),
+    urls: list[Path] = typer.Option(
+        [], "--urls", help="A file with one URL per line (any yt-dlp site)."
+    ),
+    topic: str | None = typer.Option(
+        None, "--topic", "--query", help="What to search for, e.g. 'DJI Mavic 3'."
+    ),
+    platform: str | None = typer.Option(
+        None, "--platform", help="youtube | bilibili (with --topic)."
+    ),
+    target_seconds: float | None = typer.Option(
+        None, "--target-seconds", help="Stop searching once this many accepted seconds are cut."
+    ),
     max_rounds: int = typer.Option(5, "--max-rounds", help="Query rounds of the search agent."),
     per_query: int = typer.Option(10, "--per-query", help="Search results taken per query."),
-    max_duration: float = typer.Option(1800.0, "--max-duration", help="Skip videos longer than this (s)."),
-    max_filesize: float = typer.Option(2000.0, "--max-filesize", help="Skip downloads larger than this (MB)."),
-    max_height: int = typer.Option(2160, "--max-height", help="Download at most this resolution (px)."),
-    min_height: int = typer.Option(240, "--min-height", help="Reject videos smaller than this (px)."),
-    min_clip: float = typer.Option(3.0, "--min-clip", help="Shortest static-view clip to keep (s)."),
+    max_duration: float = typer.Option(
+        1800.0, "--max-duration", help="Skip videos longer than this (s)."
+    ),
+    max_filesize: float = typer.Option(
+        2000.0, "--max-filesize", help="Skip downloads larger than this (MB)."
+    ),
+    max_height: int = typer.Option(
+        2160, "--max-height", help="Download at most this resolution (px)."
+    ),
+    min_height: int = typer.Option(
+        240, "--min-height", help="Reject videos smaller than this (px)."
+    ),
+    min_clip: float = typer.Option(
+        3.0, "--min-clip", help="Shortest static-view clip to keep (s)."
+    ),
     scorer: str = typer.Option("offline", "--scorer", help="offline | clip | open-clip"),
-    scorer_model: str | None = typer.Option(None, "--scorer-model", help="Model id or folder for clip/open-clip."),
-    chat_model: str | None = typer.Option(None, "--chat-model", help="Chat model deciding accept/reject and proposing queries (offline rules if unset)."),
-    chat_base_url: str | None = typer.Option(None, "--chat-base-url", help="OpenAI-compatible endpoint, e.g. http://localhost:11434/v1."),
-    chat_key_env: str = typer.Option("OPENAI_API_KEY", "--chat-key-env", help="Environment variable holding the API key."),
+    scorer_model: str | None = typer.Option(
+        None, "--scorer-model", help="Model id or folder for clip/open-clip."
+    ),
+    chat_model: str | None = typer.Option(
+        None,
+        "--chat-model",
+        help="Chat model deciding accept/reject and proposing queries (offline rules if unset).",
+    ),
+    chat_base_url: str | None = typer.Option(
+        None, "--chat-base-url", help="OpenAI-compatible endpoint, e.g. http://localhost:11434/v1."
+    ),
+    chat_key_env: str = typer.Option(
+        "OPENAI_API_KEY", "--chat-key-env", help="Environment variable holding the API key."
+    ),
     sleep: float = typer.Option(2.0, "--sleep", help="Seconds between downloads (politeness)."),
-    retries: int = typer.Option(3, "--retries", help="Retries for transient download errors, with backoff."),
-    label_clips: bool = typer.Option(False, "--label", help="Label every accepted clip (skytrace label)."),
-    drone_class: str | None = typer.Option(None, "--drone-class", help="With --label: the drone type of every clip, if known."),
-    camera_pitch: float = typer.Option(0.0, "--camera-pitch", help="With --label: camera tilt above the horizon, degrees."),
+    retries: int = typer.Option(
+        3, "--retries", help="Retries for transient download errors, with backoff."
+    ),
+    label_clips: bool = typer.Option(
+        False, "--label", help="Label every accepted clip (skytrace label)."
+    ),
+    drone_class: str | None = typer.Option(
+        None, "--drone-class", help="With --label: the drone type of every clip, if known."
+    ),
+    camera_pitch: float = typer.Option(
+        0.0, "--camera-pitch", help="With --label: camera tilt above the horizon, degrees."
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Find drone videos, keep the static-view segments with a visible drone, cut them into clips."""
@@ -147,12 +229,25 @@ def acquire(
     from skytrace.run.acquire import acquire as run_acquire
 
     if not (folder or urls or topic):
-        _fail("say where videos come from: --folder DIR, --urls FILE or --topic TEXT --platform NAME")
-    policy = DownloadPolicy(retries=retries, sleep_between_s=sleep,
-                            limits=DownloadLimits(max_duration_s=max_duration, max_filesize_mb=max_filesize,
-                                                  max_height_px=max_height, min_height_px=min_height))
+        _fail(
+            "say where videos come from: --folder DIR, --urls FILE or --topic TEXT --platform NAME"
+        )
+    policy = DownloadPolicy(
+        retries=retries,
+        sleep_between_s=sleep,
+        limits=DownloadLimits(
+            max_duration_s=max_duration,
+            max_filesize_mb=max_filesize,
+            max_height_px=max_height,
+            min_height_px=min_height,
+        ),
+    )
     options = (("model", scorer_model),) if scorer_model else ()
-    chat = ChatConfig(model=chat_model, base_url=chat_base_url, api_key_env=chat_key_env) if chat_model else None
+    chat = (
+        ChatConfig(model=chat_model, base_url=chat_base_url, api_key_env=chat_key_env)
+        if chat_model
+        else None
+    )
     label_cfg = None
     if drone_class or camera_pitch:
         from skytrace.label import drones as catalog
@@ -161,20 +256,35 @@ def acquire(
 
         if drone_class:
             catalog.get(drone_class)
-        label_cfg = LabelConfig(drone_class=drone_class, refine=RefineConfig(camera_pitch_deg=camera_pitch))
-    cfg = AcquireConfig(filter=FilterConfig(min_clip_s=min_clip), policy=policy, scorer=scorer,
-                        scorer_options=options, chat=chat, target_seconds=target_seconds,
-                        max_rounds=max_rounds, per_query=per_query, label=label_clips, label_config=label_cfg)
+        label_cfg = LabelConfig(
+            drone_class=drone_class, refine=RefineConfig(camera_pitch_deg=camera_pitch)
+        )
+    cfg = AcquireConfig(
+        filter=FilterConfig(min_clip_s=min_clip),
+        policy=policy,
+        scorer=scorer,
+        scorer_options=options,
+        chat=chat,
+        target_seconds=target_seconds,
+        max_rounds=max_rounds,
+        per_query=per_query,
+        label=label_clips,
+        label_config=label_cfg,
+    )
     sources = [FolderSource(f) for f in folder] + [UrlListSource(u, policy) for u in urls]
     with _progress(quiet, "acquiring") as bar:
+
         def progress(what: str, done: int, total: int) -> None:
             if bar is not None:
                 bar(done, total, what)
+
         report = run_acquire(out, sources, cfg, topic=topic, platform=platform, progress=progress)
     if not quiet:
         counts = ", ".join(f"{k} {v}" for k, v in report.counts.items() if v)
-        typer.echo(f"{out}: {counts or 'empty'}; {report.clips} clip(s), {report.accepted_seconds:.1f} s accepted "
-                   f"({report.new_videos} new video(s)). See: skytrace catalog {out}")
+        typer.echo(
+            f"{out}: {counts or 'empty'}; {report.clips} clip(s), {report.accepted_seconds:.1f} s accepted "
+            f"({report.new_videos} new video(s)). See: skytrace catalog {out}"
+        )
 
 
 @app.command()
@@ -189,7 +299,9 @@ def catalog(
 
     path = dataset / "catalog.sqlite" if dataset.is_dir() else dataset
     if not path.exists():
-        _fail(f"{dataset}: no catalog here (expected {path}); run 'skytrace acquire --out {dataset}' first")
+        _fail(
+            f"{dataset}: no catalog here (expected {path}); run 'skytrace acquire --out {dataset}' first"
+        )
     with Catalog(path) as cat:
         if as_json:
             for row in iter_json_rows(cat):
@@ -200,8 +312,11 @@ def catalog(
 
         console = Console()
         counts = cat.counts()
-        console.print("videos by state: " + ", ".join(f"{k} {v}" for k, v in counts.items() if v)
-                      + f"; accepted clips {cat.accepted_seconds():.1f} s")
+        console.print(
+            "videos by state: "
+            + ", ".join(f"{k} {v}" for k, v in counts.items() if v)
+            + f"; accepted clips {cat.accepted_seconds():.1f} s"
+        )
         failed = cat.videos("failed")
         if failed:
             table = Table(title="failures")
@@ -221,9 +336,16 @@ def catalog(
             scores = d["inputs"].get("scores", {})
             rel, sta = scores.get("relevance"), scores.get("static_confidence")
             clips = [c for c in cat.clips(v.id) if c["state"] in ("cut", "labelled")]
-            table.add_row(str(v.id), _video_name(v), d["decision"], d["decider"] + (" (fallback)" if d["fallback"] else ""),
-                          "" if rel is None else f"{rel:.2f}", "" if sta is None else f"{sta:+.2f}",
-                          f"{len(clips)} / {sum(c['end_s'] - c['start_s'] for c in clips):.1f} s", d["reason"])
+            table.add_row(
+                str(v.id),
+                _video_name(v),
+                d["decision"],
+                d["decider"] + (" (fallback)" if d["fallback"] else ""),
+                "" if rel is None else f"{rel:.2f}",
+                "" if sta is None else f"{sta:+.2f}",
+                f"{len(clips)} / {sum(c['end_s'] - c['start_s'] for c in clips):.1f} s",
+                d["reason"],
+            )
         console.print(table)
 
 
@@ -235,10 +357,18 @@ def _video_name(v) -> str:  # type: ignore[no-untyped-def]
 def bench(
     suite_name: str = typer.Option("quick", "--suite", help="quick | standard | hard | halmstad"),
     json_path: Path | None = typer.Option(None, "--json", help="Write every number as JSON here."),
-    work: Path | None = typer.Option(None, "--work", help="Cache of rendered sequences and detections (default bench_work/<suite>-<seed>)."),
+    work: Path | None = typer.Option(
+        None,
+        "--work",
+        help="Cache of rendered sequences and detections (default bench_work/<suite>-<seed>).",
+    ),
     seed: int = typer.Option(0, "--seed", help="Suite seed (recorded in the JSON)."),
-    folder: Path | None = typer.Option(None, "--folder", help="For --suite halmstad: a folder in that layout."),
-    workers: int = typer.Option(2, "--workers", help="Processes rendering and detecting in parallel."),
+    folder: Path | None = typer.Option(
+        None, "--folder", help="For --suite halmstad: a folder in that layout."
+    ),
+    workers: int = typer.Option(
+        2, "--workers", help="Processes rendering and detecting in parallel."
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Score skytrace on a rendered suite with exact truth, shaped like the paper's Table I."""
@@ -265,15 +395,37 @@ def bench(
         seqs = b.suite(suite_name, seed)
         work_dir = work or Path("bench_work") / f"{suite_name}-{seed}"
         with _progress(quiet, f"suite {suite_name}") as bar:
-            runs = b.run_suite(seqs, work_dir, DEFAULT_EXPERTS, workers,
-                               progress=(lambda d, n, name: bar(d, n, name)) if bar else None)
+            runs = b.run_suite(
+                seqs,
+                work_dir,
+                DEFAULT_EXPERTS,
+                workers,
+                progress=(lambda d, n, name: bar(d, n, name)) if bar else None,
+            )
         result = b.table(runs, b.TABLE_I_METHODS)
-        typer.echo(b.format_table(result, f"suite {suite_name} (seed {seed}): {len(seqs)} sequences, "
-                                          f"{sum(len(r.fused) for r in runs)} frames"))
-        doc = {"suite": suite_name, "seed": seed, "work": str(work_dir),
-               "sequences": [{"name": s.name, "drone": s.drone, "difficulty": s.difficulty,
-                              "scene": s.scene.__dict__} for s in seqs],
-               "paper_table_i_ours": b.PAPER_OURS, "methods": result}
+        typer.echo(
+            b.format_table(
+                result,
+                f"suite {suite_name} (seed {seed}): {len(seqs)} sequences, "
+                f"{sum(len(r.fused) for r in runs)} frames",
+            )
+        )
+        doc = {
+            "suite": suite_name,
+            "seed": seed,
+            "work": str(work_dir),
+            "sequences": [
+                {
+                    "name": s.name,
+                    "drone": s.drone,
+                    "difficulty": s.difficulty,
+                    "scene": s.scene.__dict__,
+                }
+                for s in seqs
+            ],
+            "paper_table_i_ours": b.PAPER_OURS,
+            "methods": result,
+        }
     doc.update(skytrace_version=__version__, seconds=round(time.perf_counter() - t0, 1))
     if json_path:
         write_json(json_path, json.loads(json.dumps(doc, default=float)))
@@ -283,10 +435,16 @@ def bench(
 
 @app.command()
 def study(
-    name: str = typer.Argument(..., help="experts | refinement | sensitivity | intrinsics | distance | stages | all"),
+    name: str = typer.Argument(
+        ..., help="experts | refinement | sensitivity | intrinsics | distance | stages | all"
+    ),
     suite_name: str = typer.Option("quick", "--suite", help="quick | standard | hard"),
-    out: Path = typer.Option(Path("bench_studies"), "--out", help="Folder for the tables, JSON and PNGs."),
-    work: Path | None = typer.Option(None, "--work", help="The bench cache (shared with 'skytrace bench')."),
+    out: Path = typer.Option(
+        Path("bench_studies"), "--out", help="Folder for the tables, JSON and PNGs."
+    ),
+    work: Path | None = typer.Option(
+        None, "--work", help="The bench cache (shared with 'skytrace bench')."
+    ),
     seed: int = typer.Option(0, "--seed"),
     workers: int = typer.Option(2, "--workers"),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
@@ -303,8 +461,13 @@ def study(
     seqs = b.suite(suite_name, seed)
     work_dir = work or Path("bench_work") / f"{suite_name}-{seed}"
     with _progress(quiet, f"suite {suite_name}") as bar:
-        runs = b.run_suite(seqs, work_dir, DEFAULT_EXPERTS, workers,
-                           progress=(lambda d, n, s: bar(d, n, s)) if bar else None)
+        runs = b.run_suite(
+            seqs,
+            work_dir,
+            DEFAULT_EXPERTS,
+            workers,
+            progress=(lambda d, n, s: bar(d, n, s)) if bar else None,
+        )
     for n in names:
         typer.echo(studies.run(n, runs, out / suite_name))
         typer.echo(f"  -> {out / suite_name}/study_{n}.*\n")
@@ -319,13 +482,22 @@ def _progress(quiet: bool, description: str):  # type: ignore[no-untyped-def]
 
     @contextlib.contextmanager
     def bar():  # type: ignore[no-untyped-def]
-        with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                      TimeRemainingColumn(), transient=True) as p:
+        with Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            TextColumn("{task.completed}/{task.total}"),
+            TimeRemainingColumn(),
+            transient=True,
+        ) as p:
             task = p.add_task(description, total=None)
 
             def update(done: int, total: int, what: str | None = None) -> None:
-                p.update(task, completed=done, total=total or None,
-                         description=description if what is None else f"{description}: {what}")
+                p.update(
+                    task,
+                    completed=done,
+                    total=total or None,
+                    description=description if what is None else f"{description}: {what}",
+                )
 
             yield update
 

@@ -88,8 +88,12 @@ class Detections:
     t_s: float = float("nan")
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "xyxy_px", np.asarray(self.xyxy_px, dtype=np.float32).reshape(-1, 4))
-        object.__setattr__(self, "confidence", np.asarray(self.confidence, dtype=np.float32).reshape(-1))
+        object.__setattr__(
+            self, "xyxy_px", np.asarray(self.xyxy_px, dtype=np.float32).reshape(-1, 4)
+        )
+        object.__setattr__(
+            self, "confidence", np.asarray(self.confidence, dtype=np.float32).reshape(-1)
+        )
         object.__setattr__(self, "expert", np.asarray(self.expert, dtype=object).reshape(-1))
         n = len(self.xyxy_px)
         if len(self.confidence) != n or len(self.expert) != n:
@@ -100,12 +104,23 @@ class Detections:
 
     @classmethod
     def empty(cls, frame_index: int = -1, t_s: float = float("nan")) -> Detections:
-        return cls(np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, object),
-                   frame_index, t_s)
+        return cls(
+            np.zeros((0, 4), np.float32),
+            np.zeros(0, np.float32),
+            np.zeros(0, object),
+            frame_index,
+            t_s,
+        )
 
     @classmethod
-    def from_boxes(cls, xyxy_px: np.ndarray, confidence: np.ndarray, expert: str,
-                   frame_index: int = -1, t_s: float = float("nan")) -> Detections:
+    def from_boxes(
+        cls,
+        xyxy_px: np.ndarray,
+        confidence: np.ndarray,
+        expert: str,
+        frame_index: int = -1,
+        t_s: float = float("nan"),
+    ) -> Detections:
         """Boxes of a single expert; ``expert`` is stamped on every row."""
         xyxy = np.asarray(xyxy_px, dtype=np.float32).reshape(-1, 4)
         return cls(xyxy, confidence, np.full(len(xyxy), expert, dtype=object), frame_index, t_s)
@@ -128,13 +143,23 @@ class Detections:
     def __getitem__(self, index: np.ndarray | slice | int) -> Detections:
         if isinstance(index, int | np.integer):
             index = slice(int(index), int(index) + 1)
-        return Detections(self.xyxy_px[index], self.confidence[index], self.expert[index],
-                          self.frame_index, self.t_s)
+        return Detections(
+            self.xyxy_px[index],
+            self.confidence[index],
+            self.expert[index],
+            self.frame_index,
+            self.t_s,
+        )
 
     @property
     def centers_px(self) -> np.ndarray:
-        return np.stack([(self.xyxy_px[:, 0] + self.xyxy_px[:, 2]) / 2,
-                         (self.xyxy_px[:, 1] + self.xyxy_px[:, 3]) / 2], axis=1)
+        return np.stack(
+            [
+                (self.xyxy_px[:, 0] + self.xyxy_px[:, 2]) / 2,
+                (self.xyxy_px[:, 1] + self.xyxy_px[:, 3]) / 2,
+            ],
+            axis=1,
+        )
 
 
 @dataclass(frozen=True)

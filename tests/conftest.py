@@ -19,12 +19,18 @@ def mavic_clip(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from skytrace.eval.synth import SceneConfig, render
 
     path = tmp_path_factory.mktemp("render") / "mavic3.mp4"
-    render(path, SceneConfig(drone="dji-mavic-3", duration_s=10.0, min_range_m=8.0,
-                             max_range_m=40.0, seed=1))
+    render(
+        path,
+        SceneConfig(
+            drone="dji-mavic-3", duration_s=10.0, min_range_m=8.0, max_range_m=40.0, seed=1
+        ),
+    )
     return path
 
 
-def write_video(path: Path, frames: list[np.ndarray], fps: float = 30.0, rotation_deg: int = 0) -> Path:
+def write_video(
+    path: Path, frames: list[np.ndarray], fps: float = 30.0, rotation_deg: int = 0
+) -> Path:
     from skytrace.io.files import VideoWriter
 
     h, w = frames[0].shape[:2]
@@ -38,8 +44,16 @@ def render_small(path: Path, **scene: object) -> Path:
     """A 640x360, 6 s rendered clip (Mavic 3 at 10-30 m unless told otherwise), with truth sidecars."""
     from skytrace.eval.synth import SceneConfig, render
 
-    cfg = {"drone": "dji-mavic-3", "width_px": 640, "height_px": 360, "duration_s": 6.0, "min_range_m": 10.0,
-           "max_range_m": 30.0, "horizon": True, "pitch_deg": 8.0} | scene
+    cfg = {
+        "drone": "dji-mavic-3",
+        "width_px": 640,
+        "height_px": 360,
+        "duration_s": 6.0,
+        "min_range_m": 10.0,
+        "max_range_m": 30.0,
+        "horizon": True,
+        "pitch_deg": 8.0,
+    } | scene
     render(path, SceneConfig(**cfg))  # type: ignore[arg-type]
     return path
 
@@ -57,7 +71,9 @@ def acquisition_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
     render_small(folder / "pan.mp4", seed=13, camera_motion="pan")
     render_small(folder / "shake.mp4", seed=14, camera_motion="shake")
     render_small(folder / "empty_sky.mp4", seed=15, draw_drone=False)
-    render_small(folder / "tiny.mp4", seed=16, drone="dji-mini-2", min_range_m=300.0, max_range_m=400.0)
+    render_small(
+        folder / "tiny.mp4", seed=16, drone="dji-mini-2", min_range_m=300.0, max_range_m=400.0
+    )
     (folder / "notes.txt").write_text("not a video\n")
     (folder / "broken.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42" + bytes(range(256)) * 20)
     return folder

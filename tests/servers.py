@@ -65,7 +65,9 @@ class Reply:
     status: int = 200
     content: str | None = None  # the assistant message; None with an error status
     delay_s: float = 0.0
-    echo_auth: bool = False  # put the request's Authorization header in the error body (a leaky server)
+    echo_auth: bool = (
+        False  # put the request's Authorization header in the error body (a leaky server)
+    )
 
 
 @dataclass
@@ -101,11 +103,20 @@ def chat_server(script: ChatScript) -> type[BaseHTTPRequestHandler]:
                     message += f" for {self.headers.get('Authorization', '')}"
                 payload = {"error": {"message": message, "type": "server_error"}}
             else:
-                payload = {"id": "chatcmpl-test", "object": "chat.completion", "created": int(time.time()),
-                           "model": body.get("model", "test"),
-                           "choices": [{"index": 0, "finish_reason": "stop",
-                                        "message": {"role": "assistant", "content": reply.content}}],
-                           "usage": {"prompt_tokens": 1, "completion_tokens": 1, "total_tokens": 2}}
+                payload = {
+                    "id": "chatcmpl-test",
+                    "object": "chat.completion",
+                    "created": int(time.time()),
+                    "model": body.get("model", "test"),
+                    "choices": [
+                        {
+                            "index": 0,
+                            "finish_reason": "stop",
+                            "message": {"role": "assistant", "content": reply.content},
+                        }
+                    ],
+                    "usage": {"prompt_tokens": 1, "completion_tokens": 1, "total_tokens": 2},
+                }
             data = json.dumps(payload).encode()
             try:
                 self.send_response(reply.status)

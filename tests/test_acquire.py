@@ -43,7 +43,9 @@ def test_catalog_is_idempotent_and_transactional(tmp_path):
         cat.add_decision(vid, decider="rules", decision="accept", reason="again", inputs={})
         assert len(cat.clips(vid)) == 1 and len(cat.decisions()) == 1
         assert cat.counts()["accepted"] == 1
-    assert sqlite3.connect(tmp_path / "c.sqlite").execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    assert (
+        sqlite3.connect(tmp_path / "c.sqlite").execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    )
 
 
 def test_corrupted_catalog_is_one_clear_error(tmp_path):
@@ -59,10 +61,16 @@ def test_corrupted_catalog_is_one_clear_error(tmp_path):
 
 
 def test_softmax_scores_follow_the_paper_rules():
-    prompts = Prompts(present=("drone",), absent=("no drone",), static=("static",), dynamic=("dynamic",))
-    logits = np.array([[30.0, 28.0, 25.0, 24.0],   # drone wins, margin tanh(1)=0.76, static 0.46
-                       [28.0, 30.0, 24.0, 25.0],   # no drone wins
-                       [28.1, 28.0, 25.0, 25.0]])  # drone by a hair: margin < τ
+    prompts = Prompts(
+        present=("drone",), absent=("no drone",), static=("static",), dynamic=("dynamic",)
+    )
+    logits = np.array(
+        [
+            [30.0, 28.0, 25.0, 24.0],  # drone wins, margin tanh(1)=0.76, static 0.46
+            [28.0, 30.0, 24.0, 25.0],  # no drone wins
+            [28.1, 28.0, 25.0, 25.0],
+        ]
+    )  # drone by a hair: margin < τ
     s = scores_from_logits([0.0, 0.5, 1.0], logits, prompts)
     assert s[0].drone_visible and abs(s[0].visibility_margin - np.tanh(1.0)) < 1e-9
     assert abs(s[0].relevance - 1 / (1 + np.exp(-2.0))) < 1e-9
@@ -72,8 +80,10 @@ def test_softmax_scores_follow_the_paper_rules():
 
 
 def _scores(visible: list[bool], static: list[float], rel: float = 0.9) -> list[FrameScore]:
-    return [FrameScore(i * 0.5, rel if v else 0.9, v, 0.8 if v else 0.8, st)
-            for i, (v, st) in enumerate(zip(visible, static, strict=True))]
+    return [
+        FrameScore(i * 0.5, rel if v else 0.9, v, 0.8 if v else 0.8, st)
+        for i, (v, st) in enumerate(zip(visible, static, strict=True))
+    ]
 
 
 def test_segments_and_rule_thresholds():
@@ -109,7 +119,9 @@ def _counter_video(path: Path, n: int, keyint: int, fps: float = 30.0) -> Path:
     """Frames whose brightness encodes their index, so decoded frames can be identified."""
     from skytrace.io.files import VideoWriter
 
-    with VideoWriter(path, 64, 48, fps, keyint=keyint, metadata={"comment": "skytrace_intrinsics=50,50,32,24"}) as w:
+    with VideoWriter(
+        path, 64, 48, fps, keyint=keyint, metadata={"comment": "skytrace_intrinsics=50,50,32,24"}
+    ) as w:
         for i in range(n):
             w.write(np.full((48, 64, 3), (i * 2) % 250, np.uint8))
     return path
@@ -157,7 +169,11 @@ def test_offline_scorer_tells_static_from_moving_cameras(acquisition_folder):
     scorer = OfflineScorer()
 
     def scored(name: str) -> list[FrameScore]:
-        return list(scorer.score(sample_bursts(acquisition_folder / name, 2.0, burst_frames=scorer.burst_frames)))
+        return list(
+            scorer.score(
+                sample_bursts(acquisition_folder / name, 2.0, burst_frames=scorer.burst_frames)
+            )
+        )
 
     good, pan, empty = scored("good_a.mp4"), scored("pan.mp4"), scored("empty_sky.mp4")
     assert np.mean([s.static_confidence >= 0.3 for s in good]) > 0.9
@@ -176,7 +192,9 @@ def _states(dataset: Path) -> dict[str, str]:
 
 def test_acquire_folder_end_to_end_and_rerun_is_idempotent(acquisition_folder, tmp_path):
     ds = tmp_path / "ds"
-    proc = run_cli("acquire", "--folder", str(acquisition_folder), "--out", str(ds), "--label", "-q")
+    proc = run_cli(
+        "acquire", "--folder", str(acquisition_folder), "--out", str(ds), "--label", "-q"
+    )
     assert proc.returncode == 0, proc.stderr
     assert "without a video extension" in proc.stderr  # notes.txt and the truth sidecars
     states = _states(ds)
@@ -194,11 +212,22 @@ def test_acquire_folder_end_to_end_and_rerun_is_idempotent(acquisition_folder, t
         failed = cat.videos("failed")[0]
         assert "not a readable video" in (failed.reason or "")
         decision = cat.decision(cat.videos("rejected")[0].id)
-        assert decision and decision["decider"] == "rules" and decision["inputs"]["scores"]["samples"] > 0
-    proc = run_cli("acquire", "--folder", str(acquisition_folder), "--out", str(ds), "--label", "-q")
+        assert (
+            decision
+            and decision["decider"] == "rules"
+            and decision["inputs"]["scores"]["samples"] > 0
+        )
+    proc = run_cli(
+        "acquire", "--folder", str(acquisition_folder), "--out", str(ds), "--label", "-q"
+    )
     assert proc.returncode == 0, proc.stderr
     with Catalog(ds / "catalog.sqlite") as cat:
-        assert (len(cat.videos()), len(cat.decisions()), len(cat.clips()), len(cat.scores(2))) == before
+        assert (
+            len(cat.videos()),
+            len(cat.decisions()),
+            len(cat.clips()),
+            len(cat.scores(2)),
+        ) == before
     out = run_cli("catalog", str(ds), "--json")
     assert out.returncode == 0 and len(out.stdout.splitlines()) == len(states)
     table = run_cli("catalog", str(ds))
@@ -207,16 +236,37 @@ def test_acquire_folder_end_to_end_and_rerun_is_idempotent(acquisition_folder, t
 
 def test_acquire_bad_inputs_are_one_line(tmp_path):
     (tmp_path / "empty").mkdir()
-    assert_one_line_error(run_cli("acquire", "--folder", str(tmp_path / "empty"), "--out", str(tmp_path / "d")),
-                          "no video files to acquire")
-    assert_one_line_error(run_cli("acquire", "--folder", str(tmp_path / "nope"), "--out", str(tmp_path / "d")),
-                          "no such folder")
-    assert_one_line_error(run_cli("acquire", "--out", str(tmp_path / "d")), "say where videos come from")
+    assert_one_line_error(
+        run_cli("acquire", "--folder", str(tmp_path / "empty"), "--out", str(tmp_path / "d")),
+        "no video files to acquire",
+    )
+    assert_one_line_error(
+        run_cli("acquire", "--folder", str(tmp_path / "nope"), "--out", str(tmp_path / "d")),
+        "no such folder",
+    )
+    assert_one_line_error(
+        run_cli("acquire", "--out", str(tmp_path / "d")), "say where videos come from"
+    )
     assert_one_line_error(run_cli("catalog", str(tmp_path / "nothing")), "no catalog here")
     env = {k: v for k, v in os.environ.items() if k != "OPENAI_API_KEY"}
-    proc = subprocess.run([sys.executable, "-m", "skytrace.cli", "acquire", "--folder", str(tmp_path / "empty"),
-                           "--out", str(tmp_path / "d"), "--chat-model", "gpt-4o"],
-                          capture_output=True, text=True, env=env, timeout=120)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "skytrace.cli",
+            "acquire",
+            "--folder",
+            str(tmp_path / "empty"),
+            "--out",
+            str(tmp_path / "d"),
+            "--chat-model",
+            "gpt-4o",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert_one_line_error(proc, "needs an API key in $OPENAI_API_KEY")
 
 
@@ -225,10 +275,22 @@ def test_sigkill_halfway_then_resume_loses_nothing(tmp_path):
     folder.mkdir()
     for i in range(6):
         # Alternate good and bad so both decisions are in flight when the kill lands.
-        render_small(folder / f"clip{i}.mp4", seed=40 + i, camera_motion="static" if i % 2 == 0 else "pan")
+        render_small(
+            folder / f"clip{i}.mp4", seed=40 + i, camera_motion="static" if i % 2 == 0 else "pan"
+        )
     ds = tmp_path / "ds"
-    args = [sys.executable, "-m", "skytrace.cli", "acquire", "--folder", str(folder), "--out", str(ds), "--label",
-            "-q"]
+    args = [
+        sys.executable,
+        "-m",
+        "skytrace.cli",
+        "acquire",
+        "--folder",
+        str(folder),
+        "--out",
+        str(ds),
+        "--label",
+        "-q",
+    ]
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.time() + 120
     decided = 0
@@ -258,7 +320,9 @@ def test_sigkill_halfway_then_resume_loses_nothing(tmp_path):
             assert len({s["t_s"] for s in cat.scores(v.id)}) == len(cat.scores(v.id)) > 0
         clips = cat.clips()
         assert clips and all(c["state"] == "labelled" for c in clips)
-        assert sorted(Path(c["path"]).name for c in clips) == sorted(p.name for p in (ds / "clips").iterdir())
+        assert sorted(Path(c["path"]).name for c in clips) == sorted(
+            p.name for p in (ds / "clips").iterdir()
+        )
     for c in clips:
         assert len(list(iter_frames(c["path"]))) >= 90  # ≥ 3 s at 30 fps: complete files
     assert not list((ds / "clips").glob(".*")) and not any((ds / ".tmp").iterdir())
@@ -284,5 +348,9 @@ def test_edge_sharpness_separates_hard_edges_from_soft_clouds():
     cloud = cv2.GaussianBlur(cloud, (0, 0), 3.0).clip(0, 255).astype(np.uint8)  # a soft puff
     box = np.array([58.0, 48.0, 78.0, 60.0])
     threshold = OfflineScorerConfig().min_sharpness
-    assert edge_sharpness(drone, box) >= threshold > edge_sharpness(cloud, np.array([55.0, 45.0, 80.0, 65.0]))
+    assert (
+        edge_sharpness(drone, box)
+        >= threshold
+        > edge_sharpness(cloud, np.array([55.0, 45.0, 80.0, 65.0]))
+    )
     assert edge_sharpness(sky, box) == 0.0  # no contrast, no object

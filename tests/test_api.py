@@ -14,14 +14,25 @@ from skytrace.types import Detections, SkytraceError
 
 def test_public_api_is_stable():
     assert sorted(skytrace.__all__) == sorted(
-        ["ClipLabel", "Detections", "FusedBox", "Intrinsics", "SkytraceError", "Track2D", "Track3D",
-         "__version__"])
+        [
+            "ClipLabel",
+            "Detections",
+            "FusedBox",
+            "Intrinsics",
+            "SkytraceError",
+            "Track2D",
+            "Track3D",
+            "__version__",
+        ]
+    )
 
 
 def test_import_is_light_and_silent():
-    code = ("import warnings, sys; warnings.simplefilter('error'); import skytrace, skytrace.cli; "
-            "bad = [m for m in ('torch', 'cv2', 'av', 'pyarrow', 'matplotlib', 'scipy') if m in sys.modules]; "
-            "print(','.join(bad))")
+    code = (
+        "import warnings, sys; warnings.simplefilter('error'); import skytrace, skytrace.cli; "
+        "bad = [m for m in ('torch', 'cv2', 'av', 'pyarrow', 'matplotlib', 'scipy') if m in sys.modules]; "
+        "print(','.join(bad))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "" and out.stderr == ""
 

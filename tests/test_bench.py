@@ -15,16 +15,41 @@ from conftest import HALMSTAD
 from skytrace.eval import bench
 from skytrace.eval.metrics import trajectory_errors
 
-TABLE_I_COLUMNS = ("D_x_m", "D_y_m", "D_z_m", "e3d_mean_m", "e3d_rmse_m", "e3d_paper_m2", "accuracy",
-                   "fps_trajectory", "fps_end_to_end")
+TABLE_I_COLUMNS = (
+    "D_x_m",
+    "D_y_m",
+    "D_z_m",
+    "e3d_mean_m",
+    "e3d_rmse_m",
+    "e3d_paper_m2",
+    "accuracy",
+    "fps_trajectory",
+    "fps_end_to_end",
+)
 
 
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     work = tmp_path_factory.mktemp("bench")
     out = work / "quick.json"
-    proc = subprocess.run([sys.executable, "-m", "skytrace.cli", "bench", "--suite", "quick", "--json", str(out),
-                           "--work", str(work / "cache"), "-q"], capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "skytrace.cli",
+            "bench",
+            "--suite",
+            "quick",
+            "--json",
+            str(out),
+            "--work",
+            str(work / "cache"),
+            "-q",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "paper Table I, Ours" in proc.stdout and "per drone type" in proc.stdout
     return work, json.loads(out.read_text())
@@ -42,22 +67,47 @@ def test_quick_bench_json_has_every_table_i_column(quick):
         assert entry["overall"]["accuracy"] == "n/a"  # no classifier: never a made-up number
         assert entry["overall"]["frames_scored"] > 0
     default = doc["methods"]["skytrace (box model + RTS)"]["overall"]
-    assert np.isfinite(default["e3d_mean_m"]) and default["fps_trajectory"] > default["fps_end_to_end"] > 0
+    assert (
+        np.isfinite(default["e3d_mean_m"])
+        and default["fps_trajectory"] > default["fps_end_to_end"] > 0
+    )
 
 
 def test_studies_write_tables_json_and_figures(quick, tmp_path):
     work, _ = quick
-    proc = subprocess.run([sys.executable, "-m", "skytrace.cli", "study", "all", "--suite", "quick",
-                           "--work", str(work / "cache"), "--out", str(tmp_path), "-q"],
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "skytrace.cli",
+            "study",
+            "all",
+            "--suite",
+            "quick",
+            "--work",
+            str(work / "cache"),
+            "--out",
+            str(tmp_path),
+            "-q",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr
     folder = tmp_path / "quick"
     for name in ("experts", "refinement", "sensitivity", "intrinsics", "distance", "stages"):
-        assert (folder / f"study_{name}.json").exists() and (folder / f"study_{name}.txt").exists(), name
+        assert (folder / f"study_{name}.json").exists() and (
+            folder / f"study_{name}.txt"
+        ).exists(), name
     for png in ("experts", "refinement", "sensitivity", "distance"):
         assert (folder / f"study_{png}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     sens = json.loads((folder / "study_sensitivity.json").read_text())
-    assert np.array(sens["e3d_mean_m"]).shape == (5, 5) and sens["gamma"][0] == 0.5 and sens["gamma"][-1] == 2.0
+    assert (
+        np.array(sens["e3d_mean_m"]).shape == (5, 5)
+        and sens["gamma"][0] == 0.5
+        and sens["gamma"][-1] == 2.0
+    )
     experts = json.loads((folder / "study_experts.json").read_text())
     assert len(experts) == 7  # every non-empty subset of three experts
     stages = json.loads((folder / "study_stages.json").read_text())
@@ -70,8 +120,9 @@ def test_suites_are_deterministic_and_cover_types_and_difficulties():
     assert a == b and a != c
     assert len(a) >= 50
     assert {s.drone for s in a} == set(bench.drones.MMAUD_TYPES)
-    assert {(s.drone, s.difficulty) for s in a} == {(t, d) for t in bench.drones.MMAUD_TYPES
-                                                     for d in bench.DIFFICULTIES}
+    assert {(s.drone, s.difficulty) for s in a} == {
+        (t, d) for t in bench.drones.MMAUD_TYPES for d in bench.DIFFICULTIES
+    }
     assert {(s.scene.width_px, s.scene.height_px) for s in a} == {(1280, 720), (1920, 1080)}
     assert all(50 <= s.scene.hfov_deg <= 90 and 0 <= s.scene.pitch_deg <= 35 for s in a)
     with pytest.raises(bench.SkytraceError, match="unknown suite"):
@@ -83,9 +134,19 @@ def test_pooled_errors_equal_errors_over_all_frames(rng):
     rows = []
     for est, gt in parts:
         e = trajectory_errors(est, gt).as_dict()
-        rows.append({**e, "frames": len(est), "box_rate": 1.0, "fps_trajectory": 100.0, "fps_end_to_end": 10.0})
+        rows.append(
+            {
+                **e,
+                "frames": len(est),
+                "box_rate": 1.0,
+                "fps_trajectory": 100.0,
+                "fps_end_to_end": 10.0,
+            }
+        )
     pooled = bench.aggregate(rows)
-    ref = trajectory_errors(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]))
+    ref = trajectory_errors(
+        np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+    )
     for key in ("D_x_m", "D_y_m", "D_z_m", "e3d_mean_m", "e3d_rmse_m", "e3d_paper_m2"):
         assert pooled[key] == pytest.approx(getattr(ref, key), rel=1e-12), key
 
@@ -96,19 +157,39 @@ def test_halmstad_suite_takes_any_folder_in_that_layout(tmp_path):
     (tmp_path / "videos").mkdir()
     (tmp_path / "labels").mkdir()
     lines = (HALMSTAD / "clips.csv").read_text().splitlines()
-    (tmp_path / "clips.csv").write_text("\n".join([lines[0]] + [ln for ln in lines[1:] if ln.split(",")[0] in keep]))
+    (tmp_path / "clips.csv").write_text(
+        "\n".join([lines[0]] + [ln for ln in lines[1:] if ln.split(",")[0] in keep])
+    )
     for clip in keep:
         shutil.copy(HALMSTAD / "videos" / f"{clip}.mp4", tmp_path / "videos")
         shutil.copy(HALMSTAD / "labels" / f"{clip}_LABELS.csv", tmp_path / "labels")
     out = tmp_path / "h.json"
-    proc = subprocess.run([sys.executable, "-m", "skytrace.cli", "bench", "--suite", "halmstad", "--folder",
-                           str(tmp_path), "--json", str(out), "-q"], capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "skytrace.cli",
+            "bench",
+            "--suite",
+            "halmstad",
+            "--folder",
+            str(tmp_path),
+            "--json",
+            str(out),
+            "-q",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(out.read_text())
     assert {c["clip"] for c in doc["clips"]} == set(keep)
     assert set(doc["per_bin"]) == {"CLOSE", "MEDIUM", "DISTANT"}
     order = doc["depth_ordering"]["dji-f450"]
-    assert set(order["median_depth_m"]) == {"CLOSE", "MEDIUM", "DISTANT"} and isinstance(order["ordered"], bool)
+    assert set(order["median_depth_m"]) == {"CLOSE", "MEDIUM", "DISTANT"} and isinstance(
+        order["ordered"], bool
+    )
     assert "depth ordering dji-f450" in proc.stdout
 
 
@@ -117,7 +198,9 @@ def test_a_suite_sequence_reproduces_bit_for_bit(quick, tmp_path):
     seq = bench.suite("quick", 0)[0]
     bench.run_sequence(seq, tmp_path, ("motion", "sky-contrast", "tracker"))
     for suffix in (".mp4", ".truth.csv"):
-        assert (tmp_path / f"{seq.name}{suffix}").read_bytes() == (work / "cache" / f"{seq.name}{suffix}").read_bytes()
+        assert (tmp_path / f"{seq.name}{suffix}").read_bytes() == (
+            work / "cache" / f"{seq.name}{suffix}"
+        ).read_bytes()
     a, b = (np.load(d / f"{seq.name}.npz") for d in (tmp_path, work / "cache"))
     for key in ("frame", "xyxy", "conf", "expert"):
         np.testing.assert_array_equal(a[key], b[key])

@@ -14,13 +14,19 @@ from skytrace.io.video import sample_bursts
 from skytrace.models.scorers import HFClipScorer, Prompts
 from skytrace.run.acquire import AcquireConfig, acquire
 
-torch = pytest.importorskip("torch")  # a test dependency (make test installs it); here for a clear message
+torch = pytest.importorskip(
+    "torch"
+)  # a test dependency (make test installs it); here for a clear message
 transformers = pytest.importorskip("transformers")
 
 
 def _bytes_to_unicode() -> list[str]:
     """GPT-2/CLIP's printable stand-ins for the 256 byte values."""
-    keep = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(range(ord("®"), ord("ÿ") + 1))
+    keep = (
+        list(range(ord("!"), ord("~") + 1))
+        + list(range(ord("¡"), ord("¬") + 1))
+        + list(range(ord("®"), ord("ÿ") + 1))
+    )
     chars, n = [], 0
     for b in range(256):
         if b in keep:
@@ -42,17 +48,39 @@ def tiny_clip(tmp_path_factory: pytest.TempPathFactory) -> Path:
     tokenizer = CLIPTokenizer(vocab=vocab, merges=[])
     torch.manual_seed(0)
     config = CLIPConfig(
-        text_config={"vocab_size": len(vocab), "hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2,
-                     "num_attention_heads": 4, "max_position_embeddings": 77, "bos_token_id": 0,
-                     "eos_token_id": 1, "pad_token_id": 1},
-        vision_config={"image_size": 32, "patch_size": 8, "hidden_size": 32, "intermediate_size": 64,
-                       "num_hidden_layers": 2, "num_attention_heads": 4},
-        projection_dim=16)
+        text_config={
+            "vocab_size": len(vocab),
+            "hidden_size": 32,
+            "intermediate_size": 64,
+            "num_hidden_layers": 2,
+            "num_attention_heads": 4,
+            "max_position_embeddings": 77,
+            "bos_token_id": 0,
+            "eos_token_id": 1,
+            "pad_token_id": 1,
+        },
+        vision_config={
+            "image_size": 32,
+            "patch_size": 8,
+            "hidden_size": 32,
+            "intermediate_size": 64,
+            "num_hidden_layers": 2,
+            "num_attention_heads": 4,
+        },
+        projection_dim=16,
+    )
     CLIPModel(config).save_pretrained(folder)
     tokenizer.save_pretrained(folder)
-    (folder / "preprocessor_config.json").write_text(json.dumps({
-        "image_mean": [0.48145466, 0.4578275, 0.40821073], "image_std": [0.26862954, 0.26130258, 0.27577711],
-        "do_center_crop": True, "size": {"shortest_edge": 32}}))
+    (folder / "preprocessor_config.json").write_text(
+        json.dumps(
+            {
+                "image_mean": [0.48145466, 0.4578275, 0.40821073],
+                "image_std": [0.26862954, 0.26130258, 0.27577711],
+                "do_center_crop": True,
+                "size": {"shortest_edge": 32},
+            }
+        )
+    )
     return folder
 
 
@@ -60,7 +88,9 @@ def test_clip_scorer_matches_an_independent_forward_pass(tiny_clip, acquisition_
     from transformers import CLIPModel, CLIPTokenizer
 
     prompts = Prompts()
-    scorer = HFClipScorer(model=str(tiny_clip), prompts=prompts, local_files_only=True, batch_size=3)
+    scorer = HFClipScorer(
+        model=str(tiny_clip), prompts=prompts, local_files_only=True, batch_size=3
+    )
     bursts = list(sample_bursts(acquisition_folder / "good_a.mp4", 2.0))
     scores = list(scorer.score(bursts))
     assert len(scores) == len(bursts) == 12
@@ -72,7 +102,9 @@ def test_clip_scorer_matches_an_independent_forward_pass(tiny_clip, acquisition_
     with torch.no_grad():
         t = net.get_text_features(**tok(texts, padding=True, return_tensors="pt"))
         t = getattr(t, "pooler_output", t)
-        pixels = torch.stack([torch.from_numpy(_reference_preprocess(b.frames[-1].image)) for b in bursts])
+        pixels = torch.stack(
+            [torch.from_numpy(_reference_preprocess(b.frames[-1].image)) for b in bursts]
+        )
         i = net.get_image_features(pixel_values=pixels)
         i = getattr(i, "pooler_output", i)
     t = t / t.norm(dim=-1, keepdim=True)
@@ -101,7 +133,9 @@ def test_clip_scorer_runs_inside_acquisition(tiny_clip, acquisition_folder, tmp_
     folder = tmp_path / "in"
     folder.mkdir()
     (folder / "good_a.mp4").symlink_to(acquisition_folder / "good_a.mp4")
-    cfg = AcquireConfig(scorer="clip", scorer_options=(("model", str(tiny_clip)), ("local_files_only", True)))
+    cfg = AcquireConfig(
+        scorer="clip", scorer_options=(("model", str(tiny_clip)), ("local_files_only", True))
+    )
     acquire(tmp_path / "ds", [FolderSource(folder)], cfg)
     with Catalog(tmp_path / "ds" / "catalog.sqlite") as cat:
         (video,) = cat.videos()

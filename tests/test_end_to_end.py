@@ -22,17 +22,23 @@ pytestmark = pytest.mark.slow
 def _label(clip, method, observation):
     truth = load_truth(clip)
     k = truth.intrinsics
-    cfg = LabelConfig(drone_class="dji-mavic-3", intrinsics=f"{k.fx},{k.fy},{k.cx},{k.cy}",
-                      refine=RefineConfig(method=method, observation=observation,
-                                          camera_pitch_deg=truth.camera_pitch_deg))
+    cfg = LabelConfig(
+        drone_class="dji-mavic-3",
+        intrinsics=f"{k.fx},{k.fy},{k.cx},{k.cy}",
+        refine=RefineConfig(
+            method=method, observation=observation, camera_pitch_deg=truth.camera_pitch_deg
+        ),
+    )
     return label_video(clip, cfg), truth, cfg
 
 
 def test_default_labels_against_truth(mavic_clip, tmp_path):
     result, truth, cfg = _label(mavic_clip, "rts", "box")
     err = trajectory_errors(result.track3d.position_m, truth.position_cam_m)
-    print(f"\ndefault (box+RTS): D_x {err.D_x_m:.2f} D_y {err.D_y_m:.2f} D_z {err.D_z_m:.2f} "
-          f"e3D {err.e3d_mean_m:.2f} m over {err.frames_scored} frames, mean range {err.mean_range_m:.1f} m")
+    print(
+        f"\ndefault (box+RTS): D_x {err.D_x_m:.2f} D_y {err.D_y_m:.2f} D_z {err.D_z_m:.2f} "
+        f"e3D {err.e3d_mean_m:.2f} m over {err.frames_scored} frames, mean range {err.mean_range_m:.1f} m"
+    )
     assert result.track2d.measured.mean() > 0.6
     centers = (result.track2d.xyxy_px[:, :2] + result.track2d.xyxy_px[:, 2:]) / 2
     tc = (truth.box_xyxy_px[:, :2] + truth.box_xyxy_px[:, 2:]) / 2
@@ -40,8 +46,25 @@ def test_default_labels_against_truth(mavic_clip, tmp_path):
     assert err.D_x_m < 0.6 and err.D_y_m < 0.6 and err.D_z_m < 3.0 and err.e3d_mean_m < 3.0
     paths = write_outputs(result, cfg, tmp_path / "out")
     header = paths["csv"].read_text().splitlines()[0].split(",")
-    for col in ("frame", "time_s", "u", "v", "w", "h", "support", "X", "Y", "Z", "VX", "VY", "VZ",
-                "sigma_X", "sigma_Y", "sigma_Z", "measured"):
+    for col in (
+        "frame",
+        "time_s",
+        "u",
+        "v",
+        "w",
+        "h",
+        "support",
+        "X",
+        "Y",
+        "Z",
+        "VX",
+        "VY",
+        "VZ",
+        "sigma_X",
+        "sigma_Y",
+        "sigma_Z",
+        "measured",
+    ):
         assert col in header
     doc = json.loads(paths["label"].read_text())
     assert doc["intrinsics"]["source"] == "given" and doc["class"] == "dji-mavic-3"
@@ -51,8 +74,10 @@ def test_refinement_lowers_depth_error_against_the_raw_cue(mavic_clip):
     raw, truth, _ = _label(mavic_clip, "none", "box")
     ekf, _, _ = _label(mavic_clip, "ekf", "box")
     rts, _, _ = _label(mavic_clip, "rts", "box")
-    dz = {name: trajectory_errors(r.track3d.position_m, truth.position_cam_m).D_z_m
-          for name, r in (("raw", raw), ("ekf", ekf), ("rts", rts))}
+    dz = {
+        name: trajectory_errors(r.track3d.position_m, truth.position_cam_m).D_z_m
+        for name, r in (("raw", raw), ("ekf", ekf), ("rts", rts))
+    }
     print(f"\nD_z raw {dz['raw']:.2f} -> EKF {dz['ekf']:.2f} -> RTS {dz['rts']:.2f} m")
     assert dz["ekf"] < 0.85 * dz["raw"] and dz["rts"] < 0.85 * dz["raw"]
 

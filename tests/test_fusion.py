@@ -39,18 +39,32 @@ def test_iou_below_threshold_does_not_cluster():
 
 
 def test_highest_mean_confidence_cluster_wins():
-    rows = [(0, 0, 10, 10, 0.9, "a"), (0, 0, 10, 10, 0.9, "b"),  # mean 0.9, support 2
-            (50, 50, 60, 60, 0.8, "a"), (50, 50, 60, 60, 0.8, "b"), (50, 50, 60, 60, 0.8, "c")]
+    rows = [
+        (0, 0, 10, 10, 0.9, "a"),
+        (0, 0, 10, 10, 0.9, "b"),  # mean 0.9, support 2
+        (50, 50, 60, 60, 0.8, "a"),
+        (50, 50, 60, 60, 0.8, "b"),
+        (50, 50, 60, 60, 0.8, "c"),
+    ]
     f = fuse_frame(dets(rows))
     np.testing.assert_allclose(f.xyxy_px, [0, 0, 10, 10])
 
 
 def test_tie_in_confidence_goes_to_larger_support_then_earlier_box():
-    rows = [(0, 0, 10, 10, 0.5, "a"), (0, 0, 10, 10, 0.5, "b"),
-            (50, 50, 60, 60, 0.5, "a"), (50, 50, 60, 60, 0.5, "b"), (50, 50, 60, 60, 0.5, "c")]
+    rows = [
+        (0, 0, 10, 10, 0.5, "a"),
+        (0, 0, 10, 10, 0.5, "b"),
+        (50, 50, 60, 60, 0.5, "a"),
+        (50, 50, 60, 60, 0.5, "b"),
+        (50, 50, 60, 60, 0.5, "c"),
+    ]
     assert fuse_frame(dets(rows)).support == 3
-    rows = [(0, 0, 10, 10, 0.5, "a"), (0, 0, 10, 10, 0.5, "b"),
-            (50, 50, 60, 60, 0.5, "a"), (50, 50, 60, 60, 0.5, "b")]
+    rows = [
+        (0, 0, 10, 10, 0.5, "a"),
+        (0, 0, 10, 10, 0.5, "b"),
+        (50, 50, 60, 60, 0.5, "a"),
+        (50, 50, 60, 60, 0.5, "b"),
+    ]
     np.testing.assert_allclose(fuse_frame(dets(rows)).xyxy_px, [0, 0, 10, 10])
 
 
@@ -66,9 +80,11 @@ def test_min_support_is_configurable():
     assert f.support == 1
 
 
-boxes = st.lists(st.tuples(st.floats(0, 100), st.floats(0, 100), st.floats(1, 50), st.floats(1, 50)),
-                 min_size=1, max_size=8).map(
-    lambda rs: np.array([[x, y, x + w, y + h] for x, y, w, h in rs]))
+boxes = st.lists(
+    st.tuples(st.floats(0, 100), st.floats(0, 100), st.floats(1, 50), st.floats(1, 50)),
+    min_size=1,
+    max_size=8,
+).map(lambda rs: np.array([[x, y, x + w, y + h] for x, y, w, h in rs]))
 
 
 @given(boxes, boxes)
@@ -80,8 +96,11 @@ def test_iou_symmetric_and_bounded(a, b):
     np.testing.assert_allclose(np.diag(iou_matrix(a, a)), 1.0)
 
 
-@given(boxes, st.lists(st.sampled_from("abc"), min_size=8, max_size=8),
-       st.lists(st.floats(0, 1), min_size=8, max_size=8))
+@given(
+    boxes,
+    st.lists(st.sampled_from("abc"), min_size=8, max_size=8),
+    st.lists(st.floats(0, 1), min_size=8, max_size=8),
+)
 @settings(max_examples=80, deadline=None)
 def test_fusion_never_invents_a_box_two_experts_do_not_support(b, experts, conf):
     n = len(b)

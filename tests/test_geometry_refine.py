@@ -42,14 +42,20 @@ def test_projection_matches_cv2(rng):
 def test_projection_jacobian_matches_finite_differences(rng):
     for p in rng.uniform([-5, -3, 5], [5, 3, 50], (10, 3)):
         j = project_jacobian(p, K)
-        num = np.column_stack([(project(p + e, K) - project(p - e, K)) / 2e-6 for e in np.eye(3) * 1e-6])
+        num = np.column_stack(
+            [(project(p + e, K) - project(p - e, K)) / 2e-6 for e in np.eye(3) * 1e-6]
+        )
         np.testing.assert_allclose(j, num, rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("model_cls", ["paper", "box"])
 def test_measurement_jacobians_match_finite_differences(model_cls, rng):
     cfg = RefineConfig(camera_pitch_deg=10.0)
-    model = PaperHeightModel(K, 0.2, cfg) if model_cls == "paper" else BoxShapeModel(K, "dji-mavic-3", cfg)
+    model = (
+        PaperHeightModel(K, 0.2, cfg)
+        if model_cls == "paper"
+        else BoxShapeModel(K, "dji-mavic-3", cfg)
+    )
     for _ in range(5):
         x = np.concatenate([rng.uniform([-3, -3, 8], [3, 3, 40]), rng.uniform(-6, 6, 3)])
         num = np.column_stack([(model.h(x + e) - model.h(x - e)) / 2e-5 for e in np.eye(6) * 1e-5])
@@ -60,7 +66,9 @@ def test_intrinsics_round_trip_through_metadata():
     k = from_hfov(1280, 720, 60.0)
     back = from_metadata(intrinsics_to_metadata(k), 1280, 720)
     assert back is not None and back.source == "metadata"
-    np.testing.assert_allclose([back.fx, back.fy, back.cx, back.cy], [k.fx, k.fy, k.cx, k.cy], rtol=1e-6)
+    np.testing.assert_allclose(
+        [back.fx, back.fy, back.cx, back.cy], [k.fx, k.fy, k.cx, k.cy], rtol=1e-6
+    )
     assert abs(k.hfov_deg - 60.0) < 1e-9
 
 
@@ -71,7 +79,9 @@ def _simulated_track(rng, n=120, fps=30.0):
     h = 0.2 * K.fy / pos[:, 2]
     uv_n = uv + rng.normal(0, 0.5, uv.shape)
     h_n = h + rng.normal(0, 1.0, n)
-    xyxy = np.column_stack([uv_n[:, 0] - h_n, uv_n[:, 1] - h_n / 2, uv_n[:, 0] + h_n, uv_n[:, 1] + h_n / 2])
+    xyxy = np.column_stack(
+        [uv_n[:, 0] - h_n, uv_n[:, 1] - h_n / 2, uv_n[:, 0] + h_n, uv_n[:, 1] + h_n / 2]
+    )
     support = np.full(n, 2)
     support[40:46] = 0  # a gap: predicted, not measured
     xyxy[support == 0] = np.nan
@@ -108,8 +118,16 @@ def test_ekf_and_rts_match_filterpy(rng):
     assert not ours.measured[40:46].any() and ours.measured[46]
     # filterpy's smoother indexes F and Q of the step *into* k+1 at k+1: shift accordingly.
     kf = KalmanFilter(dim_x=6, dim_z=3)
-    sm, sp, _, _ = kf.rts_smoother(np.array(xs), np.array(ps), np.array(fs[1:] + [fs[-1]]), np.array(qs[1:] + [qs[-1]]))
-    ours_rts = refine(track, K, "generic", 30.0, RefineConfig(method="rts", observation="paper", gate_probability=1.0))
+    sm, sp, _, _ = kf.rts_smoother(
+        np.array(xs), np.array(ps), np.array(fs[1:] + [fs[-1]]), np.array(qs[1:] + [qs[-1]])
+    )
+    ours_rts = refine(
+        track,
+        K,
+        "generic",
+        30.0,
+        RefineConfig(method="rts", observation="paper", gate_probability=1.0),
+    )
     np.testing.assert_allclose(ours_rts.state, sm, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(ours_rts.covariance, sp, rtol=1e-4, atol=1e-8)
 
@@ -150,6 +168,12 @@ def test_refinement_recovers_depth_better_than_the_raw_cue(rng):
 def test_rts_never_links_across_a_restart():
     means = np.zeros((3, 6))
     covs = np.stack([np.eye(6)] * 3)
-    sm, _ = rts_smooth(means + [[0, 0, 0, 0, 0, 0], [0, 0, 5, 0, 0, 0], [0, 0, 9, 0, 0, 0]], covs,
-                       means, covs * 2, np.stack([np.eye(6)] * 3), np.array([True, True, False]))
+    sm, _ = rts_smooth(
+        means + [[0, 0, 0, 0, 0, 0], [0, 0, 5, 0, 0, 0], [0, 0, 9, 0, 0, 0]],
+        covs,
+        means,
+        covs * 2,
+        np.stack([np.eye(6)] * 3),
+        np.array([True, True, False]),
+    )
     assert sm[0, 2] == 0.0  # frame 1 restarted the filter, so frame 0 is not smoothed with it

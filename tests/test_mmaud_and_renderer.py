@@ -41,7 +41,8 @@ def test_leica_csv_round_trips_and_reads_rostopic_exports(tmp_path):
     (tmp_path / "echo.csv").write_text(
         "%time,field.header.seq,field.header.stamp,field.header.frame_id,field.point.x,field.point.y,field.point.z\n"
         "1692845357500000000,1,1692845357500000000,leica,1.0,2.0,3.0\n"
-        "1692845357400000000,0,1692845357400000000,leica,0.0,0.0,0.0\n")
+        "1692845357400000000,0,1692845357400000000,leica,0.0,0.0,0.0\n"
+    )
     echo = mmaud.read_leica_csv(tmp_path / "echo.csv")
     np.testing.assert_allclose(echo.t_s, [1692845357.4, 1692845357.5])
     np.testing.assert_allclose(echo.xyz_m[1], [1.0, 2.0, 3.0])
@@ -54,7 +55,9 @@ def test_association_interpolates_and_respects_gaps():
     t = np.array([0.0, 0.1, 0.2, 1.0, 1.1])
     xyz = np.column_stack([t * 10, t * 0, t * 0 + 5])
     track = mmaud.TruthTrack(t, xyz)
-    got = mmaud.associate(np.array([-0.1, 0.0, 0.05, 0.15, 0.5, 1.05, 1.1, 1.2]), track, max_gap_s=0.25)
+    got = mmaud.associate(
+        np.array([-0.1, 0.0, 0.05, 0.15, 0.5, 1.05, 1.1, 1.2]), track, max_gap_s=0.25
+    )
     np.testing.assert_allclose(got[[1, 2, 3, 5, 6], 0], [0.0, 0.5, 1.5, 10.5, 11.0])
     assert np.all(np.isnan(got[[0, 4, 7]]))  # before, across the 0.8 s gap, after
 
@@ -93,8 +96,20 @@ def test_extrinsics_are_validated(tmp_path):
 @pytest.fixture(scope="module")
 def tilted_clip(tmp_path_factory):
     path = tmp_path_factory.mktemp("truth") / "m300.mp4"
-    render_small(path, drone="dji-m300", seed=5, pitch_deg=25.0, hfov_deg=75.0, min_range_m=5.0,
-                 max_range_m=50.0, birds=2, haze=0.3, sun_glare=0.5, motion_blur=True, exposure_flicker=0.1)
+    render_small(
+        path,
+        drone="dji-m300",
+        seed=5,
+        pitch_deg=25.0,
+        hfov_deg=75.0,
+        min_range_m=5.0,
+        max_range_m=50.0,
+        birds=2,
+        haze=0.3,
+        sun_glare=0.5,
+        motion_blur=True,
+        exposure_flicker=0.1,
+    )
     return path
 
 
@@ -120,13 +135,21 @@ def test_truth_projects_inside_its_box_and_shrinks_as_one_over_z(tilted_clip):
     extent = np.sqrt((d.diagonal_m + d.prop_m) ** 2 + d.height_m**2)
     assert far.sum() > 20 and p[far, 2].max() / p[far, 2].min() > 1.5  # a real range of distances
     # A box around a shape of extent E has a diagonal of at most √2·E.
-    assert implied.min() > d.height_m and implied.max() < np.sqrt(2) * extent, (implied.min(), implied.max())
+    assert implied.min() > d.height_m and implied.max() < np.sqrt(2) * extent, (
+        implied.min(),
+        implied.max(),
+    )
     zr = p[far, 2].max() / p[far, 2].min()
-    assert implied.max() / implied.min() < 0.8 * zr  # a box that did not shrink as 1/Z would spread by zr
+    assert (
+        implied.max() / implied.min() < 0.8 * zr
+    )  # a box that did not shrink as 1/Z would spread by zr
     assert np.corrcoef(np.log(p[far, 2]), np.log(diag[far]))[0, 1] < -0.9
     # World and camera frames agree through the stored extrinsics (static camera).
-    np.testing.assert_allclose(mmaud.camera_to_world(truth.position_cam_m, truth.world_from_camera),
-                               truth.position_world_m, atol=1e-9)
+    np.testing.assert_allclose(
+        mmaud.camera_to_world(truth.position_cam_m, truth.world_from_camera),
+        truth.position_world_m,
+        atol=1e-9,
+    )
 
 
 def test_rendered_truth_reads_back_through_the_mmaud_loader(tilted_clip, tmp_path):
@@ -136,7 +159,9 @@ def test_rendered_truth_reads_back_through_the_mmaud_loader(tilted_clip, tmp_pat
     assert set(track.class_id.tolist()) == {4}  # dji-m300 in MMAUD_TYPES order
     t_frames = 1.7e9 + truth.t_s
     world = mmaud.associate(t_frames, track, max_gap_s=0.2)
-    est_world = mmaud.camera_to_world(truth.position_cam_m, mmaud.read_extrinsics(tmp_path / "seq" / "extrinsics.json"))
+    est_world = mmaud.camera_to_world(
+        truth.position_cam_m, mmaud.read_extrinsics(tmp_path / "seq" / "extrinsics.json")
+    )
     err = np.linalg.norm(world - est_world, axis=1)
     assert np.nanmax(err) < 0.1 and np.isfinite(err).mean() > 0.9  # 10 Hz interpolation only
     csv_track = mmaud.read_leica_csv(tmp_path / "seq" / "leica.csv")

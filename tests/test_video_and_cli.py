@@ -15,8 +15,9 @@ from skytrace.io.video import VideoError, iter_frames, probe
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "skytrace.cli", *args], capture_output=True, text=True,
-                          timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "skytrace.cli", *args], capture_output=True, text=True, timeout=300
+    )
 
 
 def sky_frames(n: int, h: int = 120, w: int = 160) -> list[np.ndarray]:
@@ -55,24 +56,31 @@ def test_rotation_flag_is_applied(tmp_path):
 
 
 def test_missing_file(tmp_path):
-    assert_one_line_error(run_cli("label", str(tmp_path / "nope.mp4"), "--out", str(tmp_path / "o")),
-                          "no such file")
+    assert_one_line_error(
+        run_cli("label", str(tmp_path / "nope.mp4"), "--out", str(tmp_path / "o")), "no such file"
+    )
 
 
 def test_not_a_video(tmp_path):
     bad = tmp_path / "notes.mp4"
     bad.write_text("this is not a video\n" * 50)
-    assert_one_line_error(run_cli("label", str(bad), "--out", str(tmp_path / "o")), "not a readable video")
+    assert_one_line_error(
+        run_cli("label", str(bad), "--out", str(tmp_path / "o")), "not a readable video"
+    )
     with pytest.raises(VideoError):
         probe(bad)
 
 
 def test_unknown_drone_class_and_bad_intrinsics(tmp_path):
     path = write_video(tmp_path / "a.mp4", sky_frames(3))
-    assert_one_line_error(run_cli("label", str(path), "--out", str(tmp_path / "o"), "--drone-class", "x"),
-                          "unknown drone class")
-    assert_one_line_error(run_cli("label", str(path), "--out", str(tmp_path / "o"), "--intrinsics", "1,2"),
-                          "--intrinsics must be four numbers")
+    assert_one_line_error(
+        run_cli("label", str(path), "--out", str(tmp_path / "o"), "--drone-class", "x"),
+        "unknown drone class",
+    )
+    assert_one_line_error(
+        run_cli("label", str(path), "--out", str(tmp_path / "o"), "--intrinsics", "1,2"),
+        "--intrinsics must be four numbers",
+    )
 
 
 def test_truncated_mp4_keeps_what_decodes(tmp_path, mavic_clip):

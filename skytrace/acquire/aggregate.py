@@ -128,13 +128,18 @@ def summarize(scores: Sequence[FrameScore], cfg: FilterConfig = FilterConfig()) 
                 why = f"relevance {seg_rel:.2f} < {cfg.min_relevance}"
             elif seg_stat < cfg.min_static_confidence - _EPS:
                 why = f"static confidence {seg_stat:.2f} < {cfg.min_static_confidence}"
-            segments.append(Segment(start, end, hi - lo, int(k.sum()), seg_rel, seg_stat, why is None, why))
+            segments.append(
+                Segment(start, end, hi - lo, int(k.sum()), seg_rel, seg_stat, why is None, why)
+            )
     return VideoSummary(
-        samples=len(scores), kept=int(kept.sum()),
+        samples=len(scores),
+        kept=int(kept.sum()),
         relevance=float(rel[kept].mean()) if kept.any() else None,
         static_confidence=float(stat[kept].mean()) if kept.any() else None,
-        static_fraction=float(static.mean()), visible_fraction=float(kept.mean()),
-        segments=tuple(segments))
+        static_fraction=float(static.mean()),
+        visible_fraction=float(kept.mean()),
+        segments=tuple(segments),
+    )
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -149,14 +154,18 @@ def rule_decision(summary: VideoSummary, cfg: FilterConfig = FilterConfig()) -> 
     good = summary.qualifying
     if good:
         secs = sum(s.duration_s for s in good)
-        return "accept", (f"{len(good)} static-view segment(s), {secs:.1f} s, relevance "
-                          f"{min(s.relevance for s in good):.2f}+, static {min(s.static_confidence for s in good):.2f}+")
+        return "accept", (
+            f"{len(good)} static-view segment(s), {secs:.1f} s, relevance "
+            f"{min(s.relevance for s in good):.2f}+, static {min(s.static_confidence for s in good):.2f}+"
+        )
     if summary.samples == 0:
         return "reject", "no frame could be sampled"
     if summary.kept == 0:
         return "reject", "no frame shows a drone with confidence (margin ≥ τ)"
     if not summary.segments:
-        return "reject", (f"camera not static where the drone is seen (static in "
-                          f"{summary.static_fraction:.0%} of samples)")
+        return "reject", (
+            f"camera not static where the drone is seen (static in "
+            f"{summary.static_fraction:.0%} of samples)"
+        )
     best = max(summary.segments, key=lambda s: s.duration_s)
     return "reject", f"no qualifying segment; longest: {best.duration_s:.1f} s, {best.why_not}"

@@ -130,12 +130,18 @@ class Catalog:
             self._db.executescript(_SCHEMA)
             found = self._db.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
             if found is None:
-                self._db.execute("INSERT INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+                self._db.execute(
+                    "INSERT INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),)
+                )
             elif int(found[0]) > SCHEMA_VERSION:
-                raise CatalogError(f"{self.path}: written by a newer skytrace (schema {found[0]}); upgrade skytrace")
+                raise CatalogError(
+                    f"{self.path}: written by a newer skytrace (schema {found[0]}); upgrade skytrace"
+                )
         except sqlite3.DatabaseError as exc:
-            raise CatalogError(f"{self.path}: not a usable skytrace catalog ({exc}); "
-                               "move it aside or choose another --out") from None
+            raise CatalogError(
+                f"{self.path}: not a usable skytrace catalog ({exc}); "
+                "move it aside or choose another --out"
+            ) from None
 
     def close(self) -> None:
         self._db.close()
@@ -162,7 +168,8 @@ class Catalog:
         cols = ["source_key", "source", "created_at", "updated_at", *fields]
         cur = self._exec(
             f"INSERT OR IGNORE INTO videos ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})",
-            [source_key, source, now, now, *fields.values()])
+            [source_key, source, now, now, *fields.values()],
+        )
         if cur.rowcount:
             return int(cur.lastrowid or 0), True
         row = self._exec("SELECT id FROM videos WHERE source_key=?", [source_key]).fetchone()
@@ -179,19 +186,28 @@ class Catalog:
         self.update_video(video_id, state="failed", reason=reason)
 
     def video(self, video_id: int) -> VideoRow:
-        row = self._exec(f"SELECT {', '.join(_VIDEO_COLUMNS)} FROM videos WHERE id=?", [video_id]).fetchone()
+        row = self._exec(
+            f"SELECT {', '.join(_VIDEO_COLUMNS)} FROM videos WHERE id=?", [video_id]
+        ).fetchone()
         if row is None:
             raise KeyError(video_id)
         return VideoRow(*row)
 
     def videos(self, state: str | None = None) -> list[VideoRow]:
         sql = f"SELECT {', '.join(_VIDEO_COLUMNS)} FROM videos"
-        rows = self._exec(sql + " WHERE state=? ORDER BY id", [state]) if state else self._exec(sql + " ORDER BY id")
+        rows = (
+            self._exec(sql + " WHERE state=? ORDER BY id", [state])
+            if state
+            else self._exec(sql + " ORDER BY id")
+        )
         return [VideoRow(*r) for r in rows]
 
     def find_hash(self, content_hash: str, not_id: int) -> int | None:
-        row = self._exec("SELECT id FROM videos WHERE content_hash=? AND id<>? AND state<>'failed' "
-                         "ORDER BY id LIMIT 1", [content_hash, not_id]).fetchone()
+        row = self._exec(
+            "SELECT id FROM videos WHERE content_hash=? AND id<>? AND state<>'failed' "
+            "ORDER BY id LIMIT 1",
+            [content_hash, not_id],
+        ).fetchone()
         return None if row is None else int(row[0])
 
     def counts(self) -> dict[str, int]:
@@ -206,20 +222,49 @@ class Catalog:
         self._exec("DELETE FROM scores WHERE video_id=? AND scorer=?", [video_id, scorer])
         self._db.executemany(
             "INSERT INTO scores VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-            [(video_id, scorer, r["t_s"], r["relevance"], r["visibility_margin"], int(r["drone_visible"]),
-              r["static_confidence"], int(r["kept"])) for r in rows])
+            [
+                (
+                    video_id,
+                    scorer,
+                    r["t_s"],
+                    r["relevance"],
+                    r["visibility_margin"],
+                    int(r["drone_visible"]),
+                    r["static_confidence"],
+                    int(r["kept"]),
+                )
+                for r in rows
+            ],
+        )
 
     def scores(self, video_id: int) -> list[dict[str, Any]]:
         rows = self._exec("SELECT * FROM scores WHERE video_id=? ORDER BY scorer, t_s", [video_id])
         return [dict(r) for r in rows]
 
-    def add_decision(self, video_id: int, *, decider: str, decision: str, reason: str,
-                     inputs: dict[str, Any], fallback: bool = False) -> None:
+    def add_decision(
+        self,
+        video_id: int,
+        *,
+        decider: str,
+        decision: str,
+        reason: str,
+        inputs: dict[str, Any],
+        fallback: bool = False,
+    ) -> None:
         self._exec("DELETE FROM decisions WHERE video_id=?", [video_id])  # one decision per video
-        self._exec("INSERT INTO decisions (video_id, decider, decision, reason, fallback, inputs, created_at) "
-                   "VALUES (?, ?, ?, ?, ?, ?, ?)",
-                   [video_id, decider, decision, reason, int(fallback), json.dumps(inputs, sort_keys=True),
-                    time.time()])
+        self._exec(
+            "INSERT INTO decisions (video_id, decider, decision, reason, fallback, inputs, created_at) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?)",
+            [
+                video_id,
+                decider,
+                decision,
+                reason,
+                int(fallback),
+                json.dumps(inputs, sort_keys=True),
+                time.time(),
+            ],
+        )
 
     def decision(self, video_id: int) -> dict[str, Any] | None:
         row = self._exec("SELECT * FROM decisions WHERE video_id=?", [video_id]).fetchone()
@@ -234,10 +279,13 @@ class Catalog:
         return [dict(r) for r in self._exec("SELECT * FROM decisions ORDER BY video_id")]
 
     def add_clip(self, video_id: int, start_s: float, end_s: float) -> int:
-        self._exec("INSERT OR IGNORE INTO clips (video_id, start_s, end_s) VALUES (?, ?, ?)",
-                   [video_id, round(start_s, 3), round(end_s, 3)])
-        row = self._exec("SELECT id FROM clips WHERE video_id=? AND start_s=?",
-                         [video_id, round(start_s, 3)]).fetchone()
+        self._exec(
+            "INSERT OR IGNORE INTO clips (video_id, start_s, end_s) VALUES (?, ?, ?)",
+            [video_id, round(start_s, 3), round(end_s, 3)],
+        )
+        row = self._exec(
+            "SELECT id FROM clips WHERE video_id=? AND start_s=?", [video_id, round(start_s, 3)]
+        ).fetchone()
         return int(row[0])
 
     def update_clip(self, clip_id: int, **fields: Any) -> None:
@@ -253,18 +301,24 @@ class Catalog:
         return [dict(r) for r in self._exec(sql + " ORDER BY video_id, start_s", args)]
 
     def add_query(self, text: str, platform: str, proposer: str) -> bool:
-        cur = self._exec("INSERT OR IGNORE INTO queries (text, platform, proposer, created_at) VALUES (?, ?, ?, ?)",
-                         [text, platform, proposer, time.time()])
+        cur = self._exec(
+            "INSERT OR IGNORE INTO queries (text, platform, proposer, created_at) VALUES (?, ?, ?, ?)",
+            [text, platform, proposer, time.time()],
+        )
         return bool(cur.rowcount)
 
     def set_query_results(self, text: str, platform: str, results: int) -> None:
-        self._exec("UPDATE queries SET results=? WHERE text=? AND platform=?", [results, text, platform])
+        self._exec(
+            "UPDATE queries SET results=? WHERE text=? AND platform=?", [results, text, platform]
+        )
 
     def queries(self) -> list[dict[str, Any]]:
         return [dict(r) for r in self._exec("SELECT * FROM queries ORDER BY id")]
 
     def accepted_seconds(self) -> float:
-        row = self._exec("SELECT COALESCE(SUM(end_s - start_s), 0) FROM clips WHERE state IN ('cut', 'labelled')")
+        row = self._exec(
+            "SELECT COALESCE(SUM(end_s - start_s), 0) FROM clips WHERE state IN ('cut', 'labelled')"
+        )
         return float(row.fetchone()[0])
 
 
@@ -288,16 +342,45 @@ def iter_json_rows(catalog: Catalog) -> Iterator[dict[str, Any]]:
         scores = catalog.scores(v.id)
         kept = [s for s in scores if s["kept"]]
         yield {
-            "id": v.id, "source": v.source, "source_key": v.source_key, "platform": v.platform,
-            "url": v.url, "title": v.title, "uploader": v.uploader, "license": v.license,
-            "upload_date": v.upload_date, "path": v.path, "duration_s": v.duration_s,
-            "state": v.state, "reason": v.reason,
-            "decision": None if decision is None else {
-                k: decision[k] for k in ("decider", "decision", "reason", "fallback", "inputs")},
-            "scores": {"samples": len(scores), "kept": len(kept),
-                       "per_sample": [{k: s[k] for k in ("t_s", "relevance", "visibility_margin",
-                                                         "drone_visible", "static_confidence", "kept")}
-                                      for s in scores]},
-            "clips": [{k: c[k] for k in ("id", "start_s", "end_s", "path", "method", "state", "label_dir")}
-                      for c in catalog.clips(v.id)],
+            "id": v.id,
+            "source": v.source,
+            "source_key": v.source_key,
+            "platform": v.platform,
+            "url": v.url,
+            "title": v.title,
+            "uploader": v.uploader,
+            "license": v.license,
+            "upload_date": v.upload_date,
+            "path": v.path,
+            "duration_s": v.duration_s,
+            "state": v.state,
+            "reason": v.reason,
+            "decision": None
+            if decision is None
+            else {k: decision[k] for k in ("decider", "decision", "reason", "fallback", "inputs")},
+            "scores": {
+                "samples": len(scores),
+                "kept": len(kept),
+                "per_sample": [
+                    {
+                        k: s[k]
+                        for k in (
+                            "t_s",
+                            "relevance",
+                            "visibility_margin",
+                            "drone_visible",
+                            "static_confidence",
+                            "kept",
+                        )
+                    }
+                    for s in scores
+                ],
+            },
+            "clips": [
+                {
+                    k: c[k]
+                    for k in ("id", "start_s", "end_s", "path", "method", "state", "label_dir")
+                }
+                for c in catalog.clips(v.id)
+            ],
         }

@@ -26,8 +26,14 @@ class QueryProposer(Protocol):
 
 # Ground-to-sky footage, said the way uploaders say it, in the languages of the big platforms.
 _TEMPLATES: dict[str, tuple[str, ...]] = {
-    "en": ("{topic}", "{topic} flying in the sky filmed from the ground", "{topic} hovering tripod shot",
-           "{topic} flyby ground view", "{topic} test flight static camera", "{topic} in the distance sky"),
+    "en": (
+        "{topic}",
+        "{topic} flying in the sky filmed from the ground",
+        "{topic} hovering tripod shot",
+        "{topic} flyby ground view",
+        "{topic} test flight static camera",
+        "{topic} in the distance sky",
+    ),
     "zh": ("{topic} 地面拍摄 飞行", "{topic} 悬停 天空", "{topic} 试飞 固定机位"),
     "ja": ("{topic} 飛行 地上から撮影", "{topic} ホバリング 空"),
     "es": ("{topic} volando en el cielo desde el suelo", "{topic} vuelo de prueba cámara fija"),
@@ -36,7 +42,14 @@ _TEMPLATES: dict[str, tuple[str, ...]] = {
 }
 
 # Drone words per language, so "drone" becomes 无人机 in Chinese queries and so on.
-_DRONE_WORD = {"en": "drone", "zh": "无人机", "ja": "ドローン", "es": "dron", "ru": "дрон", "de": "Drohne"}
+_DRONE_WORD = {
+    "en": "drone",
+    "zh": "无人机",
+    "ja": "ドローン",
+    "es": "dron",
+    "ru": "дрон",
+    "de": "Drohne",
+}
 
 
 @dataclass(frozen=True)
@@ -55,7 +68,9 @@ class TemplateQueries:
                 t = f"{topic} {_DRONE_WORD[lang]}"
             per_lang.append([tpl.format(topic=t) for tpl in _TEMPLATES[lang]])
         if platform == "bilibili":  # Chinese first where the audience is
-            per_lang.sort(key=lambda qs: 0 if any("\u4e00" <= ch <= "\u9fff" for ch in qs[0]) else 1)
+            per_lang.sort(
+                key=lambda qs: 0 if any("\u4e00" <= ch <= "\u9fff" for ch in qs[0]) else 1
+            )
         out: list[str] = []
         for q in itertools.chain.from_iterable(itertools.zip_longest(*per_lang)):
             if q and q.casefold() not in seen:
@@ -90,9 +105,20 @@ class ChatQueries:
     def propose(self, topic: str, platform: str, n: int, exclude: Sequence[str]) -> list[str]:
         import json
 
-        messages = [{"role": "system", "content": QUERY_SYSTEM},
-                    {"role": "user", "content": json.dumps({"topic": topic, "platform": platform, "n": n,
-                                                            "already_used": list(exclude)[-50:]})}]
+        messages = [
+            {"role": "system", "content": QUERY_SYSTEM},
+            {
+                "role": "user",
+                "content": json.dumps(
+                    {
+                        "topic": topic,
+                        "platform": platform,
+                        "n": n,
+                        "already_used": list(exclude)[-50:],
+                    }
+                ),
+            },
+        ]
         try:
             obj = parse_json_object(self.chat.complete(messages))
             queries = [str(q).strip() for q in obj.get("queries", []) if str(q).strip()]

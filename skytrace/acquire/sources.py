@@ -23,8 +23,25 @@ from skytrace.types import SkytraceError
 
 log = logging.getLogger(__name__)
 
-VIDEO_EXTENSIONS = frozenset({".mp4", ".mov", ".m4v", ".mkv", ".webm", ".avi", ".ts", ".mts", ".m2ts",
-                              ".flv", ".wmv", ".3gp", ".mpg", ".mpeg", ".ogv"})
+VIDEO_EXTENSIONS = frozenset(
+    {
+        ".mp4",
+        ".mov",
+        ".m4v",
+        ".mkv",
+        ".webm",
+        ".avi",
+        ".ts",
+        ".mts",
+        ".m2ts",
+        ".flv",
+        ".wmv",
+        ".3gp",
+        ".mpg",
+        ".mpeg",
+        ".ogv",
+    }
+)
 
 # yt-dlp search prefixes by platform. TikTok has no search extractor; use --urls for it.
 SEARCH_PREFIX = {"youtube": "ytsearch", "bilibili": "bilisearch"}
@@ -56,8 +73,17 @@ class Candidate:
     query: str | None = None
 
     def catalog_fields(self) -> dict[str, Any]:
-        keys = ("url", "platform", "remote_id", "title", "uploader", "license", "upload_date", "duration_s",
-                "query")
+        keys = (
+            "url",
+            "platform",
+            "remote_id",
+            "title",
+            "uploader",
+            "license",
+            "upload_date",
+            "duration_s",
+            "query",
+        )
         return {k: getattr(self, k) for k in keys} | ({"path": self.path} if self.path else {})
 
 
@@ -86,7 +112,9 @@ class Source(Protocol):
 
     def discover(self) -> Iterator[Candidate]: ...
 
-    def fetch(self, url_or_path: str, video_id: int, dest_dir: Path, tmp_dir: Path) -> tuple[Path, dict[str, Any]]:
+    def fetch(
+        self, url_or_path: str, video_id: int, dest_dir: Path, tmp_dir: Path
+    ) -> tuple[Path, dict[str, Any]]:
         """Make the video available locally; return its path and provenance learned on the way."""
         ...
 
@@ -103,20 +131,32 @@ class FolderSource:
         folder = Path(self.folder)
         if not folder.is_dir():
             raise SourceError(f"{folder}: no such folder")
-        files = sorted(p for p in (folder.rglob("*") if self.recursive else folder.iterdir())
-                       if p.is_file() and not p.name.startswith("."))
+        files = sorted(
+            p
+            for p in (folder.rglob("*") if self.recursive else folder.iterdir())
+            if p.is_file() and not p.name.startswith(".")
+        )
         videos = [p for p in files if p.suffix.lower() in VIDEO_EXTENSIONS]
         skipped = [p for p in files if p.suffix.lower() not in VIDEO_EXTENSIONS]
         if skipped:
-            log.warning("%s: skipped %d file(s) without a video extension (%s%s)", folder, len(skipped),
-                        ", ".join(p.name for p in skipped[:3]), ", …" if len(skipped) > 3 else "")
+            log.warning(
+                "%s: skipped %d file(s) without a video extension (%s%s)",
+                folder,
+                len(skipped),
+                ", ".join(p.name for p in skipped[:3]),
+                ", …" if len(skipped) > 3 else "",
+            )
         if not videos:
-            raise SourceError(f"{folder}: no video files to acquire (looked for {', '.join(sorted(VIDEO_EXTENSIONS))})")
+            raise SourceError(
+                f"{folder}: no video files to acquire (looked for {', '.join(sorted(VIDEO_EXTENSIONS))})"
+            )
         for p in videos:
             p = p.resolve()
             yield Candidate(source=self.name, source_key=f"file:{p}", path=str(p), title=p.stem)
 
-    def fetch(self, url_or_path: str, video_id: int, dest_dir: Path, tmp_dir: Path) -> tuple[Path, dict[str, Any]]:
+    def fetch(
+        self, url_or_path: str, video_id: int, dest_dir: Path, tmp_dir: Path
+    ) -> tuple[Path, dict[str, Any]]:
         path = Path(url_or_path)
         if not path.is_file():
             raise FetchError(f"{path}: file has gone")
@@ -143,7 +183,9 @@ class UrlListSource:
         for url in urls:
             yield Candidate(source=self.name, source_key=f"url:{url}", url=url)
 
-    def fetch(self, url_or_path: str, video_id: int, dest_dir: Path, tmp_dir: Path) -> tuple[Path, dict[str, Any]]:
+    def fetch(
+        self, url_or_path: str, video_id: int, dest_dir: Path, tmp_dir: Path
+    ) -> tuple[Path, dict[str, Any]]:
         return download(url_or_path, video_id, dest_dir, tmp_dir, self.policy)
 
 
@@ -163,16 +205,23 @@ class PlatformSearchSource:
     def discover(self) -> Iterator[Candidate]:
         prefix = SEARCH_PREFIX.get(self.platform)
         if prefix is None:
-            raise SourceError(f"no search for platform {self.platform!r}; searchable: "
-                              f"{', '.join(SEARCH_PREFIX)} (use --urls for other sites)")
+            raise SourceError(
+                f"no search for platform {self.platform!r}; searchable: "
+                f"{', '.join(SEARCH_PREFIX)} (use --urls for other sites)"
+            )
         for query in self.queries:
-            yield from search(self.platform, f"{prefix}{self.per_query}:{query}", query, self.policy)
+            yield from search(
+                self.platform, f"{prefix}{self.per_query}:{query}", query, self.policy
+            )
 
-    def fetch(self, url_or_path: str, video_id: int, dest_dir: Path, tmp_dir: Path) -> tuple[Path, dict[str, Any]]:
+    def fetch(
+        self, url_or_path: str, video_id: int, dest_dir: Path, tmp_dir: Path
+    ) -> tuple[Path, dict[str, Any]]:
         return download(url_or_path, video_id, dest_dir, tmp_dir, self.policy)
 
 
 # -- yt-dlp ------------------------------------------------------------------------------
+
 
 class _YtdlpLog:
     """Route yt-dlp's output to logging instead of the terminal."""
@@ -193,22 +242,34 @@ def _ydl_params(policy: DownloadPolicy) -> dict[str, Any]:
     lim = policy.limits
     size = f"{int(lim.max_filesize_mb)}M"
     params: dict[str, Any] = {
-        "quiet": True, "no_warnings": True, "noprogress": True, "logger": _YtdlpLog(),
-        "noplaylist": True, "retries": 2, "fragment_retries": 2, "socket_timeout": policy.socket_timeout_s,
+        "quiet": True,
+        "no_warnings": True,
+        "noprogress": True,
+        "logger": _YtdlpLog(),
+        "noplaylist": True,
+        "retries": 2,
+        "fragment_retries": 2,
+        "socket_timeout": policy.socket_timeout_s,
         # One file with video in it, within the size and resolution limits (no ffmpeg to merge streams).
         "format": f"b[height<=?{lim.max_height_px}][filesize<?{size}]/bv*[height<=?{lim.max_height_px}][filesize<?{size}]",
         "max_filesize": int(lim.max_filesize_mb * 1024 * 1024),
-        "sleep_interval_requests": 0.0, "overwrites": True, "continuedl": False,
-        "nopart": False, "restrictfilenames": True, "windowsfilenames": True,
+        "sleep_interval_requests": 0.0,
+        "overwrites": True,
+        "continuedl": False,
+        "nopart": False,
+        "restrictfilenames": True,
+        "windowsfilenames": True,
     }
     if policy.rate_limit_bytes_s:
         params["ratelimit"] = policy.rate_limit_bytes_s
     return params
 
 
-_PERMANENT = re.compile(r"unsupported url|http error 4(0[0-4]|10)|not available|private video|"
-                        r"does not pass filter|larger than max-filesize|requested format is not available",
-                        re.IGNORECASE)
+_PERMANENT = re.compile(
+    r"unsupported url|http error 4(0[0-4]|10)|not available|private video|"
+    r"does not pass filter|larger than max-filesize|requested format is not available",
+    re.IGNORECASE,
+)
 
 
 def _one_line(exc: BaseException) -> str:
@@ -232,8 +293,9 @@ def _with_retries(what: str, policy: DownloadPolicy, call):  # type: ignore[no-u
     raise AssertionError("unreachable")
 
 
-def download(url: str, video_id: int, dest_dir: Path, tmp_dir: Path,
-             policy: DownloadPolicy) -> tuple[Path, dict[str, Any]]:
+def download(
+    url: str, video_id: int, dest_dir: Path, tmp_dir: Path, policy: DownloadPolicy
+) -> tuple[Path, dict[str, Any]]:
     """Download ``url`` to ``dest_dir/v{id:06d}.<ext>``; return the path and its provenance."""
     from yt_dlp import YoutubeDL
     from yt_dlp.utils import match_filter_func
@@ -256,10 +318,14 @@ def download(url: str, video_id: int, dest_dir: Path, tmp_dir: Path,
 
     try:
         info = _with_retries(url, policy, run)
-        files = [p for p in work.iterdir() if p.is_file() and not p.name.endswith((".part", ".ytdl"))]
+        files = [
+            p for p in work.iterdir() if p.is_file() and not p.name.endswith((".part", ".ytdl"))
+        ]
         if not files:
             # yt-dlp skips, without an error, a video its match filter rejects.
-            raise FetchError(f"skipped by the limits (duration > {policy.limits.max_duration_s:.0f} s?)")
+            raise FetchError(
+                f"skipped by the limits (duration > {policy.limits.max_duration_s:.0f} s?)"
+            )
         dest_dir.mkdir(parents=True, exist_ok=True)
         final = dest_dir / f"{stem}{files[0].suffix or '.mp4'}"
         os.replace(files[0], final)
@@ -273,14 +339,19 @@ def download(url: str, video_id: int, dest_dir: Path, tmp_dir: Path,
 def _provenance(info: dict[str, Any]) -> dict[str, Any]:
     out = {
         "platform": (info.get("extractor_key") or info.get("extractor") or "").lower() or None,
-        "remote_id": info.get("id"), "title": info.get("title"), "uploader": info.get("uploader"),
-        "license": info.get("license"), "upload_date": info.get("upload_date"),
+        "remote_id": info.get("id"),
+        "title": info.get("title"),
+        "uploader": info.get("uploader"),
+        "license": info.get("license"),
+        "upload_date": info.get("upload_date"),
         "duration_s": info.get("duration"),
     }
     return {k: v for k, v in out.items() if v is not None}
 
 
-def search(platform: str, search_url: str, query: str, policy: DownloadPolicy) -> Iterator[Candidate]:
+def search(
+    platform: str, search_url: str, query: str, policy: DownloadPolicy
+) -> Iterator[Candidate]:
     """Candidates from a yt-dlp search URL (``ytsearch20:…``), metadata only."""
     from yt_dlp import YoutubeDL
 
@@ -301,7 +372,14 @@ def search(platform: str, search_url: str, query: str, policy: DownloadPolicy) -
         duration = entry.get("duration")
         if duration is not None and duration > policy.limits.max_duration_s:
             continue
-        yield Candidate(source=platform, source_key=f"{platform}:{entry['id']}", platform=platform,
-                        remote_id=str(entry["id"]), url=entry.get("url") or entry.get("webpage_url"),
-                        title=entry.get("title"), uploader=entry.get("uploader") or entry.get("channel"),
-                        duration_s=duration, query=query)
+        yield Candidate(
+            source=platform,
+            source_key=f"{platform}:{entry['id']}",
+            platform=platform,
+            remote_id=str(entry["id"]),
+            url=entry.get("url") or entry.get("webpage_url"),
+            title=entry.get("title"),
+            uploader=entry.get("uploader") or entry.get("channel"),
+            duration_s=duration,
+            query=query,
+        )

@@ -43,23 +43,63 @@ class BenchSequence:
     scene: SceneConfig
 
 
-def _scene(rng: np.random.Generator, drone: str, difficulty: str, seed: int, duration_s: float,
-           size: tuple[int, int]) -> SceneConfig:
+def _scene(
+    rng: np.random.Generator,
+    drone: str,
+    difficulty: str,
+    seed: int,
+    duration_s: float,
+    size: tuple[int, int],
+) -> SceneConfig:
     u = rng.uniform
-    common: dict[str, Any] = {"drone": drone, "seed": seed, "duration_s": duration_s,
-                              "width_px": size[0], "height_px": size[1], "fps": 30.0}
+    common: dict[str, Any] = {
+        "drone": drone,
+        "seed": seed,
+        "duration_s": duration_s,
+        "width_px": size[0],
+        "height_px": size[1],
+        "fps": 30.0,
+    }
     if difficulty == "easy":
-        extra = {"hfov_deg": u(50, 65), "pitch_deg": u(5, 20), "min_range_m": 5.0, "max_range_m": 25.0,
-                 "max_speed_mps": 6.0, "clouds": u(0.0, 0.3), "horizon": bool(rng.random() < 0.3)}
+        extra = {
+            "hfov_deg": u(50, 65),
+            "pitch_deg": u(5, 20),
+            "min_range_m": 5.0,
+            "max_range_m": 25.0,
+            "max_speed_mps": 6.0,
+            "clouds": u(0.0, 0.3),
+            "horizon": bool(rng.random() < 0.3),
+        }
     elif difficulty == "medium":
-        extra = {"hfov_deg": u(55, 80), "pitch_deg": u(0, 30), "min_range_m": 8.0, "max_range_m": 40.0,
-                 "max_speed_mps": 10.0, "clouds": u(0.2, 0.6), "horizon": bool(rng.random() < 0.5), "birds": 1,
-                 "motion_blur": True, "haze": u(0.0, 0.2)}
+        extra = {
+            "hfov_deg": u(55, 80),
+            "pitch_deg": u(0, 30),
+            "min_range_m": 8.0,
+            "max_range_m": 40.0,
+            "max_speed_mps": 10.0,
+            "clouds": u(0.2, 0.6),
+            "horizon": bool(rng.random() < 0.5),
+            "birds": 1,
+            "motion_blur": True,
+            "haze": u(0.0, 0.2),
+        }
     else:
-        extra = {"hfov_deg": u(60, 90), "pitch_deg": u(0, 35), "min_range_m": 15.0, "max_range_m": 60.0,
-                 "max_speed_mps": 12.0, "clouds": u(0.4, 0.8), "horizon": bool(rng.random() < 0.7), "birds": 3,
-                 "insects": 1, "sun_glare": u(0.3, 0.8), "haze": u(0.1, 0.4), "exposure_flicker": 0.1,
-                 "motion_blur": True, "bitrate_kbps": 4000 if size[0] >= 1920 else 2500}
+        extra = {
+            "hfov_deg": u(60, 90),
+            "pitch_deg": u(0, 35),
+            "min_range_m": 15.0,
+            "max_range_m": 60.0,
+            "max_speed_mps": 12.0,
+            "clouds": u(0.4, 0.8),
+            "horizon": bool(rng.random() < 0.7),
+            "birds": 3,
+            "insects": 1,
+            "sun_glare": u(0.3, 0.8),
+            "haze": u(0.1, 0.4),
+            "exposure_flicker": 0.1,
+            "motion_blur": True,
+            "bitrate_kbps": 4000 if size[0] >= 1920 else 2500,
+        }
     return SceneConfig(**common, **extra)
 
 
@@ -71,25 +111,44 @@ def suite(name: str, seed: int = 0) -> list[BenchSequence]:
     if name == "quick":
         plan = [("dji-mavic-3", "easy"), ("dji-phantom-4", "medium"), ("dji-m300", "hard")]
         for i, (drone, diff) in enumerate(plan):
-            out.append(BenchSequence(f"quick_{i:02d}_{drone}_{diff}", drone, diff,
-                                     _scene(rng, drone, diff, int(rng.integers(2**31)), 4.0, (1280, 720))))
+            out.append(
+                BenchSequence(
+                    f"quick_{i:02d}_{drone}_{diff}",
+                    drone,
+                    diff,
+                    _scene(rng, drone, diff, int(rng.integers(2**31)), 4.0, (1280, 720)),
+                )
+            )
     elif name == "standard":
         for i in range(50):
             drone, diff = types[i % 5], DIFFICULTIES[(i // 5) % 3]
             size = (1920, 1080) if diff == "hard" or (diff == "medium" and i % 2) else (1280, 720)
-            out.append(BenchSequence(f"std_{i:02d}_{drone}_{diff}", drone, diff,
-                                     _scene(rng, drone, diff, int(rng.integers(2**31)), 8.0, size)))
+            out.append(
+                BenchSequence(
+                    f"std_{i:02d}_{drone}_{diff}",
+                    drone,
+                    diff,
+                    _scene(rng, drone, diff, int(rng.integers(2**31)), 8.0, size),
+                )
+            )
     elif name == "hard":
         for i in range(20):
             drone = types[i % 5]
-            out.append(BenchSequence(f"hard_{i:02d}_{drone}", drone, "hard",
-                                     _scene(rng, drone, "hard", int(rng.integers(2**31)), 10.0, (1920, 1080))))
+            out.append(
+                BenchSequence(
+                    f"hard_{i:02d}_{drone}",
+                    drone,
+                    "hard",
+                    _scene(rng, drone, "hard", int(rng.integers(2**31)), 10.0, (1920, 1080)),
+                )
+            )
     else:
         raise SkytraceError(f"unknown suite {name!r}; choose {', '.join(SUITES)} or halmstad")
     return out
 
 
 # -- running a sequence once ---------------------------------------------------------------------
+
 
 @dataclass
 class SequenceRun:
@@ -104,7 +163,9 @@ class SequenceRun:
 
 
 def _cache_key(seq: BenchSequence, experts: Sequence[str]) -> str:
-    return json.dumps({"scene": asdict(seq.scene), "experts": list(experts), "v": 1}, sort_keys=True)
+    return json.dumps(
+        {"scene": asdict(seq.scene), "experts": list(experts), "v": 1}, sort_keys=True
+    )
 
 
 def run_sequence(seq: BenchSequence, work: Path, experts: Sequence[str]) -> Path:
@@ -123,17 +184,25 @@ def run_sequence(seq: BenchSequence, work: Path, experts: Sequence[str]) -> Path
     save_mmaud(truth, work / f"{seq.name}.mmaud")
     raw: list[Detections] = []
     t0 = time.perf_counter()
-    fused, _ = detect_and_fuse(iter_frames(video, "gray"), build_experts(experts), FusionConfig(), record=raw)
+    fused, _ = detect_and_fuse(
+        iter_frames(video, "gray"), build_experts(experts), FusionConfig(), record=raw
+    )
     detect_s = time.perf_counter() - t0
     names = sorted(set(experts))
-    frame = np.concatenate([[i] * len(d) for i, d in enumerate(raw)] or [np.zeros(0)]).astype(np.int32)
+    frame = np.concatenate([[i] * len(d) for i, d in enumerate(raw)] or [np.zeros(0)]).astype(
+        np.int32
+    )
     np.savez_compressed(
-        cache, frame=frame,
+        cache,
+        frame=frame,
         xyxy=np.concatenate([d.xyxy_px for d in raw]) if raw else np.zeros((0, 4), np.float32),
         conf=np.concatenate([d.confidence for d in raw]) if raw else np.zeros(0, np.float32),
         expert=np.array([names.index(e) for d in raw for e in d.expert], np.int8),
-        experts=np.array(names), n_frames=len(raw), detect_s=detect_s,
-        t_s=np.array([f.t_s for f in fused]))
+        experts=np.array(names),
+        n_frames=len(raw),
+        detect_s=detect_s,
+        t_s=np.array([f.t_s for f in fused]),
+    )
     stamp.write_text(key)
     return cache
 
@@ -144,13 +213,24 @@ def load_run(seq: BenchSequence, work: Path) -> SequenceRun:
     n = int(z["n_frames"])
     t_s = z["t_s"]
     order = np.argsort(z["frame"], kind="stable")
-    frame, xyxy, conf, exp = z["frame"][order], z["xyxy"][order], z["conf"][order], z["expert"][order]
+    frame, xyxy, conf, exp = (
+        z["frame"][order],
+        z["xyxy"][order],
+        z["conf"][order],
+        z["expert"][order],
+    )
     bounds = np.searchsorted(frame, np.arange(n + 1))
-    raw = [Detections(xyxy[a:b], conf[a:b], np.array([names[e] for e in exp[a:b]], object), i, float(t_s[i]))
-           for i, (a, b) in enumerate(zip(bounds[:-1], bounds[1:], strict=True))]
+    raw = [
+        Detections(
+            xyxy[a:b], conf[a:b], np.array([names[e] for e in exp[a:b]], object), i, float(t_s[i])
+        )
+        for i, (a, b) in enumerate(zip(bounds[:-1], bounds[1:], strict=True))
+    ]
     fused = [_fuse(d, FusionConfig()) for d in raw]
     detect_s = float(z["detect_s"])
-    return SequenceRun(seq, load_truth(work / f"{seq.name}.mp4"), raw, fused, n / max(detect_s, 1e-9), detect_s)
+    return SequenceRun(
+        seq, load_truth(work / f"{seq.name}.mp4"), raw, fused, n / max(detect_s, 1e-9), detect_s
+    )
 
 
 def _fuse(d: Detections, cfg: FusionConfig, keep: Sequence[str] | None = None) -> FusedBox:
@@ -160,8 +240,13 @@ def _fuse(d: Detections, cfg: FusionConfig, keep: Sequence[str] | None = None) -
     return FusedBox(d.frame_index, d.t_s, box.xyxy_px, box.confidence, box.support)
 
 
-def run_suite(seqs: Sequence[BenchSequence], work: Path, experts: Sequence[str], workers: int = 2,
-              progress: Callable[[int, int, str], None] | None = None) -> list[SequenceRun]:
+def run_suite(
+    seqs: Sequence[BenchSequence],
+    work: Path,
+    experts: Sequence[str],
+    workers: int = 2,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> list[SequenceRun]:
     """Every sequence rendered and detected (in ``workers`` processes), then loaded from the cache."""
     if workers > 1 and len(seqs) > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:
@@ -180,6 +265,7 @@ def run_suite(seqs: Sequence[BenchSequence], work: Path, experts: Sequence[str],
 
 # -- scoring ------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True, kw_only=True)
 class Method:
     """One row of the table: how boxes become a 3D track."""
@@ -195,7 +281,9 @@ TABLE_I_METHODS = (
     Method(name="skytrace (box model + RTS)"),
     Method(name="skytrace (box model + EKF)", refine=RefineConfig(method="ekf")),
     Method(name="paper (h + EKF)", refine=RefineConfig(method="ekf", observation="paper")),
-    Method(name="raw depth cue (h, no filter)", refine=RefineConfig(method="none", observation="paper")),
+    Method(
+        name="raw depth cue (h, no filter)", refine=RefineConfig(method="none", observation="paper")
+    ),
 )
 
 
@@ -224,8 +312,15 @@ def _track2d(run: SequenceRun, method: Method):  # type: ignore[no-untyped-def]
                 c, half = (est[:2] + est[2:]) / 2, (truth[2:] - truth[:2]) / 2
                 box = np.concatenate([c - half, c + half])
             found = method.oracle == "boxes" or b.found
-            out.append(FusedBox(b.frame_index, b.t_s, box if found else np.full(4, np.nan),
-                                1.0 if found else 0.0, 3 if found else 0))
+            out.append(
+                FusedBox(
+                    b.frame_index,
+                    b.t_s,
+                    box if found else np.full(4, np.nan),
+                    1.0 if found else 0.0,
+                    3 if found else 0,
+                )
+            )
         fused = out
     return track_from_fused(fused, SplineConfig())
 
@@ -247,17 +342,25 @@ def score_method(run: SequenceRun, method: Method) -> dict[str, Any]:
     vis = run.truth.visible
     n = len(track)
     on = _on_target(track, run.truth.box_xyxy_px)
-    return {**err.as_dict(), "frames": n, "box_rate": float(track.measured[vis].mean()) if vis.any() else 0.0,
-            "on_target_rate": float(on.sum() / max(track.measured.sum(), 1)),
-            "fps_trajectory": n / max(traj_s, 1e-9), "fps_end_to_end": n / max(traj_s + run.detect_s, 1e-9),
-            "z_est": t3.position_m[:, 2], "z_cue": t3.raw_depth_m,
-            "h_est": np.where(track.measured, track.xyxy_px[:, 3] - track.xyxy_px[:, 1], np.nan),
-            "on_target": on}
+    return {
+        **err.as_dict(),
+        "frames": n,
+        "box_rate": float(track.measured[vis].mean()) if vis.any() else 0.0,
+        "on_target_rate": float(on.sum() / max(track.measured.sum(), 1)),
+        "fps_trajectory": n / max(traj_s, 1e-9),
+        "fps_end_to_end": n / max(traj_s + run.detect_s, 1e-9),
+        "z_est": t3.position_m[:, 2],
+        "z_cue": t3.raw_depth_m,
+        "h_est": np.where(track.measured, track.xyxy_px[:, 3] - track.xyxy_px[:, 1], np.nan),
+        "on_target": on,
+    }
 
 
 def _on_target(track, truth_xyxy: np.ndarray) -> np.ndarray:  # type: ignore[no-untyped-def]
     """(T,) the fused box's centre lies inside the true box (the experts found the drone, not a bird)."""
-    return track.measured & center_in_box((track.xyxy_px[:, :2] + track.xyxy_px[:, 2:]) / 2, truth_xyxy)
+    return track.measured & center_in_box(
+        (track.xyxy_px[:, :2] + track.xyxy_px[:, 2:]) / 2, truth_xyxy
+    )
 
 
 _ARRAYS = ("z_est", "z_cue", "h_est", "on_target")
@@ -269,24 +372,44 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
     w = np.array([r["frames_scored"] for r in rows], float)
     if w.sum() == 0:  # the drone was never found: every column present, none made up
         nan = float("nan")
-        return {k: nan for k in (*_ERR_KEYS, "depth_rel", "mean_range_m", "fps_trajectory", "fps_end_to_end")} | {
-            "frames_scored": 0, "accuracy": "n/a",
+        return {
+            k: nan
+            for k in (*_ERR_KEYS, "depth_rel", "mean_range_m", "fps_trajectory", "fps_end_to_end")
+        } | {
+            "frames_scored": 0,
+            "accuracy": "n/a",
             "box_rate": float(np.mean([r.get("box_rate", 0.0) for r in rows])) if rows else 0.0,
-            "on_target_rate": 0.0}
+            "on_target_rate": 0.0,
+        }
     out: dict[str, Any] = {}
     frames_w = np.array([r["frames"] for r in rows], float)
-    for k in ("D_x_m", "D_y_m", "D_z_m", "e3d_mean_m", "e3d_paper_m2", "depth_rel", "mean_range_m", "box_rate",
-              "on_target_rate"):
+    for k in (
+        "D_x_m",
+        "D_y_m",
+        "D_z_m",
+        "e3d_mean_m",
+        "e3d_paper_m2",
+        "depth_rel",
+        "mean_range_m",
+        "box_rate",
+        "on_target_rate",
+    ):
         v = np.array([r.get(k, np.nan) for r in rows], float)
-        wk = frames_w if k in ("box_rate", "on_target_rate") else w  # detection rates: per frame of video
+        wk = (
+            frames_w if k in ("box_rate", "on_target_rate") else w
+        )  # detection rates: per frame of video
         ok = np.isfinite(v) & (wk > 0)
         out[k] = float((v[ok] * wk[ok]).sum() / wk[ok].sum()) if ok.any() else float("nan")
     out["e3d_rmse_m"] = float(np.sqrt(out["e3d_paper_m2"]))  # RMSE² is the mean squared norm
     frames = sum(r["frames"] for r in rows)
     traj = sum(r["frames"] / r["fps_trajectory"] for r in rows)
     e2e = sum(r["frames"] / r["fps_end_to_end"] for r in rows)
-    out.update(frames_scored=int(w.sum()), fps_trajectory=frames / max(traj, 1e-9),
-               fps_end_to_end=frames / max(e2e, 1e-9), accuracy="n/a")
+    out.update(
+        frames_scored=int(w.sum()),
+        fps_trajectory=frames / max(traj, 1e-9),
+        fps_end_to_end=frames / max(e2e, 1e-9),
+        accuracy="n/a",
+    )
     return out
 
 
@@ -304,12 +427,21 @@ def table(runs: list[SequenceRun], methods: Sequence[Method]) -> dict[str, Any]:
             sel = [x for r, x in rows if r.seq.difficulty == diff]
             if sel:
                 entry["per_difficulty"][diff] = aggregate(sel)
-        entry["per_sequence"] = {r.seq.name: {k: v for k, v in x.items() if k not in _ARRAYS} for r, x in rows}
+        entry["per_sequence"] = {
+            r.seq.name: {k: v for k, v in x.items() if k not in _ARRAYS} for r, x in rows
+        }
         out[m.name] = entry
     return out
 
 
-PAPER_OURS = {"D_x_m": 0.17, "D_y_m": 0.15, "D_z_m": 0.44, "e3d": 0.30, "accuracy": 0.960, "fps": 23.50}
+PAPER_OURS = {
+    "D_x_m": 0.17,
+    "D_y_m": 0.15,
+    "D_z_m": 0.44,
+    "e3d": 0.30,
+    "accuracy": 0.960,
+    "fps": 23.50,
+}
 
 
 def format_table(result: dict[str, Any], title: str) -> str:
@@ -317,15 +449,19 @@ def format_table(result: dict[str, Any], title: str) -> str:
     lines = [title, head, "-" * len(head)]
 
     def row(name: str, r: dict[str, Any]) -> str:
-        return (f"{name:34s} {r['D_x_m']:6.2f} {r['D_y_m']:6.2f} {r['D_z_m']:6.2f} {r['e3d_mean_m']:6.2f} "
-                f"{r['e3d_rmse_m']:6.2f} {r['e3d_paper_m2']:7.2f} {'n/a':>5s} {r['fps_trajectory']:9.0f} "
-                f"{r['fps_end_to_end']:8.1f}")
+        return (
+            f"{name:34s} {r['D_x_m']:6.2f} {r['D_y_m']:6.2f} {r['D_z_m']:6.2f} {r['e3d_mean_m']:6.2f} "
+            f"{r['e3d_rmse_m']:6.2f} {r['e3d_paper_m2']:7.2f} {'n/a':>5s} {r['fps_trajectory']:9.0f} "
+            f"{r['fps_end_to_end']:8.1f}"
+        )
 
     for name, entry in result.items():
         lines.append(row(name, entry["overall"]))
     p = PAPER_OURS
-    lines.append(f"{'paper Table I, Ours (MMAUD)':34s} {p['D_x_m']:6.2f} {p['D_y_m']:6.2f} {p['D_z_m']:6.2f} "
-                 f"{p['e3d']:6.2f} {'':>6s} {'':>7s} {p['accuracy']:5.2f} {p['fps']:9.1f}")
+    lines.append(
+        f"{'paper Table I, Ours (MMAUD)':34s} {p['D_x_m']:6.2f} {p['D_y_m']:6.2f} {p['D_z_m']:6.2f} "
+        f"{p['e3d']:6.2f} {'':>6s} {'':>7s} {p['accuracy']:5.2f} {p['fps']:9.1f}"
+    )
     first = next(iter(result.values()))
     lines.append("")
     lines.append(f"per drone type ({next(iter(result))}):")
@@ -334,6 +470,8 @@ def format_table(result: dict[str, Any], title: str) -> str:
     lines.append("per difficulty:")
     for diff, r in first["per_difficulty"].items():
         lines.append(row(f"  {diff}", r))
-    lines.append("errors in metres (MSE: the paper's e_3D formula, mean squared norm, m²); Acc n/a: no crop "
-                 "classifier is configured; FPS traj: spline + refinement only; e2e: with the experts")
+    lines.append(
+        "errors in metres (MSE: the paper's e_3D formula, mean squared norm, m²); Acc n/a: no crop "
+        "classifier is configured; FPS traj: spline + refinement only; e2e: with the experts"
+    )
     return "\n".join(lines)

@@ -26,7 +26,15 @@ import numpy as np
 from skytrace.eval.synth import SceneConfig, render
 
 CATEGORIES = ("good", "pan", "shake", "fpv", "no-drone", "too-small")
-DRONES = ("dji-mavic-2", "dji-mavic-3", "dji-phantom-4", "dji-avata", "dji-m300", "dji-air-3", "dji-mini-4-pro")
+DRONES = (
+    "dji-mavic-2",
+    "dji-mavic-3",
+    "dji-phantom-4",
+    "dji-avata",
+    "dji-m300",
+    "dji-air-3",
+    "dji-mini-4-pro",
+)
 
 
 @dataclass(frozen=True)
@@ -38,8 +46,14 @@ class FilterClip:
     scene: SceneConfig
 
 
-def plan(counts: dict[str, int], seed: int = 0, *, width_px: int = 640, height_px: int = 360,
-         duration_s: float = 8.0) -> list[FilterClip]:
+def plan(
+    counts: dict[str, int],
+    seed: int = 0,
+    *,
+    width_px: int = 640,
+    height_px: int = 360,
+    duration_s: float = 8.0,
+) -> list[FilterClip]:
     """The clips of a suite: ``counts[category]`` each, scene parameters drawn from ``seed``."""
     rng = np.random.default_rng(seed)
     clips = []
@@ -48,10 +62,17 @@ def plan(counts: dict[str, int], seed: int = 0, *, width_px: int = 640, height_p
             s = int(rng.integers(0, 2**31 - 1))
             drone = DRONES[int(rng.integers(len(DRONES)))]
             base: dict[str, Any] = {
-                "drone": drone, "width_px": width_px, "height_px": height_px, "duration_s": duration_s,
-                "seed": s, "hfov_deg": float(rng.uniform(50, 80)), "pitch_deg": float(rng.uniform(3, 25)),
-                "clouds": float(rng.uniform(0.0, 0.8)), "horizon": bool(rng.random() < 0.6),
-                "min_range_m": 8.0, "max_range_m": 40.0,
+                "drone": drone,
+                "width_px": width_px,
+                "height_px": height_px,
+                "duration_s": duration_s,
+                "seed": s,
+                "hfov_deg": float(rng.uniform(50, 80)),
+                "pitch_deg": float(rng.uniform(3, 25)),
+                "clouds": float(rng.uniform(0.0, 0.8)),
+                "horizon": bool(rng.random() < 0.6),
+                "min_range_m": 8.0,
+                "max_range_m": 40.0,
             }
             if category in ("pan", "shake", "fpv"):
                 base["camera_motion"] = category
@@ -65,8 +86,15 @@ def plan(counts: dict[str, int], seed: int = 0, *, width_px: int = 640, height_p
                 base["min_range_m"], base["max_range_m"] = 250.0, 450.0
                 base["drone"] = "dji-mini-4-pro" if rng.random() < 0.5 else "dji-mavic-3"
             visible = category not in ("no-drone", "too-small")
-            clips.append(FilterClip(f"{category}_{i:02d}", category, visible, category == "good",
-                                    SceneConfig(**base)))
+            clips.append(
+                FilterClip(
+                    f"{category}_{i:02d}",
+                    category,
+                    visible,
+                    category == "good",
+                    SceneConfig(**base),
+                )
+            )
     return clips
 
 
@@ -76,8 +104,12 @@ def _render_one(args: tuple[str, SceneConfig]) -> str:
     return path
 
 
-def render_suite(folder: Path, clips: list[FilterClip], workers: int = 2,
-                 progress: Callable[[int, int], None] | None = None) -> None:
+def render_suite(
+    folder: Path,
+    clips: list[FilterClip],
+    workers: int = 2,
+    progress: Callable[[int, int], None] | None = None,
+) -> None:
     """Render the clips not yet in ``folder`` (a scene file records what each was rendered from)."""
     folder.mkdir(parents=True, exist_ok=True)
     todo = []
@@ -88,8 +120,9 @@ def render_suite(folder: Path, clips: list[FilterClip], workers: int = 2,
         if not (video.exists() and stamp.exists() and stamp.read_text() == want):
             todo.append((str(video), c.scene, stamp, want))
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        for done, (_, (_, _, stamp, want)) in enumerate(zip(pool.map(_render_one, [(v, s) for v, s, _, _ in todo]),
-                                                            todo, strict=True), 1):
+        for done, (_, (_, _, stamp, want)) in enumerate(
+            zip(pool.map(_render_one, [(v, s) for v, s, _, _ in todo]), todo, strict=True), 1
+        ):
             stamp.write_text(want)
             if progress:
                 progress(done, len(todo))
@@ -115,7 +148,9 @@ def score(clips: list[FilterClip], decisions: dict[str, dict[str, Any]]) -> Filt
     for c in clips:
         d = decisions.get(c.name, {"decision": "failed", "kept": 0, "reason": "not processed"})
         accepted = d["decision"] == "accept"
-        confusion[c.category][d["decision"] if d["decision"] in ("accept", "reject") else "failed"] += 1
+        confusion[c.category][
+            d["decision"] if d["decision"] in ("accept", "reject") else "failed"
+        ] += 1
         tp += accepted and c.good
         fp += accepted and not c.good
         fn += (not accepted) and c.good
@@ -123,5 +158,13 @@ def score(clips: list[FilterClip], decisions: dict[str, dict[str, Any]]) -> Filt
         rows.append({"clip": c.name, "category": c.category, "good": c.good, **d})
     precision = tp / (tp + fp) if tp + fp else float("nan")
     recall = tp / (tp + fn) if tp + fn else float("nan")
-    return FilterResult(rows, precision, recall, sum(c.visible for c in clips), visible_passed,
-                        sum(c.good for c in clips), tp + fp, {k: v for k, v in confusion.items() if sum(v.values())})
+    return FilterResult(
+        rows,
+        precision,
+        recall,
+        sum(c.visible for c in clips),
+        visible_passed,
+        sum(c.good for c in clips),
+        tp + fp,
+        {k: v for k, v in confusion.items() if sum(v.values())},
+    )

@@ -40,7 +40,9 @@ class ClipScore:
 def read_clips(root: Path) -> list[dict[str, str]]:
     index = root / "clips.csv"
     if not index.exists():
-        raise SkytraceError(f"{root} has no clips.csv; expected the Halmstad layout (see its README)")
+        raise SkytraceError(
+            f"{root} has no clips.csv; expected the Halmstad layout (see its README)"
+        )
     with index.open() as fh:
         return list(csv.DictReader(fh))
 
@@ -62,7 +64,9 @@ def score_clip(root: Path, meta: dict[str, str], config: LabelConfig) -> ClipSco
     result = label_video(root / "videos" / f"{clip}.mp4", config)
     t2 = result.track2d
     labels = read_labels(root / "labels" / f"{clip}_LABELS.csv", len(t2))
-    centers = np.where(np.isfinite(t2.center_px), t2.center_px, (t2.xyxy_px[:, :2] + t2.xyxy_px[:, 2:]) / 2)
+    centers = np.where(
+        np.isfinite(t2.center_px), t2.center_px, (t2.xyxy_px[:, :2] + t2.xyxy_px[:, 2:]) / 2
+    )
     centers = np.where(t2.measured[:, None], centers, np.nan)
     labelled = np.all(np.isfinite(labels), axis=1)
     fused = t2.measured
@@ -73,13 +77,19 @@ def score_clip(root: Path, meta: dict[str, str], config: LabelConfig) -> ClipSco
     lc = (labels[:, :2] + labels[:, 2:]) / 2
     err = np.linalg.norm(centers - lc, axis=1)
     fb = t2.xyxy_px
-    overlap = ((np.minimum(fb[:, 2], labels[:, 2]) > np.maximum(fb[:, 0], labels[:, 0]))
-               & (np.minimum(fb[:, 3], labels[:, 3]) > np.maximum(fb[:, 1], labels[:, 1])))
+    overlap = (np.minimum(fb[:, 2], labels[:, 2]) > np.maximum(fb[:, 0], labels[:, 0])) & (
+        np.minimum(fb[:, 3], labels[:, 3]) > np.maximum(fb[:, 1], labels[:, 1])
+    )
     false_box = fused & ~(labelled & overlap)
     z = result.track3d.position_m[:, 2]
     return ClipScore(
-        clip, meta["class"], meta["distance_bin"], meta.get("drone_type_or_source", ""),
-        len(t2), int(labelled.sum()), int(fused.sum()),
+        clip,
+        meta["class"],
+        meta["distance_bin"],
+        meta.get("drone_type_or_source", ""),
+        len(t2),
+        int(labelled.sum()),
+        int(fused.sum()),
         float(inside[labelled].mean()) if labelled.any() else float("nan"),
         float(np.median(err[both])) if both.any() else float("nan"),
         float(false_box.sum() / fused.sum()) if fused.any() else 0.0,
@@ -99,13 +109,15 @@ def overall(scores: list[ClipScore]) -> dict[str, float]:
     lab = sum(s.labelled_frames for s in scores)
     fused = sum(s.fused_frames for s in scores)
     return {
-        "center_in_box": sum(s.center_in_box * s.labelled_frames for s in scores if s.labelled_frames) / max(lab, 1),
+        "center_in_box": sum(
+            s.center_in_box * s.labelled_frames for s in scores if s.labelled_frames
+        )
+        / max(lab, 1),
         "median_center_error_px": float(np.nanmedian([s.median_center_error_px for s in scores])),
         "false_box_rate": sum(s.false_box_rate * s.fused_frames for s in scores) / max(fused, 1),
-        "labelled_frames": lab, "fused_frames": fused,
+        "labelled_frames": lab,
+        "fused_frames": fused,
     }
-
-
 
 
 # The dataset's drone types, by the names clips.csv gives them, as catalog slugs.
@@ -135,37 +147,60 @@ def suite(root: Path, config: LabelConfig | None = None) -> dict[str, object]:
         scores.append(score_clip(root, r, replace(base, drone_class=slug) if slug else base))
     static_names = {r["clip"] for r in static_drone_clips(rows)}
     static = [s for s in scores if s.clip in static_names]
-    bins = {b: overall([s for s in static if s.distance_bin == b]) for b in DISTANCE_BINS
-            if any(s.distance_bin == b for s in static)}
+    bins = {
+        b: overall([s for s in static if s.distance_bin == b])
+        for b in DISTANCE_BINS
+        if any(s.distance_bin == b for s in static)
+    }
     ordering: dict[str, dict[str, object]] = {}
     for slug in sorted({drone_slug(r) for r in rows if r["class"] == "DRONE"} - {None}):
         med = {}
         for b in DISTANCE_BINS:
-            z = [s.median_depth_m for s, r in zip(scores, rows, strict=True)
-                 if r["clip"] in static_names and drone_slug(r) == slug and s.distance_bin == b]
+            z = [
+                s.median_depth_m
+                for s, r in zip(scores, rows, strict=True)
+                if r["clip"] in static_names and drone_slug(r) == slug and s.distance_bin == b
+            ]
             if z:
                 med[b] = float(np.median(z))
         vals = [med[b] for b in DISTANCE_BINS if b in med]
-        ordering[slug] = {"median_depth_m": med, "ordered": bool(len(vals) >= 2 and np.all(np.diff(vals) > 0))}
+        ordering[slug] = {
+            "median_depth_m": med,
+            "ordered": bool(len(vals) >= 2 and np.all(np.diff(vals) > 0)),
+        }
     negatives = [s for s in scores if s.cls != "DRONE"]
-    return {"clips": [asdict(s) for s in scores], "static_drone_overall": overall(static), "per_bin": bins,
-            "depth_ordering": ordering,
-            "negatives_box_rate": {s.clip: s.fused_frames / max(s.frames, 1) for s in negatives}}
+    return {
+        "clips": [asdict(s) for s in scores],
+        "static_drone_overall": overall(static),
+        "per_bin": bins,
+        "depth_ordering": ordering,
+        "negatives_box_rate": {s.clip: s.fused_frames / max(s.frames, 1) for s in negatives},
+    }
 
 
 def format_suite(result: dict[str, object]) -> str:
-    lines = [f"{'clip':18s} {'class':10s} {'bin':8s} {'in-box':>7s} {'med px':>7s} {'false':>6s} {'boxes':>6s} {'Z med':>6s}"]
+    lines = [
+        f"{'clip':18s} {'class':10s} {'bin':8s} {'in-box':>7s} {'med px':>7s} {'false':>6s} {'boxes':>6s} {'Z med':>6s}"
+    ]
     for s in result["clips"]:  # type: ignore[attr-defined]
-        lines.append(f"{s['clip']:18s} {s['cls']:10s} {s['distance_bin']:8s} {s['center_in_box']:7.3f} "
-                     f"{s['median_center_error_px']:7.1f} {s['false_box_rate']:6.3f} "
-                     f"{s['fused_frames'] / max(s['frames'], 1):6.0%} {s['median_depth_m']:6.1f}")
+        lines.append(
+            f"{s['clip']:18s} {s['cls']:10s} {s['distance_bin']:8s} {s['center_in_box']:7.3f} "
+            f"{s['median_center_error_px']:7.1f} {s['false_box_rate']:6.3f} "
+            f"{s['fused_frames'] / max(s['frames'], 1):6.0%} {s['median_depth_m']:6.1f}"
+        )
     tot = result["static_drone_overall"]
-    lines.append(f"static drone clips: centre in box {tot['center_in_box']:.3f}, median centre error "  # type: ignore[index]
-                 f"{tot['median_center_error_px']:.1f} px, false boxes {tot['false_box_rate']:.3f}")  # type: ignore[index]
+    lines.append(
+        f"static drone clips: centre in box {tot['center_in_box']:.3f}, median centre error "  # type: ignore[index]
+        f"{tot['median_center_error_px']:.1f} px, false boxes {tot['false_box_rate']:.3f}"
+    )  # type: ignore[index]
     for b, r in result["per_bin"].items():  # type: ignore[attr-defined]
-        lines.append(f"  {b:8s} centre in box {r['center_in_box']:.3f}, median {r['median_center_error_px']:.1f} px, "
-                     f"false {r['false_box_rate']:.3f}")
+        lines.append(
+            f"  {b:8s} centre in box {r['center_in_box']:.3f}, median {r['median_center_error_px']:.1f} px, "
+            f"false {r['false_box_rate']:.3f}"
+        )
     for slug, o in result["depth_ordering"].items():  # type: ignore[attr-defined]
         meds = ", ".join(f"{b} {z:.1f} m" for b, z in o["median_depth_m"].items())
-        lines.append(f"  depth ordering {slug}: {meds} -> {'ordered' if o['ordered'] else 'NOT ordered'}")
+        lines.append(
+            f"  depth ordering {slug}: {meds} -> {'ordered' if o['ordered'] else 'NOT ordered'}"
+        )
     return "\n".join(lines)

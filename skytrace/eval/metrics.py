@@ -39,9 +39,14 @@ def trajectory_errors(estimate_m: np.ndarray, truth_m: np.ndarray) -> Trajectory
     norm = np.linalg.norm(d, axis=1)
     absd = np.abs(d).mean(axis=0)
     return TrajectoryErrors(
-        float(absd[0]), float(absd[1]), float(absd[2]), float(norm.mean()),
-        float(np.sqrt((norm**2).mean())), float((norm**2).mean()),
-        float(np.mean(np.abs(d[:, 2]) / np.abs(gt[ok, 2]))), int(ok.sum()),
+        float(absd[0]),
+        float(absd[1]),
+        float(absd[2]),
+        float(norm.mean()),
+        float(np.sqrt((norm**2).mean())),
+        float((norm**2).mean()),
+        float(np.mean(np.abs(d[:, 2]) / np.abs(gt[ok, 2]))),
+        int(ok.sum()),
         float(np.linalg.norm(gt[ok], axis=1).mean()),
     )
 
@@ -51,8 +56,8 @@ def clip_accuracy(predicted: Sequence[str], truth: Sequence[str], clip_frames: i
     pred, gt = np.asarray(predicted, object), np.asarray(truth, object)
     correct = total = 0
     for start in range(0, len(gt) - clip_frames + 1, clip_frames):
-        p = pred[start:start + clip_frames]
-        g = gt[start:start + clip_frames]
+        p = pred[start : start + clip_frames]
+        g = gt[start : start + clip_frames]
         vals, counts = np.unique(p[p != None], return_counts=True)  # noqa: E711
         gv, gc = np.unique(g, return_counts=True)
         total += 1
@@ -64,7 +69,12 @@ def center_in_box(centers_px: np.ndarray, boxes_xyxy_px: np.ndarray) -> np.ndarr
     """(N,) whether centre n (N, 2) lies inside box n (N, 4), pixels; False where either is NaN."""
     c, b = np.asarray(centers_px, float), np.asarray(boxes_xyxy_px, float)
     with np.errstate(invalid="ignore"):
-        return (c[:, 0] >= b[:, 0]) & (c[:, 0] <= b[:, 2]) & (c[:, 1] >= b[:, 1]) & (c[:, 1] <= b[:, 3])
+        return (
+            (c[:, 0] >= b[:, 0])
+            & (c[:, 0] <= b[:, 2])
+            & (c[:, 1] >= b[:, 1])
+            & (c[:, 1] <= b[:, 3])
+        )
 
 
 def center_in_box_rate(centers_px: np.ndarray, boxes_xyxy_px: np.ndarray) -> float:

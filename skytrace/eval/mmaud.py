@@ -45,15 +45,20 @@ class TruthTrack:
 
     def __post_init__(self) -> None:
         if self.xyz_m.shape != (len(self.t_s), 3):
-            raise MmaudError(f"truth positions have shape {self.xyz_m.shape}, expected ({len(self.t_s)}, 3)")
+            raise MmaudError(
+                f"truth positions have shape {self.xyz_m.shape}, expected ({len(self.t_s)}, 3)"
+            )
         if len(self.t_s) > 1 and np.any(np.diff(self.t_s) <= 0):
             raise MmaudError("truth timestamps are not strictly increasing")
 
 
 _TIME_COLUMNS = ("%time", "time", "timestamp", "t", "stamp", "field.header.stamp", "t_s")
-_XYZ_COLUMNS = (("x", "y", "z"), ("field.point.x", "field.point.y", "field.point.z"),
-                ("field.pose.position.x", "field.pose.position.y", "field.pose.position.z"),
-                ("field.position.x", "field.position.y", "field.position.z"))
+_XYZ_COLUMNS = (
+    ("x", "y", "z"),
+    ("field.point.x", "field.point.y", "field.point.z"),
+    ("field.pose.position.x", "field.pose.position.y", "field.pose.position.z"),
+    ("field.position.x", "field.position.y", "field.position.z"),
+)
 
 
 def read_leica_csv(path: str | Path) -> TruthTrack:
@@ -71,10 +76,15 @@ def read_leica_csv(path: str | Path) -> TruthTrack:
         raise MmaudError(f"{p}: no rows")
     cols = {c.strip().lower(): c for c in rows[0]}
     tcol = next((cols[c] for c in _TIME_COLUMNS if c in cols), None)
-    xyz = next((tuple(cols[c] for c in names) for names in _XYZ_COLUMNS if all(c in cols for c in names)), None)
+    xyz = next(
+        (tuple(cols[c] for c in names) for names in _XYZ_COLUMNS if all(c in cols for c in names)),
+        None,
+    )
     if tcol is None or xyz is None:
-        raise MmaudError(f"{p}: need a time column ({', '.join(_TIME_COLUMNS)}) and x, y, z columns; "
-                         f"found {', '.join(rows[0])}")
+        raise MmaudError(
+            f"{p}: need a time column ({', '.join(_TIME_COLUMNS)}) and x, y, z columns; "
+            f"found {', '.join(rows[0])}"
+        )
     t = np.array([float(r[tcol]) for r in rows])
     if np.median(t) > 1e15:  # ROS nanoseconds
         t = t * 1e-9
@@ -110,7 +120,9 @@ def read_challenge(folder: str | Path) -> TruthTrack:
     classes = None
     cls_dir = root / "class"
     if cls_dir.is_dir():
-        by_t = {float(p.stem): int(np.asarray(np.load(p)).reshape(-1)[0]) for p in cls_dir.glob("*.npy")}
+        by_t = {
+            float(p.stem): int(np.asarray(np.load(p)).reshape(-1)[0]) for p in cls_dir.glob("*.npy")
+        }
         classes = np.array([by_t.get(x, -1) for x in t])
     return TruthTrack(np.array(t), np.array(pts), "leica", classes)
 
@@ -134,14 +146,20 @@ def read_extrinsics(path: str | Path) -> np.ndarray:
             m = np.load(p)
         elif p.suffix == ".json":
             obj = json.loads(p.read_text())
-            m = obj if isinstance(obj, list) else next(v for v in obj.values() if isinstance(v, list))
+            m = (
+                obj
+                if isinstance(obj, list)
+                else next(v for v in obj.values() if isinstance(v, list))
+            )
         else:
             m = np.array(p.read_text().replace(",", " ").split(), float)
         m = np.asarray(m, float).reshape(4, 4)
     except (OSError, ValueError, StopIteration) as exc:
         raise MmaudError(f"{p}: not a 4x4 transform ({exc})") from None
     if not np.allclose(m[3], [0, 0, 0, 1]) or abs(np.linalg.det(m[:3, :3]) - 1) > 1e-3:
-        raise MmaudError(f"{p}: not a rigid transform (bottom row {m[3].tolist()}, det R {np.linalg.det(m[:3, :3]):.4f})")
+        raise MmaudError(
+            f"{p}: not a rigid transform (bottom row {m[3].tolist()}, det R {np.linalg.det(m[:3, :3]):.4f})"
+        )
     return m
 
 
@@ -170,7 +188,9 @@ def camera_to_world(points_cam_m: np.ndarray, t_world_camera: np.ndarray) -> np.
     return p @ t_world_camera[:3, :3].T + t_world_camera[:3, 3]
 
 
-def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
+def umeyama(
+    src: np.ndarray, dst: np.ndarray, with_scale: bool = True
+) -> tuple[float, np.ndarray, np.ndarray]:
     """(s, R, t) minimising Σ‖dst − (s R src + t)‖² (Umeyama 1991); rows with NaN are left out."""
     ok = np.all(np.isfinite(src), axis=1) & np.all(np.isfinite(dst), axis=1)
     x, y = np.asarray(src, float)[ok], np.asarray(dst, float)[ok]

@@ -37,23 +37,35 @@ def _fmt(rows: dict[str, dict[str, Any]], title: str) -> str:
     head = f"{'':36s} {'D_x':>6s} {'D_y':>6s} {'D_z':>6s} {'e3D':>6s} {'RMSE':>6s} {'boxes':>6s} {'on drone':>8s}"
     out = [title, head]
     for name, r in rows.items():
-        out.append(f"{name:36s} {r['D_x_m']:6.2f} {r['D_y_m']:6.2f} {r['D_z_m']:6.2f} {r['e3d_mean_m']:6.2f} "
-                   f"{r['e3d_rmse_m']:6.2f} {r['box_rate']:6.2f} {r['on_target_rate']:8.2f}")
+        out.append(
+            f"{name:36s} {r['D_x_m']:6.2f} {r['D_y_m']:6.2f} {r['D_z_m']:6.2f} {r['e3d_mean_m']:6.2f} "
+            f"{r['e3d_rmse_m']:6.2f} {r['box_rate']:6.2f} {r['on_target_rate']:8.2f}"
+        )
     return "\n".join(out)
 
 
 def experts(runs: list[SequenceRun], out: Path) -> str:
-    names = sorted({e for r in runs for d in r.raw for e in d.expert}) or ["motion", "sky-contrast", "tracker"]
-    methods = [Method(name=" + ".join(c), experts=c) for k in range(1, len(names) + 1)
-               for c in itertools.combinations(names, k)]
+    names = sorted({e for r in runs for d in r.raw for e in d.expert}) or [
+        "motion",
+        "sky-contrast",
+        "tracker",
+    ]
+    methods = [
+        Method(name=" + ".join(c), experts=c)
+        for k in range(1, len(names) + 1)
+        for c in itertools.combinations(names, k)
+    ]
     rows = _rows(runs, methods)
     _bar(rows, out / "study_experts.png", "Expert ablation (default refinement)", "e3d_mean_m")
     return _save(out, "experts", rows, _fmt(rows, "expert ablation (paper Table III shape)"))
 
 
 def refinement(runs: list[SequenceRun], out: Path) -> str:
-    methods = [Method(name=f"{obs} / {meth}", refine=RefineConfig(method=meth, observation=obs))
-               for obs in ("paper", "box") for meth in ("none", "ekf", "rts")]
+    methods = [
+        Method(name=f"{obs} / {meth}", refine=RefineConfig(method=meth, observation=obs))
+        for obs in ("paper", "box")
+        for meth in ("none", "ekf", "rts")
+    ]
     rows = _rows(runs, methods)
     _bar(rows, out / "study_refinement.png", "Refinement ablation (observation / method)", "D_z_m")
     return _save(out, "refinement", rows, _fmt(rows, "refinement ablation (observation / method)"))
@@ -64,8 +76,12 @@ def sensitivity(runs: list[SequenceRun], out: Path) -> str:
     e = np.zeros((len(grid), len(grid)))
     for i, gq in enumerate(grid):
         for j, gr in enumerate(grid):
-            m = Method(name="", refine=RefineConfig(method="ekf", observation="paper", gamma_q_z=float(gq),
-                                                     gamma_r_h=float(gr)))
+            m = Method(
+                name="",
+                refine=RefineConfig(
+                    method="ekf", observation="paper", gamma_q_z=float(gq), gamma_r_h=float(gr)
+                ),
+            )
             e[i, j] = aggregate([score_method(r, m) for r in runs])["e3d_mean_m"]
     import matplotlib
 
@@ -87,24 +103,39 @@ def sensitivity(runs: list[SequenceRun], out: Path) -> str:
     fig.savefig(out / "study_sensitivity.png", dpi=120)
     plt.close(fig)
     best = np.unravel_index(int(np.nanargmin(e)), e.shape)
-    text = ["sensitivity: mean e3D (m), rows γ_Q,z, columns γ_R,h",
-            "        " + " ".join(f"{g:6g}" for g in grid)]
+    text = [
+        "sensitivity: mean e3D (m), rows γ_Q,z, columns γ_R,h",
+        "        " + " ".join(f"{g:6g}" for g in grid),
+    ]
     text += [f"{gq:6g}  " + " ".join(f"{v:6.2f}" for v in e[i]) for i, gq in enumerate(grid)]
-    text.append(f"best: γ_Q,z {grid[best[0]]:g}, γ_R,h {grid[best[1]]:g} -> {e[best]:.2f} m "
-                f"(paper default 1, 1 -> {e[2, 2]:.2f} m)")
-    return _save(out, "sensitivity", {"gamma": grid.tolist(), "e3d_mean_m": e.tolist()}, "\n".join(text))
+    text.append(
+        f"best: γ_Q,z {grid[best[0]]:g}, γ_R,h {grid[best[1]]:g} -> {e[best]:.2f} m "
+        f"(paper default 1, 1 -> {e[2, 2]:.2f} m)"
+    )
+    return _save(
+        out, "sensitivity", {"gamma": grid.tolist(), "e3d_mean_m": e.tolist()}, "\n".join(text)
+    )
 
 
 def intrinsics(runs: list[SequenceRun], out: Path) -> str:
-    rows = _rows(runs, [Method(name="true intrinsics"), Method(name="65° FOV prior", intrinsics="fov-prior")])
+    rows = _rows(
+        runs, [Method(name="true intrinsics"), Method(name="65° FOV prior", intrinsics="fov-prior")]
+    )
     hfov = [r.seq.scene.hfov_deg for r in runs]
-    text = _fmt(rows, f"intrinsics given vs estimated from the FOV prior (true HFOV {min(hfov):.0f}-{max(hfov):.0f}°)")
+    text = _fmt(
+        rows,
+        f"intrinsics given vs estimated from the FOV prior (true HFOV {min(hfov):.0f}-{max(hfov):.0f}°)",
+    )
     return _save(out, "intrinsics", rows, text)
 
 
 def stages(runs: list[SequenceRun], out: Path) -> str:
-    methods = [Method(name="fused boxes (as run)"), Method(name="truth centres, fused sizes", oracle="centres"),
-               Method(name="fused centres, truth sizes", oracle="sizes"), Method(name="truth boxes", oracle="boxes")]
+    methods = [
+        Method(name="fused boxes (as run)"),
+        Method(name="truth centres, fused sizes", oracle="centres"),
+        Method(name="fused centres, truth sizes", oracle="sizes"),
+        Method(name="truth boxes", oracle="boxes"),
+    ]
     rows = _rows(runs, methods)
     return _save(out, "stages", rows, _fmt(rows, "stage attribution (default refinement)"))
 
@@ -127,25 +158,42 @@ def distance(runs: list[SequenceRun], out: Path) -> str:
     # The bound needs the noise of boxes that are on the drone; boxes on a bird are another failure.
     box_ok = ok & np.isfinite(he) & target
     dh = he[box_ok] - ht[box_ok]
-    sigma_h = float(1.4826 * np.median(np.abs(dh - np.median(dh)))) if box_ok.any() else float("nan")
+    sigma_h = (
+        float(1.4826 * np.median(np.abs(dh - np.median(dh)))) if box_ok.any() else float("nan")
+    )
     edges_z = np.quantile(zt[ok], np.linspace(0, 1, 9))
     edges_h = np.quantile(ht[ok], np.linspace(0, 1, 9))
 
     def binned(x: np.ndarray, edges: np.ndarray) -> dict[str, list[float]]:
         idx = np.clip(np.digitize(x, edges[1:-1]), 0, len(edges) - 2)
-        res: dict[str, list[float]] = {"centre": [], "refined": [], "refined_on_drone": [], "raw_cue": [],
-                                       "crb": [], "n": []}
+        res: dict[str, list[float]] = {
+            "centre": [],
+            "refined": [],
+            "refined_on_drone": [],
+            "raw_cue": [],
+            "crb": [],
+            "n": [],
+        }
         for b in range(len(edges) - 1):
             sel = ok & (idx == b)
             res["centre"].append(float(np.median(x[sel])) if sel.any() else float("nan"))
-            res["refined"].append(float(np.mean(np.abs(ze[sel] - zt[sel]))) if sel.any() else float("nan"))
+            res["refined"].append(
+                float(np.mean(np.abs(ze[sel] - zt[sel]))) if sel.any() else float("nan")
+            )
             st = sel & target
-            res["refined_on_drone"].append(float(np.mean(np.abs(ze[st] - zt[st]))) if st.any() else float("nan"))
+            res["refined_on_drone"].append(
+                float(np.mean(np.abs(ze[st] - zt[st]))) if st.any() else float("nan")
+            )
             sc = sel & np.isfinite(zc)
-            res["raw_cue"].append(float(np.mean(np.abs(zc[sc] - zt[sc]))) if sc.any() else float("nan"))
+            res["raw_cue"].append(
+                float(np.mean(np.abs(zc[sc] - zt[sc]))) if sc.any() else float("nan")
+            )
             # One-frame CRB of Z = f H / h with σ_h noise: σ_Z = Z σ_h / h; E|error| = σ √(2/π).
-            res["crb"].append(float(np.mean(zt[sel] * sigma_h / ht[sel])) * np.sqrt(2 / np.pi) if sel.any()
-                              else float("nan"))
+            res["crb"].append(
+                float(np.mean(zt[sel] * sigma_h / ht[sel])) * np.sqrt(2 / np.pi)
+                if sel.any()
+                else float("nan")
+            )
             res["n"].append(int(sel.sum()))
         return res
 
@@ -156,10 +204,18 @@ def distance(runs: list[SequenceRun], out: Path) -> str:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for ax, res, label in ((axes[0], by_z, "true range Z (m)"), (axes[1], by_h, "true box height (px)")):
+    for ax, res, label in (
+        (axes[0], by_z, "true range Z (m)"),
+        (axes[1], by_h, "true box height (px)"),
+    ):
         ax.plot(res["centre"], res["raw_cue"], "o-", label="raw cue f·H/h")
         ax.plot(res["centre"], res["refined"], "s-", label="refined (box model + RTS), all frames")
-        ax.plot(res["centre"], res["refined_on_drone"], "^-", label="refined, frames whose box is on the drone")
+        ax.plot(
+            res["centre"],
+            res["refined_on_drone"],
+            "^-",
+            label="refined, frames whose box is on the drone",
+        )
         ax.plot(res["centre"], res["crb"], "k--", label=f"one-frame CRB (σ_h = {sigma_h:.1f} px)")
         ax.set_xlabel(label)
         ax.set_ylabel("mean |Z error| (m)")
@@ -170,14 +226,32 @@ def distance(runs: list[SequenceRun], out: Path) -> str:
     fig.tight_layout()
     fig.savefig(out / "study_distance.png", dpi=120)
     plt.close(fig)
-    text = [f"depth error by range and by box height (σ_h of fused box heights on the drone, robust = "
-            f"{sigma_h:.2f} px; boxes on the drone in {target[ok].mean():.0%} of frames)"]
+    text = [
+        f"depth error by range and by box height (σ_h of fused box heights on the drone, robust = "
+        f"{sigma_h:.2f} px; boxes on the drone in {target[ok].mean():.0%} of frames)"
+    ]
     for label, res in (("Z bin (m)", by_z), ("h bin (px)", by_h)):
-        text.append(f"{label:>10s} {'raw cue':>8s} {'refined':>8s} {'on drone':>8s} {'CRB 1-fr':>8s} {'frames':>7s}")
-        text += [f"{c:10.1f} {a:8.2f} {b:8.2f} {e:8.2f} {d:8.2f} {n:7d}" for c, a, b, e, d, n in
-                 zip(res["centre"], res["raw_cue"], res["refined"], res["refined_on_drone"], res["crb"], res["n"],
-                     strict=True)]
-    return _save(out, "distance", {"sigma_h_px": sigma_h, "by_range": by_z, "by_box_height": by_h}, "\n".join(text))
+        text.append(
+            f"{label:>10s} {'raw cue':>8s} {'refined':>8s} {'on drone':>8s} {'CRB 1-fr':>8s} {'frames':>7s}"
+        )
+        text += [
+            f"{c:10.1f} {a:8.2f} {b:8.2f} {e:8.2f} {d:8.2f} {n:7d}"
+            for c, a, b, e, d, n in zip(
+                res["centre"],
+                res["raw_cue"],
+                res["refined"],
+                res["refined_on_drone"],
+                res["crb"],
+                res["n"],
+                strict=True,
+            )
+        ]
+    return _save(
+        out,
+        "distance",
+        {"sigma_h_px": sigma_h, "by_range": by_z, "by_box_height": by_h},
+        "\n".join(text),
+    )
 
 
 def _bar(rows: dict[str, dict[str, Any]], path: Path, title: str, key: str) -> None:
@@ -193,7 +267,9 @@ def _bar(rows: dict[str, dict[str, Any]], path: Path, title: str, key: str) -> N
         ax.text(rows[n][key], i, f" {rows[n][key]:.2f}", va="center", fontsize=8)
     ax.invert_yaxis()
     ax.set_title(title)
-    ax.set_xlabel({"e3d_mean_m": "mean 3D error (m)", "D_z_m": "mean |Z error|, D_z (m)"}.get(key, key))
+    ax.set_xlabel(
+        {"e3d_mean_m": "mean 3D error (m)", "D_z_m": "mean |Z error|, D_z (m)"}.get(key, key)
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -207,8 +283,14 @@ def _save(out: Path, name: str, data: Any, text: str) -> str:
 
 
 def run(name: str, runs: list[SequenceRun], out: Path) -> str:
-    fn = {"experts": experts, "refinement": refinement, "sensitivity": sensitivity, "intrinsics": intrinsics,
-          "distance": distance, "stages": stages}.get(name)
+    fn = {
+        "experts": experts,
+        "refinement": refinement,
+        "sensitivity": sensitivity,
+        "intrinsics": intrinsics,
+        "distance": distance,
+        "stages": stages,
+    }.get(name)
     if fn is None:
         from skytrace.types import SkytraceError
 

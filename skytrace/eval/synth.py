@@ -66,7 +66,9 @@ class SceneConfig:
     sun_glare: float = 0.0  # 0-1, a bright glow from a sun just outside the view
     motion_blur: bool = False  # blur the drone along its image motion over a 1/60 s exposure
     exposure_flicker: float = 0.0  # relative amplitude of slow auto-exposure changes
-    bitrate_kbps: int | None = None  # encode at a fixed bitrate (phones: ~8000 at 1080p) instead of CRF
+    bitrate_kbps: int | None = (
+        None  # encode at a fixed bitrate (phones: ~8000 at 1080p) instead of CRF
+    )
 
 
 @dataclass
@@ -92,22 +94,36 @@ class GroundTruth:
     def save(self, path: Path) -> None:
         """CSV of per-frame truth plus a JSON sidecar with camera and type."""
         cols = {
-            "frame": self.frame, "time_s": self.t_s,
-            "X": self.position_cam_m[:, 0], "Y": self.position_cam_m[:, 1], "Z": self.position_cam_m[:, 2],
-            "VX": self.velocity_cam_mps[:, 0], "VY": self.velocity_cam_mps[:, 1], "VZ": self.velocity_cam_mps[:, 2],
-            "world_x": self.position_world_m[:, 0], "world_y": self.position_world_m[:, 1],
+            "frame": self.frame,
+            "time_s": self.t_s,
+            "X": self.position_cam_m[:, 0],
+            "Y": self.position_cam_m[:, 1],
+            "Z": self.position_cam_m[:, 2],
+            "VX": self.velocity_cam_mps[:, 0],
+            "VY": self.velocity_cam_mps[:, 1],
+            "VZ": self.velocity_cam_mps[:, 2],
+            "world_x": self.position_world_m[:, 0],
+            "world_y": self.position_world_m[:, 1],
             "world_z": self.position_world_m[:, 2],
-            "x_min": self.box_xyxy_px[:, 0], "y_min": self.box_xyxy_px[:, 1],
-            "x_max": self.box_xyxy_px[:, 2], "y_max": self.box_xyxy_px[:, 3],
-            "visible": self.visible.astype(np.int8), "yaw_rad": self.yaw_rad,
+            "x_min": self.box_xyxy_px[:, 0],
+            "y_min": self.box_xyxy_px[:, 1],
+            "x_max": self.box_xyxy_px[:, 2],
+            "y_max": self.box_xyxy_px[:, 3],
+            "visible": self.visible.astype(np.int8),
+            "yaw_rad": self.yaw_rad,
         }
         if self.camera_deg is not None:
-            for j, name in enumerate(("camera_yaw_deg", "camera_pitch_offset_deg", "camera_roll_deg")):
+            for j, name in enumerate(
+                ("camera_yaw_deg", "camera_pitch_offset_deg", "camera_roll_deg")
+            ):
                 cols[name] = self.camera_deg[:, j]
         write_table(cols, sidecar(path, ".csv"), None)
-        meta = {"drone": self.drone, "intrinsics": self.intrinsics.to_dict(),
-                "camera_pitch_deg": self.camera_pitch_deg,
-                "world_from_camera": self.world_from_camera.tolist()}
+        meta = {
+            "drone": self.drone,
+            "intrinsics": self.intrinsics.to_dict(),
+            "camera_pitch_deg": self.camera_pitch_deg,
+            "world_from_camera": self.world_from_camera.tolist(),
+        }
         with atomic_path(sidecar(path, ".json")) as tmp:
             tmp.write_text(json.dumps(meta, indent=2))
 
@@ -124,7 +140,10 @@ def camera_rotation(pitch_deg: float, yaw_deg: float = 0.0, roll_deg: float = 0.
     right = np.array([math.cos(y), -math.sin(y), 0.0])
     down = np.cross(forward, right)
     if r:
-        right, down = math.cos(r) * right + math.sin(r) * down, -math.sin(r) * right + math.cos(r) * down
+        right, down = (
+            math.cos(r) * right + math.sin(r) * down,
+            -math.sin(r) * right + math.cos(r) * down,
+        )
     return np.stack([right, down, forward])
 
 
@@ -141,7 +160,7 @@ def camera_path(cfg: SceneConfig, t: np.ndarray, rng: np.random.Generator) -> np
         sigma = cfg.fps / (2 * math.pi * corner_hz)
         x = np.arange(-64, 65)
         kernel = np.exp(-0.5 * (x / max(sigma, 1e-3)) ** 2)
-        sm = np.convolve(raw, kernel / kernel.sum(), mode="same")[32:32 + n]
+        sm = np.convolve(raw, kernel / kernel.sum(), mode="same")[32 : 32 + n]
         return amplitude_deg * sm / (sm.std() + 1e-12)
 
     if cfg.camera_motion == "pan":
@@ -157,12 +176,15 @@ def camera_path(cfg: SceneConfig, t: np.ndarray, rng: np.random.Generator) -> np
         out[:, 1] = smooth_noise(8.0, 0.5)
         out[:, 2] = smooth_noise(20.0, 0.5)
     else:
-        raise ValueError(f"camera_motion must be static, pan, shake or fpv, got {cfg.camera_motion!r}")
+        raise ValueError(
+            f"camera_motion must be static, pan, shake or fpv, got {cfg.camera_motion!r}"
+        )
     return out
 
 
-def _trajectory(cfg: SceneConfig, k: Intrinsics, r_cw: np.ndarray, rng: np.random.Generator,
-                t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _trajectory(
+    cfg: SceneConfig, k: Intrinsics, r_cw: np.ndarray, rng: np.random.Generator, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """World positions and velocities (T, 3) along a smooth path through in-view waypoints."""
     from scipy.interpolate import CubicSpline
 
@@ -191,7 +213,10 @@ def _trajectory(cfg: SceneConfig, k: Intrinsics, r_cw: np.ndarray, rng: np.rando
 
 def _box_parts(center: np.ndarray, size: np.ndarray) -> list[np.ndarray]:
     """The 6 quads (each (4, 3)) of an axis-aligned box in the body frame."""
-    c = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * size / 2 + center
+    c = (
+        np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * size / 2
+        + center
+    )
     faces = [(0, 1, 3, 2), (4, 5, 7, 6), (0, 1, 5, 4), (2, 3, 7, 6), (0, 2, 6, 4), (1, 3, 7, 5)]
     return [c[list(f)] for f in faces]
 
@@ -221,15 +246,24 @@ def drone_mesh(slug: str) -> list[tuple[np.ndarray, float, float]]:
         for q in _box_parts(np.array([mx, my, rotor_z]), np.array([motor, motor, motor])):
             polys.append((q, 0.15, 1.0))
         theta = np.linspace(0, 2 * np.pi, 20, endpoint=False)
-        disc = np.column_stack([mx + d.prop_m / 2 * np.cos(theta), my + d.prop_m / 2 * np.sin(theta),
-                                np.full(20, rotor_z - 0.005)])
+        disc = np.column_stack(
+            [
+                mx + d.prop_m / 2 * np.cos(theta),
+                my + d.prop_m / 2 * np.sin(theta),
+                np.full(20, rotor_z - 0.005),
+            ]
+        )
         polys.append((disc, 0.3, 0.45))
     if d.landing_gear:
         for sy in (-1, 1):
-            leg = np.array([[-body_l / 2, sy * d.width_m * 0.35, body_h / 2 + gear],
-                            [body_l / 2, sy * d.width_m * 0.35, body_h / 2 + gear],
-                            [body_l / 2, sy * body_w / 2, body_h / 2],
-                            [-body_l / 2, sy * body_w / 2, body_h / 2]])
+            leg = np.array(
+                [
+                    [-body_l / 2, sy * d.width_m * 0.35, body_h / 2 + gear],
+                    [body_l / 2, sy * d.width_m * 0.35, body_h / 2 + gear],
+                    [body_l / 2, sy * body_w / 2, body_h / 2],
+                    [-body_l / 2, sy * body_w / 2, body_h / 2],
+                ]
+            )
             polys.append((leg, albedo * 0.9, 1.0))
     return polys
 
@@ -239,9 +273,13 @@ def _attitude(yaw: float, velocity_world: np.ndarray, tilt_per_mps_deg: float = 
     speed = float(np.linalg.norm(velocity_world[:2]))
     tilt = math.radians(min(25.0, tilt_per_mps_deg * speed))
     # Body frame is FRD; world is ENU. Heading yaw measured from east, counter-clockwise.
-    frd_to_enu = np.array([[math.cos(yaw), math.sin(yaw), 0.0],
-                           [math.sin(yaw), -math.cos(yaw), 0.0],
-                           [0.0, 0.0, -1.0]])
+    frd_to_enu = np.array(
+        [
+            [math.cos(yaw), math.sin(yaw), 0.0],
+            [math.sin(yaw), -math.cos(yaw), 0.0],
+            [0.0, 0.0, -1.0],
+        ]
+    )
     c, s = math.cos(tilt), math.sin(tilt)
     pitch_down = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # nose down about body y
     return frd_to_enu @ pitch_down
@@ -260,10 +298,16 @@ class SkyRenderer:
         big = (h + 64, w + 64 + int(cfg.cloud_drift_px_s * cfg.duration_s) + 8)
         noise = np.zeros(big, np.float32)
         for octave, amp in ((64, 1.0), (24, 0.5), (8, 0.25)):
-            small = rng.normal(0, 1, (big[0] // octave + 2, big[1] // octave + 2)).astype(np.float32)
+            small = rng.normal(0, 1, (big[0] // octave + 2, big[1] // octave + 2)).astype(
+                np.float32
+            )
             noise += amp * cv2.resize(small, (big[1], big[0]), interpolation=cv2.INTER_CUBIC)
         noise = (noise - noise.mean()) / (noise.std() + 1e-6)
-        cover = np.clip((noise - (1.2 - 2.0 * cfg.clouds)) / 0.8, 0.0, 1.0) if cfg.clouds > 0 else noise * 0
+        cover = (
+            np.clip((noise - (1.2 - 2.0 * cfg.clouds)) / 0.8, 0.0, 1.0)
+            if cfg.clouds > 0
+            else noise * 0
+        )
         self.cloud_alpha = cv2.GaussianBlur(cover, (0, 0), 3.0)
         self._cloud_minus_base = np.float32([235, 238, 242]) - self.base
         self.sun = np.array([0.3, -0.4, 0.87])  # light from above, in world coordinates
@@ -281,16 +325,22 @@ class SkyRenderer:
         cfg = self.cfg
         shift = cfg.cloud_drift_px_s * t_s
         m = np.float32([[1, 0, -shift - 32], [0, 1, -32]])
-        alpha = cv2.warpAffine(self.cloud_alpha, m, (cfg.width_px, cfg.height_px),
-                               flags=cv2.INTER_LINEAR)
+        alpha = cv2.warpAffine(
+            self.cloud_alpha, m, (cfg.width_px, cfg.height_px), flags=cv2.INTER_LINEAR
+        )
         alpha = cv2.merge([alpha * 0.85] * 3)
         # base·(1-a) + cloud·a, with cv2's vectorised arithmetic (numpy's
         # broadcasting makes several full-frame temporaries).
         return cv2.add(self.base, cv2.multiply(self._cloud_minus_base, alpha))
 
-    def draw_drone(self, image: np.ndarray, polys_cam: list[tuple[np.ndarray, float, float]],
-                   normals_world: list[np.ndarray], k: Intrinsics,
-                   blur_px: np.ndarray | None = None) -> np.ndarray | None:
+    def draw_drone(
+        self,
+        image: np.ndarray,
+        polys_cam: list[tuple[np.ndarray, float, float]],
+        normals_world: list[np.ndarray],
+        k: Intrinsics,
+        blur_px: np.ndarray | None = None,
+    ) -> np.ndarray | None:
         """Composite the drone into ``image`` (float32 RGB, in place); return its tight box or None.
 
         ``blur_px`` (2,) smears the drone along that image displacement (motion blur);
@@ -299,8 +349,12 @@ class SkyRenderer:
         all_pts = np.concatenate([p for p, _, _ in polys_cam])
         if np.any(all_pts[:, 2] <= 0.1):
             return None
-        uv = np.column_stack([k.fx * all_pts[:, 0] / all_pts[:, 2] + k.cx,
-                              k.fy * all_pts[:, 1] / all_pts[:, 2] + k.cy])
+        uv = np.column_stack(
+            [
+                k.fx * all_pts[:, 0] / all_pts[:, 2] + k.cx,
+                k.fy * all_pts[:, 1] / all_pts[:, 2] + k.cy,
+            ]
+        )
         pad = 2 + (int(math.ceil(float(np.abs(blur_px).max()))) if blur_px is not None else 0)
         x0 = int(math.floor(uv[:, 0].min())) - pad
         y0 = int(math.floor(uv[:, 1].min())) - pad
@@ -316,8 +370,15 @@ class SkyRenderer:
         depth = [float(p[:, 2].mean()) for p, _, _ in polys_cam]
         for i in np.argsort(depth)[::-1]:  # painter's algorithm, far to near
             pts, albedo, opacity = polys_cam[i]
-            puv = np.column_stack([k.fx * pts[:, 0] / pts[:, 2] + k.cx - x0,
-                                   k.fy * pts[:, 1] / pts[:, 2] + k.cy - y0]) * ss
+            puv = (
+                np.column_stack(
+                    [
+                        k.fx * pts[:, 0] / pts[:, 2] + k.cx - x0,
+                        k.fy * pts[:, 1] / pts[:, 2] + k.cy - y0,
+                    ]
+                )
+                * ss
+            )
             mask = np.zeros((ph, pw), np.uint8)
             hull = cv2.convexHull(np.round(puv * 16).astype(np.int32))
             cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
@@ -343,7 +404,9 @@ class SkyRenderer:
         ys, xs = np.nonzero(sharp_cover[sub] >= 0.10)
         if len(xs) == 0:
             return None
-        return np.array([xs.min() + ix0, ys.min() + iy0, xs.max() + ix0 + 1, ys.max() + iy0 + 1], float)
+        return np.array(
+            [xs.min() + ix0, ys.min() + iy0, xs.max() + ix0 + 1, ys.max() + iy0 + 1], float
+        )
 
 
 def _line_kernel(d_px: np.ndarray) -> np.ndarray:
@@ -368,10 +431,27 @@ class _Distractors:
             y = rng.uniform(0.05, 0.7) * h
             speed = rng.uniform(0.05, 0.25) * w * rng.choice([-1, 1])  # px/s
             x0 = rng.uniform(-0.2, 1.2) * w
-            self.birds.append((x0, y, speed, rng.uniform(-0.05, 0.05) * h, rng.uniform(2.5, 7.0) * w / 1280,
-                               rng.uniform(3.0, 6.0), rng.uniform(0, 2 * math.pi)))
-        self.insects = [(rng.uniform(0, w), rng.uniform(0, h), rng.normal(0, 0.6 * w, 2), rng.uniform(15, 45) * w / 1280,
-                         rng.uniform(0, 2 * math.pi)) for _ in range(cfg.insects)]
+            self.birds.append(
+                (
+                    x0,
+                    y,
+                    speed,
+                    rng.uniform(-0.05, 0.05) * h,
+                    rng.uniform(2.5, 7.0) * w / 1280,
+                    rng.uniform(3.0, 6.0),
+                    rng.uniform(0, 2 * math.pi),
+                )
+            )
+        self.insects = [
+            (
+                rng.uniform(0, w),
+                rng.uniform(0, h),
+                rng.normal(0, 0.6 * w, 2),
+                rng.uniform(15, 45) * w / 1280,
+                rng.uniform(0, 2 * math.pi),
+            )
+            for _ in range(cfg.insects)
+        ]
         self.glare = None
         if cfg.sun_glare > 0:
             gx, gy = rng.uniform(-0.2, 1.2) * w, rng.uniform(-0.3, 0.1) * h
@@ -394,13 +474,25 @@ class _Distractors:
             span = size * (0.6 + 0.4 * abs(lift))
             for side in (-1, 1):
                 tip = (int(round((x + side * span) * 16)), int(round((y - lift * 0.6 * size) * 16)))
-                cv2.line(image, (int(round(x * 16)), int(round(y * 16))), tip, (45.0, 42.0, 40.0),
-                         max(1, int(round(size / 3))), cv2.LINE_AA, shift=4)
+                cv2.line(
+                    image,
+                    (int(round(x * 16)), int(round(y * 16))),
+                    tip,
+                    (45.0, 42.0, 40.0),
+                    max(1, int(round(size / 3))),
+                    cv2.LINE_AA,
+                    shift=4,
+                )
         for ix, iy, vel, radius, phase in self.insects:
             x = (ix + vel[0] * t_s + 0.05 * w * math.sin(5 * t_s + phase)) % w
             y = (iy + vel[1] * t_s + 0.05 * h * math.cos(7 * t_s + phase)) % h
             r = int(radius * 2.5)
-            x0, y0, x1, y1 = max(int(x) - r, 0), max(int(y) - r, 0), min(int(x) + r, w), min(int(y) + r, h)
+            x0, y0, x1, y1 = (
+                max(int(x) - r, 0),
+                max(int(y) - r, 0),
+                min(int(x) + r, w),
+                min(int(y) + r, h),
+            )
             if x1 <= x0 or y1 <= y0:
                 continue
             yy, xx = np.mgrid[y0:y1, x0:x1].astype(np.float32)
@@ -411,8 +503,10 @@ class _Distractors:
         if self.haze is not None:
             image = image * (1 - self.haze) + 225.0 * self.haze
         if cfg.exposure_flicker:
-            gain = 1.0 + cfg.exposure_flicker * (0.7 * math.sin(2 * math.pi * t_s / 2.7 + self.flicker_phase)
-                                                 + 0.3 * math.sin(2 * math.pi * t_s / 0.9))
+            gain = 1.0 + cfg.exposure_flicker * (
+                0.7 * math.sin(2 * math.pi * t_s / 2.7 + self.flicker_phase)
+                + 0.3 * math.sin(2 * math.pi * t_s / 0.9)
+            )
             image = image * gain
         return image
 
@@ -430,8 +524,12 @@ class _Panorama:
         k = from_hfov(cfg.width_px, cfg.height_px, cfg.hfov_deg)
         self.cfg, self.fx, self.fy = cfg, k.fx, k.fy
         self.cx, self.cy = k.cx, k.cy
-        reach = {"static": 0.0, "pan": 1.3 * cfg.pan_deg, "shake": 5 * cfg.shake_deg,
-                 "fpv": 60.0 + 8.0 * cfg.duration_s}[cfg.camera_motion]
+        reach = {
+            "static": 0.0,
+            "pan": 1.3 * cfg.pan_deg,
+            "shake": 5 * cfg.shake_deg,
+            "fpv": 60.0 + 8.0 * cfg.duration_s,
+        }[cfg.camera_motion]
         half_az = math.radians(min(cfg.hfov_deg * 0.75 + reach, 179.0))
         vfov = 2 * math.atan(cfg.height_px / 2 / k.fy)
         el_lo = math.radians(cfg.pitch_deg) - vfov * 0.75 - math.radians(reach * 0.6)
@@ -448,10 +546,16 @@ class _Panorama:
         drift = int(cfg.cloud_drift_px_s * cfg.duration_s) + 8
         noise = np.zeros((h, w + drift), np.float32)
         for octave, amp in ((64, 1.0), (24, 0.5), (8, 0.25)):
-            small = rng.normal(0, 1, (h // octave + 2, (w + drift) // octave + 2)).astype(np.float32)
+            small = rng.normal(0, 1, (h // octave + 2, (w + drift) // octave + 2)).astype(
+                np.float32
+            )
             noise += amp * cv2.resize(small, (w + drift, h), interpolation=cv2.INTER_CUBIC)
         noise = (noise - noise.mean()) / (noise.std() + 1e-6)
-        cover = np.clip((noise - (1.2 - 2.0 * cfg.clouds)) / 0.8, 0.0, 1.0) if cfg.clouds > 0 else noise * 0
+        cover = (
+            np.clip((noise - (1.2 - 2.0 * cfg.clouds)) / 0.8, 0.0, 1.0)
+            if cfg.clouds > 0
+            else noise * 0
+        )
         self.cloud_alpha = cv2.GaussianBlur(cover, (0, 0), 3.0) * 0.85
         self.ground_rgba = np.zeros((h, w, 4), np.float32)
         if cfg.horizon:
@@ -470,14 +574,18 @@ class _Panorama:
             bh = int(math.radians(rng.uniform(0.5, 5.0)) * self.fy)
             if rng.random() < 0.6:
                 shade = rng.uniform(90, 170)
-                g[max(r0 - bh, 0):r0 + 1, x:x + bw, :3] = np.float32([shade, shade * 0.97, shade * 0.93])
-                g[max(r0 - bh, 0):r0 + 1, x:x + bw, 3] = 1.0
+                g[max(r0 - bh, 0) : r0 + 1, x : x + bw, :3] = np.float32(
+                    [shade, shade * 0.97, shade * 0.93]
+                )
+                g[max(r0 - bh, 0) : r0 + 1, x : x + bw, 3] = 1.0
             x += bw + int(rng.uniform(0.0, 0.04) * self.fx)
         for _ in range(int(w / self.fx * 25)):  # trees: dark ellipses on the horizon
             cx = int(rng.uniform(0, w))
             rx = int(math.radians(rng.uniform(0.4, 1.5)) * self.fx)
             ry = int(rx * rng.uniform(1.0, 1.8))
-            colour = tuple(float(c) for c in np.float32([40, 70, 35]) * rng.uniform(0.7, 1.2)) + (1.0,)
+            colour = tuple(float(c) for c in np.float32([40, 70, 35]) * rng.uniform(0.7, 1.2)) + (
+                1.0,
+            )
             cv2.ellipse(g, (cx, r0 - ry // 2), (rx, ry), 0, 0, 360, colour, -1)
 
     def view(self, t_s: float, camera_deg: np.ndarray) -> np.ndarray:
@@ -489,18 +597,23 @@ class _Panorama:
         col = self.col0 + self.fx * yaw
         row = self.row0 - self.fy * pitch
         # Image pixel (u, v) -> panorama (col, row): rotate the offset from the centre by the roll.
-        m = np.float32([[c, -s, col - c * self.cx + s * self.cy],
-                        [s, c, row - s * self.cx - c * self.cy]])
+        m = np.float32(
+            [[c, -s, col - c * self.cx + s * self.cy], [s, c, row - s * self.cx - c * self.cy]]
+        )
         size = (cfg.width_px, cfg.height_px)
         flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
         sky = cv2.warpAffine(self.sky, m, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
         mc = m.copy()
         mc[0, 2] += cfg.cloud_drift_px_s * t_s  # clouds drift against the sky
-        alpha = cv2.warpAffine(self.cloud_alpha, mc, size, flags=flags, borderMode=cv2.BORDER_REFLECT)
+        alpha = cv2.warpAffine(
+            self.cloud_alpha, mc, size, flags=flags, borderMode=cv2.BORDER_REFLECT
+        )
         cloud = np.float32([235, 238, 242])
         image = sky + (cloud - sky) * alpha[..., None]
         if cfg.horizon:
-            fg = cv2.warpAffine(self.ground_rgba, m, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
+            fg = cv2.warpAffine(
+                self.ground_rgba, m, size, flags=flags, borderMode=cv2.BORDER_REPLICATE
+            )
             a = fg[..., 3:4]
             image = image * (1 - a) + fg[..., :3] * a
         return image
@@ -542,9 +655,15 @@ def render(path: str | Path, cfg: SceneConfig = SceneConfig()) -> GroundTruth:
         moving = np.stack([camera_rotation(cfg.pitch_deg + p, y, r) for y, p, r in cam_deg])
     out = Path(path)
     effects = _Distractors(cfg, np.random.default_rng([cfg.seed, 2]))
-    writer = VideoWriter(out, cfg.width_px, cfg.height_px, cfg.fps, crf=cfg.crf,
-                         metadata=intrinsics_to_metadata(k),
-                         bitrate=cfg.bitrate_kbps * 1000 if cfg.bitrate_kbps else None)
+    writer = VideoWriter(
+        out,
+        cfg.width_px,
+        cfg.height_px,
+        cfg.fps,
+        crf=cfg.crf,
+        metadata=intrinsics_to_metadata(k),
+        bitrate=cfg.bitrate_kbps * 1000 if cfg.bitrate_kbps else None,
+    )
     with writer:
         for i in range(n):
             image = sky.view(t[i], cam_deg[i])
@@ -553,11 +672,21 @@ def render(path: str | Path, cfg: SceneConfig = SceneConfig()) -> GroundTruth:
             polys = [(((r_i @ (body_to_world @ p.T)).T + r_i @ pos_w[i]), a, o) for p, a, o in mesh]
             normals = [body_to_world @ nb for nb in normals_body]
             blur = None
-            if cfg.motion_blur:  # image motion of the drone's centre over half a frame (1/60 s at 30 fps)
+            if (
+                cfg.motion_blur
+            ):  # image motion of the drone's centre over half a frame (1/60 s at 30 fps)
                 c0 = r_i @ pos_w[i]
                 c1 = r_i @ (pos_w[i] + vel_w[i] / cfg.fps * 0.5)
-                blur = np.array([k.fx * (c1[0] / c1[2] - c0[0] / c0[2]), k.fy * (c1[1] / c1[2] - c0[1] / c0[2])]) \
-                    if c0[2] > 0.1 and c1[2] > 0.1 else None
+                blur = (
+                    np.array(
+                        [
+                            k.fx * (c1[0] / c1[2] - c0[0] / c0[2]),
+                            k.fy * (c1[1] / c1[2] - c0[1] / c0[2]),
+                        ]
+                    )
+                    if c0[2] > 0.1 and c1[2] > 0.1
+                    else None
+                )
             box = sky.draw_drone(image, polys, normals, k, blur) if cfg.draw_drone else None
             if box is not None:
                 boxes[i], visible[i] = box, True
@@ -573,15 +702,30 @@ def render(path: str | Path, cfg: SceneConfig = SceneConfig()) -> GroundTruth:
         vel_c = np.einsum("tij,tj->ti", moving, vel_w)
     world_from_camera = np.eye(4)
     world_from_camera[:3, :3] = r_cw.T
-    truth = GroundTruth(np.arange(n), t, pos_c, vel_c, pos_w, boxes, visible, yaw, cfg.drone, k,
-                        cfg.pitch_deg, world_from_camera, cam_deg)
+    truth = GroundTruth(
+        np.arange(n),
+        t,
+        pos_c,
+        vel_c,
+        pos_w,
+        boxes,
+        visible,
+        yaw,
+        cfg.drone,
+        k,
+        cfg.pitch_deg,
+        world_from_camera,
+        cam_deg,
+    )
     truth.save(truth_path(out))
     with atomic_path(sidecar(truth_path(out), ".scene.json")) as tmp:
         tmp.write_text(json.dumps(asdict(cfg), indent=2))
     return truth
 
 
-def save_mmaud(truth: GroundTruth, folder: Path, *, t0_s: float = 1.7e9, rate_hz: float = 10.0) -> None:
+def save_mmaud(
+    truth: GroundTruth, folder: Path, *, t0_s: float = 1.7e9, rate_hz: float = 10.0
+) -> None:
     """The truth in MMAUD's challenge layout, as a Leica total station would have recorded it.
 
     ``ground_truth/<t>.npy`` (world XYZ, metres) and ``class/<t>.npy`` at ``rate_hz``,
@@ -591,14 +735,21 @@ def save_mmaud(truth: GroundTruth, folder: Path, *, t0_s: float = 1.7e9, rate_hz
     """
     from skytrace.eval.mmaud import TruthTrack, write_challenge, write_leica_csv
 
-    step = max(int(round(1.0 / (rate_hz * (truth.t_s[1] - truth.t_s[0])))), 1) if len(truth.t_s) > 1 else 1
+    step = (
+        max(int(round(1.0 / (rate_hz * (truth.t_s[1] - truth.t_s[0])))), 1)
+        if len(truth.t_s) > 1
+        else 1
+    )
     idx = np.arange(0, len(truth.t_s), step)
     class_id = drones.MMAUD_TYPES.index(truth.drone) if truth.drone in drones.MMAUD_TYPES else -1
-    track = TruthTrack(t0_s + truth.t_s[idx], truth.position_world_m[idx], "leica",
-                       np.full(len(idx), class_id))
+    track = TruthTrack(
+        t0_s + truth.t_s[idx], truth.position_world_m[idx], "leica", np.full(len(idx), class_id)
+    )
     write_challenge(folder, track)
     write_leica_csv(folder / "leica.csv", track)
-    (folder / "extrinsics.json").write_text(json.dumps({"T_leica_camera": truth.world_from_camera.tolist()}))
+    (folder / "extrinsics.json").write_text(
+        json.dumps({"T_leica_camera": truth.world_from_camera.tolist()})
+    )
     write_table({"frame": truth.frame, "t_s": t0_s + truth.t_s}, folder / "frames.csv", None)
 
 
@@ -621,10 +772,20 @@ def load_truth(video: str | Path) -> GroundTruth:
     ki = meta["intrinsics"]
     k = Intrinsics(ki["fx"], ki["fy"], ki["cx"], ki["cy"], ki["width_px"], ki["height_px"], "given")
     f = lambda *names: np.column_stack([np.asarray(col[n], float) for n in names])  # noqa: E731
-    return GroundTruth(col["frame"].astype(int), col["time_s"].astype(float), f("X", "Y", "Z"),
-                       f("VX", "VY", "VZ"), f("world_x", "world_y", "world_z"),
-                       f("x_min", "y_min", "x_max", "y_max"), col["visible"].astype(bool),
-                       col["yaw_rad"].astype(float), meta["drone"], k, meta["camera_pitch_deg"],
-                       np.asarray(meta["world_from_camera"]),
-                       f("camera_yaw_deg", "camera_pitch_offset_deg", "camera_roll_deg")
-                       if "camera_yaw_deg" in col else None)
+    return GroundTruth(
+        col["frame"].astype(int),
+        col["time_s"].astype(float),
+        f("X", "Y", "Z"),
+        f("VX", "VY", "VZ"),
+        f("world_x", "world_y", "world_z"),
+        f("x_min", "y_min", "x_max", "y_max"),
+        col["visible"].astype(bool),
+        col["yaw_rad"].astype(float),
+        meta["drone"],
+        k,
+        meta["camera_pitch_deg"],
+        np.asarray(meta["world_from_camera"]),
+        f("camera_yaw_deg", "camera_pitch_offset_deg", "camera_roll_deg")
+        if "camera_yaw_deg" in col
+        else None,
+    )

@@ -50,8 +50,14 @@ def robust_sigma(values: np.ndarray, stride: int = 7) -> float:
     return max(1.4826 * mad, 0.5)
 
 
-def blobs_from_mask(mask: np.ndarray, score_image: np.ndarray, *, min_area_px: int,
-                    max_area_frac: float, max_blobs: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def blobs_from_mask(
+    mask: np.ndarray,
+    score_image: np.ndarray,
+    *,
+    min_area_px: int,
+    max_area_frac: float,
+    max_blobs: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Boxes (N, 4) xyxy, mean score and area of the connected components of ``mask``.
 
     ``score_image`` is any per-pixel strength (a contrast SNR); the mean over
@@ -67,21 +73,32 @@ def blobs_from_mask(mask: np.ndarray, score_image: np.ndarray, *, min_area_px: i
     keep = (area >= min_area_px) & (area <= max_area_frac * mask.size)
     # Slivers along the frame edge are encoder and filter border effects, not targets.
     h, w = mask.shape
-    touches = ((stats[:, 0] == 0) | (stats[:, 1] == 0) | (stats[:, 0] + stats[:, 2] >= w)
-               | (stats[:, 1] + stats[:, 3] >= h))
+    touches = (
+        (stats[:, 0] == 0)
+        | (stats[:, 1] == 0)
+        | (stats[:, 0] + stats[:, 2] >= w)
+        | (stats[:, 1] + stats[:, 3] >= h)
+    )
     keep &= ~(touches & (np.minimum(stats[:, 2], stats[:, 3]) <= 2))
     if not keep.any():
         return np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64)
     sums = np.bincount(labels.reshape(-1), weights=score_image.reshape(-1), minlength=n)[1:]
     mean_score = (sums / np.maximum(area, 1))[keep]
     s = stats[keep]
-    boxes = np.column_stack([s[:, 0], s[:, 1], s[:, 0] + s[:, 2], s[:, 1] + s[:, 3]]).astype(np.float32)
+    boxes = np.column_stack([s[:, 0], s[:, 1], s[:, 0] + s[:, 2], s[:, 1] + s[:, 3]]).astype(
+        np.float32
+    )
     order = np.argsort(-mean_score * np.sqrt(area[keep]))[:max_blobs]
     return boxes[order], mean_score[order].astype(np.float32), area[keep][order]
 
 
-def grow_boxes(boxes: np.ndarray, strength: np.ndarray, floor: float | np.ndarray,
-               relative: float = 0.3, margin: float = 0.5) -> np.ndarray:
+def grow_boxes(
+    boxes: np.ndarray,
+    strength: np.ndarray,
+    floor: float | np.ndarray,
+    relative: float = 0.3,
+    margin: float = 0.5,
+) -> np.ndarray:
     """Grow each box over the strong-enough pixels connected to it, within a bounded window.
 
     A pixel is part of the object when its ``strength`` (a contrast image)
@@ -115,8 +132,12 @@ def grow_boxes(boxes: np.ndarray, strength: np.ndarray, floor: float | np.ndarra
         if len(touching) == 0:
             continue
         st = stats[touching]
-        out[i] = [st[:, 0].min() + wx0, st[:, 1].min() + wy0,
-                  (st[:, 0] + st[:, 2]).max() + wx0, (st[:, 1] + st[:, 3]).max() + wy0]
+        out[i] = [
+            st[:, 0].min() + wx0,
+            st[:, 1].min() + wy0,
+            (st[:, 0] + st[:, 2]).max() + wx0,
+            (st[:, 1] + st[:, 3]).max() + wy0,
+        ]
     return out
 
 
@@ -129,12 +150,22 @@ def merge_overlapping(boxes: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray
         changed = False
         for i in np.flatnonzero(alive):
             b = boxes[i]
-            hit = alive & (boxes[:, 0] < b[2]) & (boxes[:, 2] > b[0]) & (boxes[:, 1] < b[3]) & (boxes[:, 3] > b[1])
+            hit = (
+                alive
+                & (boxes[:, 0] < b[2])
+                & (boxes[:, 2] > b[0])
+                & (boxes[:, 1] < b[3])
+                & (boxes[:, 3] > b[1])
+            )
             hit[i] = False
             if hit.any():
                 group = np.flatnonzero(hit)
-                boxes[i] = [min(b[0], boxes[group, 0].min()), min(b[1], boxes[group, 1].min()),
-                            max(b[2], boxes[group, 2].max()), max(b[3], boxes[group, 3].max())]
+                boxes[i] = [
+                    min(b[0], boxes[group, 0].min()),
+                    min(b[1], boxes[group, 1].min()),
+                    max(b[2], boxes[group, 2].max()),
+                    max(b[3], boxes[group, 3].max()),
+                ]
                 scores[i] = max(scores[i], scores[group].max())
                 alive[group] = False
                 changed = True
@@ -142,4 +173,6 @@ def merge_overlapping(boxes: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray
 
 
 def logistic(x: np.ndarray, midpoint: float, scale: float) -> np.ndarray:
-    return (1.0 / (1.0 + np.exp(-(np.asarray(x, dtype=np.float64) - midpoint) / scale))).astype(np.float32)
+    return (1.0 / (1.0 + np.exp(-(np.asarray(x, dtype=np.float64) - midpoint) / scale))).astype(
+        np.float32
+    )

@@ -76,11 +76,22 @@ class MotionExpert:
             clutter = cfg.clutter_shift_px * cv2.magnitude(gx, gy)
             thresh = max(cfg.k_sigma * sigma, cfg.min_abs_diff)
             diff_f = diff.astype(np.float32)
-            seeds = cv2.morphologyEx((diff_f > thresh + clutter).astype(np.uint8), cv2.MORPH_CLOSE, kernel)
-            boxes, score, _ = blobs_from_mask(seeds, diff_f / sigma, min_area_px=cfg.min_area_px,
-                                              max_area_frac=cfg.max_area_frac, max_blobs=cfg.max_blobs)
-            boxes = grow_boxes(boxes, diff_f, thresh * cfg.k_sigma_extent / cfg.k_sigma + clutter,
-                               relative=cfg.extent_relative)
+            seeds = cv2.morphologyEx(
+                (diff_f > thresh + clutter).astype(np.uint8), cv2.MORPH_CLOSE, kernel
+            )
+            boxes, score, _ = blobs_from_mask(
+                seeds,
+                diff_f / sigma,
+                min_area_px=cfg.min_area_px,
+                max_area_frac=cfg.max_area_frac,
+                max_blobs=cfg.max_blobs,
+            )
+            boxes = grow_boxes(
+                boxes,
+                diff_f,
+                thresh * cfg.k_sigma_extent / cfg.k_sigma + clutter,
+                relative=cfg.extent_relative,
+            )
             boxes, score = merge_overlapping(boxes, score)
             conf = logistic(score, cfg.confidence_mid_snr, cfg.confidence_scale_snr)
             yield Detections.from_boxes(boxes, conf, self.name, frame.index, frame.t_s)

@@ -48,10 +48,17 @@ class SkyContrastConfig:
     confidence_scale_snr: float = 2.0
 
 
-def _contrast(gray: np.ndarray, factor: int, kernel: np.ndarray, bright_weight: float) -> np.ndarray:
+def _contrast(
+    gray: np.ndarray, factor: int, kernel: np.ndarray, bright_weight: float
+) -> np.ndarray:
     h, w = gray.shape
-    img = gray if factor == 1 else cv2.resize(gray, (max(w // factor, 1), max(h // factor, 1)),
-                                              interpolation=cv2.INTER_AREA)
+    img = (
+        gray
+        if factor == 1
+        else cv2.resize(
+            gray, (max(w // factor, 1), max(h // factor, 1)), interpolation=cv2.INTER_AREA
+        )
+    )
     dark = cv2.morphologyEx(img, cv2.MORPH_BLACKHAT, kernel)
     bright = cv2.morphologyEx(img, cv2.MORPH_TOPHAT, kernel)
     resp = cv2.max(dark, cv2.convertScaleAbs(bright, alpha=bright_weight))
@@ -73,15 +80,24 @@ class SkyContrastExpert:
             diff = cv2.max(diff, d)
         sigma = robust_sigma(diff)
         thresh = max(cfg.k_sigma * sigma, cfg.min_abs_diff)
-        seeds = cv2.morphologyEx((diff > thresh).astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) > 0
-        boxes, score, area = blobs_from_mask(seeds, diff.astype(np.float32) / sigma,
-                                             min_area_px=cfg.min_area_px,
-                                             max_area_frac=cfg.max_area_frac,
-                                             max_blobs=4 * cfg.max_blobs)
+        seeds = (
+            cv2.morphologyEx(
+                (diff > thresh).astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)
+            )
+            > 0
+        )
+        boxes, score, area = blobs_from_mask(
+            seeds,
+            diff.astype(np.float32) / sigma,
+            min_area_px=cfg.min_area_px,
+            max_area_frac=cfg.max_area_frac,
+            max_blobs=4 * cfg.max_blobs,
+        )
         if len(boxes) == 0:
             return boxes, score
-        boxes = grow_boxes(boxes, diff, thresh * cfg.k_sigma_extent / cfg.k_sigma,
-                           relative=cfg.extent_relative)
+        boxes = grow_boxes(
+            boxes, diff, thresh * cfg.k_sigma_extent / cfg.k_sigma, relative=cfg.extent_relative
+        )
         clutter = self._clutter(seeds, boxes, area)
         conf = logistic(score, cfg.confidence_mid_snr, cfg.confidence_scale_snr) * (1.0 - clutter)
         boxes, conf = merge_overlapping(boxes, conf)
@@ -93,7 +109,12 @@ class SkyContrastExpert:
         integral = cv2.integral(mask.astype(np.uint8))
         h, w = mask.shape
         cx, cy = (boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2
-        half = np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]) * self.config.clutter_window / 2 + 4
+        half = (
+            np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
+            * self.config.clutter_window
+            / 2
+            + 4
+        )
         x0 = np.clip(cx - half, 0, w).astype(int)
         x1 = np.clip(cx + half, 0, w).astype(int)
         y0 = np.clip(cy - half, 0, h).astype(int)

@@ -49,7 +49,7 @@ def _padded(box: np.ndarray, min_size: float, shape: tuple[int, int]) -> tuple[i
 
 def _patch(gray: np.ndarray, rect: tuple[int, int, int, int]) -> np.ndarray:
     x, y, w, h = rect
-    return gray[y:y + h, x:x + w]
+    return gray[y : y + h, x : x + w]
 
 
 @dataclass
@@ -64,15 +64,20 @@ class CorrelationTrackerExpert:
         box_wh = np.zeros(2)
         top_left = np.zeros(2)
         last_box: np.ndarray | None = None
-        init_frame = -10**9
+        init_frame = -(10**9)
         prev_gray: np.ndarray | None = None
         for frame in frames:
             gray = as_gray(frame.image)
             fused = consensus.latest()
-            fresh = fused is not None and fused.frame_index == frame.index - 1 and prev_gray is not None
+            fresh = (
+                fused is not None and fused.frame_index == frame.index - 1 and prev_gray is not None
+            )
             if fresh:
                 stale = frame.index - init_frame >= cfg.reinit_every_frames
-                disagree = last_box is None or iou_matrix(last_box[None], fused.xyxy_px[None])[0, 0] < cfg.reinit_iou
+                disagree = (
+                    last_box is None
+                    or iou_matrix(last_box[None], fused.xyxy_px[None])[0, 0] < cfg.reinit_iou
+                )
                 if template is None or stale or disagree:
                     rect = _padded(fused.xyxy_px, cfg.min_template_px, gray.shape)
                     template = _patch(prev_gray, rect).copy()
@@ -80,7 +85,9 @@ class CorrelationTrackerExpert:
                     box_wh = fused.xyxy_px[2:] - fused.xyxy_px[:2]
                     offset = (fused.xyxy_px[:2] + fused.xyxy_px[2:]) / 2 - top_left
                     init_frame = frame.index - 1
-            elif template is not None and (fused is None or frame.index - fused.frame_index > cfg.max_coast_frames):
+            elif template is not None and (
+                fused is None or frame.index - fused.frame_index > cfg.max_coast_frames
+            ):
                 template, last_box = None, None
             prev_gray = gray
             if template is None or template.std() < 1e-3:

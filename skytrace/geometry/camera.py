@@ -93,8 +93,11 @@ def load_intrinsics_file(path: str | Path, width_px: int, height_px: int) -> Int
     return Intrinsics(fx * sx, fy * sy, cx * sx, cy * sy, width_px, height_px, "file")
 
 
-_FOCAL_35MM_KEYS = ("com.apple.quicktime.camera.focal_length.35mm_equivalent",
-                    "focal_length_35mm", "FocalLengthIn35mmFormat")
+_FOCAL_35MM_KEYS = (
+    "com.apple.quicktime.camera.focal_length.35mm_equivalent",
+    "focal_length_35mm",
+    "FocalLengthIn35mmFormat",
+)
 
 
 def from_metadata(metadata: dict[str, str], width_px: int, height_px: int) -> Intrinsics | None:
@@ -128,9 +131,15 @@ def intrinsics_to_metadata(k: Intrinsics) -> dict[str, str]:
     return {"comment": f"{METADATA_KEY}={k.fx:.4f},{k.fy:.4f},{k.cx:.4f},{k.cy:.4f}"}
 
 
-def resolve_intrinsics(*, width_px: int, height_px: int, metadata: dict[str, str],
-                       given: str | None = None, file: str | Path | None = None,
-                       hfov_deg: float | None = None) -> Intrinsics:
+def resolve_intrinsics(
+    *,
+    width_px: int,
+    height_px: int,
+    metadata: dict[str, str],
+    given: str | None = None,
+    file: str | Path | None = None,
+    hfov_deg: float | None = None,
+) -> Intrinsics:
     """Pick intrinsics in order: given on the command line, file, video metadata, FOV prior."""
     if given:
         return parse_intrinsics(given, width_px, height_px)

@@ -29,8 +29,15 @@ class CutResult:
     frames: int
 
 
-def cut_clip(src: str | os.PathLike[str], dst: str | os.PathLike[str], start_s: float, end_s: float,
-             *, snap_s: float = 0.5, crf: int = 18) -> CutResult:
+def cut_clip(
+    src: str | os.PathLike[str],
+    dst: str | os.PathLike[str],
+    start_s: float,
+    end_s: float,
+    *,
+    snap_s: float = 0.5,
+    crf: int = 18,
+) -> CutResult:
     info = probe(src)
     keys = keyframe_times(src)
     after = keys[(keys >= start_s - 1e-6) & (keys <= start_s + snap_s)]
@@ -86,20 +93,43 @@ def _copy(src: str | os.PathLike[str], dst: Path, start_s: float, end_s: float) 
     return CutResult(dst, start_s, end_s, "copy", frames)
 
 
-def _reencode(src: str | os.PathLike[str], dst: Path, start_s: float, end_s: float, fps: float,
-              metadata: dict[str, str], crf: int) -> CutResult:
+def _reencode(
+    src: str | os.PathLike[str],
+    dst: Path,
+    start_s: float,
+    end_s: float,
+    fps: float,
+    metadata: dict[str, str],
+    crf: int,
+) -> CutResult:
     frames = 0
     writer: VideoWriter | None = None
     first_t = last_t = start_s
-    keep = {k: v for k, v in metadata.items() if k in ("comment", "title", "artist", "copyright", "description",
-                                                       "creation_time", "location", "make", "model")}
+    keep = {
+        k: v
+        for k, v in metadata.items()
+        if k
+        in (
+            "comment",
+            "title",
+            "artist",
+            "copyright",
+            "description",
+            "creation_time",
+            "location",
+            "make",
+            "model",
+        )
+    }
     try:
         for frame in iter_frames(src, "rgb24", start_s=start_s, end_s=end_s):
             if writer is None:
                 h, w = frame.image.shape[:2]
                 writer = VideoWriter(dst, w - w % 2, h - h % 2, fps, crf=crf, metadata=keep)
                 first_t = frame.t_s
-            writer.write(frame.image[: frame.image.shape[0] // 2 * 2, : frame.image.shape[1] // 2 * 2])
+            writer.write(
+                frame.image[: frame.image.shape[0] // 2 * 2, : frame.image.shape[1] // 2 * 2]
+            )
             last_t = frame.t_s
             frames += 1
     except BaseException:

@@ -48,7 +48,9 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"cannot serialise {type(obj).__name__}")
 
 
-def write_table(columns: dict[str, np.ndarray], csv_path: Path | None, parquet_path: Path | None) -> None:
+def write_table(
+    columns: dict[str, np.ndarray], csv_path: Path | None, parquet_path: Path | None
+) -> None:
     """Write equal-length columns as CSV (empty cell for NaN) and/or Parquet (null for NaN)."""
     import pyarrow as pa
     import pyarrow.csv as pacsv
@@ -66,7 +68,9 @@ def write_table(columns: dict[str, np.ndarray], csv_path: Path | None, parquet_p
         # pyarrow quotes header names whatever quoting_style says; plain names read better.
         with atomic_path(csv_path) as tmp, tmp.open("wb") as fh:
             fh.write((",".join(table.column_names) + "\n").encode())
-            pacsv.write_csv(table, fh, pacsv.WriteOptions(include_header=False, quoting_style="none"))
+            pacsv.write_csv(
+                table, fh, pacsv.WriteOptions(include_header=False, quoting_style="none")
+            )
     if parquet_path is not None:
         with atomic_path(parquet_path) as tmp:
             pq.write_table(table, tmp)
@@ -80,9 +84,20 @@ class VideoWriter:
     rotation flag as phones do.
     """
 
-    def __init__(self, path: str | os.PathLike[str], width: int, height: int, fps: float = 30.0,
-                 *, crf: int = 23, preset: str = "veryfast", metadata: dict[str, str] | None = None,
-                 rotation_deg: int = 0, bitrate: int | None = None, keyint: int | None = None) -> None:
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        width: int,
+        height: int,
+        fps: float = 30.0,
+        *,
+        crf: int = 23,
+        preset: str = "veryfast",
+        metadata: dict[str, str] | None = None,
+        rotation_deg: int = 0,
+        bitrate: int | None = None,
+        keyint: int | None = None,
+    ) -> None:
         from fractions import Fraction
 
         import av
@@ -102,7 +117,9 @@ class VideoWriter:
             self._stream.bit_rate = bitrate
         else:
             options["crf"] = str(crf)
-        if keyint:  # a keyframe exactly every `keyint` frames (x264's default: up to 250, at scene cuts)
+        if (
+            keyint
+        ):  # a keyframe exactly every `keyint` frames (x264's default: up to 250, at scene cuts)
             options["x264-params"] = f"keyint={keyint}:min-keyint={keyint}:scenecut=0"
         self._stream.options = options
         if rotation_deg:

@@ -117,8 +117,9 @@ def probe(path: str | os.PathLike[str]) -> VideoInfo:
             duration = 0.0
         frames = int(stream.frames) if stream.frames else int(round(duration * fps))
         meta = {str(k): str(v) for k, v in {**container.metadata, **stream.metadata}.items()}
-        return VideoInfo(str(path), w, h, fps, duration, frames, rotation,
-                         stream.codec_context.name, meta)
+        return VideoInfo(
+            str(path), w, h, fps, duration, frames, rotation, stream.codec_context.name, meta
+        )
     finally:
         container.close()
 
@@ -267,8 +268,12 @@ def sample_bursts(
             want_from = target - span - 0.5 / fps
             skippable = np.any((keyframes > position + 1e-6) & (keyframes <= want_from + 1e-6))
             if decoder is None or skippable or (want_from < position - 1e-6 and not window):
-                container.seek(int(max(want_from, 0.0) / time_base + t0 / time_base), stream=stream,
-                               backward=True, any_frame=False)
+                container.seek(
+                    int(max(want_from, 0.0) / time_base + t0 / time_base),
+                    stream=stream,
+                    backward=True,
+                    any_frame=False,
+                )
                 stats.seeks += 1
                 decoder = container.decode(stream)
                 window = []

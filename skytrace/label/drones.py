@@ -46,38 +46,182 @@ class DroneType:
 
 
 _CATALOG: tuple[DroneType, ...] = (
-    DroneType("dji-mavic-2", "DJI Mavic 2 Pro/Zoom", 0.322, 0.242, 0.084, 0.354, 0.221, False,
-              "DJI Mavic 2 specs (dji.com/mavic-2/info): 322x242x84 mm unfolded, diagonal 354 mm, 8743F props"),
-    DroneType("dji-mavic-3", "DJI Mavic 3", 0.3475, 0.283, 0.1077, 0.3801, 0.239, False,
-              "DJI Mavic 3 specs (dji.com/mavic-3/specs): 347.5x283x107.7 mm unfolded, diagonal 380.1 mm, 9453F props"),
-    DroneType("dji-phantom-4", "DJI Phantom 4 / 4 Pro", 0.2895, 0.2895, 0.196, 0.350, 0.239, True,
-              "DJI Phantom 4 Pro specs (dji.com/phantom-4-pro/info): diagonal 350 mm, 9450S props; 289.5x289.5x196 mm"),
-    DroneType("dji-avata", "DJI Avata", 0.180, 0.180, 0.080, 0.120, 0.074, False,
-              "DJI Avata specs (dji.com/avata/specs): 180x180x80 mm, diagonal 120 mm, 2.9-inch ducted props"),
-    DroneType("dji-m300", "DJI Matrice 300 RTK", 0.810, 0.670, 0.430, 0.895, 0.533, True,
-              "DJI Matrice 300 RTK specs (dji.com/matrice-300/specs): 810x670x430 mm unfolded, diagonal 895 mm, 2110 props"),
-    DroneType("dji-mini-2", "DJI Mini 2 / Mini SE", 0.159, 0.203, 0.056, 0.213, 0.120, False,
-              "DJI Mini 2 specs (dji.com/mini-2/specs): 159x203x56 mm unfolded, diagonal 213 mm"),
-    DroneType("dji-mini-4-pro", "DJI Mini 4 Pro", 0.2485, 0.2935, 0.0905, 0.247, 0.152, False,
-              "DJI Mini 4 Pro specs (dji.com/mini-4-pro/specs): 298x373x101 mm with props; approximate body and diagonal"),
-    DroneType("dji-air-2s", "DJI Air 2S", 0.183, 0.253, 0.077, 0.302, 0.183, False,
-              "DJI Air 2S specs (dji.com/air-2s/specs): 183x253x77 mm unfolded, diagonal 302 mm, 7238F props"),
-    DroneType("dji-air-3", "DJI Air 3", 0.2589, 0.3262, 0.1058, 0.3445, 0.221, False,
-              "DJI Air 3 specs (dji.com/air-3/specs): 258.8x326x105.8 mm unfolded; approximate diagonal"),
-    DroneType("dji-inspire-2", "DJI Inspire 2", 0.427, 0.317, 0.425, 0.605, 0.381, True,
-              "DJI Inspire 2 specs (dji.com/inspire-2/info): 427x317x425 mm, diagonal 605 mm, 1550T props"),
-    DroneType("dji-matrice-30", "DJI Matrice 30", 0.470, 0.585, 0.215, 0.668, 0.432, True,
-              "DJI Matrice 30 specs (enterprise.dji.com/matrice-30/specs): 470x585x215 mm unfolded, diagonal 668 mm"),
-    DroneType("dji-fpv", "DJI FPV", 0.255, 0.312, 0.127, 0.245, 0.135, False,
-              "DJI FPV specs (dji.com/dji-fpv/specs): 255x312x127 mm with props, diagonal 245 mm, 5328S props"),
-    DroneType("fpv-5inch", "5-inch FPV freestyle quad (generic)", 0.156, 0.156, 0.045, 0.220, 0.127, False,
-              "approximate: typical 220 mm wheelbase freestyle frame with 5-inch props"),
-    DroneType("dji-f450", "DJI Flame Wheel F450", 0.318, 0.318, 0.090, 0.450, 0.254, False,
-              "DJI Flame Wheel F450 user manual: 450 mm diagonal wheelbase, 10-inch props; approximate height"),
-    DroneType("hubsan-h107d", "Hubsan X4 H107D+", 0.095, 0.095, 0.045, 0.110, 0.055, False,
-              "approximate: Hubsan X4 H107D+ product page, palm-sized quad"),
-    DroneType("generic", "Unknown multirotor (generic prior)", 0.300, 0.300, 0.110, 0.350, 0.230, False,
-              "approximate: median of the consumer DJI types in this catalog"),
+    DroneType(
+        "dji-mavic-2",
+        "DJI Mavic 2 Pro/Zoom",
+        0.322,
+        0.242,
+        0.084,
+        0.354,
+        0.221,
+        False,
+        "DJI Mavic 2 specs (dji.com/mavic-2/info): 322x242x84 mm unfolded, diagonal 354 mm, 8743F props",
+    ),
+    DroneType(
+        "dji-mavic-3",
+        "DJI Mavic 3",
+        0.3475,
+        0.283,
+        0.1077,
+        0.3801,
+        0.239,
+        False,
+        "DJI Mavic 3 specs (dji.com/mavic-3/specs): 347.5x283x107.7 mm unfolded, diagonal 380.1 mm, 9453F props",
+    ),
+    DroneType(
+        "dji-phantom-4",
+        "DJI Phantom 4 / 4 Pro",
+        0.2895,
+        0.2895,
+        0.196,
+        0.350,
+        0.239,
+        True,
+        "DJI Phantom 4 Pro specs (dji.com/phantom-4-pro/info): diagonal 350 mm, 9450S props; 289.5x289.5x196 mm",
+    ),
+    DroneType(
+        "dji-avata",
+        "DJI Avata",
+        0.180,
+        0.180,
+        0.080,
+        0.120,
+        0.074,
+        False,
+        "DJI Avata specs (dji.com/avata/specs): 180x180x80 mm, diagonal 120 mm, 2.9-inch ducted props",
+    ),
+    DroneType(
+        "dji-m300",
+        "DJI Matrice 300 RTK",
+        0.810,
+        0.670,
+        0.430,
+        0.895,
+        0.533,
+        True,
+        "DJI Matrice 300 RTK specs (dji.com/matrice-300/specs): 810x670x430 mm unfolded, diagonal 895 mm, 2110 props",
+    ),
+    DroneType(
+        "dji-mini-2",
+        "DJI Mini 2 / Mini SE",
+        0.159,
+        0.203,
+        0.056,
+        0.213,
+        0.120,
+        False,
+        "DJI Mini 2 specs (dji.com/mini-2/specs): 159x203x56 mm unfolded, diagonal 213 mm",
+    ),
+    DroneType(
+        "dji-mini-4-pro",
+        "DJI Mini 4 Pro",
+        0.2485,
+        0.2935,
+        0.0905,
+        0.247,
+        0.152,
+        False,
+        "DJI Mini 4 Pro specs (dji.com/mini-4-pro/specs): 298x373x101 mm with props; approximate body and diagonal",
+    ),
+    DroneType(
+        "dji-air-2s",
+        "DJI Air 2S",
+        0.183,
+        0.253,
+        0.077,
+        0.302,
+        0.183,
+        False,
+        "DJI Air 2S specs (dji.com/air-2s/specs): 183x253x77 mm unfolded, diagonal 302 mm, 7238F props",
+    ),
+    DroneType(
+        "dji-air-3",
+        "DJI Air 3",
+        0.2589,
+        0.3262,
+        0.1058,
+        0.3445,
+        0.221,
+        False,
+        "DJI Air 3 specs (dji.com/air-3/specs): 258.8x326x105.8 mm unfolded; approximate diagonal",
+    ),
+    DroneType(
+        "dji-inspire-2",
+        "DJI Inspire 2",
+        0.427,
+        0.317,
+        0.425,
+        0.605,
+        0.381,
+        True,
+        "DJI Inspire 2 specs (dji.com/inspire-2/info): 427x317x425 mm, diagonal 605 mm, 1550T props",
+    ),
+    DroneType(
+        "dji-matrice-30",
+        "DJI Matrice 30",
+        0.470,
+        0.585,
+        0.215,
+        0.668,
+        0.432,
+        True,
+        "DJI Matrice 30 specs (enterprise.dji.com/matrice-30/specs): 470x585x215 mm unfolded, diagonal 668 mm",
+    ),
+    DroneType(
+        "dji-fpv",
+        "DJI FPV",
+        0.255,
+        0.312,
+        0.127,
+        0.245,
+        0.135,
+        False,
+        "DJI FPV specs (dji.com/dji-fpv/specs): 255x312x127 mm with props, diagonal 245 mm, 5328S props",
+    ),
+    DroneType(
+        "fpv-5inch",
+        "5-inch FPV freestyle quad (generic)",
+        0.156,
+        0.156,
+        0.045,
+        0.220,
+        0.127,
+        False,
+        "approximate: typical 220 mm wheelbase freestyle frame with 5-inch props",
+    ),
+    DroneType(
+        "dji-f450",
+        "DJI Flame Wheel F450",
+        0.318,
+        0.318,
+        0.090,
+        0.450,
+        0.254,
+        False,
+        "DJI Flame Wheel F450 user manual: 450 mm diagonal wheelbase, 10-inch props; approximate height",
+    ),
+    DroneType(
+        "hubsan-h107d",
+        "Hubsan X4 H107D+",
+        0.095,
+        0.095,
+        0.045,
+        0.110,
+        0.055,
+        False,
+        "approximate: Hubsan X4 H107D+ product page, palm-sized quad",
+    ),
+    DroneType(
+        "generic",
+        "Unknown multirotor (generic prior)",
+        0.300,
+        0.300,
+        0.110,
+        0.350,
+        0.230,
+        False,
+        "approximate: median of the consumer DJI types in this catalog",
+    ),
 )
 
 #: The five drone types of the MMAUD benchmark.
@@ -118,12 +262,23 @@ def silhouette_points(slug: str, n_rim: int = 16) -> np.ndarray:
     rotor_z = -body_h / 2
     pts = [np.column_stack([m + rim, np.full(n_rim, rotor_z)]) for m in d.motor_xy_m]
     bl, bw = body_dims(d)
-    corners = np.array([[sx * bl / 2, sy * bw / 2, sz * body_h / 2]
-                        for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+    corners = np.array(
+        [
+            [sx * bl / 2, sy * bw / 2, sz * body_h / 2]
+            for sx in (-1, 1)
+            for sy in (-1, 1)
+            for sz in (-1, 1)
+        ]
+    )
     pts.append(corners)
     if d.landing_gear:
-        feet = np.array([[sx * bl / 2, sy * d.width_m * 0.35, body_h / 2 + gear]
-                         for sx in (-1, 1) for sy in (-1, 1)])
+        feet = np.array(
+            [
+                [sx * bl / 2, sy * d.width_m * 0.35, body_h / 2 + gear]
+                for sx in (-1, 1)
+                for sy in (-1, 1)
+            ]
+        )
         pts.append(feet)
     return np.concatenate(pts)
 

@@ -37,16 +37,17 @@ def bspline_basis(x: np.ndarray, knots: np.ndarray, degree: int) -> np.ndarray:
     b[x >= t[-1], last] = 1.0
     for k in range(1, degree + 1):
         left_den = t[k:-1] - t[: -k - 1]
-        right_den = t[k + 1:] - t[1:-k]
+        right_den = t[k + 1 :] - t[1:-k]
         with np.errstate(divide="ignore", invalid="ignore"):
             left = np.where(left_den > 0, (x[:, None] - t[None, : -k - 1]) / left_den, 0.0)
-            right = np.where(right_den > 0, (t[None, k + 1:] - x[:, None]) / right_den, 0.0)
+            right = np.where(right_den > 0, (t[None, k + 1 :] - x[:, None]) / right_den, 0.0)
         b = left * b[:, :-1] + right * b[:, 1:]
     return b[:, :n_coef]
 
 
-def fit_lsq_spline(x: np.ndarray, y: np.ndarray, knots: np.ndarray, degree: int,
-                   ridge: float = 1e-8) -> np.ndarray:
+def fit_lsq_spline(
+    x: np.ndarray, y: np.ndarray, knots: np.ndarray, degree: int, ridge: float = 1e-8
+) -> np.ndarray:
     """Coefficients (n_coef, D) of the least-squares spline through (x, y (N, D)).
 
     A tiny second-difference penalty keeps the system solvable when a knot
@@ -72,8 +73,9 @@ def segments(valid: np.ndarray, max_gap: int) -> list[tuple[int, int]]:
     return list(zip(starts.tolist(), stops.tolist(), strict=True))
 
 
-def smooth_track(frames: np.ndarray, values: np.ndarray, valid: np.ndarray,
-                 config: SplineConfig = SplineConfig()) -> np.ndarray:
+def smooth_track(
+    frames: np.ndarray, values: np.ndarray, valid: np.ndarray, config: SplineConfig = SplineConfig()
+) -> np.ndarray:
     """Smooth (T, D) ``values`` over ``frames`` where ``valid``; NaN outside every segment.
 
     Inside a segment, missing frames (a gap up to ``max_gap_frames``) get the

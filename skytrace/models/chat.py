@@ -42,7 +42,9 @@ class ChatModel(Protocol):
 class ChatConfig:
     model: str = "gpt-4o"
     base_url: str | None = None  # None: OpenAI; e.g. http://localhost:11434/v1 for Ollama
-    api_key_env: str = "OPENAI_API_KEY"  # the variable holding the key (the key itself is never stored)
+    api_key_env: str = (
+        "OPENAI_API_KEY"  # the variable holding the key (the key itself is never stored)
+    )
     timeout_s: float = 60.0
     max_retries: int = 2  # the client's own retries (429, 5xx, timeouts), with backoff
     attempts: int = 3  # asks per decision before the rules decide
@@ -65,28 +67,41 @@ class OpenAIChat:
         try:
             import openai
         except ImportError:
-            raise SkytraceError("the chat model needs the openai package: pip install openai") from None
+            raise SkytraceError(
+                "the chat model needs the openai package: pip install openai"
+            ) from None
         key = os.environ.get(config.api_key_env)
         if not key:
             if config.base_url and _LOCAL.match(config.base_url):
                 key = "not-needed"  # local servers (Ollama, llama.cpp) take any key
             else:
-                raise SkytraceError(f"chat model {config.model!r} needs an API key in ${config.api_key_env}, "
-                                    "which is not set (or pass --chat-key-env NAME)")
+                raise SkytraceError(
+                    f"chat model {config.model!r} needs an API key in ${config.api_key_env}, "
+                    "which is not set (or pass --chat-key-env NAME)"
+                )
         self.config = config
         self.name = f"chat:{config.model}"
         self._secret = key
         self._openai = openai
-        self._client = openai.OpenAI(api_key=key, base_url=config.base_url, timeout=config.timeout_s,
-                                     max_retries=config.max_retries)
+        self._client = openai.OpenAI(
+            api_key=key,
+            base_url=config.base_url,
+            timeout=config.timeout_s,
+            max_retries=config.max_retries,
+        )
 
     def complete(self, messages: list[dict[str, str]]) -> str:
         try:
             reply = self._client.chat.completions.create(
-                model=self.config.model, messages=messages,  # type: ignore[arg-type]
-                temperature=self.config.temperature, response_format={"type": "json_object"})
+                model=self.config.model,
+                messages=messages,  # type: ignore[arg-type]
+                temperature=self.config.temperature,
+                response_format={"type": "json_object"},
+            )
         except self._openai.APIStatusError as exc:
-            raise ChatError(redact(f"HTTP {exc.status_code}: {_first_line(exc.message)}", self._secret)) from None
+            raise ChatError(
+                redact(f"HTTP {exc.status_code}: {_first_line(exc.message)}", self._secret)
+            ) from None
         except self._openai.APITimeoutError:
             raise ChatError(f"no answer within {self.config.timeout_s:g} s") from None
         except self._openai.APIError as exc:
@@ -127,8 +142,10 @@ DECIDE_SYSTEM = (
 
 
 def decision_messages(summary: dict[str, Any]) -> list[dict[str, str]]:
-    return [{"role": "system", "content": DECIDE_SYSTEM},
-            {"role": "user", "content": json.dumps(summary, sort_keys=True)}]
+    return [
+        {"role": "system", "content": DECIDE_SYSTEM},
+        {"role": "user", "content": json.dumps(summary, sort_keys=True)},
+    ]
 
 
 def _validate_decision(obj: dict[str, Any]) -> tuple[str, str]:
@@ -142,7 +159,9 @@ def _validate_decision(obj: dict[str, Any]) -> tuple[str, str]:
     try:
         a = Answer.model_validate(obj)
     except ValidationError as exc:
-        raise ValueError(f"answer does not match the schema ({exc.error_count()} error(s))") from None
+        raise ValueError(
+            f"answer does not match the schema ({exc.error_count()} error(s))"
+        ) from None
     return a.decision, a.reason.strip()[:500] or "(no reason given)"
 
 
@@ -155,8 +174,9 @@ class ChatDecision:
     errors: tuple[str, ...]
 
 
-def decide_with_chat(chat: ChatModel, summary: dict[str, Any], attempts: int,
-                     rules: tuple[str, str]) -> ChatDecision:
+def decide_with_chat(
+    chat: ChatModel, summary: dict[str, Any], attempts: int, rules: tuple[str, str]
+) -> ChatDecision:
     """Ask ``chat``; validate; retry malformed answers; fall back to ``rules`` (decision, reason)."""
     errors: list[str] = []
     messages = decision_messages(summary)
@@ -171,11 +191,22 @@ def decide_with_chat(chat: ChatModel, summary: dict[str, Any], attempts: int,
             decision, reason = _validate_decision(parse_json_object(text))
         except ValueError as exc:  # json.JSONDecodeError is a ValueError
             errors.append(f"malformed answer: {_first_line(str(exc))}")
-            messages = [*decision_messages(summary), {"role": "assistant", "content": text[:2000]},
-                        {"role": "user", "content": 'That was not valid. Reply with JSON only: '
-                                                    '{"decision": "accept" or "reject", "reason": "..."}'}]
+            messages = [
+                *decision_messages(summary),
+                {"role": "assistant", "content": text[:2000]},
+                {
+                    "role": "user",
+                    "content": "That was not valid. Reply with JSON only: "
+                    '{"decision": "accept" or "reject", "reason": "..."}',
+                },
+            ]
             continue
         return ChatDecision(decision, reason, False, attempt, tuple(errors))
     decision, reason = rules
-    return ChatDecision(decision, f"{reason} [rules; chat model failed: {errors[-1] if errors else '?'}]",
-                        True, attempts, tuple(errors))
+    return ChatDecision(
+        decision,
+        f"{reason} [rules; chat model failed: {errors[-1] if errors else '?'}]",
+        True,
+        attempts,
+        tuple(errors),
+    )

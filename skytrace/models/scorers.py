@@ -46,25 +46,38 @@ class FrameScorer(Protocol):
 class Prompts:
     """P_vis (presence and absence) and P_view (static and dynamic), as in the paper's IV-A."""
 
-    present: tuple[str, ...] = ("a small drone hovering in the sky", "a photo of a quadcopter drone flying",
-                                "a distant drone in the sky")
+    present: tuple[str, ...] = (
+        "a small drone hovering in the sky",
+        "a photo of a quadcopter drone flying",
+        "a distant drone in the sky",
+    )
     absent: tuple[str, ...] = ("clear sky without a visible drone", "a photo with no drone in view")
     static: tuple[str, ...] = ("a video frame from a camera fixed on a tripod, stable background",)
-    dynamic: tuple[str, ...] = ("a blurry video frame from a moving, shaking or drone-mounted camera",)
+    dynamic: tuple[str, ...] = (
+        "a blurry video frame from a moving, shaking or drone-mounted camera",
+    )
 
 
-def scores_from_logits(t_s: Sequence[float], logits: np.ndarray, prompts: Prompts) -> list[FrameScore]:
+def scores_from_logits(
+    t_s: Sequence[float], logits: np.ndarray, prompts: Prompts
+) -> list[FrameScore]:
     """FrameScores from (N, P) logits over ``present + absent + static + dynamic`` prompts, in that order."""
     n_p, n_a, n_s = len(prompts.present), len(prompts.absent), len(prompts.static)
-    vis = _softmax(logits[:, :n_p + n_a])
-    view = _softmax(logits[:, n_p + n_a:])
+    vis = _softmax(logits[:, : n_p + n_a])
+    view = _softmax(logits[:, n_p + n_a :])
     out = []
     for i, t in enumerate(t_s):
         best = int(np.argmax(vis[i]))
         p_static = float(view[i, :n_s].sum())
-        out.append(FrameScore(float(t), relevance=float(vis[i, best]), drone_visible=best < n_p,
-                              visibility_margin=float(vis[i].max() - vis[i].min()),
-                              static_confidence=2.0 * p_static - 1.0))
+        out.append(
+            FrameScore(
+                float(t),
+                relevance=float(vis[i, best]),
+                drone_visible=best < n_p,
+                visibility_margin=float(vis[i].max() - vis[i].min()),
+                static_confidence=2.0 * p_static - 1.0,
+            )
+        )
     return out
 
 
@@ -75,9 +88,12 @@ def _softmax(x: np.ndarray) -> np.ndarray:
 
 # -- offline ------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True, kw_only=True)
 class OfflineScorerConfig:
-    history_samples: int = 3  # background = median of the previous 3 samples (0.5, 1.0, 1.5 s back at 2 Hz)
+    history_samples: int = (
+        3  # background = median of the previous 3 samples (0.5, 1.0, 1.5 s back at 2 Hz)
+    )
     analysis_width_px: int = 320  # camera motion is measured at this width
     hfov_deg: float = 65.0  # to turn pixels into degrees when the camera is unknown
     static_below_deg_s: float = 1.0  # camera rotation at which p(static) = 0.5
@@ -95,11 +111,15 @@ class OfflineScorerConfig:
     # (5th-90th percentile), cloud puffs 0.15-0.25.
     min_sharpness: float = 0.3
     continuation_s: float = 2.0  # how long one cue alone keeps a drone "visible" after both agreed
-    continuation_p: float = 0.7  # p(drone) of such a sample: kept (margin 0.4 ≥ τ), below a consensus
+    continuation_p: float = (
+        0.7  # p(drone) of such a sample: kept (margin 0.4 ≥ τ), below a consensus
+    )
     continuation_sizes: float = 3.0  # search radius per 0.5 s, in box sizes ...
     continuation_frac: float = 0.04  # ... or this fraction of the image width, whichever is larger
     sky_scales: tuple[int, ...] = (1, 4)  # as the labelling expert: targets up to ~60 px
-    large_scale: int = 8  # a second sky-contrast pass at 1/8 resolution for drones of 40-120 px (0: off)
+    large_scale: int = (
+        8  # a second sky-contrast pass at 1/8 resolution for drones of 40-120 px (0: off)
+    )
     large_min_px: float = 40.0
     max_blobs: int = 60  # per cue: cloud edges must not crowd the drone out
 
@@ -125,11 +145,15 @@ class OfflineScorer:
         from skytrace.experts.base import NoConsensus, as_gray
         from skytrace.experts.motion import MotionConfig, MotionExpert
         from skytrace.experts.sky_contrast import SkyContrastConfig, SkyContrastExpert
+
         cfg = self.config
         lags = tuple(range(1, cfg.history_samples + 1))
         sky = SkyContrastExpert(SkyContrastConfig(max_blobs=cfg.max_blobs, scales=cfg.sky_scales))
-        sky_large = SkyContrastExpert(SkyContrastConfig(max_blobs=cfg.max_blobs, scales=(cfg.large_scale,))) \
-            if cfg.large_scale else None
+        sky_large = (
+            SkyContrastExpert(SkyContrastConfig(max_blobs=cfg.max_blobs, scales=(cfg.large_scale,)))
+            if cfg.large_scale
+            else None
+        )
         history: list[tuple[float, np.ndarray, np.ndarray]] = []  # (t, full grey, small float grey)
         track: tuple[float, np.ndarray, float] | None = None  # (last agreement t, box, last seen t)
         fx_small = cfg.analysis_width_px / (2 * math.tan(math.radians(cfg.hfov_deg) / 2))
@@ -137,8 +161,11 @@ class OfflineScorer:
             frame = burst.frames[-1]
             gray = as_gray(frame.image)
             h, w = gray.shape
-            small = cv2.resize(gray, (cfg.analysis_width_px, max(int(round(h * cfg.analysis_width_px / w)), 8)),
-                               interpolation=cv2.INTER_AREA).astype(np.float32)
+            small = cv2.resize(
+                gray,
+                (cfg.analysis_width_px, max(int(round(h * cfg.analysis_width_px / w)), 8)),
+                interpolation=cv2.INTER_AREA,
+            ).astype(np.float32)
             if history and not 0 < burst.t_s - history[-1][0] <= cfg.max_gap_s:
                 history, track = [], None  # a gap (a seek, a dropped sample): start over
             as_frame = type(frame)
@@ -147,12 +174,20 @@ class OfflineScorer:
             sky_dets = next(iter(sky.detect(one, NoConsensus())))
             if sky_large is not None:  # close, large drones (> 60 px) in a second, coarse pass
                 large = next(iter(sky_large.detect(one, NoConsensus())))
-                sizes = np.maximum(large.xyxy_px[:, 2] - large.xyxy_px[:, 0], large.xyxy_px[:, 3] - large.xyxy_px[:, 1])
+                sizes = np.maximum(
+                    large.xyxy_px[:, 2] - large.xyxy_px[:, 0],
+                    large.xyxy_px[:, 3] - large.xyxy_px[:, 1],
+                )
                 sky_dets = Detections.concat([sky_dets, large[sizes >= cfg.large_min_px]])
             motion_dets = None
             if len(history) == cfg.history_samples:
-                motion = MotionExpert(MotionConfig(lags_frames=lags, clutter_shift_px=cfg.clutter_shift_px,
-                                                   max_blobs=cfg.max_blobs))
+                motion = MotionExpert(
+                    MotionConfig(
+                        lags_frames=lags,
+                        clutter_shift_px=cfg.clutter_shift_px,
+                        max_blobs=cfg.max_blobs,
+                    )
+                )
                 seq = [as_frame(frame.index, t, g) for t, g, _ in history] + [current]
                 motion_dets = list(motion.detect(seq, NoConsensus()))[-1]
             agreed = _agreement(sky_dets, motion_dets, gray, cfg)
@@ -167,19 +202,36 @@ class OfflineScorer:
                 if near is not None:
                     p_drone = cfg.continuation_p
                     track = (track[0], near, burst.t_s)
-            measured = _camera_motion(history[-1][2], small, burst.t_s - history[-1][0], fx_small, cfg) \
-                if history else None
-            p_static, speed = measured if measured is not None else (cfg.textureless_p_static, float("nan"))
-            history = [*history, (burst.t_s, gray, small)][-cfg.history_samples:]
-            yield FrameScore(burst.t_s, relevance=max(p_drone, 1 - p_drone), drone_visible=p_drone > 0.5,
-                             visibility_margin=abs(2 * p_drone - 1), static_confidence=2 * p_static - 1,
-                             extra={"camera_deg_s": speed, "agreed": float(agreed is not None),
-                                    "box_size_px": float(max(agreed[1][2] - agreed[1][0], agreed[1][3] - agreed[1][1]))
-                                    if agreed else float("nan")})
+            measured = (
+                _camera_motion(history[-1][2], small, burst.t_s - history[-1][0], fx_small, cfg)
+                if history
+                else None
+            )
+            p_static, speed = (
+                measured if measured is not None else (cfg.textureless_p_static, float("nan"))
+            )
+            history = [*history, (burst.t_s, gray, small)][-cfg.history_samples :]
+            yield FrameScore(
+                burst.t_s,
+                relevance=max(p_drone, 1 - p_drone),
+                drone_visible=p_drone > 0.5,
+                visibility_margin=abs(2 * p_drone - 1),
+                static_confidence=2 * p_static - 1,
+                extra={
+                    "camera_deg_s": speed,
+                    "agreed": float(agreed is not None),
+                    "box_size_px": float(
+                        max(agreed[1][2] - agreed[1][0], agreed[1][3] - agreed[1][1])
+                    )
+                    if agreed
+                    else float("nan"),
+                },
+            )
 
 
-def _agreement(a: Detections, b: Detections | None, gray: np.ndarray,
-               cfg: OfflineScorerConfig) -> tuple[float, np.ndarray] | None:
+def _agreement(
+    a: Detections, b: Detections | None, gray: np.ndarray, cfg: OfflineScorerConfig
+) -> tuple[float, np.ndarray] | None:
     """(mean confidence, box) of the best pair of boxes, one per cue, that agree on a sharp object.
 
     Agree: IoU ≥ ``consensus_iou``. Sharp: see :func:`edge_sharpness`; a small cloud puff
@@ -213,9 +265,15 @@ def edge_sharpness(gray: np.ndarray, box: np.ndarray) -> float:
     x0, y0, x1, y1 = (float(v) for v in box)
     m = int(max(x1 - x0, y1 - y0)) + 4
     h, w = gray.shape
-    ys, xs = slice(max(int(y0) - m, 0), min(int(np.ceil(y1)) + m, h)), slice(max(int(x0) - m, 0), min(int(np.ceil(x1)) + m, w))
+    ys, xs = (
+        slice(max(int(y0) - m, 0), min(int(np.ceil(y1)) + m, h)),
+        slice(max(int(x0) - m, 0), min(int(np.ceil(x1)) + m, w)),
+    )
     patch = gray[ys, xs].astype(np.float32)
-    inner = gray[max(int(y0), 0):max(int(np.ceil(y1)), int(y0) + 1), max(int(x0), 0):max(int(np.ceil(x1)), int(x0) + 1)]
+    inner = gray[
+        max(int(y0), 0) : max(int(np.ceil(y1)), int(y0) + 1),
+        max(int(x0), 0) : max(int(np.ceil(x1)), int(x0) + 1),
+    ]
     if patch.size < 9 or inner.size == 0:
         return 0.0
     contrast = float(np.max(np.abs(inner.astype(np.float32) - np.median(patch))))
@@ -224,8 +282,14 @@ def edge_sharpness(gray: np.ndarray, box: np.ndarray) -> float:
     return float(np.max(cv2.magnitude(gx, gy))) / max(contrast, 1.0)
 
 
-def _nearest(a: Detections, b: Detections | None, box: np.ndarray, dt_s: float, width_px: int,
-             cfg: OfflineScorerConfig) -> np.ndarray | None:
+def _nearest(
+    a: Detections,
+    b: Detections | None,
+    box: np.ndarray,
+    dt_s: float,
+    width_px: int,
+    cfg: OfflineScorerConfig,
+) -> np.ndarray | None:
     """The box of either cue nearest ``box``, within the distance a drone can move in ``dt_s``."""
     boxes = a.xyxy_px if b is None else np.concatenate([a.xyxy_px, b.xyxy_px])
     if not len(boxes):
@@ -234,8 +298,16 @@ def _nearest(a: Detections, b: Detections | None, box: np.ndarray, dt_s: float, 
     centres = (boxes[:, :2] + boxes[:, 2:]) / 2
     d = np.hypot(*(centres - (box[:2] + box[2:]) / 2).T)
     sizes = np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
-    ok = (d <= max(cfg.continuation_sizes * size, cfg.continuation_frac * width_px) * max(dt_s, 0.5) / 0.5) \
-        & (sizes <= 3 * size) & (sizes >= size / 3)
+    ok = (
+        (
+            d
+            <= max(cfg.continuation_sizes * size, cfg.continuation_frac * width_px)
+            * max(dt_s, 0.5)
+            / 0.5
+        )
+        & (sizes <= 3 * size)
+        & (sizes >= size / 3)
+    )
     if not ok.any():
         return None
     return boxes[int(np.argmin(np.where(ok, d, np.inf)))]
@@ -250,8 +322,9 @@ def _visibility(consensus: bool, confidence: float, fired: list[bool]) -> float:
     return 0.1
 
 
-def _camera_motion(a: np.ndarray, b: np.ndarray, dt_s: float, fx_px: float,
-                   cfg: OfflineScorerConfig) -> tuple[float, float] | None:
+def _camera_motion(
+    a: np.ndarray, b: np.ndarray, dt_s: float, fx_px: float, cfg: OfflineScorerConfig
+) -> tuple[float, float] | None:
     """(p_static, angular speed in °/s) from two grey frames, or None when there is no texture."""
     import cv2
 
@@ -269,8 +342,11 @@ def _camera_motion(a: np.ndarray, b: np.ndarray, dt_s: float, fx_px: float,
     aligned = cv2.warpAffine(a, m, (a.shape[1], a.shape[0]), borderMode=cv2.BORDER_REPLICATE)
     inner = (slice(a.shape[0] // 8, -a.shape[0] // 8), slice(a.shape[1] // 8, -a.shape[1] // 8))
     residual = float(np.mean(np.abs(aligned[inner] - b[inner])))
-    p_rotation = _sigmoid((cfg.static_below_deg_s - speed) / cfg.static_scale_deg_s) \
-        if response >= cfg.min_response else 1.0
+    p_rotation = (
+        _sigmoid((cfg.static_below_deg_s - speed) / cfg.static_scale_deg_s)
+        if response >= cfg.min_response
+        else 1.0
+    )
     p_residual = _sigmoid((cfg.residual_grey - residual) / (0.25 * cfg.residual_grey))
     return min(p_rotation, p_residual), speed
 
@@ -316,16 +392,29 @@ class HFClipScorer:
                 raise _missing("clip", "torch and transformers") from None
             try:
                 net = AutoModel.from_pretrained(self.model, local_files_only=self.local_files_only)
-                tokenizer = AutoTokenizer.from_pretrained(self.model, local_files_only=self.local_files_only)
+                tokenizer = AutoTokenizer.from_pretrained(
+                    self.model, local_files_only=self.local_files_only
+                )
             except OSError as exc:
-                raise SkytraceError(f"cannot load CLIP model {self.model!r}: {str(exc).splitlines()[0]}") from None
+                raise SkytraceError(
+                    f"cannot load CLIP model {self.model!r}: {str(exc).splitlines()[0]}"
+                ) from None
             net.eval().to(self.device)
-            texts = [*self.prompts.present, *self.prompts.absent, *self.prompts.static, *self.prompts.dynamic]
+            texts = [
+                *self.prompts.present,
+                *self.prompts.absent,
+                *self.prompts.static,
+                *self.prompts.dynamic,
+            ]
             pad = "max_length" if "siglip" in net.config.model_type else True
             tokens = tokenizer(texts, padding=pad, return_tensors="pt")
             vision = getattr(net.config, "vision_config", net.config)
-            self._loaded = (torch, net, {k: v.to(self.device) for k, v in tokens.items()},
-                            _preprocessing(self.model, int(vision.image_size), self.local_files_only))
+            self._loaded = (
+                torch,
+                net,
+                {k: v.to(self.device) for k, v in tokens.items()},
+                _preprocessing(self.model, int(vision.image_size), self.local_files_only),
+            )
         return self._loaded
 
     def score(self, bursts: Iterable[Burst]) -> Iterator[FrameScore]:
@@ -339,9 +428,12 @@ class HFClipScorer:
         if batch:
             yield from self._score_batch(torch, net, tokens, prep, batch)
 
-    def _score_batch(self, torch: Any, net: Any, tokens: dict[str, Any], prep: _Prep,
-                     batch: list[Burst]) -> list[FrameScore]:
-        pixels = torch.from_numpy(np.stack([prep(b.frames[-1].image) for b in batch])).to(self.device)
+    def _score_batch(
+        self, torch: Any, net: Any, tokens: dict[str, Any], prep: _Prep, batch: list[Burst]
+    ) -> list[FrameScore]:
+        pixels = torch.from_numpy(np.stack([prep(b.frames[-1].image) for b in batch])).to(
+            self.device
+        )
         with torch.inference_mode():
             out = net(pixel_values=pixels, **tokens)
         logits = out.logits_per_image.float().cpu().numpy()
@@ -365,7 +457,9 @@ class _Prep:
         if self.crop:
             short, long = (h, w) if h <= w else (w, h)
             new_long = int(self.size * long / short)
-            img = img.resize((new_long, self.size) if h <= w else (self.size, new_long), Image.BICUBIC)
+            img = img.resize(
+                (new_long, self.size) if h <= w else (self.size, new_long), Image.BICUBIC
+            )
             x0 = (img.width - self.size) // 2
             y0 = (img.height - self.size) // 2
             img = img.crop((x0, y0, x0 + self.size, y0 + self.size))
@@ -386,12 +480,19 @@ def _preprocessing(model: str, image_size: int, local_only: bool) -> _Prep:
         else:
             from huggingface_hub import hf_hub_download
 
-            cfg = json.loads(Path(hf_hub_download(model, "preprocessor_config.json",
-                                                  local_files_only=local_only)).read_text())
+            cfg = json.loads(
+                Path(
+                    hf_hub_download(model, "preprocessor_config.json", local_files_only=local_only)
+                ).read_text()
+            )
     except Exception:  # noqa: BLE001 - no preprocessor config: CLIP's defaults are the right guess
         cfg = {}
-    return _Prep(image_size, tuple(cfg.get("image_mean", _OPENAI_MEAN)), tuple(cfg.get("image_std", _OPENAI_STD)),
-                 bool(cfg.get("do_center_crop", True)))
+    return _Prep(
+        image_size,
+        tuple(cfg.get("image_mean", _OPENAI_MEAN)),
+        tuple(cfg.get("image_std", _OPENAI_STD)),
+        bool(cfg.get("do_center_crop", True)),
+    )
 
 
 @dataclass
@@ -413,10 +514,16 @@ class OpenClipScorer:
                 import torch
             except ImportError:
                 raise _missing("open-clip", "open_clip_torch") from None
-            net, _, preprocess = open_clip.create_model_and_transforms(self.model, pretrained=self.pretrained,
-                                                                       device=self.device)
+            net, _, preprocess = open_clip.create_model_and_transforms(
+                self.model, pretrained=self.pretrained, device=self.device
+            )
             tokenizer = open_clip.get_tokenizer(self.model)
-            texts = [*self.prompts.present, *self.prompts.absent, *self.prompts.static, *self.prompts.dynamic]
+            texts = [
+                *self.prompts.present,
+                *self.prompts.absent,
+                *self.prompts.static,
+                *self.prompts.dynamic,
+            ]
             with torch.inference_mode():
                 txt = net.encode_text(tokenizer(texts).to(self.device))
                 txt = txt / txt.norm(dim=-1, keepdim=True)

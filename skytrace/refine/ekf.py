@@ -76,8 +76,19 @@ def transition(dt_frames: float) -> np.ndarray:
 
 def process_noise(config: RefineConfig, steps: float = 1.0) -> np.ndarray:
     g = config.gamma_q_z
-    diag = np.array([config.q_pos_m, config.q_pos_m, g * config.q_z_m,
-                     config.q_vel_mps, config.q_vel_mps, g * config.q_vz_mps]) ** 2
+    diag = (
+        np.array(
+            [
+                config.q_pos_m,
+                config.q_pos_m,
+                g * config.q_z_m,
+                config.q_vel_mps,
+                config.q_vel_mps,
+                g * config.q_vz_mps,
+            ]
+        )
+        ** 2
+    )
     return np.diag(diag * steps)
 
 
@@ -238,8 +249,9 @@ def size_prior_m(drone_slug: str, observation: ObservationName) -> float:
     return w if observation == "width" else h
 
 
-def make_model(observation: ObservationName, k: Intrinsics, drone_slug: str,
-               config: RefineConfig) -> MeasurementModel:
+def make_model(
+    observation: ObservationName, k: Intrinsics, drone_slug: str, config: RefineConfig
+) -> MeasurementModel:
     if observation == "paper":
         return PaperHeightModel(k, size_prior_m(drone_slug, "paper"), config)
     if observation == "width":
@@ -252,8 +264,11 @@ def make_model(observation: ObservationName, k: Intrinsics, drone_slug: str,
 def observations(track: Track2D, observation: ObservationName) -> np.ndarray:
     """(T, dim) observation vectors from a 2D track; rows of frames without a box are NaN."""
     wh = track.xyxy_px[:, 2:] - track.xyxy_px[:, :2]
-    uv = np.where(np.isfinite(track.center_px), track.center_px,
-                  (track.xyxy_px[:, :2] + track.xyxy_px[:, 2:]) / 2)
+    uv = np.where(
+        np.isfinite(track.center_px),
+        track.center_px,
+        (track.xyxy_px[:, :2] + track.xyxy_px[:, 2:]) / 2,
+    )
     uv = np.where(track.measured[:, None], uv, np.nan)
     if observation == "paper":
         return np.column_stack([uv, wh[:, 1]])
@@ -262,8 +277,9 @@ def observations(track: Track2D, observation: ObservationName) -> np.ndarray:
     return np.column_stack([uv, wh])
 
 
-def raw_depth(track: Track2D, k: Intrinsics, drone_slug: str,
-              observation: ObservationName) -> np.ndarray:
+def raw_depth(
+    track: Track2D, k: Intrinsics, drone_slug: str, observation: ObservationName
+) -> np.ndarray:
     """The unfiltered per-frame depth cue ẑ = f·H_real/h (width for the width model)."""
     wh = track.xyxy_px[:, 2:] - track.xyxy_px[:, :2]
     if observation == "width":
@@ -280,11 +296,18 @@ def _initial_state(z0: np.ndarray, depth0: float, k: Intrinsics, config: RefineC
     sz = config.init_depth_rel_sigma * depth0
     sxy = sz * np.abs(pos[:2]) / depth0 + 0.05
     sv = config.init_velocity_sigma_mps
-    return Gaussian(np.concatenate([pos, np.zeros(3)]), np.diag([*(sxy**2), sz**2, sv**2, sv**2, sv**2]))
+    return Gaussian(
+        np.concatenate([pos, np.zeros(3)]), np.diag([*(sxy**2), sz**2, sv**2, sv**2, sv**2])
+    )
 
 
-def refine(track: Track2D, k: Intrinsics, drone_slug: str, fps: float,
-           config: RefineConfig = RefineConfig()) -> Track3D:
+def refine(
+    track: Track2D,
+    k: Intrinsics,
+    drone_slug: str,
+    fps: float,
+    config: RefineConfig = RefineConfig(),
+) -> Track3D:
     """Estimate the 3D trajectory of a 2D track; see the module docstring."""
     t_len = len(track)
     zs = observations(track, config.observation)
@@ -340,20 +363,29 @@ def refine(track: Track2D, k: Intrinsics, drone_slug: str, fps: float,
 
 def unfiltered(track: Track2D, k: Intrinsics, depth_cue: np.ndarray, fps: float) -> Track3D:
     """The raw 3D cue: each box back-projected at ẑ, velocity by finite differences, no covariance."""
-    uv = np.where(np.isfinite(track.center_px), track.center_px,
-                  (track.xyxy_px[:, :2] + track.xyxy_px[:, 2:]) / 2)
+    uv = np.where(
+        np.isfinite(track.center_px),
+        track.center_px,
+        (track.xyxy_px[:, :2] + track.xyxy_px[:, 2:]) / 2,
+    )
     pos = backproject(uv, depth_cue, k)
     dt = np.gradient(track.t_s) if len(track) > 1 else np.full(len(track), 1.0 / fps)
     vel = np.gradient(pos, axis=0) / dt[:, None] if len(track) > 1 else np.zeros_like(pos)
     state = np.column_stack([pos, vel])
     cov = np.full((len(track), 6, 6), np.nan)
-    return Track3D(track.frame_index.copy(), track.t_s.copy(), state, cov,
-                   np.isfinite(depth_cue), depth_cue)
+    return Track3D(
+        track.frame_index.copy(), track.t_s.copy(), state, cov, np.isfinite(depth_cue), depth_cue
+    )
 
 
-def rts_smooth(means: np.ndarray, covs: np.ndarray, pred_means: np.ndarray,
-               pred_covs: np.ndarray, fs: np.ndarray,
-               starts: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def rts_smooth(
+    means: np.ndarray,
+    covs: np.ndarray,
+    pred_means: np.ndarray,
+    pred_covs: np.ndarray,
+    fs: np.ndarray,
+    starts: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Rauch–Tung–Striebel smoother over the filter's runs.
 
     ``pred_*[i]`` is the prediction for frame i made with ``fs[i]`` from frame

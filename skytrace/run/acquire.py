@@ -53,7 +53,9 @@ class AcquireConfig:
     filter: FilterConfig = field(default_factory=FilterConfig)
     policy: DownloadPolicy = field(default_factory=DownloadPolicy)
     scorer: str = "offline"  # a name in the "scorers" registry: offline | clip | open-clip | plugin
-    scorer_options: tuple[tuple[str, Any], ...] = ()  # e.g. (("model", "openai/clip-vit-base-patch32"),)
+    scorer_options: tuple[
+        tuple[str, Any], ...
+    ] = ()  # e.g. (("model", "openai/clip-vit-base-patch32"),)
     chat: ChatConfig | None = None  # None: offline (template queries, rule policy)
     target_seconds: float | None = None  # agent: stop once this many accepted seconds are cut
     queries_per_round: int = 4
@@ -108,7 +110,9 @@ def open_dataset(root: str | Path) -> Iterator[tuple[DatasetPaths, Catalog]]:
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise SkytraceError(f"{paths.root}: another skytrace acquire is using this dataset") from None
+            raise SkytraceError(
+                f"{paths.root}: another skytrace acquire is using this dataset"
+            ) from None
         shutil.rmtree(paths.tmp, ignore_errors=True)
         for folder in (paths.clips, paths.videos):  # atomic_path temporaries of a killed write
             for stale in folder.glob(".*") if folder.exists() else ():
@@ -124,10 +128,16 @@ def make_scorer(cfg: AcquireConfig) -> Any:
     return registry.create("scorers", cfg.scorer, **dict(cfg.scorer_options))
 
 
-def acquire(root: str | Path, sources: Sequence[Source], cfg: AcquireConfig = AcquireConfig(), *,
-            topic: str | None = None, platform: str | None = None,
-            search: Callable[[str], Source] | None = None,
-            progress: Progress | None = None) -> AcquireReport:
+def acquire(
+    root: str | Path,
+    sources: Sequence[Source],
+    cfg: AcquireConfig = AcquireConfig(),
+    *,
+    topic: str | None = None,
+    platform: str | None = None,
+    search: Callable[[str], Source] | None = None,
+    progress: Progress | None = None,
+) -> AcquireReport:
     """Run acquisition into ``root``. With ``topic``/``platform`` the query agent searches too.
 
     ``search`` turns one query into a source (default: yt-dlp search on ``platform``).
@@ -144,33 +154,54 @@ def acquire(root: str | Path, sources: Sequence[Source], cfg: AcquireConfig = Ac
             if not (topic and platform):
                 raise SkytraceError("the query agent needs both --topic/--query and --platform")
             proposer: QueryProposer = ChatQueries(chat) if chat else TemplateQueries()
-            search = search or (lambda q: PlatformSearchSource(platform, (q,), cfg.per_query, cfg.policy))
-            run_agent(paths, catalog, cfg, scorer, chat, proposer, topic, platform, search, progress)
-        return AcquireReport(catalog.counts(), catalog.accepted_seconds(),
-                             len(catalog.clips(state="cut")) + len(catalog.clips(state="labelled")),
-                             len(catalog.videos()) - before)
+            search = search or (
+                lambda q: PlatformSearchSource(platform, (q,), cfg.per_query, cfg.policy)
+            )
+            run_agent(
+                paths, catalog, cfg, scorer, chat, proposer, topic, platform, search, progress
+            )
+        return AcquireReport(
+            catalog.counts(),
+            catalog.accepted_seconds(),
+            len(catalog.clips(state="cut")) + len(catalog.clips(state="labelled")),
+            len(catalog.videos()) - before,
+        )
 
 
 def discover_into(catalog: Catalog, source: Source) -> int:
     new = 0
     for cand in source.discover():
-        _, added = catalog.add_video(source_key=cand.source_key, source=cand.source, **cand.catalog_fields())
+        _, added = catalog.add_video(
+            source_key=cand.source_key, source=cand.source, **cand.catalog_fields()
+        )
         new += added
     log.info("%s: %d new video(s)", source.name, new)
     return new
 
 
-def run_agent(paths: DatasetPaths, catalog: Catalog, cfg: AcquireConfig, scorer: Any, chat: ChatModel | None,
-              proposer: QueryProposer, topic: str, platform: str, search: Callable[[str], Source],
-              progress: Progress | None) -> None:
+def run_agent(
+    paths: DatasetPaths,
+    catalog: Catalog,
+    cfg: AcquireConfig,
+    scorer: Any,
+    chat: ChatModel | None,
+    proposer: QueryProposer,
+    topic: str,
+    platform: str,
+    search: Callable[[str], Source],
+    progress: Progress | None,
+) -> None:
     """Propose queries, search, filter; stop at the target seconds, the round limit, or when no query is new."""
     for round_no in range(cfg.max_rounds):
         if cfg.target_seconds is not None and catalog.accepted_seconds() >= cfg.target_seconds:
             log.info("target of %.0f accepted seconds reached", cfg.target_seconds)
             return
         used = [q["text"] for q in catalog.queries() if q["platform"] == platform]
-        queries = [q for q in proposer.propose(topic, platform, cfg.queries_per_round, used)
-                   if catalog.add_query(q, platform, proposer.name)]
+        queries = [
+            q
+            for q in proposer.propose(topic, platform, cfg.queries_per_round, used)
+            if catalog.add_query(q, platform, proposer.name)
+        ]
         if not queries:
             log.info("no new queries after %d round(s)", round_no)
             return
@@ -186,8 +217,15 @@ def run_agent(paths: DatasetPaths, catalog: Catalog, cfg: AcquireConfig, scorer:
 _ACTIVE = ("discovered", "downloaded", "scored", "accepted")
 
 
-def process_pending(paths: DatasetPaths, catalog: Catalog, cfg: AcquireConfig, scorer: Any,
-                    chat: ChatModel | None, sources: dict[str, Source], progress: Progress | None) -> None:
+def process_pending(
+    paths: DatasetPaths,
+    catalog: Catalog,
+    cfg: AcquireConfig,
+    scorer: Any,
+    chat: ChatModel | None,
+    sources: dict[str, Source],
+    progress: Progress | None,
+) -> None:
     """Take every unfinished video one step at a time to a final state (depth first)."""
     todo = [v for v in catalog.videos() if v.state in _ACTIVE]
     for i, video in enumerate(todo):
@@ -211,8 +249,15 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def fetch_step(paths: DatasetPaths, catalog: Catalog, cfg: AcquireConfig, video: VideoRow, *,
-               sources: dict[str, Source], **_: Any) -> None:
+def fetch_step(
+    paths: DatasetPaths,
+    catalog: Catalog,
+    cfg: AcquireConfig,
+    video: VideoRow,
+    *,
+    sources: dict[str, Source],
+    **_: Any,
+) -> None:
     """discovered → downloaded: file present, readable, within limits, not a duplicate."""
     if video.state != "discovered":
         return
@@ -222,7 +267,9 @@ def fetch_step(paths: DatasetPaths, catalog: Catalog, cfg: AcquireConfig, video:
         if video.path and Path(video.path).exists() and video.source == "folder":
             local, prov = Path(video.path), {}
         elif source is not None:
-            local, prov = source.fetch(video.path or video.url or "", video.id, paths.videos, paths.tmp)
+            local, prov = source.fetch(
+                video.path or video.url or "", video.id, paths.videos, paths.tmp
+            )
         elif video.url:
             local, prov = download(video.url, video.id, paths.videos, paths.tmp, cfg.policy)
         else:
@@ -240,54 +287,126 @@ def fetch_step(paths: DatasetPaths, catalog: Catalog, cfg: AcquireConfig, video:
     digest = _sha256(local)
     fields = {k: v for k, v in prov.items() if getattr(video, k, None) in (None, "")}
     with catalog.transaction():
-        catalog.update_video(video.id, path=str(local), content_hash=digest, duration_s=info.duration_s,
-                             width=info.width, height=info.height, fps=info.fps, state="downloaded", **fields)
+        catalog.update_video(
+            video.id,
+            path=str(local),
+            content_hash=digest,
+            duration_s=info.duration_s,
+            width=info.width,
+            height=info.height,
+            fps=info.fps,
+            state="downloaded",
+            **fields,
+        )
         twin = catalog.find_hash(digest, video.id)
         if too or twin is not None:
             reason = too or f"same content as video {twin}"
-            catalog.add_decision(video.id, decider="limits" if too else "dedup", decision="reject",
-                                 reason=reason, inputs={"duration_s": info.duration_s, "width": info.width,
-                                                        "height": info.height, "content_hash": digest})
+            catalog.add_decision(
+                video.id,
+                decider="limits" if too else "dedup",
+                decision="reject",
+                reason=reason,
+                inputs={
+                    "duration_s": info.duration_s,
+                    "width": info.width,
+                    "height": info.height,
+                    "content_hash": digest,
+                },
+            )
             catalog.update_video(video.id, state="rejected", reason=reason)
 
 
-def score_step(paths: DatasetPaths, catalog: Catalog, cfg: AcquireConfig, video: VideoRow, *,
-               scorer: Any, **_: Any) -> None:
+def score_step(
+    paths: DatasetPaths,
+    catalog: Catalog,
+    cfg: AcquireConfig,
+    video: VideoRow,
+    *,
+    scorer: Any,
+    **_: Any,
+) -> None:
     """downloaded → scored: frames at 2 Hz by seeking, each scored; all scores in one commit."""
     if video.state != "downloaded":
         return
     stats = SampleStats()
     try:
-        bursts = sample_bursts(video.path or "", cfg.filter.sample_hz, burst_frames=scorer.burst_frames,
-                               stats=stats)
+        bursts = sample_bursts(
+            video.path or "", cfg.filter.sample_hz, burst_frames=scorer.burst_frames, stats=stats
+        )
         scores = list(scorer.score(bursts))
     except VideoError as exc:
         catalog.fail(video.id, str(exc))
         return
-    rows = [{"t_s": s.t_s, "relevance": s.relevance, "visibility_margin": s.visibility_margin,
-             "drone_visible": s.drone_visible, "static_confidence": s.static_confidence,
-             "kept": is_kept(s, cfg.filter)} for s in scores]
+    rows = [
+        {
+            "t_s": s.t_s,
+            "relevance": s.relevance,
+            "visibility_margin": s.visibility_margin,
+            "drone_visible": s.drone_visible,
+            "static_confidence": s.static_confidence,
+            "kept": is_kept(s, cfg.filter),
+        }
+        for s in scores
+    ]
     with catalog.transaction():
         catalog.replace_scores(video.id, scorer.name, rows)
-        catalog.update_video(video.id, state="scored" if rows else "failed",
-                             reason=None if rows else "no frame could be sampled")
-    log.info("%s: %d samples, %d frames decoded, %d seeks", video.path, len(rows), stats.decoded, stats.seeks)
+        catalog.update_video(
+            video.id,
+            state="scored" if rows else "failed",
+            reason=None if rows else "no frame could be sampled",
+        )
+    log.info(
+        "%s: %d samples, %d frames decoded, %d seeks",
+        video.path,
+        len(rows),
+        stats.decoded,
+        stats.seeks,
+    )
 
 
 def frame_scores(catalog: Catalog, video_id: int) -> list[FrameScore]:
-    return [FrameScore(r["t_s"], r["relevance"], bool(r["drone_visible"]), r["visibility_margin"],
-                       r["static_confidence"]) for r in catalog.scores(video_id)]
+    return [
+        FrameScore(
+            r["t_s"],
+            r["relevance"],
+            bool(r["drone_visible"]),
+            r["visibility_margin"],
+            r["static_confidence"],
+        )
+        for r in catalog.scores(video_id)
+    ]
 
 
 def decision_inputs(video: VideoRow, summary: dict[str, Any]) -> dict[str, Any]:
     """What the decider sees: metadata and aggregated scores (no paths, no secrets)."""
-    meta = {k: getattr(video, k) for k in ("source", "platform", "title", "uploader", "upload_date", "license",
-                                           "duration_s", "width", "height", "fps", "query")}
+    meta = {
+        k: getattr(video, k)
+        for k in (
+            "source",
+            "platform",
+            "title",
+            "uploader",
+            "upload_date",
+            "license",
+            "duration_s",
+            "width",
+            "height",
+            "fps",
+            "query",
+        )
+    }
     return {"metadata": {k: v for k, v in meta.items() if v is not None}, "scores": summary}
 
 
-def decide_step(paths: DatasetPaths, catalog: Catalog, cfg: AcquireConfig, video: VideoRow, *,
-                chat: ChatModel | None, **_: Any) -> None:
+def decide_step(
+    paths: DatasetPaths,
+    catalog: Catalog,
+    cfg: AcquireConfig,
+    video: VideoRow,
+    *,
+    chat: ChatModel | None,
+    **_: Any,
+) -> None:
     """scored → accepted | rejected, with the decision, its inputs and the clip rows in one commit."""
     if video.state != "scored":
         return
@@ -301,22 +420,36 @@ def decide_step(paths: DatasetPaths, catalog: Catalog, cfg: AcquireConfig, video
         decider = "rules" if fallback else chat.name
     segments = summary.qualifying
     if decision == "accept" and not segments:
-        decision, reason = "reject", f"{reason} — but no static-view segment meets the thresholds ({rules[1]})"
+        decision, reason = (
+            "reject",
+            f"{reason} — but no static-view segment meets the thresholds ({rules[1]})",
+        )
     with catalog.transaction():
-        catalog.add_decision(video.id, decider=decider, decision=decision, reason=reason, inputs=inputs,
-                             fallback=fallback)
+        catalog.add_decision(
+            video.id,
+            decider=decider,
+            decision=decision,
+            reason=reason,
+            inputs=inputs,
+            fallback=fallback,
+        )
         if decision == "accept":
             for seg in segments:
                 catalog.add_clip(video.id, seg.start_s, seg.end_s)
-        catalog.update_video(video.id, state="accepted" if decision == "accept" else "rejected",
-                             reason=None if decision == "accept" else reason)
+        catalog.update_video(
+            video.id,
+            state="accepted" if decision == "accept" else "rejected",
+            reason=None if decision == "accept" else reason,
+        )
 
 
 def clip_name(video_id: int, start_s: float, end_s: float) -> str:
     return f"v{video_id:06d}_{start_s:07.2f}-{end_s:07.2f}.mp4".replace(" ", "0")
 
 
-def cut_step(paths: DatasetPaths, catalog: Catalog, cfg: AcquireConfig, video: VideoRow, **_: Any) -> None:
+def cut_step(
+    paths: DatasetPaths, catalog: Catalog, cfg: AcquireConfig, video: VideoRow, **_: Any
+) -> None:
     """Cut every pending clip of an accepted video (stream copy at a keyframe, else re-encode)."""
     from skytrace.io.cut import cut_clip
 
@@ -329,11 +462,19 @@ def cut_step(paths: DatasetPaths, catalog: Catalog, cfg: AcquireConfig, video: V
         except (VideoError, ValueError, OSError) as exc:
             catalog.update_clip(clip["id"], state="failed", reason=str(exc).splitlines()[0])
             continue
-        catalog.update_clip(clip["id"], path=str(res.path), method=res.method, start_s=round(res.start_s, 3),
-                            end_s=round(res.end_s, 3), state="cut")
+        catalog.update_clip(
+            clip["id"],
+            path=str(res.path),
+            method=res.method,
+            start_s=round(res.start_s, 3),
+            end_s=round(res.end_s, 3),
+            state="cut",
+        )
 
 
-def label_step(paths: DatasetPaths, catalog: Catalog, cfg: AcquireConfig, video: VideoRow, **_: Any) -> None:
+def label_step(
+    paths: DatasetPaths, catalog: Catalog, cfg: AcquireConfig, video: VideoRow, **_: Any
+) -> None:
     """With ``label``: run ``skytrace label`` on each cut clip; the video is labelled when all are."""
     if not cfg.label or video.state != "accepted":
         return

@@ -83,10 +83,14 @@ def build_experts(names: Sequence[str]) -> list[Expert]:
     return [registry.create("experts", name) for name in names]
 
 
-def detect_and_fuse(frames: Iterator[Frame], experts: Sequence[Expert], fusion: FusionConfig,
-                    progress: Progress | None = None, total: int = 0,
-                    record: list[Detections] | None = None,
-                    ) -> tuple[list[FusedBox], dict[str, int]]:
+def detect_and_fuse(
+    frames: Iterator[Frame],
+    experts: Sequence[Expert],
+    fusion: FusionConfig,
+    progress: Progress | None = None,
+    total: int = 0,
+    record: list[Detections] | None = None,
+) -> tuple[list[FusedBox], dict[str, int]]:
     """Run the experts in lock-step over ``frames`` and fuse each frame's boxes.
 
     With ``record``, every frame's raw detections (all experts) are appended to it,
@@ -134,28 +138,36 @@ def track_from_fused(fused: Sequence[FusedBox], spline: SplineConfig) -> Track2D
     return Track2D(frame_index, t_s, xyxy, conf, support, both[:, :2], both[:, 2:])
 
 
-def label_video(path: str | Path, config: LabelConfig = LabelConfig(), *,
-                progress: Progress | None = None) -> LabelResult:
+def label_video(
+    path: str | Path, config: LabelConfig = LabelConfig(), *, progress: Progress | None = None
+) -> LabelResult:
     """Label ``path``; nothing is written (see ``write_outputs``)."""
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
     info = probe(path)
-    k = resolve_intrinsics(width_px=info.width, height_px=info.height, metadata=info.metadata,
-                           given=config.intrinsics, file=config.intrinsics_file,
-                           hfov_deg=config.hfov_deg)
+    k = resolve_intrinsics(
+        width_px=info.width,
+        height_px=info.height,
+        metadata=info.metadata,
+        given=config.intrinsics,
+        file=config.intrinsics_file,
+        hfov_deg=config.hfov_deg,
+    )
     slug = config.drone_class or "generic"
     drones.get(slug)  # fail early on an unknown name
     experts = build_experts(config.experts)
-    fused, counts = detect_and_fuse(iter_frames(path, "gray"), experts, config.fusion,
-                                    progress, info.frame_count)
+    fused, counts = detect_and_fuse(
+        iter_frames(path, "gray"), experts, config.fusion, progress, info.frame_count
+    )
     t1 = time.perf_counter()
     track2d = track_from_fused(fused, config.spline)
     t2 = time.perf_counter()
     track3d = refine(track2d, k, slug, info.fps, config.refine)
     t3 = time.perf_counter()
     seconds.update(detect_fuse=t1 - t0, spline=t2 - t1, refine=t3 - t2, total=t3 - t0)
-    label = (ClipLabel(slug, 1.0, "given") if config.drone_class
-             else ClipLabel("generic", 0.0, "prior"))
+    label = (
+        ClipLabel(slug, 1.0, "given") if config.drone_class else ClipLabel("generic", 0.0, "prior")
+    )
     return LabelResult(info, k, label, track2d, track3d, counts, seconds)
 
 
@@ -164,18 +176,33 @@ def trajectory_columns(result: LabelResult) -> dict[str, np.ndarray]:
     t2, t3 = result.track2d, result.track3d
     has_box = t2.measured
     nan = np.full(len(t2), np.nan)
-    center = np.where(has_box[:, None] & np.isfinite(t2.center_px), t2.center_px,
-                      np.where(has_box[:, None], (t2.xyxy_px[:, :2] + t2.xyxy_px[:, 2:]) / 2, np.nan))
+    center = np.where(
+        has_box[:, None] & np.isfinite(t2.center_px),
+        t2.center_px,
+        np.where(has_box[:, None], (t2.xyxy_px[:, :2] + t2.xyxy_px[:, 2:]) / 2, np.nan),
+    )
     wh = t2.xyxy_px[:, 2:] - t2.xyxy_px[:, :2]
     sigma = t3.sigma_m
     return {
-        "frame": t2.frame_index, "time_s": t2.t_s,
-        "u": center[:, 0], "v": center[:, 1], "w": wh[:, 0], "h": wh[:, 1],
-        "support": t2.support, "confidence": np.where(has_box, t2.confidence, nan),
-        "X": t3.state[:, 0], "Y": t3.state[:, 1], "Z": t3.state[:, 2],
-        "VX": t3.state[:, 3], "VY": t3.state[:, 4], "VZ": t3.state[:, 5],
-        "sigma_X": sigma[:, 0], "sigma_Y": sigma[:, 1], "sigma_Z": sigma[:, 2],
-        "measured": t3.measured, "z_cue": t3.raw_depth_m,
+        "frame": t2.frame_index,
+        "time_s": t2.t_s,
+        "u": center[:, 0],
+        "v": center[:, 1],
+        "w": wh[:, 0],
+        "h": wh[:, 1],
+        "support": t2.support,
+        "confidence": np.where(has_box, t2.confidence, nan),
+        "X": t3.state[:, 0],
+        "Y": t3.state[:, 1],
+        "Z": t3.state[:, 2],
+        "VX": t3.state[:, 3],
+        "VY": t3.state[:, 4],
+        "VZ": t3.state[:, 5],
+        "sigma_X": sigma[:, 0],
+        "sigma_Y": sigma[:, 1],
+        "sigma_Z": sigma[:, 2],
+        "measured": t3.measured,
+        "z_cue": t3.raw_depth_m,
     }
 
 
@@ -185,17 +212,30 @@ def label_document(result: LabelResult, config: LabelConfig) -> dict[str, Any]:
     obs = config.refine.observation
     return {
         "skytrace_version": __version__,
-        "video": {"path": result.video.path, "width": result.video.width,
-                  "height": result.video.height, "fps": result.video.fps,
-                  "duration_s": result.video.duration_s, "rotation_deg": result.video.rotation_deg},
+        "video": {
+            "path": result.video.path,
+            "width": result.video.width,
+            "height": result.video.height,
+            "fps": result.video.fps,
+            "duration_s": result.video.duration_s,
+            "rotation_deg": result.video.rotation_deg,
+        },
         "class": slug,
         "class_confidence": result.label.confidence,
         "class_source": result.label.source,
-        "size_prior": {"slug": slug, "name": d.name, "length_m": d.length_m, "width_m": d.width_m,
-                       "height_m": d.height_m, "diagonal_m": d.diagonal_m, "prop_m": d.prop_m,
-                       "observation": obs,
-                       "H_real_m": size_prior_m(slug, "paper"), "W_real_m": size_prior_m(slug, "width"),
-                       "source": d.source},
+        "size_prior": {
+            "slug": slug,
+            "name": d.name,
+            "length_m": d.length_m,
+            "width_m": d.width_m,
+            "height_m": d.height_m,
+            "diagonal_m": d.diagonal_m,
+            "prop_m": d.prop_m,
+            "observation": obs,
+            "H_real_m": size_prior_m(slug, "paper"),
+            "W_real_m": size_prior_m(slug, "width"),
+            "source": d.source,
+        },
         "intrinsics": result.intrinsics.to_dict(),
         "frames": result.frames,
         "frames_with_box": int(result.track2d.measured.sum()),
@@ -210,8 +250,11 @@ def label_document(result: LabelResult, config: LabelConfig) -> dict[str, Any]:
 def write_outputs(result: LabelResult, config: LabelConfig, out_dir: str | Path) -> dict[str, Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {"csv": out / "trajectory.csv", "parquet": out / "trajectory.parquet",
-             "label": out / "label.json"}
+    paths = {
+        "csv": out / "trajectory.csv",
+        "parquet": out / "trajectory.parquet",
+        "label": out / "label.json",
+    }
     write_table(trajectory_columns(result), paths["csv"], paths["parquet"])
     write_json(paths["label"], label_document(result, config))
     return paths

@@ -53,13 +53,13 @@ def decisions_of(dataset: Path) -> dict[str, dict]:
             name = Path(v.path or v.source_key).stem
             d = cat.decision(v.id)
             scores = cat.scores(v.id)
-            clips = [c for c in cat.clips(v.id) if c["state"] in ("cut", "labelled")]
+            clips = [c for c in cat.clips(v.id) if c.state in ("cut", "labelled")]
             out[name] = {
-                "decision": d["decision"] if d else "failed",
+                "decision": d.decision if d else "failed",
                 "reason": (d or {}).get("reason", v.reason),
-                "kept": sum(s["kept"] for s in scores),
+                "kept": sum(s.kept for s in scores),
                 "samples": len(scores),
-                "clips": [(c["start_s"], c["end_s"]) for c in clips],
+                "clips": [(c.start_s, c.end_s) for c in clips],
             }
     return out
 

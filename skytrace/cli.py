@@ -51,8 +51,9 @@ def label(
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Label one video: per-frame box and 3D trajectory (trajectory.csv/.parquet, label.json)."""
-    from skytrace.refine.ekf import RefineConfig
-    from skytrace.run.label import LabelConfig, label_video, write_outputs
+    from skytrace.io.dataset import write_outputs
+    from skytrace.refine.config import RefineConfig
+    from skytrace.run.label import LabelConfig, label_video
 
     if refine_method not in ("ekf", "rts", "none"):
         _fail(f"--refine must be ekf, rts or none, got {refine_method!r}")
@@ -77,7 +78,7 @@ def label(
     )
     with _progress(quiet, f"labelling {video.name}") as progress:
         result = label_video(video, cfg, progress=progress)
-    paths = write_outputs(result, cfg, out)
+    paths = write_outputs(result, cfg.to_dict(), out)
     n, found = result.frames, int(result.track2d.measured.sum())
     if not quiet:
         typer.echo(
@@ -251,7 +252,7 @@ def acquire(
     label_cfg = None
     if drone_class or camera_pitch:
         from skytrace.label import drones as catalog
-        from skytrace.refine.ekf import RefineConfig
+        from skytrace.refine.config import RefineConfig
         from skytrace.run.label import LabelConfig
 
         if drone_class:
@@ -333,18 +334,18 @@ def catalog(
             d = cat.decision(v.id)
             if d is None:
                 continue
-            scores = d["inputs"].get("scores", {})
+            scores = d.inputs.get("scores", {})
             rel, sta = scores.get("relevance"), scores.get("static_confidence")
-            clips = [c for c in cat.clips(v.id) if c["state"] in ("cut", "labelled")]
+            clips = [c for c in cat.clips(v.id) if c.state in ("cut", "labelled")]
             table.add_row(
                 str(v.id),
                 _video_name(v),
-                d["decision"],
-                d["decider"] + (" (fallback)" if d["fallback"] else ""),
+                d.decision,
+                d.decider + (" (fallback)" if d.fallback else ""),
                 "" if rel is None else f"{rel:.2f}",
                 "" if sta is None else f"{sta:+.2f}",
                 f"{len(clips)} / {sum(c['end_s'] - c['start_s'] for c in clips):.1f} s",
-                d["reason"],
+                d.reason,
             )
         console.print(table)
 

@@ -22,9 +22,9 @@ _BUILTIN: dict[str, dict[str, str]] = {
         "tracker": "skytrace.experts.tracker:CorrelationTrackerExpert",
     },
     "scorers": {
-        "offline": "skytrace.models.scorers:OfflineScorer",
-        "clip": "skytrace.models.scorers:HFClipScorer",
-        "open-clip": "skytrace.models.scorers:OpenClipScorer",
+        "offline": "skytrace.acquire.offline_scorer:OfflineScorer",
+        "clip": "skytrace.models.clip:HFClipScorer",
+        "open-clip": "skytrace.models.clip:OpenClipScorer",
     },
 }
 

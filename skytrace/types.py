@@ -18,6 +18,8 @@ from typing import Literal
 
 import numpy as np
 
+from skytrace.geometry import boxes
+
 IntrinsicsSource = Literal["given", "file", "metadata", "fov-prior"]
 
 
@@ -30,6 +32,42 @@ def _check_shape(name: str, array: np.ndarray, shape: tuple[int | None, ...]) ->
         want is not None and got != want for got, want in zip(array.shape, shape, strict=True)
     ):
         raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One decoded frame: ``image`` is (H, W) uint8 gray or (H, W, 3) uint8 RGB.
+
+    ``index`` counts frames from the start of the video, ``t_s`` is its presentation time
+    in seconds from the first frame.
+    """
+
+    index: int
+    t_s: float
+    image: np.ndarray
+
+
+@dataclass(frozen=True)
+class Burst:
+    """``frames``: consecutive frames ending at the sample time ``t_s`` (the last one)."""
+
+    t_s: float
+    frames: tuple[Frame, ...]
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    """What :func:`skytrace.io.video.probe` reads off a video file before decoding it."""
+
+    path: str
+    width: int  # pixels, after rotation
+    height: int
+    fps: float  # nominal (average) frame rate
+    duration_s: float
+    frame_count: int  # from the container when it knows, else estimated from duration
+    rotation_deg: int  # display rotation applied to frames, counter-clockwise
+    codec: str
+    metadata: dict[str, str] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -207,6 +245,13 @@ class Track2D:
     def measured(self) -> np.ndarray:
         return self.support > 0
 
+    @property
+    def observed_center_px(self) -> np.ndarray:
+        """(T, 2) the centre a measurement reports: smoothed where the spline covers the
+        frame, else the fused box's own centre; NaN in frames without a box."""
+        center = np.where(np.isfinite(self.center_px), self.center_px, boxes.centers(self.xyxy_px))
+        return np.where(self.measured[:, None], center, np.nan)
+
 
 @dataclass(frozen=True)
 class Track3D:
@@ -250,6 +295,23 @@ class ClipLabel:
     confidence: float
     source: Literal["given", "classifier", "prior"]
     votes: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class LabelResult:
+    """Everything ``skytrace label`` found in one video, before it is written anywhere."""
+
+    video: VideoInfo
+    intrinsics: Intrinsics
+    label: ClipLabel
+    track2d: Track2D
+    track3d: Track3D
+    detections_per_expert: dict[str, int]
+    seconds: dict[str, float]  # wall time per stage
+
+    @property
+    def frames(self) -> int:
+        return len(self.track2d)
 
 
 @dataclass(frozen=True)

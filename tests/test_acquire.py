@@ -15,12 +15,15 @@ import pytest
 from conftest import render_small, write_video
 from test_video_and_cli import assert_one_line_error, run_cli
 
-from skytrace.acquire.aggregate import FilterConfig, rule_decision, summarize
+from skytrace.acquire.aggregate import FilterConfig, summarize
 from skytrace.acquire.catalog import Catalog, CatalogError
+from skytrace.acquire.decide import rule_decision
+from skytrace.acquire.offline_scorer import OfflineScorer
 from skytrace.acquire.queries import TemplateQueries
+from skytrace.acquire.sample import SampleStats, sample_bursts
 from skytrace.io.cut import cut_clip, keyframe_times
-from skytrace.io.video import SampleStats, iter_frames, probe, sample_bursts
-from skytrace.models.scorers import OfflineScorer, Prompts, scores_from_logits
+from skytrace.io.video import iter_frames, probe
+from skytrace.models.clip import Prompts, scores_from_logits
 from skytrace.types import FrameScore
 
 # -- catalog ------------------------------------------------------------------------------
@@ -206,17 +209,13 @@ def test_acquire_folder_end_to_end_and_rerun_is_idempotent(acquisition_folder, t
         clips = cat.clips(state="labelled")
         assert len(clips) == 2
         for c in clips:
-            assert Path(c["path"]).exists() and (Path(c["label_dir"]) / "trajectory.csv").exists()
-            assert c["end_s"] - c["start_s"] >= 3.0
+            assert Path(c.path).exists() and (Path(c.label_dir) / "trajectory.csv").exists()
+            assert c.end_s - c.start_s >= 3.0
         before = (len(cat.videos()), len(cat.decisions()), len(cat.clips()), len(cat.scores(2)))
         failed = cat.videos("failed")[0]
         assert "not a readable video" in (failed.reason or "")
         decision = cat.decision(cat.videos("rejected")[0].id)
-        assert (
-            decision
-            and decision["decider"] == "rules"
-            and decision["inputs"]["scores"]["samples"] > 0
-        )
+        assert decision and decision.decider == "rules" and decision.inputs["scores"]["samples"] > 0
     proc = run_cli(
         "acquire", "--folder", str(acquisition_folder), "--out", str(ds), "--label", "-q"
     )
@@ -315,16 +314,16 @@ def test_sigkill_halfway_then_resume_loses_nothing(tmp_path):
         assert len(videos) == 6 and len({v.source_key for v in videos}) == 6
         assert all(v.state in ("labelled", "rejected") for v in videos), [v.state for v in videos]
         decisions = cat.decisions()
-        assert sorted(d["video_id"] for d in decisions) == sorted(v.id for v in videos)
+        assert sorted(d.video_id for d in decisions) == sorted(v.id for v in videos)
         for v in videos:
-            assert len({s["t_s"] for s in cat.scores(v.id)}) == len(cat.scores(v.id)) > 0
+            assert len({s.t_s for s in cat.scores(v.id)}) == len(cat.scores(v.id)) > 0
         clips = cat.clips()
-        assert clips and all(c["state"] == "labelled" for c in clips)
-        assert sorted(Path(c["path"]).name for c in clips) == sorted(
+        assert clips and all(c.state == "labelled" for c in clips)
+        assert sorted(Path(c.path).name for c in clips) == sorted(
             p.name for p in (ds / "clips").iterdir()
         )
     for c in clips:
-        assert len(list(iter_frames(c["path"]))) >= 90  # ≥ 3 s at 30 fps: complete files
+        assert len(list(iter_frames(c.path))) >= 90  # ≥ 3 s at 30 fps: complete files
     assert not list((ds / "clips").glob(".*")) and not any((ds / ".tmp").iterdir())
 
 
@@ -338,7 +337,7 @@ def test_rotated_and_tiny_videos_are_handled(tmp_path):
 def test_edge_sharpness_separates_hard_edges_from_soft_clouds():
     import cv2
 
-    from skytrace.models.scorers import OfflineScorerConfig, edge_sharpness
+    from skytrace.acquire.offline_scorer import OfflineScorerConfig, edge_sharpness
 
     sky = np.full((120, 160), 170, np.uint8)
     drone = sky.copy()

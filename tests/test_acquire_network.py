@@ -13,9 +13,10 @@ from servers import ChatScript, Reply, chat_server, serve, video_host
 
 from skytrace.acquire.aggregate import FilterConfig
 from skytrace.acquire.catalog import Catalog
+from skytrace.acquire.decide import decide_with_chat
 from skytrace.acquire.queries import ChatQueries
 from skytrace.acquire.sources import Candidate, DownloadPolicy, FolderSource, UrlListSource
-from skytrace.models.chat import ChatConfig, OpenAIChat, decide_with_chat
+from skytrace.models.chat import ChatConfig, OpenAIChat
 from skytrace.run.acquire import AcquireConfig, acquire
 
 FAST = DownloadPolicy(retries=1, backoff_s=0.01, sleep_between_s=0.0, socket_timeout_s=5.0)
@@ -174,6 +175,7 @@ def test_api_key_never_reaches_catalog_logs_or_errors(acquisition_folder, tmp_pa
                 "-c",
                 "import logging, os, sys\n"
                 "from skytrace.models.chat import *\n"
+                "from skytrace.acquire.decide import decide_with_chat\n"
                 "logging.basicConfig(level=logging.DEBUG)\n"
                 f"c = OpenAIChat(ChatConfig(model='m', base_url='{base}/v1', "
                 "api_key_env='SKYTRACE_TEST_KEY', max_retries=0))\n"
@@ -194,8 +196,8 @@ def test_api_key_never_reaches_catalog_logs_or_errors(acquisition_folder, tmp_pa
             assert SECRET.encode() not in f.read_bytes(), f
     with Catalog(ds / "catalog.sqlite") as cat:
         decisions = cat.decisions()
-        assert len(decisions) == 2 and all(d["fallback"] for d in decisions)
-        assert all("HTTP 401" in d["reason"] for d in decisions)
+        assert len(decisions) == 2 and all(d.fallback for d in decisions)
+        assert all("HTTP 401" in d.reason for d in decisions)
 
 
 def test_chat_model_decides_in_a_full_run(acquisition_folder, tmp_path):
@@ -213,7 +215,7 @@ def test_chat_model_decides_in_a_full_run(acquisition_folder, tmp_path):
         acquire(tmp_path / "ds", [FolderSource(folder)], cfg)
     with Catalog(tmp_path / "ds" / "catalog.sqlite") as cat:
         (d,) = cat.decisions()
-        assert d["decider"] == "chat:test-model" and not d["fallback"] and "hovers" in d["reason"]
+        assert d.decider == "chat:test-model" and not d.fallback and "hovers" in d.reason
         assert cat.clips(state="cut")
     sent = script.requests[0]["messages"][1]["content"]
     assert '"relevance"' in sent and '"segments"' in sent and str(folder) not in sent
@@ -265,5 +267,5 @@ def test_query_agent_stops_at_the_target_and_records_queries(acquisition_folder,
     with Catalog(tmp_path / "ds" / "catalog.sqlite") as cat:
         qs = cat.queries()
         # One round of template queries reached the target: no second round.
-        assert len(qs) == cfg.queries_per_round and all(q["proposer"] == "templates" for q in qs)
+        assert len(qs) == cfg.queries_per_round and all(q.proposer == "templates" for q in qs)
         assert len(cat.videos()) == 1  # the same video found by every query is one row

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from skytrace.acquire.catalog import Catalog
+from skytrace.acquire.sample import sample_bursts
 from skytrace.acquire.sources import FolderSource
-from skytrace.io.video import sample_bursts
-from skytrace.models.scorers import HFClipScorer, Prompts
+from skytrace.models.clip import HFClipScorer, Prompts
 from skytrace.run.acquire import AcquireConfig, acquire
 
 torch = pytest.importorskip(
@@ -78,6 +78,7 @@ def tiny_clip(tmp_path_factory: pytest.TempPathFactory) -> Path:
                 "image_std": [0.26862954, 0.26130258, 0.27577711],
                 "do_center_crop": True,
                 "size": {"shortest_edge": 32},
+                "crop_size": {"height": 32, "width": 32},
             }
         )
     )
@@ -140,7 +141,7 @@ def test_clip_scorer_runs_inside_acquisition(tiny_clip, acquisition_folder, tmp_
     with Catalog(tmp_path / "ds" / "catalog.sqlite") as cat:
         (video,) = cat.videos()
         scores = cat.scores(video.id)
-        assert len(scores) == 12 and {s["scorer"] for s in scores} == {"clip"}
+        assert len(scores) == 12 and {s.scorer for s in scores} == {"clip"}
         assert video.state in ("accepted", "rejected") and cat.decision(video.id) is not None
 
 

@@ -13,8 +13,9 @@ import pytest
 
 from skytrace.eval.metrics import trajectory_errors
 from skytrace.eval.synth import load_truth
-from skytrace.refine.ekf import RefineConfig
-from skytrace.run.label import LabelConfig, label_video, write_outputs
+from skytrace.io.dataset import write_outputs
+from skytrace.refine.config import RefineConfig
+from skytrace.run.label import LabelConfig, label_video
 
 pytestmark = pytest.mark.slow
 
@@ -44,7 +45,7 @@ def test_default_labels_against_truth(mavic_clip, tmp_path):
     tc = (truth.box_xyxy_px[:, :2] + truth.box_xyxy_px[:, 2:]) / 2
     assert np.nanmedian(np.linalg.norm(centers - tc, axis=1)) < 1.5
     assert err.D_x_m < 0.6 and err.D_y_m < 0.6 and err.D_z_m < 3.0 and err.e3d_mean_m < 3.0
-    paths = write_outputs(result, cfg, tmp_path / "out")
+    paths = write_outputs(result, cfg.to_dict(), tmp_path / "out")
     header = paths["csv"].read_text().splitlines()[0].split(",")
     for col in (
         "frame",

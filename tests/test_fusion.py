@@ -4,7 +4,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from skytrace.label.fusion import FusionConfig, cluster_labels, fuse_frame, iou_matrix
+from skytrace.geometry.boxes import iou_matrix
+from skytrace.label.fusion import FusionConfig, cluster_labels, fuse_frame
 from skytrace.types import Detections
 
 

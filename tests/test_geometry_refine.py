@@ -15,18 +15,18 @@ from skytrace.geometry.camera import (
     project,
     project_jacobian,
 )
-from skytrace.refine.ekf import (
-    BoxShapeModel,
+from skytrace.label.depth import size_prior_m
+from skytrace.refine.config import RefineConfig
+from skytrace.refine.ekf import refine
+from skytrace.refine.filter import (
     Gaussian,
-    PaperHeightModel,
-    RefineConfig,
     predict,
     process_noise,
-    refine,
     rts_smooth,
     transition,
     update,
 )
+from skytrace.refine.observation import BoxShapeModel, PaperHeightModel
 from skytrace.types import Intrinsics, Track2D
 
 K = Intrinsics(1100.0, 1090.0, 640.0, 360.0, 1280, 720, "given")
@@ -98,7 +98,7 @@ def test_ekf_and_rts_match_filterpy(rng):
     from skytrace.refine import ekf as ekf_mod
 
     ours = refine(track, K, "generic", 30.0, cfg)
-    model = PaperHeightModel(K, ekf_mod.size_prior_m("generic", "paper"), cfg)
+    model = PaperHeightModel(K, size_prior_m("generic", "height"), cfg)
     z0 = np.array([uv[0, 0], uv[0, 1], h[0]])
     init = ekf_mod._initial_state(z0, K.fy * model.size_m / h[0], K, cfg)
     f = ExtendedKalmanFilter(dim_x=6, dim_z=3)
@@ -148,11 +148,10 @@ def test_covariances_stay_symmetric_positive_definite(gamma, seed):
 
 
 def test_refinement_recovers_depth_better_than_the_raw_cue(rng):
-    from skytrace.refine import ekf as ekf_mod
 
     # The paper's R (σ_h = 5 px) suits boxes tens of pixels tall: an M300 at 15-25 m.
     n, fps = 240, 30.0
-    size = ekf_mod.size_prior_m("dji-m300", "paper")
+    size = size_prior_m("dji-m300", "height")
     t = np.arange(n) / fps
     pos = np.column_stack([-2 + 0.5 * t, -1 + 0.2 * t, 25 - 1.2 * t])
     uv = project(pos, K) + rng.normal(0, 0.5, (n, 2))

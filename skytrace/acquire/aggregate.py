@@ -147,25 +147,3 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     padded = np.concatenate([[False], mask, [False]])
     edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
     return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
-
-
-def rule_decision(summary: VideoSummary, cfg: FilterConfig = FilterConfig()) -> tuple[str, str]:
-    """The offline policy: accept when at least one segment qualifies. Returns (decision, reason)."""
-    good = summary.qualifying
-    if good:
-        secs = sum(s.duration_s for s in good)
-        return "accept", (
-            f"{len(good)} static-view segment(s), {secs:.1f} s, relevance "
-            f"{min(s.relevance for s in good):.2f}+, static {min(s.static_confidence for s in good):.2f}+"
-        )
-    if summary.samples == 0:
-        return "reject", "no frame could be sampled"
-    if summary.kept == 0:
-        return "reject", "no frame shows a drone with confidence (margin ≥ τ)"
-    if not summary.segments:
-        return "reject", (
-            f"camera not static where the drone is seen (static in "
-            f"{summary.static_fraction:.0%} of samples)"
-        )
-    best = max(summary.segments, key=lambda s: s.duration_s)
-    return "reject", f"no qualifying segment; longest: {best.duration_s:.1f} s, {best.why_not}"

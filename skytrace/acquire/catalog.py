@@ -18,7 +18,7 @@ import json
 import sqlite3
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -112,7 +112,88 @@ class VideoRow:
     updated_at: float
 
 
+@dataclass(frozen=True)
+class ScoreRow:
+    """One scored sample of a video (times in seconds from the video's first frame)."""
+
+    video_id: int
+    scorer: str
+    t_s: float
+    relevance: float
+    visibility_margin: float
+    drone_visible: bool
+    static_confidence: float
+    kept: bool
+
+
+@dataclass(frozen=True)
+class DecisionRow:
+    """The accept/reject decision of a video and the summary its decider saw (``inputs``)."""
+
+    id: int
+    video_id: int
+    decider: str
+    decision: str
+    reason: str
+    fallback: bool
+    inputs: dict[str, Any]
+    created_at: float
+
+
+@dataclass(frozen=True)
+class ClipRow:
+    """A static-view segment of a video (seconds in the source video) and its cut file."""
+
+    id: int
+    video_id: int
+    start_s: float
+    end_s: float
+    path: str | None
+    method: str | None  # copy | reencode
+    state: str  # pending | cut | labelled | failed
+    reason: str | None
+    label_dir: str | None
+
+
+@dataclass(frozen=True)
+class QueryRow:
+    """A search query the agent issued, and how many videos it found."""
+
+    id: int
+    text: str
+    platform: str
+    proposer: str
+    results: int | None
+    created_at: float
+
+
 _VIDEO_COLUMNS = tuple(VideoRow.__dataclass_fields__)
+
+
+def _score_row(r: sqlite3.Row) -> ScoreRow:
+    return ScoreRow(
+        r["video_id"],
+        r["scorer"],
+        r["t_s"],
+        r["relevance"],
+        r["visibility_margin"],
+        bool(r["drone_visible"]),
+        r["static_confidence"],
+        bool(r["kept"]),
+    )
+
+
+def _decision_row(r: sqlite3.Row) -> DecisionRow:
+    return DecisionRow(
+        r["id"],
+        r["video_id"],
+        r["decider"],
+        r["decision"],
+        r["reason"],
+        bool(r["fallback"]),
+        json.loads(r["inputs"]),
+        r["created_at"],
+    )
 
 
 class Catalog:
@@ -237,9 +318,9 @@ class Catalog:
             ],
         )
 
-    def scores(self, video_id: int) -> list[dict[str, Any]]:
+    def scores(self, video_id: int) -> list[ScoreRow]:
         rows = self._exec("SELECT * FROM scores WHERE video_id=? ORDER BY scorer, t_s", [video_id])
-        return [dict(r) for r in rows]
+        return [_score_row(r) for r in rows]
 
     def add_decision(
         self,
@@ -266,17 +347,12 @@ class Catalog:
             ],
         )
 
-    def decision(self, video_id: int) -> dict[str, Any] | None:
+    def decision(self, video_id: int) -> DecisionRow | None:
         row = self._exec("SELECT * FROM decisions WHERE video_id=?", [video_id]).fetchone()
-        if row is None:
-            return None
-        out = dict(row)
-        out["inputs"] = json.loads(out["inputs"])
-        out["fallback"] = bool(out["fallback"])
-        return out
+        return None if row is None else _decision_row(row)
 
-    def decisions(self) -> list[dict[str, Any]]:
-        return [dict(r) for r in self._exec("SELECT * FROM decisions ORDER BY video_id")]
+    def decisions(self) -> list[DecisionRow]:
+        return [_decision_row(r) for r in self._exec("SELECT * FROM decisions ORDER BY video_id")]
 
     def add_clip(self, video_id: int, start_s: float, end_s: float) -> int:
         self._exec(
@@ -292,13 +368,13 @@ class Catalog:
         sets = ", ".join(f"{k}=?" for k in fields)
         self._exec(f"UPDATE clips SET {sets} WHERE id=?", [*fields.values(), clip_id])
 
-    def clips(self, video_id: int | None = None, state: str | None = None) -> list[dict[str, Any]]:
+    def clips(self, video_id: int | None = None, state: str | None = None) -> list[ClipRow]:
         sql, args = "SELECT * FROM clips WHERE 1=1", []
         if video_id is not None:
             sql, args = sql + " AND video_id=?", [*args, video_id]
         if state is not None:
             sql, args = sql + " AND state=?", [*args, state]
-        return [dict(r) for r in self._exec(sql + " ORDER BY video_id, start_s", args)]
+        return [ClipRow(**dict(r)) for r in self._exec(sql + " ORDER BY video_id, start_s", args)]
 
     def add_query(self, text: str, platform: str, proposer: str) -> bool:
         cur = self._exec(
@@ -312,8 +388,8 @@ class Catalog:
             "UPDATE queries SET results=? WHERE text=? AND platform=?", [results, text, platform]
         )
 
-    def queries(self) -> list[dict[str, Any]]:
-        return [dict(r) for r in self._exec("SELECT * FROM queries ORDER BY id")]
+    def queries(self) -> list[QueryRow]:
+        return [QueryRow(**dict(r)) for r in self._exec("SELECT * FROM queries ORDER BY id")]
 
     def accepted_seconds(self) -> float:
         row = self._exec(
@@ -340,7 +416,6 @@ def iter_json_rows(catalog: Catalog) -> Iterator[dict[str, Any]]:
     for v in catalog.videos():
         decision = catalog.decision(v.id)
         scores = catalog.scores(v.id)
-        kept = [s for s in scores if s["kept"]]
         yield {
             "id": v.id,
             "source": v.source,
@@ -357,30 +432,20 @@ def iter_json_rows(catalog: Catalog) -> Iterator[dict[str, Any]]:
             "reason": v.reason,
             "decision": None
             if decision is None
-            else {k: decision[k] for k in ("decider", "decision", "reason", "fallback", "inputs")},
+            else {
+                k: getattr(decision, k)
+                for k in ("decider", "decision", "reason", "fallback", "inputs")
+            },
             "scores": {
                 "samples": len(scores),
-                "kept": len(kept),
+                "kept": sum(s.kept for s in scores),
                 "per_sample": [
-                    {
-                        k: s[k]
-                        for k in (
-                            "t_s",
-                            "relevance",
-                            "visibility_margin",
-                            "drone_visible",
-                            "static_confidence",
-                            "kept",
-                        )
-                    }
+                    {k: v for k, v in asdict(s).items() if k not in ("video_id", "scorer")}
                     for s in scores
                 ],
             },
             "clips": [
-                {
-                    k: c[k]
-                    for k in ("id", "start_s", "end_s", "path", "method", "state", "label_dir")
-                }
+                {k: v for k, v in asdict(c).items() if k not in ("video_id", "reason")}
                 for c in catalog.clips(v.id)
             ],
         }

@@ -28,7 +28,8 @@ from skytrace.eval.synth import GroundTruth, SceneConfig, load_truth, render, sa
 from skytrace.geometry.camera import from_hfov
 from skytrace.label import drones
 from skytrace.label.fusion import FusionConfig, fuse_frame
-from skytrace.refine.ekf import RefineConfig, refine
+from skytrace.refine.config import RefineConfig
+from skytrace.refine.ekf import refine
 from skytrace.types import Detections, FusedBox, Intrinsics, SkytraceError
 
 SUITES = ("quick", "standard", "hard")
@@ -170,8 +171,9 @@ def _cache_key(seq: BenchSequence, experts: Sequence[str]) -> str:
 
 def run_sequence(seq: BenchSequence, work: Path, experts: Sequence[str]) -> Path:
     """Render (if needed) and run the experts over ``seq``; write ``<work>/<name>.npz``."""
+    from skytrace.experts.base import build_experts
     from skytrace.io.video import iter_frames
-    from skytrace.run.label import build_experts, detect_and_fuse
+    from skytrace.label.track2d import detect_and_fuse
 
     work.mkdir(parents=True, exist_ok=True)
     video = work / f"{seq.name}.mp4"
@@ -289,7 +291,7 @@ TABLE_I_METHODS = (
 
 def _track2d(run: SequenceRun, method: Method):  # type: ignore[no-untyped-def]
     from skytrace.label.spline import SplineConfig
-    from skytrace.run.label import track_from_fused
+    from skytrace.label.track2d import track_from_fused
 
     fused = run.fused
     if method.experts is not None:

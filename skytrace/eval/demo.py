@@ -22,8 +22,9 @@ import numpy as np
 
 from skytrace.eval.metrics import trajectory_errors
 from skytrace.eval.synth import GroundTruth, SceneConfig, load_truth, render
-from skytrace.refine.ekf import RefineConfig
-from skytrace.run.label import LabelConfig, LabelResult, label_video
+from skytrace.refine.config import RefineConfig
+from skytrace.run.label import LabelConfig, label_video
+from skytrace.types import LabelResult
 
 DEMO_SCENE = SceneConfig(
     drone="dji-mavic-3",
@@ -119,7 +120,7 @@ def run_demo(out: Path, duration_s: float = 10.0, echo: Callable[[str], None] = 
     )
     with Catalog(dataset / "catalog.sqlite") as cat:
         rows = [
-            (v, cat.decision(v.id), [c for c in cat.clips(v.id) if c["state"] == "labelled"])
+            (v, cat.decision(v.id), [c for c in cat.clips(v.id) if c.state == "labelled"])
             for v in cat.videos()
         ]
     for v, d, clips in rows:
@@ -129,7 +130,7 @@ def run_demo(out: Path, duration_s: float = 10.0, echo: Callable[[str], None] = 
             ", ".join(f"{c['start_s']:.1f}-{c['end_s']:.1f} s ({c['method']})" for c in clips)
             or "no clip"
         )
-        verdict = d["decision"] if d else v.state
+        verdict = d.decision if d else v.state
         echo(f"    {name:28s} {verdict:8s} (expected {expect}) {spans}")
         echo(f"      {d['reason'] if d else v.reason}")
     echo(
@@ -142,11 +143,11 @@ def run_demo(out: Path, duration_s: float = 10.0, echo: Callable[[str], None] = 
     first_clip = None
     for v, _, clips in rows:
         for c in clips:
-            table = pacsv.read_csv(Path(c["label_dir"]) / "trajectory.csv")
+            table = pacsv.read_csv(Path(c.label_dir) / "trajectory.csv")
             est = np.column_stack(
                 [table[k].to_numpy(zero_copy_only=False) for k in ("X", "Y", "Z")]
             ).astype(float)
-            truth = truth_for_clip(load_truth(Path(v.path or "")), c["start_s"], len(est))
+            truth = truth_for_clip(load_truth(Path(v.path or "")), c.start_s, len(est))
             e = trajectory_errors(est, truth)
             boxes = float(np.mean(table["measured"].to_numpy(zero_copy_only=False)))
             label = f"{c['start_s']:.1f}-{c['end_s']:.1f} s of {Path(v.path or '').stem}"

@@ -22,7 +22,8 @@ from typing import Any
 import numpy as np
 
 from skytrace.eval.bench import Method, SequenceRun, aggregate, score_method
-from skytrace.refine.ekf import RefineConfig
+from skytrace.refine.config import RefineConfig
+from skytrace.report import plots
 
 STUDIES = ("experts", "refinement", "sensitivity", "intrinsics", "distance", "stages")
 
@@ -56,7 +57,9 @@ def experts(runs: list[SequenceRun], out: Path) -> str:
         for c in itertools.combinations(names, k)
     ]
     rows = _rows(runs, methods)
-    _bar(rows, out / "study_experts.png", "Expert ablation (default refinement)", "e3d_mean_m")
+    plots.bar_chart(
+        rows, out / "study_experts.png", "Expert ablation (default refinement)", "e3d_mean_m"
+    )
     return _save(out, "experts", rows, _fmt(rows, "expert ablation (paper Table III shape)"))
 
 
@@ -67,7 +70,9 @@ def refinement(runs: list[SequenceRun], out: Path) -> str:
         for meth in ("none", "ekf", "rts")
     ]
     rows = _rows(runs, methods)
-    _bar(rows, out / "study_refinement.png", "Refinement ablation (observation / method)", "D_z_m")
+    plots.bar_chart(
+        rows, out / "study_refinement.png", "Refinement ablation (observation / method)", "D_z_m"
+    )
     return _save(out, "refinement", rows, _fmt(rows, "refinement ablation (observation / method)"))
 
 
@@ -83,25 +88,7 @@ def sensitivity(runs: list[SequenceRun], out: Path) -> str:
                 ),
             )
             e[i, j] = aggregate([score_method(r, m) for r in runs])["e3d_mean_m"]
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5.2, 4.2))
-    im = ax.imshow(e, origin="lower", cmap="viridis")
-    ax.set_xticks(range(len(grid)), [f"{g:g}" for g in grid])
-    ax.set_yticks(range(len(grid)), [f"{g:g}" for g in grid])
-    ax.set_xlabel("γ_R,h (box-size measurement noise scale)")
-    ax.set_ylabel("γ_Q,z (depth process noise scale)")
-    for i in range(len(grid)):
-        for j in range(len(grid)):
-            ax.text(j, i, f"{e[i, j]:.2f}", ha="center", va="center", color="w", fontsize=8)
-    fig.colorbar(im, label="mean 3D error (m)")
-    ax.set_title("Sensitivity, paper model (h) + EKF")
-    fig.tight_layout()
-    fig.savefig(out / "study_sensitivity.png", dpi=120)
-    plt.close(fig)
+    plots.sensitivity_heatmap(e, grid, out / "study_sensitivity.png")
     best = np.unravel_index(int(np.nanargmin(e)), e.shape)
     text = [
         "sensitivity: mean e3D (m), rows γ_Q,z, columns γ_R,h",
@@ -198,34 +185,7 @@ def distance(runs: list[SequenceRun], out: Path) -> str:
         return res
 
     by_z, by_h = binned(zt, edges_z), binned(ht, edges_h)
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for ax, res, label in (
-        (axes[0], by_z, "true range Z (m)"),
-        (axes[1], by_h, "true box height (px)"),
-    ):
-        ax.plot(res["centre"], res["raw_cue"], "o-", label="raw cue f·H/h")
-        ax.plot(res["centre"], res["refined"], "s-", label="refined (box model + RTS), all frames")
-        ax.plot(
-            res["centre"],
-            res["refined_on_drone"],
-            "^-",
-            label="refined, frames whose box is on the drone",
-        )
-        ax.plot(res["centre"], res["crb"], "k--", label=f"one-frame CRB (σ_h = {sigma_h:.1f} px)")
-        ax.set_xlabel(label)
-        ax.set_ylabel("mean |Z error| (m)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    axes[1].set_xscale("log")
-    fig.suptitle("Depth error against distance and box size")
-    fig.tight_layout()
-    fig.savefig(out / "study_distance.png", dpi=120)
-    plt.close(fig)
+    plots.distance_curves(by_z, by_h, sigma_h, out / "study_distance.png")
     text = [
         f"depth error by range and by box height (σ_h of fused box heights on the drone, robust = "
         f"{sigma_h:.2f} px; boxes on the drone in {target[ok].mean():.0%} of frames)"
@@ -252,27 +212,6 @@ def distance(runs: list[SequenceRun], out: Path) -> str:
         {"sigma_h_px": sigma_h, "by_range": by_z, "by_box_height": by_h},
         "\n".join(text),
     )
-
-
-def _bar(rows: dict[str, dict[str, Any]], path: Path, title: str, key: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = list(rows)
-    fig, ax = plt.subplots(figsize=(7, 0.45 * len(names) + 1.2))
-    ax.barh(names, [rows[n][key] for n in names], color="#4c72b0")
-    for i, n in enumerate(names):
-        ax.text(rows[n][key], i, f" {rows[n][key]:.2f}", va="center", fontsize=8)
-    ax.invert_yaxis()
-    ax.set_title(title)
-    ax.set_xlabel(
-        {"e3d_mean_m": "mean 3D error (m)", "D_z_m": "mean |Z error|, D_z (m)"}.get(key, key)
-    )
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def _save(out: Path, name: str, data: Any, text: str) -> str:

@@ -9,14 +9,14 @@ lets a tracker re-initialise from what the other experts agree on.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from typing import Protocol
 
 import cv2
 import numpy as np
 
-from skytrace.io.video import Frame
-from skytrace.types import Detections, FusedBox
+from skytrace import registry
+from skytrace.types import Detections, Frame, FusedBox
 
 
 class ConsensusFeed(Protocol):
@@ -176,3 +176,8 @@ def logistic(x: np.ndarray, midpoint: float, scale: float) -> np.ndarray:
     return (1.0 / (1.0 + np.exp(-(np.asarray(x, dtype=np.float64) - midpoint) / scale))).astype(
         np.float32
     )
+
+
+def build_experts(names: Sequence[str]) -> list[Expert]:
+    """One expert per name, from the ``experts`` registry (built-ins and entry points)."""
+    return [registry.create("experts", name) for name in names]

@@ -29,8 +29,7 @@ from skytrace.experts.base import (
     merge_overlapping,
     robust_sigma,
 )
-from skytrace.io.video import Frame
-from skytrace.types import Detections
+from skytrace.types import Detections, Frame
 
 
 @dataclass(frozen=True, kw_only=True)

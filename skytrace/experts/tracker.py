@@ -22,9 +22,8 @@ import cv2
 import numpy as np
 
 from skytrace.experts.base import ConsensusFeed, as_gray
-from skytrace.io.video import Frame
-from skytrace.label.fusion import iou_matrix
-from skytrace.types import Detections
+from skytrace.geometry.boxes import iou_matrix
+from skytrace.types import Detections, Frame
 
 
 @dataclass(frozen=True, kw_only=True)

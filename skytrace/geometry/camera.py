@@ -28,11 +28,35 @@ DEFAULT_HFOV_DEG = 65.0
 METADATA_KEY = "skytrace_intrinsics"
 
 
-def project(points_cam_m: np.ndarray, k: Intrinsics) -> np.ndarray:
-    """Project (N, 3) camera-frame points to (N, 2) pixels."""
+def normalized(points_cam_m: np.ndarray) -> np.ndarray:
+    """(..., 2) normalised image coordinates (X/Z, Y/Z) of camera-frame points (metres)."""
     p = np.asarray(points_cam_m, dtype=np.float64)
-    z = p[..., 2]
-    return np.stack([k.cx + k.fx * p[..., 0] / z, k.cy + k.fy * p[..., 1] / z], axis=-1)
+    return np.stack([p[..., 0] / p[..., 2], p[..., 1] / p[..., 2]], axis=-1)
+
+
+def image_offsets(
+    points_cam_m: np.ndarray, k: Intrinsics, min_depth_m: float | None = None
+) -> np.ndarray:
+    """(..., 2) pixel offsets (f_x·X/Z, f_y·Y/Z) of camera-frame points from the principal point.
+
+    With ``min_depth_m``, depths are clamped to it first (a point behind the camera
+    then projects far out instead of flipping sign).
+    """
+    p = np.asarray(points_cam_m, dtype=np.float64)
+    z = p[..., 2] if min_depth_m is None else np.maximum(p[..., 2], min_depth_m)
+    return np.stack([k.fx * p[..., 0] / z, k.fy * p[..., 1] / z], axis=-1)
+
+
+def project(points_cam_m: np.ndarray, k: Intrinsics) -> np.ndarray:
+    """Project (..., 3) camera-frame points (metres) to (..., 2) pixels."""
+    return image_offsets(points_cam_m, k) + np.array([k.cx, k.cy])
+
+
+def pixel_rays(uv_px: np.ndarray, k: Intrinsics) -> np.ndarray:
+    """(..., 3) rays ((u - c_x)/f_x, (v - c_y)/f_y, 1) through pixels: points at depth z are ray·z."""
+    uv = np.asarray(uv_px, dtype=np.float64)
+    ones = np.ones(uv.shape[:-1])
+    return np.stack([(uv[..., 0] - k.cx) / k.fx, (uv[..., 1] - k.cy) / k.fy, ones], axis=-1)
 
 
 def backproject(uv_px: np.ndarray, depth_m: np.ndarray, k: Intrinsics) -> np.ndarray:

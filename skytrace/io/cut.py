@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from skytrace.io.files import VideoWriter, atomic_path
-from skytrace.io.video import _open, iter_frames, keyframe_times, probe
+from skytrace.io.video import iter_frames, keyframe_times, open_container, probe
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +52,7 @@ def cut_clip(
 def _copy(src: str | os.PathLike[str], dst: Path, start_s: float, end_s: float) -> CutResult:
     import av
 
-    container = _open(src)
+    container = open_container(src)
     frames = 0
     try:
         stream = container.streams.video[0]

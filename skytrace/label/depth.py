@@ -1,12 +1,42 @@
-"""The monocular depth cue of the paper: ẑ = f_y · H_real / h (metres)."""
+"""The monocular depth cue of the paper (Sec. III-B): ẑ = f · H_real / h, in metres.
+
+``H_real`` is the drone type's apparent size from the catalog (:mod:`skytrace.label.drones`),
+``h`` the box side in pixels and ``f`` the focal length along that side (f_y for heights,
+f_x for widths). The EKF uses the cue to initialise and to gate; the unfiltered baseline
+is the cue itself.
+"""
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 
+from skytrace.geometry import boxes
+from skytrace.label import drones
+from skytrace.types import Intrinsics, Track2D
 
-def depth_from_height(h_px: np.ndarray, fy_px: float, size_m: float) -> np.ndarray:
-    """Depth (camera z, metres) of an object of apparent height ``size_m`` imaged ``h_px`` tall."""
-    h = np.asarray(h_px, dtype=np.float64)
+SizeSide = Literal["width", "height"]
+
+
+def size_prior_m(drone_slug: str, side: SizeSide = "height") -> float:
+    """The physical size H_real (``height``) or W_real (``width``) of a type as boxes see it."""
+    w, h = drones.apparent_size_m(drone_slug)
+    return w if side == "width" else h
+
+
+def depth_from_size(size_px: np.ndarray, focal_px: float, size_m: float) -> np.ndarray:
+    """Depth (camera z, metres) of an object ``size_m`` across imaged ``size_px`` across; NaN at 0."""
+    s = np.asarray(size_px, dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(h > 0, fy_px * size_m / h, np.nan)
+        return np.where(s > 0, focal_px * size_m / s, np.nan)
+
+
+def raw_depth(
+    track: Track2D, k: Intrinsics, drone_slug: str, side: SizeSide = "height"
+) -> np.ndarray:
+    """(T,) the unfiltered per-frame cue ẑ = f·H_real/h (or f_x·W_real/w); NaN where no box."""
+    wh = boxes.sizes(track.xyxy_px)
+    size_px, focal = (wh[:, 0], k.fx) if side == "width" else (wh[:, 1], k.fy)
+    z = depth_from_size(size_px, focal, size_prior_m(drone_slug, side))
+    return np.where(track.measured, z, np.nan)

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from skytrace.geometry.boxes import iou_matrix
 from skytrace.types import Detections, FusedBox
 
 
@@ -19,23 +20,6 @@ from skytrace.types import Detections, FusedBox
 class FusionConfig:
     iou_threshold: float = 0.5  # τ' (paper Sec. IV-A)
     min_support: int = 2  # |C| ≥ 2 distinct experts
-
-
-def iou_matrix(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
-    """(N, M) intersection over union of boxes (N, 4) and (M, 4), xyxy pixels.
-
-    Degenerate (zero-area) pairs give 0, not NaN.
-    """
-    a = np.asarray(a_xyxy, dtype=np.float64)[:, None, :]
-    b = np.asarray(b_xyxy, dtype=np.float64)[None, :, :]
-    iw = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0, None)
-    ih = np.clip(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0, None)
-    inter = iw * ih
-    area_a = np.clip(a[..., 2] - a[..., 0], 0, None) * np.clip(a[..., 3] - a[..., 1], 0, None)
-    area_b = np.clip(b[..., 2] - b[..., 0], 0, None) * np.clip(b[..., 3] - b[..., 1], 0, None)
-    union = area_a + area_b - inter
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(union > 0, inter / union, 0.0)
 
 
 def cluster_labels(xyxy_px: np.ndarray, iou_threshold: float) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Chat models for the acquisition agent: OpenAI-compatible HTTP, and the offline rule policy.
+"""Chat models for the acquisition agent: an OpenAI-compatible HTTP client behind a protocol.
 
 ``OpenAIChat`` is the real ``openai`` client, so it talks to OpenAI, vLLM,
 Ollama, llama.cpp or any server with ``/v1/chat/completions``. The key is
@@ -6,10 +6,9 @@ read from an environment variable named in the config and never stored,
 logged or put in an error message (:func:`redact` scrubs it from any text
 that leaves this module).
 
-The decider asks for JSON ``{"decision": "accept"|"reject", "reason": str}``,
-validated with pydantic; a malformed answer is asked again, and after
-``attempts`` failures (or an HTTP error the client's own retries did not
-clear) the rules decide and the decision is marked ``fallback``.
+What is asked of the model lives with the stage that asks: the accept/reject
+decision in :mod:`skytrace.acquire.decide`, query proposals in
+:mod:`skytrace.acquire.queries`.
 """
 
 from __future__ import annotations
@@ -19,7 +18,7 @@ import logging
 import os
 import re
 from dataclasses import dataclass
-from typing import Any, Literal, Protocol
+from typing import Any, Protocol
 
 from skytrace.types import SkytraceError
 
@@ -100,19 +99,19 @@ class OpenAIChat:
             )
         except self._openai.APIStatusError as exc:
             raise ChatError(
-                redact(f"HTTP {exc.status_code}: {_first_line(exc.message)}", self._secret)
+                redact(f"HTTP {exc.status_code}: {first_line(exc.message)}", self._secret)
             ) from None
         except self._openai.APITimeoutError:
             raise ChatError(f"no answer within {self.config.timeout_s:g} s") from None
         except self._openai.APIError as exc:
-            raise ChatError(redact(_first_line(str(exc)), self._secret)) from None
+            raise ChatError(redact(first_line(str(exc)), self._secret)) from None
         content = reply.choices[0].message.content if reply.choices else None
         if not content:
             raise ChatError("empty answer")
         return content
 
 
-def _first_line(text: str) -> str:
+def first_line(text: str) -> str:
     return (text or "").strip().splitlines()[0][:300] if (text or "").strip() else "error"
 
 
@@ -124,89 +123,3 @@ def parse_json_object(text: str) -> dict[str, Any]:
     if not isinstance(obj, dict):
         raise ValueError("not a JSON object")
     return obj
-
-
-# -- decisions ------------------------------------------------------------------------------
-
-DECIDE_SYSTEM = (
-    "You curate videos for a dataset of drones filmed from the ground by a static camera. "
-    "Accept a video only if a drone is visible and the camera is static (tripod or still hand), "
-    "so the drone's motion is seen against a stable background; reject first-person/onboard footage, "
-    "panning or shaking cameras, tutorials, unboxings and videos without a visible drone. "
-    "You get the video's metadata and scores a vision-language model computed on frames sampled at 2 Hz: "
-    "relevance (share of the best 'drone visible' prompt, 0-1), static_confidence "
-    "(p(static) - p(dynamic), -1..1) and candidate static-view segments. The paper's thresholds are "
-    "relevance >= 0.7 and static_confidence >= 0.3. "
-    'Answer with one JSON object only: {"decision": "accept" or "reject", "reason": "<one sentence>"}.'
-)
-
-
-def decision_messages(summary: dict[str, Any]) -> list[dict[str, str]]:
-    return [
-        {"role": "system", "content": DECIDE_SYSTEM},
-        {"role": "user", "content": json.dumps(summary, sort_keys=True)},
-    ]
-
-
-def _validate_decision(obj: dict[str, Any]) -> tuple[str, str]:
-    from pydantic import BaseModel, ConfigDict, ValidationError
-
-    class Answer(BaseModel):
-        model_config = ConfigDict(extra="ignore")
-        decision: Literal["accept", "reject"]
-        reason: str
-
-    try:
-        a = Answer.model_validate(obj)
-    except ValidationError as exc:
-        raise ValueError(
-            f"answer does not match the schema ({exc.error_count()} error(s))"
-        ) from None
-    return a.decision, a.reason.strip()[:500] or "(no reason given)"
-
-
-@dataclass(frozen=True)
-class ChatDecision:
-    decision: str
-    reason: str
-    fallback: bool  # True: the chat model failed and these are the rules' decision and reason
-    attempts: int
-    errors: tuple[str, ...]
-
-
-def decide_with_chat(
-    chat: ChatModel, summary: dict[str, Any], attempts: int, rules: tuple[str, str]
-) -> ChatDecision:
-    """Ask ``chat``; validate; retry malformed answers; fall back to ``rules`` (decision, reason)."""
-    errors: list[str] = []
-    messages = decision_messages(summary)
-    for attempt in range(1, attempts + 1):
-        try:
-            text = chat.complete(messages)
-        except ChatError as exc:
-            errors.append(str(exc))
-            log.info("%s: %s", chat.name, exc)
-            continue
-        try:
-            decision, reason = _validate_decision(parse_json_object(text))
-        except ValueError as exc:  # json.JSONDecodeError is a ValueError
-            errors.append(f"malformed answer: {_first_line(str(exc))}")
-            messages = [
-                *decision_messages(summary),
-                {"role": "assistant", "content": text[:2000]},
-                {
-                    "role": "user",
-                    "content": "That was not valid. Reply with JSON only: "
-                    '{"decision": "accept" or "reject", "reason": "..."}',
-                },
-            ]
-            continue
-        return ChatDecision(decision, reason, False, attempt, tuple(errors))
-    decision, reason = rules
-    return ChatDecision(
-        decision,
-        f"{reason} [rules; chat model failed: {errors[-1] if errors else '?'}]",
-        True,
-        attempts,
-        tuple(errors),
-    )

@@ -20,14 +20,16 @@ import hashlib
 import logging
 import shutil
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from skytrace import registry
-from skytrace.acquire.aggregate import FilterConfig, is_kept, rule_decision, summarize
+from skytrace.acquire.aggregate import FilterConfig, is_kept, summarize
 from skytrace.acquire.catalog import Catalog, VideoRow
+from skytrace.acquire.decide import decide
 from skytrace.acquire.queries import ChatQueries, QueryProposer, TemplateQueries
+from skytrace.acquire.sample import SampleStats, sample_bursts
+from skytrace.acquire.score import FrameScorer, make_scorer
 from skytrace.acquire.sources import (
     DownloadPolicy,
     FetchError,
@@ -36,8 +38,8 @@ from skytrace.acquire.sources import (
     SourceError,
     download,
 )
-from skytrace.io.video import SampleStats, VideoError, probe, sample_bursts
-from skytrace.models.chat import ChatConfig, ChatModel, OpenAIChat, decide_with_chat
+from skytrace.io.video import VideoError, probe
+from skytrace.models.chat import ChatConfig, ChatModel, OpenAIChat
 from skytrace.types import FrameScore, SkytraceError
 
 if TYPE_CHECKING:
@@ -124,8 +126,16 @@ def open_dataset(root: str | Path) -> Iterator[tuple[DatasetPaths, Catalog]]:
         lock.close()
 
 
-def make_scorer(cfg: AcquireConfig) -> Any:
-    return registry.create("scorers", cfg.scorer, **dict(cfg.scorer_options))
+@dataclass(frozen=True)
+class StepContext:
+    """What every step of one run shares: the dataset, its catalog, the config and the models."""
+
+    paths: DatasetPaths
+    catalog: Catalog
+    cfg: AcquireConfig
+    scorer: FrameScorer
+    chat: ChatModel | None
+    sources: dict[str, Source]
 
 
 def acquire(
@@ -145,11 +155,17 @@ def acquire(
     chat: ChatModel | None = OpenAIChat(cfg.chat) if cfg.chat else None
     with open_dataset(root) as (paths, catalog):
         before = len(catalog.videos())
-        scorer = make_scorer(cfg)
-        by_name = {s.name: s for s in sources}
+        ctx = StepContext(
+            paths,
+            catalog,
+            cfg,
+            make_scorer(cfg.scorer, **dict(cfg.scorer_options)),
+            chat,
+            {s.name: s for s in sources},
+        )
         for source in sources:
             discover_into(catalog, source)
-        process_pending(paths, catalog, cfg, scorer, chat, by_name, progress)
+        process_pending(ctx, progress)
         if topic or platform:
             if not (topic and platform):
                 raise SkytraceError("the query agent needs both --topic/--query and --platform")
@@ -157,9 +173,7 @@ def acquire(
             search = search or (
                 lambda q: PlatformSearchSource(platform, (q,), cfg.per_query, cfg.policy)
             )
-            run_agent(
-                paths, catalog, cfg, scorer, chat, proposer, topic, platform, search, progress
-            )
+            run_agent(ctx, proposer, topic, platform, search, progress)
         return AcquireReport(
             catalog.counts(),
             catalog.accepted_seconds(),
@@ -180,11 +194,7 @@ def discover_into(catalog: Catalog, source: Source) -> int:
 
 
 def run_agent(
-    paths: DatasetPaths,
-    catalog: Catalog,
-    cfg: AcquireConfig,
-    scorer: Any,
-    chat: ChatModel | None,
+    ctx: StepContext,
     proposer: QueryProposer,
     topic: str,
     platform: str,
@@ -192,11 +202,12 @@ def run_agent(
     progress: Progress | None,
 ) -> None:
     """Propose queries, search, filter; stop at the target seconds, the round limit, or when no query is new."""
+    catalog, cfg = ctx.catalog, ctx.cfg
     for round_no in range(cfg.max_rounds):
         if cfg.target_seconds is not None and catalog.accepted_seconds() >= cfg.target_seconds:
             log.info("target of %.0f accepted seconds reached", cfg.target_seconds)
             return
-        used = [q["text"] for q in catalog.queries() if q["platform"] == platform]
+        used = [q.text for q in catalog.queries() if q.platform == platform]
         queries = [
             q
             for q in proposer.propose(topic, platform, cfg.queries_per_round, used)
@@ -211,32 +222,24 @@ def run_agent(
                 catalog.set_query_results(q, platform, discover_into(catalog, source))
             except SourceError as exc:
                 raise SkytraceError(str(exc)) from None
-            process_pending(paths, catalog, cfg, scorer, chat, {source.name: source}, progress)
+            process_pending(replace(ctx, sources={source.name: source}), progress)
 
 
 _ACTIVE = ("discovered", "downloaded", "scored", "accepted")
 
 
-def process_pending(
-    paths: DatasetPaths,
-    catalog: Catalog,
-    cfg: AcquireConfig,
-    scorer: Any,
-    chat: ChatModel | None,
-    sources: dict[str, Source],
-    progress: Progress | None,
-) -> None:
+def process_pending(ctx: StepContext, progress: Progress | None) -> None:
     """Take every unfinished video one step at a time to a final state (depth first)."""
-    todo = [v for v in catalog.videos() if v.state in _ACTIVE]
+    todo = [v for v in ctx.catalog.videos() if v.state in _ACTIVE]
     for i, video in enumerate(todo):
         name = Path(video.path).name if video.path else (video.url or video.source_key)
         if progress:
             progress(f"{video.state} {name[:40]}", i, len(todo))
         for step in (fetch_step, score_step, decide_step, cut_step, label_step):
-            video = catalog.video(video.id)
+            video = ctx.catalog.video(video.id)
             if video.state in ("failed", "rejected"):
                 break
-            step(paths, catalog, cfg, video, scorer=scorer, chat=chat, sources=sources)
+            step(ctx, video)
     if progress:
         progress("done", len(todo), len(todo))
 
@@ -249,21 +252,14 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def fetch_step(
-    paths: DatasetPaths,
-    catalog: Catalog,
-    cfg: AcquireConfig,
-    video: VideoRow,
-    *,
-    sources: dict[str, Source],
-    **_: Any,
-) -> None:
+def fetch_step(ctx: StepContext, video: VideoRow) -> None:
     """discovered → downloaded: file present, readable, within limits, not a duplicate."""
+    paths, catalog, cfg = ctx.paths, ctx.catalog, ctx.cfg
     if video.state != "discovered":
         return
     catalog.update_video(video.id, attempts=video.attempts + 1)
     try:
-        source = sources.get(video.source)
+        source = ctx.sources.get(video.source)
         if video.path and Path(video.path).exists() and video.source == "folder":
             local, prov = Path(video.path), {}
         elif source is not None:
@@ -316,16 +312,9 @@ def fetch_step(
             catalog.update_video(video.id, state="rejected", reason=reason)
 
 
-def score_step(
-    paths: DatasetPaths,
-    catalog: Catalog,
-    cfg: AcquireConfig,
-    video: VideoRow,
-    *,
-    scorer: Any,
-    **_: Any,
-) -> None:
+def score_step(ctx: StepContext, video: VideoRow) -> None:
     """downloaded → scored: frames at 2 Hz by seeking, each scored; all scores in one commit."""
+    catalog, cfg, scorer = ctx.catalog, ctx.cfg, ctx.scorer
     if video.state != "downloaded":
         return
     stats = SampleStats()
@@ -366,72 +355,29 @@ def score_step(
 
 def frame_scores(catalog: Catalog, video_id: int) -> list[FrameScore]:
     return [
-        FrameScore(
-            r["t_s"],
-            r["relevance"],
-            bool(r["drone_visible"]),
-            r["visibility_margin"],
-            r["static_confidence"],
-        )
+        FrameScore(r.t_s, r.relevance, r.drone_visible, r.visibility_margin, r.static_confidence)
         for r in catalog.scores(video_id)
     ]
 
 
-def decision_inputs(video: VideoRow, summary: dict[str, Any]) -> dict[str, Any]:
-    """What the decider sees: metadata and aggregated scores (no paths, no secrets)."""
-    meta = {
-        k: getattr(video, k)
-        for k in (
-            "source",
-            "platform",
-            "title",
-            "uploader",
-            "upload_date",
-            "license",
-            "duration_s",
-            "width",
-            "height",
-            "fps",
-            "query",
-        )
-    }
-    return {"metadata": {k: v for k, v in meta.items() if v is not None}, "scores": summary}
-
-
-def decide_step(
-    paths: DatasetPaths,
-    catalog: Catalog,
-    cfg: AcquireConfig,
-    video: VideoRow,
-    *,
-    chat: ChatModel | None,
-    **_: Any,
-) -> None:
+def decide_step(ctx: StepContext, video: VideoRow) -> None:
     """scored → accepted | rejected, with the decision, its inputs and the clip rows in one commit."""
+    catalog, cfg = ctx.catalog, ctx.cfg
     if video.state != "scored":
         return
     summary = summarize(frame_scores(catalog, video.id), cfg.filter)
-    inputs = decision_inputs(video, summary.to_dict())
-    decision, reason = rules = rule_decision(summary, cfg.filter)
-    decider, fallback = "rules", False
-    if chat is not None:
-        answer = decide_with_chat(chat, inputs, cfg.chat.attempts if cfg.chat else 3, rules)
-        decision, reason, fallback = answer.decision, answer.reason, answer.fallback
-        decider = "rules" if fallback else chat.name
+    attempts = cfg.chat.attempts if cfg.chat else ChatConfig().attempts
+    verdict = decide(video, summary, cfg.filter, ctx.chat, attempts)
+    decision, reason = verdict.decision, verdict.reason
     segments = summary.qualifying
-    if decision == "accept" and not segments:
-        decision, reason = (
-            "reject",
-            f"{reason} — but no static-view segment meets the thresholds ({rules[1]})",
-        )
     with catalog.transaction():
         catalog.add_decision(
             video.id,
-            decider=decider,
+            decider=verdict.decider,
             decision=decision,
             reason=reason,
-            inputs=inputs,
-            fallback=fallback,
+            inputs=verdict.inputs,
+            fallback=verdict.fallback,
         )
         if decision == "accept":
             for seg in segments:
@@ -447,23 +393,22 @@ def clip_name(video_id: int, start_s: float, end_s: float) -> str:
     return f"v{video_id:06d}_{start_s:07.2f}-{end_s:07.2f}.mp4".replace(" ", "0")
 
 
-def cut_step(
-    paths: DatasetPaths, catalog: Catalog, cfg: AcquireConfig, video: VideoRow, **_: Any
-) -> None:
+def cut_step(ctx: StepContext, video: VideoRow) -> None:
     """Cut every pending clip of an accepted video (stream copy at a keyframe, else re-encode)."""
+    paths, catalog = ctx.paths, ctx.catalog
     from skytrace.io.cut import cut_clip
 
     if video.state != "accepted":
         return
     for clip in catalog.clips(video.id, state="pending"):
-        dst = paths.clips / clip_name(video.id, clip["start_s"], clip["end_s"])
+        dst = paths.clips / clip_name(video.id, clip.start_s, clip.end_s)
         try:
-            res = cut_clip(video.path or "", dst, clip["start_s"], clip["end_s"])
+            res = cut_clip(video.path or "", dst, clip.start_s, clip.end_s)
         except (VideoError, ValueError, OSError) as exc:
-            catalog.update_clip(clip["id"], state="failed", reason=str(exc).splitlines()[0])
+            catalog.update_clip(clip.id, state="failed", reason=str(exc).splitlines()[0])
             continue
         catalog.update_clip(
-            clip["id"],
+            clip.id,
             path=str(res.path),
             method=res.method,
             start_s=round(res.start_s, 3),
@@ -472,24 +417,24 @@ def cut_step(
         )
 
 
-def label_step(
-    paths: DatasetPaths, catalog: Catalog, cfg: AcquireConfig, video: VideoRow, **_: Any
-) -> None:
+def label_step(ctx: StepContext, video: VideoRow) -> None:
     """With ``label``: run ``skytrace label`` on each cut clip; the video is labelled when all are."""
+    paths, catalog, cfg = ctx.paths, ctx.catalog, ctx.cfg
     if not cfg.label or video.state != "accepted":
         return
-    from skytrace.run.label import LabelConfig, label_video, write_outputs
+    from skytrace.io.dataset import write_outputs
+    from skytrace.run.label import LabelConfig, label_video
 
     label_cfg = cfg.label_config or LabelConfig()
     for clip in catalog.clips(video.id, state="cut"):
-        out = paths.labels / Path(clip["path"]).stem
+        out = paths.labels / Path(clip.path).stem
         try:
-            result = label_video(clip["path"], label_cfg)
-            write_outputs(result, label_cfg, out)
+            result = label_video(clip.path, label_cfg)
+            write_outputs(result, label_cfg.to_dict(), out)
         except SkytraceError as exc:
-            catalog.update_clip(clip["id"], state="failed", reason=str(exc))
+            catalog.update_clip(clip.id, state="failed", reason=str(exc))
             continue
-        catalog.update_clip(clip["id"], state="labelled", label_dir=str(out))
+        catalog.update_clip(clip.id, state="labelled", label_dir=str(out))
     clips = catalog.clips(video.id)
-    if clips and all(c["state"] in ("labelled", "failed") for c in clips):
+    if clips and all(c.state in ("labelled", "failed") for c in clips):
         catalog.update_video(video.id, state="labelled")

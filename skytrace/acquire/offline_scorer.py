@@ -1,92 +1,24 @@
-"""Frame scorers: is a drone visible, and is the camera static? (paper III-A, IV-A)
+"""The weight-free frame scorer (``--scorer offline``, the default).
 
-Two families behind one ``FrameScorer`` protocol:
-
-- ``offline`` needs no weights. Visibility is the consensus of two offline
-  experts (motion change and sky contrast) on the sampled frame; static
-  view is measured: the global image shift between frames of the burst and
-  between consecutive samples (phase correlation), turned into the
-  camera's angular speed.
-- ``clip`` runs a CLIP-family model through Hugging Face transformers
-  (CLIP, SigLIP, MetaCLIP …; any model id or local folder). ``open-clip``
-  does the same through open_clip.
-
-CLIP's raw cosine similarities sit near 0.2–0.35 whatever the image, so the
-paper's thresholds (margin τ = 0.3, relevance ≥ 0.7, static ≥ 0.3) are applied
-to scores normalised over each prompt set: the softmax of the model's own
-scaled logits (``logit_scale · cos`` for CLIP, plus the bias for SigLIP).
-Per frame, the winning visibility prompt's share is the relevance, max − min
-share the margin; a frame whose winner is an absence prompt, or whose margin
-is below τ, is dropped. Static confidence is p(static) − p(dynamic), in [-1, 1].
+Visibility is the consensus of two offline experts (motion change and sky
+contrast) on the sampled frame; static view is measured: the global image
+shift between consecutive samples (phase correlation), turned into the
+camera's angular speed. It answers in the same two-prompt form as the CLIP
+scorers (relevance, margin, static confidence), so the paper's thresholds
+apply unchanged.
 """
 
 from __future__ import annotations
 
-import json
 import math
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Protocol
 
 import numpy as np
+from scipy.special import expit as _expit
 
-from skytrace.io.video import Burst
-from skytrace.types import Detections, FrameScore, SkytraceError
-
-
-class FrameScorer(Protocol):
-    name: str
-    burst_frames: int  # consecutive frames the scorer needs per sample (the last is scored)
-
-    def score(self, bursts: Iterable[Burst]) -> Iterator[FrameScore]: ...
-
-
-@dataclass(frozen=True, kw_only=True)
-class Prompts:
-    """P_vis (presence and absence) and P_view (static and dynamic), as in the paper's IV-A."""
-
-    present: tuple[str, ...] = (
-        "a small drone hovering in the sky",
-        "a photo of a quadcopter drone flying",
-        "a distant drone in the sky",
-    )
-    absent: tuple[str, ...] = ("clear sky without a visible drone", "a photo with no drone in view")
-    static: tuple[str, ...] = ("a video frame from a camera fixed on a tripod, stable background",)
-    dynamic: tuple[str, ...] = (
-        "a blurry video frame from a moving, shaking or drone-mounted camera",
-    )
-
-
-def scores_from_logits(
-    t_s: Sequence[float], logits: np.ndarray, prompts: Prompts
-) -> list[FrameScore]:
-    """FrameScores from (N, P) logits over ``present + absent + static + dynamic`` prompts, in that order."""
-    n_p, n_a, n_s = len(prompts.present), len(prompts.absent), len(prompts.static)
-    vis = _softmax(logits[:, : n_p + n_a])
-    view = _softmax(logits[:, n_p + n_a :])
-    out = []
-    for i, t in enumerate(t_s):
-        best = int(np.argmax(vis[i]))
-        p_static = float(view[i, :n_s].sum())
-        out.append(
-            FrameScore(
-                float(t),
-                relevance=float(vis[i, best]),
-                drone_visible=best < n_p,
-                visibility_margin=float(vis[i].max() - vis[i].min()),
-                static_confidence=2.0 * p_static - 1.0,
-            )
-        )
-    return out
-
-
-def _softmax(x: np.ndarray) -> np.ndarray:
-    z = np.exp(x - x.max(axis=1, keepdims=True))
-    return z / z.sum(axis=1, keepdims=True)
-
-
-# -- offline ------------------------------------------------------------------------------
+from skytrace.geometry.camera import DEFAULT_HFOV_DEG
+from skytrace.types import Burst, Detections, FrameScore
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -95,7 +27,7 @@ class OfflineScorerConfig:
         3  # background = median of the previous 3 samples (0.5, 1.0, 1.5 s back at 2 Hz)
     )
     analysis_width_px: int = 320  # camera motion is measured at this width
-    hfov_deg: float = 65.0  # to turn pixels into degrees when the camera is unknown
+    hfov_deg: float = DEFAULT_HFOV_DEG  # to turn pixels into degrees when the camera is unknown
     static_below_deg_s: float = 1.0  # camera rotation at which p(static) = 0.5
     static_scale_deg_s: float = 0.25
     residual_grey: float = 6.0  # mean change left after aligning at which p(static) = 0.5
@@ -237,7 +169,7 @@ def _agreement(
     Agree: IoU ≥ ``consensus_iou``. Sharp: see :func:`edge_sharpness`; a small cloud puff
     drifting against blue sky passes both cues but not this one.
     """
-    from skytrace.label.fusion import iou_matrix
+    from skytrace.geometry.boxes import iou_matrix
 
     if b is None or not len(a) or not len(b):
         return None
@@ -343,198 +275,9 @@ def _camera_motion(
     inner = (slice(a.shape[0] // 8, -a.shape[0] // 8), slice(a.shape[1] // 8, -a.shape[1] // 8))
     residual = float(np.mean(np.abs(aligned[inner] - b[inner])))
     p_rotation = (
-        _sigmoid((cfg.static_below_deg_s - speed) / cfg.static_scale_deg_s)
+        _expit((cfg.static_below_deg_s - speed) / cfg.static_scale_deg_s)
         if response >= cfg.min_response
         else 1.0
     )
-    p_residual = _sigmoid((cfg.residual_grey - residual) / (0.25 * cfg.residual_grey))
+    p_residual = _expit((cfg.residual_grey - residual) / (0.25 * cfg.residual_grey))
     return min(p_rotation, p_residual), speed
-
-
-def _sigmoid(x: float) -> float:
-    return 1.0 / (1.0 + math.exp(-max(min(x, 50.0), -50.0)))
-
-
-# -- CLIP family ------------------------------------------------------------------------------
-
-_OPENAI_MEAN = (0.48145466, 0.4578275, 0.40821073)
-_OPENAI_STD = (0.26862954, 0.26130258, 0.27577711)
-
-
-def _missing(extra: str, package: str) -> SkytraceError:
-    return SkytraceError(f"this scorer needs {package}: pip install 'skytrace[{extra}]'")
-
-
-@dataclass
-class HFClipScorer:
-    """A CLIP-family model through transformers (``AutoModel``): CLIP, SigLIP, MetaCLIP, …
-
-    ``model`` is a hub id (``openai/clip-vit-base-patch32``, the paper's
-    ViT-B/32) or a local folder; with ``local_files_only`` nothing is
-    downloaded. Weights load on the first ``score`` call.
-    """
-
-    model: str = "openai/clip-vit-base-patch32"
-    prompts: Prompts = field(default_factory=Prompts)
-    device: str = "cpu"
-    batch_size: int = 16
-    local_files_only: bool = False
-    name: str = "clip"
-    burst_frames: int = 1
-    _loaded: Any = field(default=None, init=False, repr=False)
-
-    def _load(self) -> Any:
-        if self._loaded is None:
-            try:
-                import torch
-                from transformers import AutoModel, AutoTokenizer
-            except ImportError:
-                raise _missing("clip", "torch and transformers") from None
-            try:
-                net = AutoModel.from_pretrained(self.model, local_files_only=self.local_files_only)
-                tokenizer = AutoTokenizer.from_pretrained(
-                    self.model, local_files_only=self.local_files_only
-                )
-            except OSError as exc:
-                raise SkytraceError(
-                    f"cannot load CLIP model {self.model!r}: {str(exc).splitlines()[0]}"
-                ) from None
-            net.eval().to(self.device)
-            texts = [
-                *self.prompts.present,
-                *self.prompts.absent,
-                *self.prompts.static,
-                *self.prompts.dynamic,
-            ]
-            pad = "max_length" if "siglip" in net.config.model_type else True
-            tokens = tokenizer(texts, padding=pad, return_tensors="pt")
-            vision = getattr(net.config, "vision_config", net.config)
-            self._loaded = (
-                torch,
-                net,
-                {k: v.to(self.device) for k, v in tokens.items()},
-                _preprocessing(self.model, int(vision.image_size), self.local_files_only),
-            )
-        return self._loaded
-
-    def score(self, bursts: Iterable[Burst]) -> Iterator[FrameScore]:
-        torch, net, tokens, prep = self._load()
-        batch: list[Burst] = []
-        for burst in bursts:
-            batch.append(burst)
-            if len(batch) == self.batch_size:
-                yield from self._score_batch(torch, net, tokens, prep, batch)
-                batch = []
-        if batch:
-            yield from self._score_batch(torch, net, tokens, prep, batch)
-
-    def _score_batch(
-        self, torch: Any, net: Any, tokens: dict[str, Any], prep: _Prep, batch: list[Burst]
-    ) -> list[FrameScore]:
-        pixels = torch.from_numpy(np.stack([prep(b.frames[-1].image) for b in batch])).to(
-            self.device
-        )
-        with torch.inference_mode():
-            out = net(pixel_values=pixels, **tokens)
-        logits = out.logits_per_image.float().cpu().numpy()
-        return scores_from_logits([b.t_s for b in batch], logits, self.prompts)
-
-
-@dataclass(frozen=True)
-class _Prep:
-    """Resize (shortest side), centre-crop and normalise an RGB uint8 frame to (3, S, S) float32."""
-
-    size: int
-    mean: tuple[float, ...]
-    std: tuple[float, ...]
-    crop: bool
-
-    def __call__(self, rgb: np.ndarray) -> np.ndarray:
-        from PIL import Image  # CLIP was trained on PIL's (antialiased) bicubic resize; match it
-
-        h, w = rgb.shape[:2]
-        img = Image.fromarray(rgb)
-        if self.crop:
-            short, long = (h, w) if h <= w else (w, h)
-            new_long = int(self.size * long / short)
-            img = img.resize(
-                (new_long, self.size) if h <= w else (self.size, new_long), Image.BICUBIC
-            )
-            x0 = (img.width - self.size) // 2
-            y0 = (img.height - self.size) // 2
-            img = img.crop((x0, y0, x0 + self.size, y0 + self.size))
-        else:
-            img = img.resize((self.size, self.size), Image.BICUBIC)
-        x = (np.asarray(img, np.float32) / 255.0 - np.float32(self.mean)) / np.float32(self.std)
-        return np.ascontiguousarray(x.transpose(2, 0, 1))
-
-
-def _preprocessing(model: str, image_size: int, local_only: bool) -> _Prep:
-    """The model's own image normalisation when its preprocessor_config.json says, else CLIP's."""
-    cfg: dict[str, Any] = {}
-    folder = Path(model)
-    try:
-        if folder.is_dir():
-            path = folder / "preprocessor_config.json"
-            cfg = json.loads(path.read_text()) if path.exists() else {}
-        else:
-            from huggingface_hub import hf_hub_download
-
-            cfg = json.loads(
-                Path(
-                    hf_hub_download(model, "preprocessor_config.json", local_files_only=local_only)
-                ).read_text()
-            )
-    except Exception:  # noqa: BLE001 - no preprocessor config: CLIP's defaults are the right guess
-        cfg = {}
-    return _Prep(
-        image_size,
-        tuple(cfg.get("image_mean", _OPENAI_MEAN)),
-        tuple(cfg.get("image_std", _OPENAI_STD)),
-        bool(cfg.get("do_center_crop", True)),
-    )
-
-
-@dataclass
-class OpenClipScorer:
-    """A model through open_clip (``ViT-B-32`` with ``pretrained='openai'``, EVA-CLIP, …)."""
-
-    model: str = "ViT-B-32"
-    pretrained: str | None = "openai"
-    prompts: Prompts = field(default_factory=Prompts)
-    device: str = "cpu"
-    name: str = "open-clip"
-    burst_frames: int = 1
-    _loaded: Any = field(default=None, init=False, repr=False)
-
-    def score(self, bursts: Iterable[Burst]) -> Iterator[FrameScore]:
-        if self._loaded is None:
-            try:
-                import open_clip
-                import torch
-            except ImportError:
-                raise _missing("open-clip", "open_clip_torch") from None
-            net, _, preprocess = open_clip.create_model_and_transforms(
-                self.model, pretrained=self.pretrained, device=self.device
-            )
-            tokenizer = open_clip.get_tokenizer(self.model)
-            texts = [
-                *self.prompts.present,
-                *self.prompts.absent,
-                *self.prompts.static,
-                *self.prompts.dynamic,
-            ]
-            with torch.inference_mode():
-                txt = net.encode_text(tokenizer(texts).to(self.device))
-                txt = txt / txt.norm(dim=-1, keepdim=True)
-            self._loaded = (torch, net, preprocess, txt)
-        torch, net, preprocess, txt = self._loaded
-        from PIL import Image
-
-        for burst in bursts:
-            image = preprocess(Image.fromarray(burst.frames[-1].image)).unsqueeze(0).to(self.device)
-            with torch.inference_mode():
-                img = net.encode_image(image)
-                img = img / img.norm(dim=-1, keepdim=True)
-                logits = (net.logit_scale.exp() * img @ txt.T).float().cpu().numpy()
-            yield from scores_from_logits([burst.t_s], logits, self.prompts)

@@ -1,0 +1,153 @@
+"""The scene a clip is rendered from: its config, the camera's rotation and path, and the drone's
+trajectory and attitude (world: metres, x east, y north, z up; camera: x right, y down, z forward).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from skytrace.geometry.camera import pixel_rays
+from skytrace.types import Intrinsics
+
+
+@dataclass(frozen=True, kw_only=True)
+class SceneConfig:
+    drone: str = "dji-mavic-3"
+    width_px: int = 1280
+    height_px: int = 720
+    fps: float = 30.0
+    duration_s: float = 10.0
+    hfov_deg: float = 60.0
+    pitch_deg: float = 10.0  # camera tilt above the horizon
+    min_range_m: float = 8.0
+    max_range_m: float = 40.0
+    max_speed_mps: float = 8.0
+    n_waypoints: int = 5
+    hover_probability: float = 0.25  # chance that a waypoint is a hover of 1-2 s
+    clouds: float = 0.5  # cloud cover, 0 (clear) to 1
+    cloud_drift_px_s: float = 6.0
+    noise_sigma: float = 2.0  # sensor noise, grey levels
+    crf: int = 23
+    seed: int = 0
+    # Camera motion, for clips the acquisition filter must reject: "static" (a tripod),
+    # "pan" (a slow sweep of ±pan_deg), "shake" (hand-held jitter of about shake_deg),
+    # "fpv" (an onboard camera: large yaw/pitch/roll swings and forward flight).
+    camera_motion: str = "static"
+    pan_deg: float = 20.0
+    pan_period_s: float = 8.0
+    shake_deg: float = 1.5
+    horizon: bool = False  # ground, buildings and trees below elevation 0
+    draw_drone: bool = True  # False renders the same scene with no drone (truth: never visible)
+    # Distractors and optics (all off by default).
+    birds: int = 0  # birds crossing the view: small dark flapping shapes
+    insects: int = 0  # insects close to the lens: large, defocused, fast
+    haze: float = 0.0  # 0-1, whitening towards the bottom of the view
+    sun_glare: float = 0.0  # 0-1, a bright glow from a sun just outside the view
+    motion_blur: bool = False  # blur the drone along its image motion over a 1/60 s exposure
+    exposure_flicker: float = 0.0  # relative amplitude of slow auto-exposure changes
+    bitrate_kbps: int | None = (
+        None  # encode at a fixed bitrate (phones: ~8000 at 1080p) instead of CRF
+    )
+
+
+def camera_rotation(pitch_deg: float, yaw_deg: float = 0.0, roll_deg: float = 0.0) -> np.ndarray:
+    """R such that p_cam = R @ p_world.
+
+    The camera sits at the origin looking north (yaw 0, positive turns east),
+    tilted up by ``pitch_deg`` and rolled clockwise by ``roll_deg`` about its
+    optical axis.
+    """
+    p, y, r = (math.radians(a) for a in (pitch_deg, yaw_deg, roll_deg))
+    forward = np.array([math.sin(y) * math.cos(p), math.cos(y) * math.cos(p), math.sin(p)])
+    right = np.array([math.cos(y), -math.sin(y), 0.0])
+    down = np.cross(forward, right)
+    if r:
+        right, down = (
+            math.cos(r) * right + math.sin(r) * down,
+            -math.sin(r) * right + math.cos(r) * down,
+        )
+    return np.stack([right, down, forward])
+
+
+def camera_path(cfg: SceneConfig, t: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Camera (yaw, pitch offset, roll) in degrees per frame, (T, 3), for ``cfg.camera_motion``."""
+    n = len(t)
+    out = np.zeros((n, 3))
+    if cfg.camera_motion == "static":
+        return out
+
+    def smooth_noise(amplitude_deg: float, corner_hz: float) -> np.ndarray:
+        # White noise low-passed to ``corner_hz``, scaled to the wanted RMS.
+        raw = rng.normal(0, 1, n + 64)
+        sigma = cfg.fps / (2 * math.pi * corner_hz)
+        x = np.arange(-64, 65)
+        kernel = np.exp(-0.5 * (x / max(sigma, 1e-3)) ** 2)
+        sm = np.convolve(raw, kernel / kernel.sum(), mode="same")[32 : 32 + n]
+        return amplitude_deg * sm / (sm.std() + 1e-12)
+
+    if cfg.camera_motion == "pan":
+        phase = rng.uniform(0, 2 * math.pi)
+        out[:, 0] = cfg.pan_deg * np.sin(2 * math.pi * t / cfg.pan_period_s + phase)
+        out[:, 1] = 0.15 * cfg.pan_deg * np.sin(2 * math.pi * t / (1.7 * cfg.pan_period_s))
+    elif cfg.camera_motion == "shake":
+        out[:, 0] = smooth_noise(cfg.shake_deg, 2.0)
+        out[:, 1] = smooth_noise(cfg.shake_deg, 2.0)
+        out[:, 2] = smooth_noise(0.5 * cfg.shake_deg, 1.0)
+    elif cfg.camera_motion == "fpv":
+        out[:, 0] = smooth_noise(15.0, 0.4) + 8.0 * t
+        out[:, 1] = smooth_noise(8.0, 0.5)
+        out[:, 2] = smooth_noise(20.0, 0.5)
+    else:
+        raise ValueError(
+            f"camera_motion must be static, pan, shake or fpv, got {cfg.camera_motion!r}"
+        )
+    return out
+
+
+def trajectory(
+    cfg: SceneConfig, k: Intrinsics, r_cw: np.ndarray, rng: np.random.Generator, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """World positions and velocities (T, 3) along a smooth path through in-view waypoints."""
+    from scipy.interpolate import CubicSpline
+
+    def in_view_point() -> np.ndarray:
+        margin = 0.15
+        u = rng.uniform(margin, 1 - margin) * k.width_px
+        v = rng.uniform(margin, 1 - margin) * k.height_px
+        z = math.exp(rng.uniform(math.log(cfg.min_range_m), math.log(cfg.max_range_m)))
+        cam = pixel_rays(np.array([u, v]), k) * z
+        return r_cw.T @ cam
+
+    pts = [in_view_point()]
+    times = [0.0]
+    while times[-1] < cfg.duration_s:
+        nxt = in_view_point()
+        speed = rng.uniform(0.35, 1.0) * cfg.max_speed_mps
+        dt = max(np.linalg.norm(nxt - pts[-1]) / speed, 1.0)
+        if rng.random() < cfg.hover_probability:
+            pts.append(pts[-1] + rng.normal(0, 0.05, 3))
+            times.append(times[-1] + rng.uniform(1.0, 2.0))
+        pts.append(nxt)
+        times.append(times[-1] + dt)
+    spline = CubicSpline(np.array(times), np.array(pts), bc_type="clamped")
+    return spline(t), spline(t, 1)
+
+
+def attitude(yaw: float, velocity_world: np.ndarray, tilt_per_mps_deg: float = 2.0) -> np.ndarray:
+    """Body-to-world rotation: yaw about up, nose pitched down with speed (max 25°)."""
+    speed = float(np.linalg.norm(velocity_world[:2]))
+    tilt = math.radians(min(25.0, tilt_per_mps_deg * speed))
+    # Body frame is FRD; world is ENU. Heading yaw measured from east, counter-clockwise.
+    frd_to_enu = np.array(
+        [
+            [math.cos(yaw), math.sin(yaw), 0.0],
+            [math.sin(yaw), -math.cos(yaw), 0.0],
+            [0.0, 0.0, -1.0],
+        ]
+    )
+    c, s = math.cos(tilt), math.sin(tilt)
+    pitch_down = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # nose down about body y
+    return frd_to_enu @ pitch_down

@@ -1,0 +1,96 @@
+"""The 2D track of one clip: K experts in lock-step, fused per frame, smoothed (paper III-B, IV-A).
+
+:func:`detect_and_fuse` runs the experts over one stream of decoded frames, fuses each
+frame's boxes (:mod:`skytrace.label.fusion`) and feeds the latest consensus back to
+experts that re-initialise from it (the tracker). :func:`track_from_fused` turns the
+fused boxes into a :class:`~skytrace.types.Track2D` with B-spline-smoothed centres and
+sizes (:mod:`skytrace.label.spline`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator, Sequence
+
+import numpy as np
+
+from skytrace.experts.base import Expert
+from skytrace.geometry import boxes
+from skytrace.label.fusion import FusionConfig, fuse_frame
+from skytrace.label.spline import SplineConfig, smooth_track
+from skytrace.types import Detections, Frame, FusedBox, Track2D
+
+Progress = Callable[[int, int], None]  # (frames done, frames in all)
+
+
+class _LatestConsensus:
+    """Holds the last fused box with support, for experts that re-initialise from it."""
+
+    def __init__(self) -> None:
+        self.box: FusedBox | None = None
+
+    def latest(self) -> FusedBox | None:
+        return self.box
+
+
+class _Slot:
+    """One-frame hand-over so every expert sees the same decoded frame in lock-step."""
+
+    frame: Frame | None = None
+
+    def stream(self) -> Iterator[Frame]:
+        while self.frame is not None:
+            yield self.frame
+
+
+def detect_and_fuse(
+    frames: Iterator[Frame],
+    experts: Sequence[Expert],
+    fusion: FusionConfig,
+    progress: Progress | None = None,
+    total: int = 0,
+    record: list[Detections] | None = None,
+) -> tuple[list[FusedBox], dict[str, int]]:
+    """Run the experts in lock-step over ``frames`` and fuse each frame's boxes.
+
+    With ``record``, every frame's raw detections (all experts) are appended to it,
+    so studies can re-fuse subsets of experts without running them again.
+    """
+    slot = _Slot()
+    consensus = _LatestConsensus()
+    streams = [e.detect(slot.stream(), consensus) for e in experts]
+    fused: list[FusedBox] = []
+    counts = {e.name: 0 for e in experts}
+    try:
+        for n, frame in enumerate(frames, start=1):
+            slot.frame = frame
+            parts = [next(s) for s in streams]
+            for e, d in zip(experts, parts, strict=True):
+                counts[e.name] += len(d)
+            raw = Detections.concat(parts)
+            if record is not None:
+                record.append(raw)
+            box = fuse_frame(raw, fusion)
+            box = FusedBox(frame.index, frame.t_s, box.xyxy_px, box.confidence, box.support)
+            if box.found:
+                consensus.box = box
+            fused.append(box)
+            if progress is not None:
+                progress(n, total)
+    finally:
+        slot.frame = None
+        for s in streams:
+            s.close()
+    return fused, counts
+
+
+def track_from_fused(fused: Sequence[FusedBox], spline: SplineConfig) -> Track2D:
+    """The per-frame 2D track of fused boxes, centre and size smoothed by the B-spline (IV-A)."""
+    n = len(fused)
+    frame_index = np.array([b.frame_index for b in fused], dtype=np.int64)
+    t_s = np.array([b.t_s for b in fused], dtype=np.float64)
+    xyxy = np.array([b.xyxy_px for b in fused], dtype=np.float64).reshape(n, 4)
+    conf = np.array([b.confidence for b in fused], dtype=np.float64)
+    support = np.array([b.support for b in fused], dtype=np.int64)
+    valid = support > 0
+    both = smooth_track(frame_index, boxes.to_cxcywh(xyxy), valid, spline)
+    return Track2D(frame_index, t_s, xyxy, conf, support, both[:, :2], both[:, 2:])

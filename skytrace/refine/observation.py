@@ -1,0 +1,216 @@
+"""Observation models of the EKF: what a box measures, and its prediction from the 3D state.
+
+Every model predicts the box centre (u, v) through the pinhole projection of
+:mod:`skytrace.geometry.camera`; they differ in which box size they observe:
+
+- ``paper``: the paper's z = [u, v, h] with h = H_real·f_y/Z (eq. cross3);
+- ``width``: the same with the box width, w = W_real·f_x/Z;
+- ``box`` (the default): z = [u, v, w, h], both sizes predicted from the drone type's
+  3D silhouette at the state's position and heading.
+
+A model owns its prediction ``h(x)``, its Jacobian, its noise ``R``, what it reads off a
+2D track (:meth:`measure`) and which box side its raw depth cue comes from
+(``cue_side``), so nothing else branches on the model's name.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import ClassVar, Protocol
+
+import numpy as np
+
+from skytrace.geometry import boxes
+from skytrace.geometry.camera import image_offsets, project, project_jacobian
+from skytrace.label import drones
+from skytrace.label.depth import SizeSide, size_prior_m
+from skytrace.refine.config import ObservationName, RefineConfig
+from skytrace.types import Intrinsics, SkytraceError, Track2D
+
+
+class MeasurementModel(Protocol):
+    """``h(x)`` predicts the observation, ``jacobian(x)`` is dh/dx, ``R`` its noise (pixels²)."""
+
+    dim: int
+    cue_side: ClassVar[SizeSide]
+
+    def h(self, x: np.ndarray) -> np.ndarray: ...
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray: ...
+
+    @property
+    def R(self) -> np.ndarray: ...  # noqa: N802 (the symbol of the paper)
+
+    def measure(self, track: Track2D) -> np.ndarray: ...
+
+
+class _Pinhole:
+    """The shared centre prediction: (u, v) of the state's position, and its Jacobian."""
+
+    cue_side: ClassVar[SizeSide] = "height"
+
+    def __init__(self, k: Intrinsics, config: RefineConfig) -> None:
+        self.k = k
+        self.config = config
+
+    def _center(self, x: np.ndarray) -> np.ndarray:
+        return project(x[:3], self.k)
+
+    def _center_jac(self, x: np.ndarray) -> np.ndarray:
+        j = np.zeros((2, 6))
+        j[:, :3] = project_jacobian(x[:3], self.k)
+        return j
+
+    @staticmethod
+    def _centers(track: Track2D) -> np.ndarray:
+        return track.observed_center_px
+
+
+class PaperHeightModel(_Pinhole):
+    """The paper's z = [u, v, h], h = H_real f_y / Z."""
+
+    dim = 3
+
+    def __init__(self, k: Intrinsics, size_m: float, config: RefineConfig) -> None:
+        super().__init__(k, config)
+        self.size_m = size_m
+
+    @classmethod
+    def for_drone(cls, k: Intrinsics, drone_slug: str, config: RefineConfig) -> PaperHeightModel:
+        return cls(k, size_prior_m(drone_slug, cls.cue_side), config)
+
+    def h(self, x: np.ndarray) -> np.ndarray:
+        return np.append(self._center(x), self.size_m * self.k.fy / x[2])
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        j = np.zeros((3, 6))
+        j[:2] = self._center_jac(x)
+        j[2, 2] = -self.size_m * self.k.fy / x[2] ** 2
+        return j
+
+    @property
+    def R(self) -> np.ndarray:  # noqa: N802
+        c = self.config
+        return np.diag([c.r_center_px**2, c.r_center_px**2, (c.gamma_r_h * c.r_size_px) ** 2])
+
+    def measure(self, track: Track2D) -> np.ndarray:
+        """(T, 3) [u, v, h] in pixels; NaN rows where the track has no box."""
+        return np.column_stack([self._centers(track), boxes.sizes(track.xyxy_px)[:, 1]])
+
+
+class PaperWidthModel(PaperHeightModel):
+    """Like the paper's model but observing box width: z = [u, v, w], w = W_real f_x / Z."""
+
+    cue_side: ClassVar[SizeSide] = "width"
+
+    def h(self, x: np.ndarray) -> np.ndarray:
+        return np.append(self._center(x), self.size_m * self.k.fx / x[2])
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        j = super().jacobian(x)
+        j[2, 2] = -self.size_m * self.k.fx / x[2] ** 2
+        return j
+
+    def measure(self, track: Track2D) -> np.ndarray:
+        """(T, 3) [u, v, w] in pixels; NaN rows where the track has no box."""
+        return np.column_stack([self._centers(track), boxes.sizes(track.xyxy_px)[:, 0]])
+
+
+class BoxShapeModel(_Pinhole):
+    """z = [u, v, w, h] with w and h predicted from the drone's 3D shape.
+
+    The catalog type's silhouette points are placed at the state's position,
+    turned to the heading implied by the horizontal velocity and projected
+    through the full perspective model; the box of the projected points is
+    the prediction. The world vertical in the camera frame comes from
+    ``camera_pitch_deg`` (0: level camera). When the drone is slower than
+    ``hover_speed_mps`` the heading is unknown and the box is averaged over
+    headings, blended smoothly with the heading-aligned one. Its raw depth cue
+    is the paper's (box height).
+    """
+
+    dim = 4
+    _yaws = np.linspace(0.0, np.pi, 12, endpoint=False)
+
+    def __init__(self, k: Intrinsics, drone_slug: str, config: RefineConfig) -> None:
+        super().__init__(k, config)
+        self.points_body = drones.silhouette_points(drone_slug)
+        pitch = math.radians(config.camera_pitch_deg)
+        # Columns: world-level forward, right, down expressed in the camera frame.
+        down = np.array([0.0, math.cos(pitch), -math.sin(pitch)])
+        right = np.array([1.0, 0.0, 0.0])
+        forward = np.cross(right, down)  # FRD is right-handed: forward × right = down
+        self.level_to_cam = np.column_stack([forward, right, down])
+        rot = np.stack([drones.yaw_rotation(y) for y in self._yaws])
+        self._avg_points = np.einsum("ij,yjk,nk->yni", self.level_to_cam, rot, self.points_body)
+
+    @classmethod
+    def for_drone(cls, k: Intrinsics, drone_slug: str, config: RefineConfig) -> BoxShapeModel:
+        return cls(k, drone_slug, config)
+
+    def _box_size(self, pts_cam: np.ndarray) -> np.ndarray:
+        # The principal point cancels in a box's extent, so offsets suffice; a point
+        # behind the camera is clamped to 1 mm depth rather than flipped.
+        uv = image_offsets(pts_cam, self.k, min_depth_m=1e-3)
+        return np.ptp(uv, axis=-2)
+
+    def size(self, x: np.ndarray) -> np.ndarray:
+        """Predicted (w, h) in pixels."""
+        pos = x[:3]
+        mean_wh = self._box_size(self._avg_points + pos).mean(axis=0)
+        vel_level = self.level_to_cam.T @ x[3:]
+        speed2 = vel_level[0] ** 2 + vel_level[1] ** 2
+        weight = speed2 / (speed2 + self.config.hover_speed_mps**2)
+        if weight < 1e-3:
+            return mean_wh
+        yaw = math.atan2(vel_level[1], vel_level[0])
+        pts = (self.level_to_cam @ drones.yaw_rotation(yaw) @ self.points_body.T).T + pos
+        return weight * self._box_size(pts) + (1.0 - weight) * mean_wh
+
+    def h(self, x: np.ndarray) -> np.ndarray:
+        return np.concatenate([self._center(x), self.size(x)])
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        j = np.zeros((4, 6))
+        j[:2] = self._center_jac(x)
+        # The box of projected points has no closed-form derivative (the
+        # extreme points switch); central differences are exact enough.
+        for i in range(6):
+            step = 1e-4 * max(1.0, abs(x[i])) if i < 3 else 1e-3
+            dx = np.zeros(6)
+            dx[i] = step
+            j[2:, i] = (self.size(x + dx) - self.size(x - dx)) / (2 * step)
+        return j
+
+    @property
+    def R(self) -> np.ndarray:  # noqa: N802
+        c = self.config
+        s = (c.gamma_r_h * c.r_size_px) ** 2
+        return np.diag([c.r_center_px**2, c.r_center_px**2, s, s])
+
+    def measure(self, track: Track2D) -> np.ndarray:
+        """(T, 4) [u, v, w, h] in pixels; NaN rows where the track has no box."""
+        return np.column_stack([self._centers(track), boxes.sizes(track.xyxy_px)])
+
+
+OBSERVATION_MODELS: dict[str, type[PaperHeightModel] | type[BoxShapeModel]] = {
+    "paper": PaperHeightModel,
+    "width": PaperWidthModel,
+    "box": BoxShapeModel,
+}
+
+
+def model_class(observation: ObservationName) -> type[PaperHeightModel] | type[BoxShapeModel]:
+    try:
+        return OBSERVATION_MODELS[observation]
+    except KeyError:
+        raise SkytraceError(
+            f"unknown observation model {observation!r}; available: {', '.join(OBSERVATION_MODELS)}"
+        ) from None
+
+
+def make_model(
+    observation: ObservationName, k: Intrinsics, drone_slug: str, config: RefineConfig
+) -> MeasurementModel:
+    """The observation model named ``observation`` for a drone of type ``drone_slug``."""
+    return model_class(observation).for_drone(k, drone_slug, config)

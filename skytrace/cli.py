@@ -5,12 +5,22 @@ User errors (``SkytraceError``) print one line and exit with code 2.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import sys
 from pathlib import Path
+from typing import Any, get_args
 
 import typer
 
+from skytrace.acquire.aggregate import FilterConfig
+from skytrace.acquire.sources import DownloadLimits, DownloadPolicy
+from skytrace.eval.synth.scene import SceneConfig
+from skytrace.experts import DEFAULT_EXPERTS
+from skytrace.geometry.camera import DEFAULT_HFOV_DEG
+from skytrace.models.chat import ChatConfig
+from skytrace.refine.config import ObservationName, RefineConfig, RefineName
+from skytrace.run.acquire import AcquireConfig
 from skytrace.types import SkytraceError
 
 app = typer.Typer(
@@ -18,6 +28,25 @@ app = typer.Typer(
     no_args_is_help=True,
     help="Turn videos of flying drones into 3D trajectories and drone-type labels.",
 )
+
+
+def _given(**options: Any) -> dict[str, Any]:
+    """The options the user set; the others keep their config's default (the one source of them)."""
+    return {k: v for k, v in options.items() if v is not None}
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(e.strip() for e in text.split(",") if e.strip())
+
+
+def _help(text: str, config: type, name: str) -> str:
+    """``text`` with the config dataclass's default for field ``name``."""
+    (f,) = (f for f in dataclasses.fields(config) if f.name == name)
+    return _with_default(text, f.default)
+
+
+def _with_default(text: str, value: object) -> str:
+    return rf"{text} \[default: {value}]"  # escaped: rich would read [..] as markup
 
 
 def _fail(message: str) -> None:
@@ -36,45 +65,55 @@ def label(
         None, "--intrinsics", help="fx,fy,cx,cy in pixels, or a JSON file."
     ),
     hfov: float | None = typer.Option(
-        None, "--hfov", help="Horizontal field of view prior in degrees (default 65)."
+        None,
+        "--hfov",
+        help=_with_default("Horizontal field of view prior in degrees", f"{DEFAULT_HFOV_DEG:g}"),
     ),
-    refine_method: str = typer.Option("rts", "--refine", help="ekf | rts | none"),
-    observation: str = typer.Option(
-        "box", "--observation", help="box (w,h from 3D shape) | paper (h only) | width"
+    refine_method: str | None = typer.Option(
+        None, "--refine", help=_help("ekf | rts | none", RefineConfig, "method")
     ),
-    camera_pitch: float = typer.Option(
-        0.0, "--camera-pitch", help="Camera tilt above the horizon, degrees."
+    observation: str | None = typer.Option(
+        None,
+        "--observation",
+        help=_help("box (w,h from 3D shape) | paper (h only) | width", RefineConfig, "observation"),
     ),
-    experts: str = typer.Option(
-        "motion,sky-contrast,tracker", "--experts", help="Comma-separated expert names."
+    camera_pitch: float | None = typer.Option(
+        None,
+        "--camera-pitch",
+        help=_help("Camera tilt above the horizon, degrees", RefineConfig, "camera_pitch_deg"),
+    ),
+    experts: str | None = typer.Option(
+        None,
+        "--experts",
+        help=_with_default("Comma-separated expert names", ",".join(DEFAULT_EXPERTS)),
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Label one video: per-frame box and 3D trajectory (trajectory.csv/.parquet, label.json)."""
+    from skytrace.geometry.camera import parse_pinhole
     from skytrace.io.dataset import write_outputs
-    from skytrace.refine.config import RefineConfig
     from skytrace.run.label import LabelConfig, label_video
 
-    if refine_method not in ("ekf", "rts", "none"):
+    if refine_method is not None and refine_method not in get_args(RefineName):
         _fail(f"--refine must be ekf, rts or none, got {refine_method!r}")
-    if observation not in ("box", "paper", "width"):
+    if observation is not None and observation not in get_args(ObservationName):
         _fail(f"--observation must be box, paper or width, got {observation!r}")
-    given, file = (None, None)
+    given, file = None, None
     if intrinsics:
-        (file, given) = (
-            (intrinsics, None) if Path(intrinsics).suffix == ".json" else (None, intrinsics)
-        )
+        if Path(intrinsics).suffix == ".json" or Path(intrinsics).is_file():
+            file = intrinsics
+        else:
+            given = parse_pinhole(intrinsics)
+    refine = RefineConfig(
+        **_given(method=refine_method, observation=observation, camera_pitch_deg=camera_pitch)
+    )
     cfg = LabelConfig(
-        experts=tuple(e.strip() for e in experts.split(",") if e.strip()),
+        **_given(experts=None if experts is None else _names(experts)),
         drone_class=drone_class,
         intrinsics=given,
         intrinsics_file=file,
         hfov_deg=hfov,
-        refine=RefineConfig(
-            method=refine_method,  # type: ignore[arg-type]
-            observation=observation,
-            camera_pitch_deg=camera_pitch,
-        ),  # type: ignore[arg-type]
+        refine=refine,
     )
     with _progress(quiet, f"labelling {video.name}") as progress:
         result = label_video(video, cfg, progress=progress)
@@ -117,23 +156,32 @@ def drones() -> None:
 @app.command()
 def render(
     out: Path = typer.Argument(..., help="Output mp4."),
-    drone: str = typer.Option("dji-mavic-3", "--drone"),
-    duration: float = typer.Option(10.0, "--duration"),
-    seed: int = typer.Option(0, "--seed"),
-    width: int = typer.Option(1280, "--width"),
-    height: int = typer.Option(720, "--height"),
-    min_range: float = typer.Option(8.0, "--min-range"),
-    max_range: float = typer.Option(40.0, "--max-range"),
+    drone: str | None = typer.Option(
+        None, "--drone", help=_help("drone type", SceneConfig, "drone")
+    ),
+    duration: float | None = typer.Option(
+        None, "--duration", help=_help("seconds", SceneConfig, "duration_s")
+    ),
+    seed: int | None = typer.Option(None, "--seed", help=_help("random seed", SceneConfig, "seed")),
+    width: int | None = typer.Option(
+        None, "--width", help=_help("pixels", SceneConfig, "width_px")
+    ),
+    height: int | None = typer.Option(
+        None, "--height", help=_help("pixels", SceneConfig, "height_px")
+    ),
+    min_range: float | None = typer.Option(
+        None, "--min-range", help=_help("metres", SceneConfig, "min_range_m")
+    ),
+    max_range: float | None = typer.Option(
+        None, "--max-range", help=_help("metres", SceneConfig, "max_range_m")
+    ),
 ) -> None:
     """Render a synthetic clip with exact ground truth (<out>.truth.csv/json)."""
-    from skytrace.eval.synth import SceneConfig
     from skytrace.eval.synth import render as do_render
     from skytrace.label import drones as catalog
 
-    catalog.get(drone)
-    do_render(
-        out,
-        SceneConfig(
+    cfg = SceneConfig(
+        **_given(
             drone=drone,
             duration_s=duration,
             seed=seed,
@@ -141,8 +189,10 @@ def render(
             height_px=height,
             min_range_m=min_range,
             max_range_m=max_range,
-        ),
+        )
     )
+    catalog.get(cfg.drone)
+    do_render(out, cfg)
     typer.echo(f"wrote {out} and its ground truth")
 
 
@@ -175,24 +225,44 @@ def acquire(
     target_seconds: float | None = typer.Option(
         None, "--target-seconds", help="Stop searching once this many accepted seconds are cut."
     ),
-    max_rounds: int = typer.Option(5, "--max-rounds", help="Query rounds of the search agent."),
-    per_query: int = typer.Option(10, "--per-query", help="Search results taken per query."),
-    max_duration: float = typer.Option(
-        1800.0, "--max-duration", help="Skip videos longer than this (s)."
+    max_rounds: int | None = typer.Option(
+        None,
+        "--max-rounds",
+        help=_help("Query rounds of the search agent", AcquireConfig, "max_rounds"),
     ),
-    max_filesize: float = typer.Option(
-        2000.0, "--max-filesize", help="Skip downloads larger than this (MB)."
+    per_query: int | None = typer.Option(
+        None,
+        "--per-query",
+        help=_help("Search results taken per query", AcquireConfig, "per_query"),
     ),
-    max_height: int = typer.Option(
-        2160, "--max-height", help="Download at most this resolution (px)."
+    max_duration: float | None = typer.Option(
+        None,
+        "--max-duration",
+        help=_help("Skip videos longer than this (s)", DownloadLimits, "max_duration_s"),
     ),
-    min_height: int = typer.Option(
-        240, "--min-height", help="Reject videos smaller than this (px)."
+    max_filesize: float | None = typer.Option(
+        None,
+        "--max-filesize",
+        help=_help("Skip downloads larger than this (MB)", DownloadLimits, "max_filesize_mb"),
     ),
-    min_clip: float = typer.Option(
-        3.0, "--min-clip", help="Shortest static-view clip to keep (s)."
+    max_height: int | None = typer.Option(
+        None,
+        "--max-height",
+        help=_help("Download at most this resolution (px)", DownloadLimits, "max_height_px"),
     ),
-    scorer: str = typer.Option("offline", "--scorer", help="offline | clip | open-clip"),
+    min_height: int | None = typer.Option(
+        None,
+        "--min-height",
+        help=_help("Reject videos smaller than this (px)", DownloadLimits, "min_height_px"),
+    ),
+    min_clip: float | None = typer.Option(
+        None,
+        "--min-clip",
+        help=_help("Shortest static-view clip to keep (s)", FilterConfig, "min_clip_s"),
+    ),
+    scorer: str | None = typer.Option(
+        None, "--scorer", help=_help("offline | clip | open-clip", AcquireConfig, "scorer")
+    ),
     scorer_model: str | None = typer.Option(
         None, "--scorer-model", help="Model id or folder for clip/open-clip."
     ),
@@ -204,12 +274,22 @@ def acquire(
     chat_base_url: str | None = typer.Option(
         None, "--chat-base-url", help="OpenAI-compatible endpoint, e.g. http://localhost:11434/v1."
     ),
-    chat_key_env: str = typer.Option(
-        "OPENAI_API_KEY", "--chat-key-env", help="Environment variable holding the API key."
+    chat_key_env: str | None = typer.Option(
+        None,
+        "--chat-key-env",
+        help=_help("Environment variable holding the API key", ChatConfig, "api_key_env"),
     ),
-    sleep: float = typer.Option(2.0, "--sleep", help="Seconds between downloads (politeness)."),
-    retries: int = typer.Option(
-        3, "--retries", help="Retries for transient download errors, with backoff."
+    sleep: float | None = typer.Option(
+        None,
+        "--sleep",
+        help=_help("Seconds between downloads (politeness)", DownloadPolicy, "sleep_between_s"),
+    ),
+    retries: int | None = typer.Option(
+        None,
+        "--retries",
+        help=_help(
+            "Retries for transient download errors, with backoff", DownloadPolicy, "retries"
+        ),
     ),
     label_clips: bool = typer.Option(
         False, "--label", help="Label every accepted clip (skytrace label)."
@@ -217,16 +297,17 @@ def acquire(
     drone_class: str | None = typer.Option(
         None, "--drone-class", help="With --label: the drone type of every clip, if known."
     ),
-    camera_pitch: float = typer.Option(
-        0.0, "--camera-pitch", help="With --label: camera tilt above the horizon, degrees."
+    camera_pitch: float | None = typer.Option(
+        None,
+        "--camera-pitch",
+        help=_help(
+            "With --label: camera tilt above the horizon, degrees", RefineConfig, "camera_pitch_deg"
+        ),
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Find drone videos, keep the static-view segments with a visible drone, cut them into clips."""
-    from skytrace.acquire.aggregate import FilterConfig
-    from skytrace.acquire.sources import DownloadLimits, DownloadPolicy, FolderSource, UrlListSource
-    from skytrace.models.chat import ChatConfig
-    from skytrace.run.acquire import AcquireConfig
+    from skytrace.acquire.sources import FolderSource, UrlListSource
     from skytrace.run.acquire import acquire as run_acquire
 
     if not (folder or urls or topic):
@@ -234,41 +315,39 @@ def acquire(
             "say where videos come from: --folder DIR, --urls FILE or --topic TEXT --platform NAME"
         )
     policy = DownloadPolicy(
-        retries=retries,
-        sleep_between_s=sleep,
+        **_given(retries=retries, sleep_between_s=sleep),
         limits=DownloadLimits(
-            max_duration_s=max_duration,
-            max_filesize_mb=max_filesize,
-            max_height_px=max_height,
-            min_height_px=min_height,
+            **_given(
+                max_duration_s=max_duration,
+                max_filesize_mb=max_filesize,
+                max_height_px=max_height,
+                min_height_px=min_height,
+            )
         ),
     )
     options = (("model", scorer_model),) if scorer_model else ()
     chat = (
-        ChatConfig(model=chat_model, base_url=chat_base_url, api_key_env=chat_key_env)
+        ChatConfig(model=chat_model, base_url=chat_base_url, **_given(api_key_env=chat_key_env))
         if chat_model
         else None
     )
     label_cfg = None
-    if drone_class or camera_pitch:
+    if drone_class or camera_pitch is not None:
         from skytrace.label import drones as catalog
-        from skytrace.refine.config import RefineConfig
         from skytrace.run.label import LabelConfig
 
         if drone_class:
             catalog.get(drone_class)
         label_cfg = LabelConfig(
-            drone_class=drone_class, refine=RefineConfig(camera_pitch_deg=camera_pitch)
+            drone_class=drone_class, refine=RefineConfig(**_given(camera_pitch_deg=camera_pitch))
         )
     cfg = AcquireConfig(
-        filter=FilterConfig(min_clip_s=min_clip),
+        filter=FilterConfig(**_given(min_clip_s=min_clip)),
         policy=policy,
-        scorer=scorer,
+        **_given(scorer=scorer, max_rounds=max_rounds, per_query=per_query),
         scorer_options=options,
         chat=chat,
         target_seconds=target_seconds,
-        max_rounds=max_rounds,
-        per_query=per_query,
         label=label_clips,
         label_config=label_cfg,
     )
@@ -344,13 +423,13 @@ def catalog(
                 d.decider + (" (fallback)" if d.fallback else ""),
                 "" if rel is None else f"{rel:.2f}",
                 "" if sta is None else f"{sta:+.2f}",
-                f"{len(clips)} / {sum(c['end_s'] - c['start_s'] for c in clips):.1f} s",
+                f"{len(clips)} / {sum(c.end_s - c.start_s for c in clips):.1f} s",
                 d.reason,
             )
         console.print(table)
 
 
-def _video_name(v) -> str:  # type: ignore[no-untyped-def]
+def _video_name(v) -> str:
     return Path(v.path).name if v.path else (v.url or v.source_key)
 
 
@@ -391,7 +470,7 @@ def bench(
         doc = {"suite": "halmstad", "folder": str(root), **result}
     else:
         from skytrace.eval import bench as b
-        from skytrace.run.label import DEFAULT_EXPERTS
+        from skytrace.experts import DEFAULT_EXPERTS
 
         seqs = b.suite(suite_name, seed)
         work_dir = work or Path("bench_work") / f"{suite_name}-{seed}"
@@ -453,7 +532,7 @@ def study(
     """One study over a bench suite: a table (and a figure) plus JSON in --out."""
     from skytrace.eval import bench as b
     from skytrace.eval import studies
-    from skytrace.run.label import DEFAULT_EXPERTS
+    from skytrace.experts import DEFAULT_EXPERTS
 
     names = studies.STUDIES if name == "all" else (name,)
     for n in names:
@@ -474,7 +553,7 @@ def study(
         typer.echo(f"  -> {out / suite_name}/study_{n}.*\n")
 
 
-def _progress(quiet: bool, description: str):  # type: ignore[no-untyped-def]
+def _progress(quiet: bool, description: str):
     import contextlib
 
     if quiet or not sys.stderr.isatty():
@@ -482,7 +561,7 @@ def _progress(quiet: bool, description: str):  # type: ignore[no-untyped-def]
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     @contextlib.contextmanager
-    def bar():  # type: ignore[no-untyped-def]
+    def bar():
         with Progress(
             TextColumn("{task.description}"),
             BarColumn(),

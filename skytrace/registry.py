@@ -45,13 +45,13 @@ def resolve(kind: str, name: str) -> Callable[..., Any]:
     target = _BUILTIN.get(kind, {}).get(name)
     if target is not None:
         module, _, attr = target.partition(":")
-        return getattr(importlib.import_module(module), attr)  # type: ignore[no-any-return]
+        return getattr(importlib.import_module(module), attr)
     ep = _entry_points(kind).get(name)
     if ep is None:
         raise SkytraceError(
             f"unknown {kind[:-1]} {name!r}; available: {', '.join(available(kind))}"
         )
-    return ep.load()  # type: ignore[no-any-return]
+    return ep.load()
 
 
 def create(kind: str, name: str, **kwargs: Any) -> Any:

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from skytrace.geometry import boxes
 
@@ -153,15 +154,16 @@ class Detections:
     @classmethod
     def from_boxes(
         cls,
-        xyxy_px: np.ndarray,
-        confidence: np.ndarray,
+        xyxy_px: ArrayLike,
+        confidence: ArrayLike,
         expert: str,
         frame_index: int = -1,
         t_s: float = float("nan"),
     ) -> Detections:
         """Boxes of a single expert; ``expert`` is stamped on every row."""
         xyxy = np.asarray(xyxy_px, dtype=np.float32).reshape(-1, 4)
-        return cls(xyxy, confidence, np.full(len(xyxy), expert, dtype=object), frame_index, t_s)
+        conf = np.asarray(confidence, dtype=np.float32)
+        return cls(xyxy, conf, np.full(len(xyxy), expert, dtype=object), frame_index, t_s)
 
     @classmethod
     def concat(cls, parts: Sequence[Detections]) -> Detections:

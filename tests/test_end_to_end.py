@@ -25,7 +25,7 @@ def _label(clip, method, observation):
     k = truth.intrinsics
     cfg = LabelConfig(
         drone_class="dji-mavic-3",
-        intrinsics=f"{k.fx},{k.fy},{k.cx},{k.cy}",
+        intrinsics=(k.fx, k.fy, k.cx, k.cy),
         refine=RefineConfig(
             method=method, observation=observation, camera_pitch_deg=truth.camera_pitch_deg
         ),

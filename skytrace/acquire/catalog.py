@@ -369,7 +369,7 @@ class Catalog:
         self._exec(f"UPDATE clips SET {sets} WHERE id=?", [*fields.values(), clip_id])
 
     def clips(self, video_id: int | None = None, state: str | None = None) -> list[ClipRow]:
-        sql, args = "SELECT * FROM clips WHERE 1=1", []
+        sql, args = "SELECT * FROM clips WHERE 1=1", list[Any]()
         if video_id is not None:
             sql, args = sql + " AND video_id=?", [*args, video_id]
         if state is not None:

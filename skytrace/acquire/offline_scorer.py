@@ -270,7 +270,7 @@ def _camera_motion(
         dx = dy = 0.0
     speed = math.degrees(math.hypot(dx, dy) / fx_px) / dt_s
     # What a pure shift cannot explain (roll, zoom, parallax) shows up as change left after aligning.
-    m = np.float32([[1, 0, dx], [0, 1, dy]])
+    m = np.array([[1, 0, dx], [0, 1, dy]], np.float32)
     aligned = cv2.warpAffine(a, m, (a.shape[1], a.shape[0]), borderMode=cv2.BORDER_REPLICATE)
     inner = (slice(a.shape[0] // 8, -a.shape[0] // 8), slice(a.shape[1] // 8, -a.shape[1] // 8))
     residual = float(np.mean(np.abs(aligned[inner] - b[inner])))

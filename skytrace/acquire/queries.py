@@ -19,7 +19,8 @@ log = logging.getLogger(__name__)
 
 
 class QueryProposer(Protocol):
-    name: str
+    @property
+    def name(self) -> str: ...
 
     def propose(self, topic: str, platform: str, n: int, exclude: Sequence[str]) -> list[str]: ...
 

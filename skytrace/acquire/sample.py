@@ -63,7 +63,7 @@ def sample_bursts(
 
     try:
         keyframes = keyframe_times(path)
-    except av.error.FFmpegError:  # type: ignore[attr-defined]
+    except av.error.FFmpegError:
         keyframes = np.zeros(0)  # a damaged index: decode forward, as far as the file goes
     container = open_container(path)
     try:
@@ -105,7 +105,7 @@ def sample_bursts(
                     frame = next(decoder)
                 except StopIteration:
                     return
-                except av.error.FFmpegError as exc:  # type: ignore[attr-defined]
+                except av.error.FFmpegError as exc:
                     if stats.decoded == 0:
                         raise VideoError(f"{path}: cannot decode ({exc})") from None
                     log.warning("%s: sampling stopped at %.2f s: %s", path, position, exc)

@@ -108,7 +108,8 @@ class DownloadPolicy:
 
 
 class Source(Protocol):
-    name: str
+    @property
+    def name(self) -> str: ...
 
     def discover(self) -> Iterator[Candidate]: ...
 
@@ -277,7 +278,7 @@ def _one_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
-def _with_retries(what: str, policy: DownloadPolicy, call):  # type: ignore[no-untyped-def]
+def _with_retries(what: str, policy: DownloadPolicy, call):
     from yt_dlp.utils import DownloadError
 
     for attempt in range(policy.retries + 1):

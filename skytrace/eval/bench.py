@@ -62,7 +62,7 @@ def _scene(
         "fps": 30.0,
     }
     if difficulty == "easy":
-        extra = {
+        extra: dict[str, Any] = {
             "hfov_deg": u(50, 65),
             "pitch_deg": u(5, 20),
             "min_range_m": 5.0,
@@ -191,9 +191,7 @@ def run_sequence(seq: BenchSequence, work: Path, experts: Sequence[str]) -> Path
     )
     detect_s = time.perf_counter() - t0
     names = sorted(set(experts))
-    frame = np.concatenate([[i] * len(d) for i, d in enumerate(raw)] or [np.zeros(0)]).astype(
-        np.int32
-    )
+    frame = np.repeat(np.arange(len(raw)), [len(d) for d in raw]).astype(np.int32)
     np.savez_compressed(
         cache,
         frame=frame,
@@ -289,7 +287,7 @@ TABLE_I_METHODS = (
 )
 
 
-def _track2d(run: SequenceRun, method: Method):  # type: ignore[no-untyped-def]
+def _track2d(run: SequenceRun, method: Method):
     from skytrace.label.spline import SplineConfig
     from skytrace.label.track2d import track_from_fused
 
@@ -358,7 +356,7 @@ def score_method(run: SequenceRun, method: Method) -> dict[str, Any]:
     }
 
 
-def _on_target(track, truth_xyxy: np.ndarray) -> np.ndarray:  # type: ignore[no-untyped-def]
+def _on_target(track, truth_xyxy: np.ndarray) -> np.ndarray:
     """(T,) the fused box's centre lies inside the true box (the experts found the drone, not a bird)."""
     return track.measured & center_in_box(
         (track.xyxy_px[:, :2] + track.xyxy_px[:, 2:]) / 2, truth_xyxy

@@ -127,12 +127,11 @@ def run_demo(out: Path, duration_s: float = 10.0, echo: Callable[[str], None] = 
         name = Path(v.path or "").name
         expect = DEMO_FOLDER.get(name, (None, "?"))[1]
         spans = (
-            ", ".join(f"{c['start_s']:.1f}-{c['end_s']:.1f} s ({c['method']})" for c in clips)
-            or "no clip"
+            ", ".join(f"{c.start_s:.1f}-{c.end_s:.1f} s ({c.method})" for c in clips) or "no clip"
         )
         verdict = d.decision if d else v.state
         echo(f"    {name:28s} {verdict:8s} (expected {expect}) {spans}")
-        echo(f"      {d['reason'] if d else v.reason}")
+        echo(f"      {d.reason if d else v.reason}")
     echo(
         f"    {report.clips} clip(s), {report.accepted_seconds:.1f} s accepted; catalog: skytrace catalog {dataset}"
     )
@@ -143,14 +142,14 @@ def run_demo(out: Path, duration_s: float = 10.0, echo: Callable[[str], None] = 
     first_clip = None
     for v, _, clips in rows:
         for c in clips:
-            table = pacsv.read_csv(Path(c.label_dir) / "trajectory.csv")
+            table = pacsv.read_csv(Path(c.label_dir or "") / "trajectory.csv")
             est = np.column_stack(
                 [table[k].to_numpy(zero_copy_only=False) for k in ("X", "Y", "Z")]
             ).astype(float)
             truth = truth_for_clip(load_truth(Path(v.path or "")), c.start_s, len(est))
             e = trajectory_errors(est, truth)
             boxes = float(np.mean(table["measured"].to_numpy(zero_copy_only=False)))
-            label = f"{c['start_s']:.1f}-{c['end_s']:.1f} s of {Path(v.path or '').stem}"
+            label = f"{c.start_s:.1f}-{c.end_s:.1f} s of {Path(v.path or '').stem}"
             echo(
                 f"    {label:36s} {e.D_x_m:6.2f} {e.D_y_m:6.2f} {e.D_z_m:6.2f} {e.e3d_mean_m:6.2f} "
                 f"{e.e3d_mean_m / e.mean_range_m:9.1%} {boxes:6.0%}"

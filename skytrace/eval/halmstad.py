@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -130,7 +131,7 @@ def drone_slug(meta: dict[str, str]) -> str | None:
     return next((slug for key, slug in HALMSTAD_TYPES.items() if key in name), None)
 
 
-def suite(root: Path, config: LabelConfig | None = None) -> dict[str, object]:
+def suite(root: Path, config: LabelConfig | None = None) -> dict[str, Any]:
     """Every clip of a folder in the Halmstad layout: per clip, per distance bin, depth ordering.
 
     Drone clips are labelled with their type's size prior (the FOV prior for
@@ -152,8 +153,9 @@ def suite(root: Path, config: LabelConfig | None = None) -> dict[str, object]:
         for b in DISTANCE_BINS
         if any(s.distance_bin == b for s in static)
     }
-    ordering: dict[str, dict[str, object]] = {}
-    for slug in sorted({drone_slug(r) for r in rows if r["class"] == "DRONE"} - {None}):
+    ordering: dict[str, dict[str, Any]] = {}
+    slugs = {drone_slug(r) for r in rows if r["class"] == "DRONE"}
+    for slug in sorted(s for s in slugs if s is not None):
         med = {}
         for b in DISTANCE_BINS:
             z = [
@@ -178,11 +180,11 @@ def suite(root: Path, config: LabelConfig | None = None) -> dict[str, object]:
     }
 
 
-def format_suite(result: dict[str, object]) -> str:
+def format_suite(result: dict[str, Any]) -> str:
     lines = [
         f"{'clip':18s} {'class':10s} {'bin':8s} {'in-box':>7s} {'med px':>7s} {'false':>6s} {'boxes':>6s} {'Z med':>6s}"
     ]
-    for s in result["clips"]:  # type: ignore[attr-defined]
+    for s in result["clips"]:
         lines.append(
             f"{s['clip']:18s} {s['cls']:10s} {s['distance_bin']:8s} {s['center_in_box']:7.3f} "
             f"{s['median_center_error_px']:7.1f} {s['false_box_rate']:6.3f} "
@@ -190,15 +192,15 @@ def format_suite(result: dict[str, object]) -> str:
         )
     tot = result["static_drone_overall"]
     lines.append(
-        f"static drone clips: centre in box {tot['center_in_box']:.3f}, median centre error "  # type: ignore[index]
+        f"static drone clips: centre in box {tot['center_in_box']:.3f}, median centre error "
         f"{tot['median_center_error_px']:.1f} px, false boxes {tot['false_box_rate']:.3f}"
-    )  # type: ignore[index]
-    for b, r in result["per_bin"].items():  # type: ignore[attr-defined]
+    )
+    for b, r in result["per_bin"].items():
         lines.append(
             f"  {b:8s} centre in box {r['center_in_box']:.3f}, median {r['median_center_error_px']:.1f} px, "
             f"false {r['false_box_rate']:.3f}"
         )
-    for slug, o in result["depth_ordering"].items():  # type: ignore[attr-defined]
+    for slug, o in result["depth_ordering"].items():
         meds = ", ".join(f"{b} {z:.1f} m" for b, z in o["median_depth_m"].items())
         lines.append(
             f"  depth ordering {slug}: {meds} -> {'ordered' if o['ordered'] else 'NOT ordered'}"

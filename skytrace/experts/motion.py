@@ -34,7 +34,7 @@ from skytrace.types import Detections, Frame
 
 @dataclass(frozen=True, kw_only=True)
 class MotionConfig:
-    lags_frames: tuple[int, int, int] = (5, 10, 15)  # frames whose median is the background
+    lags_frames: tuple[int, ...] = (5, 10, 15)  # frames whose median is the background
     k_sigma: float = 5.0  # seed threshold in noise sigmas
     k_sigma_extent: float = 2.5  # extent threshold (box growth), noise sigmas
     extent_relative: float = 0.15  # ... and this fraction of the blob's peak contrast

@@ -68,10 +68,7 @@ class CorrelationTrackerExpert:
         for frame in frames:
             gray = as_gray(frame.image)
             fused = consensus.latest()
-            fresh = (
-                fused is not None and fused.frame_index == frame.index - 1 and prev_gray is not None
-            )
-            if fresh:
+            if fused is not None and fused.frame_index == frame.index - 1 and prev_gray is not None:
                 stale = frame.index - init_frame >= cfg.reinit_every_frames
                 disagree = (
                     last_box is None

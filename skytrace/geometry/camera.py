@@ -80,7 +80,11 @@ def from_hfov(width_px: int, height_px: int, hfov_deg: float = DEFAULT_HFOV_DEG)
     return Intrinsics(f, f, width_px / 2.0, height_px / 2.0, width_px, height_px, "fov-prior")
 
 
-def parse_intrinsics(text: str, width_px: int, height_px: int) -> Intrinsics:
+#: Pinhole parameters without an image size: (f_x, f_y, c_x, c_y) in pixels.
+PinholeSpec = tuple[float, float, float, float]
+
+
+def parse_pinhole(text: str) -> PinholeSpec:
     """Parse ``fx,fy,cx,cy`` (pixels) as given on the command line."""
     try:
         fx, fy, cx, cy = (float(x) for x in text.split(","))
@@ -88,7 +92,18 @@ def parse_intrinsics(text: str, width_px: int, height_px: int) -> Intrinsics:
         raise SkytraceError(
             f"--intrinsics must be four numbers 'fx,fy,cx,cy' in pixels, got {text!r}"
         ) from None
-    return Intrinsics(fx, fy, cx, cy, width_px, height_px, "given")
+    return fx, fy, cx, cy
+
+
+def parse_intrinsics(text: str, width_px: int, height_px: int) -> Intrinsics:
+    """Parse ``fx,fy,cx,cy`` (pixels) for an image of ``width_px`` x ``height_px``."""
+    return Intrinsics(*parse_pinhole(text), width_px, height_px, "given")
+
+
+def rescaled(k: Intrinsics, width_px: int, height_px: int) -> Intrinsics:
+    """``k`` for the same camera recording at another resolution (pixels scale with the image)."""
+    sx, sy = width_px / k.width_px, height_px / k.height_px
+    return Intrinsics(k.fx * sx, k.fy * sy, k.cx * sx, k.cy * sy, width_px, height_px, k.source)
 
 
 def load_intrinsics_file(path: str | Path, width_px: int, height_px: int) -> Intrinsics:
@@ -160,13 +175,20 @@ def resolve_intrinsics(
     width_px: int,
     height_px: int,
     metadata: dict[str, str],
-    given: str | None = None,
+    given: Intrinsics | PinholeSpec | None = None,
     file: str | Path | None = None,
     hfov_deg: float | None = None,
 ) -> Intrinsics:
-    """Pick intrinsics in order: given on the command line, file, video metadata, FOV prior."""
-    if given:
-        return parse_intrinsics(given, width_px, height_px)
+    """Pick intrinsics in order: given, file, video metadata, FOV prior.
+
+    ``given`` is an :class:`Intrinsics` (rescaled when calibrated at another image size)
+    or ``(fx, fy, cx, cy)`` in pixels of this video.
+    """
+    if isinstance(given, Intrinsics):
+        k = rescaled(given, width_px, height_px)
+        return Intrinsics(k.fx, k.fy, k.cx, k.cy, width_px, height_px, "given")
+    if given is not None:
+        return Intrinsics(*given, width_px, height_px, "given")
     if file:
         return load_intrinsics_file(file, width_px, height_px)
     if hfov_deg is None:

@@ -112,7 +112,7 @@ class VideoWriter:
         self._stream.width = width
         self._stream.height = height
         self._stream.pix_fmt = "yuv420p"
-        options = {"preset": preset}
+        options: dict[str, object] = {"preset": preset}
         if bitrate:
             self._stream.bit_rate = bitrate
         else:
@@ -145,7 +145,7 @@ class VideoWriter:
     def __enter__(self) -> VideoWriter:
         return self
 
-    def __exit__(self, exc_type, exc, tb) -> None:  # type: ignore[no-untyped-def]
+    def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
             self.close()
         else:

@@ -28,7 +28,7 @@ class VideoError(SkytraceError):
     """A video that cannot be opened or decoded."""
 
 
-def open_container(path: str | os.PathLike[str]):  # type: ignore[no-untyped-def]
+def open_container(path: str | os.PathLike[str]):
     import av
 
     p = Path(path)
@@ -40,9 +40,9 @@ def open_container(path: str | os.PathLike[str]):  # type: ignore[no-untyped-def
         raise VideoError(f"{p}: file is empty")
     try:
         container = av.open(str(p), metadata_errors="ignore")
-    except av.error.InvalidDataError as exc:  # type: ignore[attr-defined]
+    except av.error.InvalidDataError as exc:
         raise VideoError(f"{p}: not a readable video ({exc.strerror or exc})") from None
-    except av.error.FFmpegError as exc:  # type: ignore[attr-defined]
+    except av.error.FFmpegError as exc:
         raise VideoError(f"{p}: cannot open ({exc})") from None
     if not container.streams.video:
         container.close()
@@ -50,7 +50,7 @@ def open_container(path: str | os.PathLike[str]):  # type: ignore[no-untyped-def
     return container
 
 
-def rotation_of(stream, first_frame=None) -> int:  # type: ignore[no-untyped-def]
+def rotation_of(stream, first_frame=None) -> int:
     """Display rotation in degrees (0, 90, 180, 270), counter-clockwise as FFmpeg reports it."""
     rot = 0.0
     if first_frame is not None and getattr(first_frame, "rotation", None) is not None:
@@ -77,7 +77,7 @@ def probe(path: str | os.PathLike[str]) -> VideoInfo:
         first = None
         try:
             first = next(container.decode(stream))
-        except (StopIteration, av.error.FFmpegError):  # type: ignore[attr-defined]
+        except (StopIteration, av.error.FFmpegError):
             pass
         if first is None:
             raise VideoError(f"{path}: no decodable video frame")
@@ -130,7 +130,7 @@ def iter_frames(
                 frame = next(decoder)
             except StopIteration:
                 break
-            except av.error.FFmpegError as exc:  # type: ignore[attr-defined]
+            except av.error.FFmpegError as exc:
                 if index < 0:
                     raise VideoError(f"{path}: cannot decode ({exc})") from None
                 log.warning("%s: decoding stopped after frame %d: %s", path, index, exc)

@@ -60,8 +60,11 @@ def fuse_frame(dets: Detections, config: FusionConfig = FusionConfig()) -> Fused
         if len(unique) < config.min_support:
             continue
         # Most confident box of each expert in this cluster (first on ties).
-        chosen = [idx[experts == e][np.argmax(dets.confidence[idx[experts == e]])] for e in unique]
-        chosen = np.sort(np.asarray(chosen))
+        chosen = np.sort(
+            np.asarray(
+                [idx[experts == e][np.argmax(dets.confidence[idx[experts == e]])] for e in unique]
+            )
+        )
         score = float(dets.confidence[chosen].mean())
         key = (score, len(unique), -int(chosen[0]))
         if best is None or key > best:

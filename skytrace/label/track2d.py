@@ -79,7 +79,9 @@ def detect_and_fuse(
     finally:
         slot.frame = None
         for s in streams:
-            s.close()
+            close = getattr(s, "close", None)  # a generator-based expert: let it clean up now
+            if close is not None:
+                close()
     return fused, counts
 
 

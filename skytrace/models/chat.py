@@ -18,9 +18,12 @@ import logging
 import os
 import re
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol, cast
 
 from skytrace.types import SkytraceError
+
+if TYPE_CHECKING:
+    from openai.types.chat import ChatCompletionMessageParam
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +96,7 @@ class OpenAIChat:
         try:
             reply = self._client.chat.completions.create(
                 model=self.config.model,
-                messages=messages,  # type: ignore[arg-type]
+                messages=cast("list[ChatCompletionMessageParam]", messages),
                 temperature=self.config.temperature,
                 response_format={"type": "json_object"},
             )

@@ -261,7 +261,7 @@ def fetch_step(ctx: StepContext, video: VideoRow) -> None:
     try:
         source = ctx.sources.get(video.source)
         if video.path and Path(video.path).exists() and video.source == "folder":
-            local, prov = Path(video.path), {}
+            local, prov = Path(video.path), dict[str, Any]()
         elif source is not None:
             local, prov = source.fetch(
                 video.path or video.url or "", video.id, paths.videos, paths.tmp
@@ -427,6 +427,7 @@ def label_step(ctx: StepContext, video: VideoRow) -> None:
 
     label_cfg = cfg.label_config or LabelConfig()
     for clip in catalog.clips(video.id, state="cut"):
+        assert clip.path is not None  # cut_step records the file with the "cut" state
         out = paths.labels / Path(clip.path).stem
         try:
             result = label_video(clip.path, label_cfg)

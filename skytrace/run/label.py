@@ -13,8 +13,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from skytrace.experts import DEFAULT_EXPERTS
 from skytrace.experts.base import build_experts
-from skytrace.geometry.camera import resolve_intrinsics
+from skytrace.geometry.camera import PinholeSpec, resolve_intrinsics
 from skytrace.io.video import iter_frames, probe
 from skytrace.label import drones
 from skytrace.label.fusion import FusionConfig
@@ -22,11 +23,9 @@ from skytrace.label.spline import SplineConfig
 from skytrace.label.track2d import Progress, detect_and_fuse, track_from_fused
 from skytrace.refine.config import RefineConfig
 from skytrace.refine.ekf import refine
-from skytrace.types import ClipLabel, LabelResult
+from skytrace.types import ClipLabel, Intrinsics, LabelResult
 
 log = logging.getLogger(__name__)
-
-DEFAULT_EXPERTS = ("motion", "sky-contrast", "tracker")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -36,7 +35,8 @@ class LabelConfig:
     spline: SplineConfig = field(default_factory=SplineConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     drone_class: str | None = None  # None: the generic prior until a classifier is configured
-    intrinsics: str | None = None  # "fx,fy,cx,cy" in pixels
+    # Camera intrinsics, first of: these, a JSON file, the video's metadata, the FOV prior.
+    intrinsics: Intrinsics | PinholeSpec | None = None  # (fx, fy, cx, cy) in the video's pixels
     intrinsics_file: str | None = None
     hfov_deg: float | None = None  # forces the FOV prior when set
 

@@ -2,7 +2,7 @@
 
 One module per job: :mod:`.scene` (config, camera, trajectory), :mod:`.mesh`, :mod:`.sky`
 (sky, drone drawing, distractors), :mod:`.truth` (ground truth, MMAUD export) and
-:mod:`.render` (the frame loop).
+:mod:`.renderer` (the frame loop).
 
 A drone mesh built from the catalog's dimensions (body, arms, motors,
 semi-transparent rotor discs, landing gear where the type has one) flies a
@@ -17,10 +17,28 @@ Ground truth per frame: position and velocity in both frames, the tight
 pixel box of the rendered drone (coverage ≥ 10 %), and visibility.
 """
 
-from skytrace.eval.synth.mesh import drone_mesh
-from skytrace.eval.synth.render import render
-from skytrace.eval.synth.scene import SceneConfig, camera_path, camera_rotation
-from skytrace.eval.synth.truth import GroundTruth, load_truth, save_mmaud, sidecar, truth_path
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # the same names, eagerly, for type checkers
+    from skytrace.eval.synth.mesh import drone_mesh
+    from skytrace.eval.synth.renderer import render
+    from skytrace.eval.synth.scene import SceneConfig, camera_path, camera_rotation
+    from skytrace.eval.synth.truth import GroundTruth, load_truth, save_mmaud, sidecar, truth_path
+
+# Names load on first use (PEP 562), so ``SceneConfig`` (the CLI's help texts) costs no OpenCV.
+_HOMES = {
+    "GroundTruth": "truth",
+    "SceneConfig": "scene",
+    "camera_path": "scene",
+    "camera_rotation": "scene",
+    "drone_mesh": "mesh",
+    "load_truth": "truth",
+    "render": "renderer",
+    "save_mmaud": "truth",
+    "sidecar": "truth",
+    "truth_path": "truth",
+}
 
 __all__ = [
     "GroundTruth",
@@ -34,3 +52,9 @@ __all__ = [
     "sidecar",
     "truth_path",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _HOMES:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_HOMES[name]}"), name)

@@ -126,7 +126,7 @@ def trajectory(
     while times[-1] < cfg.duration_s:
         nxt = in_view_point()
         speed = rng.uniform(0.35, 1.0) * cfg.max_speed_mps
-        dt = max(np.linalg.norm(nxt - pts[-1]) / speed, 1.0)
+        dt = max(float(np.linalg.norm(nxt - pts[-1])) / speed, 1.0)
         if rng.random() < cfg.hover_probability:
             pts.append(pts[-1] + rng.normal(0, 0.05, 3))
             times.append(times[-1] + rng.uniform(1.0, 2.0))

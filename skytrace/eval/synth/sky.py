@@ -43,7 +43,7 @@ class SkyRenderer:
             else noise * 0
         )
         self.cloud_alpha = cv2.GaussianBlur(cover, (0, 0), 3.0)
-        self._cloud_minus_base = np.float32([235, 238, 242]) - self.base
+        self._cloud_minus_base = np.array([235, 238, 242], np.float32) - self.base
         self.sun = np.array([0.3, -0.4, 0.87])  # light from above, in world coordinates
         self.panorama: _Panorama | None = None
         if cfg.camera_motion != "static" or cfg.horizon:
@@ -58,7 +58,7 @@ class SkyRenderer:
     def sky(self, t_s: float) -> np.ndarray:
         cfg = self.cfg
         shift = cfg.cloud_drift_px_s * t_s
-        m = np.float32([[1, 0, -shift - 32], [0, 1, -32]])
+        m = np.array([[1, 0, -shift - 32], [0, 1, -32]], np.float32)
         alpha = cv2.warpAffine(
             self.cloud_alpha, m, (cfg.width_px, cfg.height_px), flags=cv2.INTER_LINEAR
         )
@@ -295,8 +295,8 @@ class _Panorama:
             bh = int(math.radians(rng.uniform(0.5, 5.0)) * self.fy)
             if rng.random() < 0.6:
                 shade = rng.uniform(90, 170)
-                g[max(r0 - bh, 0) : r0 + 1, x : x + bw, :3] = np.float32(
-                    [shade, shade * 0.97, shade * 0.93]
+                g[max(r0 - bh, 0) : r0 + 1, x : x + bw, :3] = np.array(
+                    [shade, shade * 0.97, shade * 0.93], np.float32
                 )
                 g[max(r0 - bh, 0) : r0 + 1, x : x + bw, 3] = 1.0
             x += bw + int(rng.uniform(0.0, 0.04) * self.fx)
@@ -304,9 +304,9 @@ class _Panorama:
             cx = int(rng.uniform(0, w))
             rx = int(math.radians(rng.uniform(0.4, 1.5)) * self.fx)
             ry = int(rx * rng.uniform(1.0, 1.8))
-            colour = tuple(float(c) for c in np.float32([40, 70, 35]) * rng.uniform(0.7, 1.2)) + (
-                1.0,
-            )
+            colour = tuple(
+                float(c) for c in np.array([40, 70, 35], np.float32) * rng.uniform(0.7, 1.2)
+            ) + (1.0,)
             cv2.ellipse(g, (cx, r0 - ry // 2), (rx, ry), 0, 0, 360, colour, -1)
 
     def view(self, t_s: float, camera_deg: np.ndarray) -> np.ndarray:
@@ -318,8 +318,9 @@ class _Panorama:
         col = self.col0 + self.fx * yaw
         row = self.row0 - self.fy * pitch
         # Image pixel (u, v) -> panorama (col, row): rotate the offset from the centre by the roll.
-        m = np.float32(
-            [[c, -s, col - c * self.cx + s * self.cy], [s, c, row - s * self.cx - c * self.cy]]
+        m = np.array(
+            [[c, -s, col - c * self.cx + s * self.cy], [s, c, row - s * self.cx - c * self.cy]],
+            np.float32,
         )
         size = (cfg.width_px, cfg.height_px)
         flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
@@ -329,7 +330,7 @@ class _Panorama:
         alpha = cv2.warpAffine(
             self.cloud_alpha, mc, size, flags=flags, borderMode=cv2.BORDER_REFLECT
         )
-        cloud = np.float32([235, 238, 242])
+        cloud = np.array([235, 238, 242], np.float32)
         image = sky + (cloud - sky) * alpha[..., None]
         if cfg.horizon:
             fg = cv2.warpAffine(

@@ -96,7 +96,8 @@ def render(path: str | Path, cfg: SceneConfig = SceneConfig()) -> GroundTruth:
             if box is not None:
                 boxes[i], visible[i] = box, True
             image = effects.apply(image, t[i])
-            cv2.randn(noise, 0.0, cfg.noise_sigma)
+            # OpenCV's stubs want arrays for mean and stddev; scalars are documented and work.
+            cv2.randn(noise, 0.0, cfg.noise_sigma)  # type: ignore[call-overload]
             image = cv2.add(image, cv2.merge([noise] * 3))
             writer.write(cv2.convertScaleAbs(image))  # rounds and saturates to uint8
     if moving is None:

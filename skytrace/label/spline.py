@@ -1,7 +1,7 @@
 """Least-squares cubic B-spline smoothing of a 2D track (paper Sec. IV-A: θ = 3, η = 5).
 
-The basis is scipy's design matrix; the fit is ours (a ridge keeps it solvable over
-bridged gaps), so tests cross-check it against ``scipy.interpolate.make_lsq_spline``.
+The basis is built here (Cox–de Boor) rather than taken from scipy so the
+fit can be cross-checked against ``scipy.interpolate.make_lsq_spline``.
 """
 
 from __future__ import annotations
@@ -27,15 +27,22 @@ def clamped_knots(x0: float, x1: float, spacing: float, degree: int) -> np.ndarr
 
 
 def bspline_basis(x: np.ndarray, knots: np.ndarray, degree: int) -> np.ndarray:
-    """(len(x), n_coef) B-spline basis matrix; right end included in the last span.
-
-    scipy's design matrix: it agrees with a Cox–de Boor recursion to 3e-16 and builds a
-    420-frame basis 5x faster (0.25 ms against 1.25 ms, measured here).
-    """
-    from scipy.interpolate import BSpline
-
+    """(len(x), n_coef) B-spline basis matrix; right end included in the last span."""
     x = np.asarray(x, dtype=np.float64)
-    return np.asarray(BSpline.design_matrix(x, np.asarray(knots, np.float64), degree).toarray())
+    t = np.asarray(knots, dtype=np.float64)
+    n_coef = len(t) - degree - 1
+    # Degree 0: indicator of the span [t_i, t_{i+1}); the last non-empty span is closed.
+    b = ((x[:, None] >= t[None, :-1]) & (x[:, None] < t[None, 1:])).astype(np.float64)
+    last = np.flatnonzero(t[:-1] < t[1:])[-1]
+    b[x >= t[-1], last] = 1.0
+    for k in range(1, degree + 1):
+        left_den = t[k:-1] - t[: -k - 1]
+        right_den = t[k + 1 :] - t[1:-k]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            left = np.where(left_den > 0, (x[:, None] - t[None, : -k - 1]) / left_den, 0.0)
+            right = np.where(right_den > 0, (t[None, k + 1 :] - x[:, None]) / right_den, 0.0)
+        b = left * b[:, :-1] + right * b[:, 1:]
+    return b[:, :n_coef]
 
 
 def fit_lsq_spline(

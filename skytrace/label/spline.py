@@ -1,7 +1,12 @@
 """Least-squares cubic B-spline smoothing of a 2D track (paper Sec. IV-A: θ = 3, η = 5).
 
-The basis is built here (Cox–de Boor) rather than taken from scipy so the
-fit can be cross-checked against ``scipy.interpolate.make_lsq_spline``.
+The basis is built here (Cox–de Boor) rather than taken from scipy, and the fit is
+cross-checked against ``scipy.interpolate.make_lsq_spline``. Measured reason for not
+using ``scipy.interpolate.BSpline.design_matrix`` (5x faster, 0.25 vs 1.25 ms for 420
+frames): it differs from this basis by up to 3.3e-16, and the refinement amplifies that
+to 1.7 cm of depth on the real clip IR_DRONE_001 (the filter uses the same frames, so no
+gating flip; the difference starts at frame 123). Labels should not move with a
+library's rounding until that sensitivity is understood.
 """
 
 from __future__ import annotations

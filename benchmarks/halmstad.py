@@ -10,7 +10,15 @@ import json
 from dataclasses import asdict
 from pathlib import Path
 
-from skytrace.eval.halmstad import overall, read_clips, score_clip, static_drone_clips
+from skytrace.eval.halmstad import (
+    classification_summary,
+    format_classification,
+    overall,
+    read_clips,
+    score_clip,
+    static_drone_clips,
+)
+from skytrace.label.classify import ClassifyConfig
 from skytrace.run.label import LabelConfig
 
 
@@ -19,16 +27,26 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--root", type=Path, default=here.parent / "shared" / "data" / "halmstad")
     ap.add_argument("--json", type=Path)
+    ap.add_argument(
+        "--no-classifier", action="store_true", help="label without the crop classifier (before)"
+    )
     args = ap.parse_args()
     rows = read_clips(args.root)
-    scores = [score_clip(args.root, r, LabelConfig()) for r in rows]
+    config = (
+        LabelConfig(classify=ClassifyConfig(classifier=None))
+        if args.no_classifier
+        else LabelConfig()
+    )
+    scores = [score_clip(args.root, r, config) for r in rows]
     print(
-        f"{'clip':18s} {'class':10s} {'bin':8s} {'in-box':>7s} {'med px':>7s} {'false':>6s} {'boxes':>6s} {'fps':>6s} {'Z med':>6s}"
+        f"{'clip':18s} {'class':10s} {'bin':8s} {'in-box':>7s} {'med px':>7s} {'false':>6s} "
+        f"{'boxes':>6s} {'fps':>6s} {'Z med':>6s} {'voted':>10s} {'type':>14s}"
     )
     for s in scores:
         print(
             f"{s.clip:18s} {s.cls:10s} {s.distance_bin:8s} {s.center_in_box:7.3f} {s.median_center_error_px:7.1f} "
-            f"{s.false_box_rate:6.3f} {s.fused_frames / s.frames:6.0%} {s.fps:6.1f} {s.median_depth_m:6.1f}"
+            f"{s.false_box_rate:6.3f} {s.fused_frames / s.frames:6.0%} {s.fps:6.1f} {s.median_depth_m:6.1f} "
+            f"{s.category + (' (dropped)' if s.dropped else ''):>10s} {s.voted_class or '-':>14s}"
         )
     static = [s for s in scores if s.clip in {r["clip"] for r in static_drone_clips(rows)}]
     tot = overall(static)
@@ -36,10 +54,17 @@ def main() -> None:
         f"static drone clips ({len(static)}): centre in box {tot['center_in_box']:.3f} (goal >= 0.9), "
         f"median centre error {tot['median_center_error_px']:.1f} px, false boxes {tot['false_box_rate']:.3f} (goal <= 0.05)"
     )
+    summary = classification_summary(scores, rows)
+    print("\n".join(format_classification(summary)))
     if args.json:
         args.json.write_text(
             json.dumps(
-                {"clips": [asdict(s) for s in scores], "static_drone_overall": tot}, indent=2
+                {
+                    "clips": [asdict(s) for s in scores],
+                    "static_drone_overall": tot,
+                    "classification": summary,
+                },
+                indent=2,
             )
         )
 

@@ -18,7 +18,9 @@ from skytrace.acquire.sources import DownloadLimits, DownloadPolicy
 from skytrace.eval.synth.scene import SceneConfig
 from skytrace.experts import DEFAULT_EXPERTS
 from skytrace.geometry.camera import DEFAULT_HFOV_DEG
+from skytrace.label.classify import ClassifyConfig
 from skytrace.models.chat import ChatConfig
+from skytrace.models.train_patch import TrainConfig
 from skytrace.refine.config import ObservationName, RefineConfig, RefineName
 from skytrace.run.acquire import AcquireConfig
 from skytrace.types import SkytraceError
@@ -87,6 +89,16 @@ def label(
         "--experts",
         help=_with_default("Comma-separated expert names", ",".join(DEFAULT_EXPERTS)),
     ),
+    classifier: str | None = typer.Option(
+        None,
+        "--classifier",
+        help=_help("Crop classifier: patch | none", ClassifyConfig, "classifier"),
+    ),
+    classify_hz: float | None = typer.Option(
+        None,
+        "--classify-hz",
+        help=_help("Crops classified per second (paper: 0.1)", ClassifyConfig, "sample_hz"),
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Label one video: per-frame box and 3D trajectory (trajectory.csv/.parquet, label.json)."""
@@ -107,8 +119,14 @@ def label(
     refine = RefineConfig(
         **_given(method=refine_method, observation=observation, camera_pitch_deg=camera_pitch)
     )
+    classify = ClassifyConfig(**_given(sample_hz=classify_hz))
+    if classifier is not None:
+        classify = dataclasses.replace(
+            classify, classifier=None if classifier == "none" else classifier
+        )
     cfg = LabelConfig(
         **_given(experts=None if experts is None else _names(experts)),
+        classify=classify,
         drone_class=drone_class,
         intrinsics=given,
         intrinsics_file=file,
@@ -123,7 +141,10 @@ def label(
         typer.echo(
             f"{video.name}: {n} frames, box in {found} ({found / max(n, 1):.0%}), "
             f"{n / max(result.seconds['total'], 1e-9):.1f} frames/s; intrinsics from "
-            f"{result.intrinsics.source}, class {result.label.drone_class} ({result.label.source})"
+            f"{result.intrinsics.source}, {result.label.category} "
+            f"({result.label.category_confidence:.2f}), class {result.label.drone_class} "
+            f"({result.label.source})"
+            + (f"; dropped: {result.label.dropped}" if result.label.dropped else "")
         )
         for p in paths.values():
             typer.echo(f"  wrote {p}")
@@ -511,6 +532,67 @@ def bench(
         write_json(json_path, json.loads(json.dumps(doc, default=float)))
         if not quiet:
             typer.echo(f"wrote {json_path}")
+
+
+train_app = typer.Typer(no_args_is_help=True, help="Train skytrace's own learned parts.")
+app.add_typer(train_app, name="train")
+
+
+@train_app.command("classifier")
+def train_classifier(
+    data: Path = typer.Option(..., "--data", help="Training clips in the Halmstad layout."),
+    out: Path = typer.Option(..., "--out", help="Folder for the ONNX model, metadata, card."),
+    report_on: Path | None = typer.Option(
+        None, "--report-on", help="Held-out clips (Halmstad layout) the model card reports on."
+    ),
+    seed: int | None = typer.Option(None, "--seed"),
+    epochs: int | None = typer.Option(None, "--epochs"),
+    max_clips: int | None = typer.Option(None, "--max-clips", help="Use the first N clips."),
+    renders: int | None = typer.Option(
+        None,
+        "--renders-per-type",
+        help=_help("Rendered clips per catalog type", TrainConfig, "renders_per_type"),
+    ),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
+    """Train the patch crop classifier (drone, bird, airplane, helicopter, clutter; drone type)."""
+    import tempfile
+
+    from skytrace.label.classify import ClassifyConfig
+    from skytrace.models import train_patch as tp
+    from skytrace.models.patch import PatchClassifier
+
+    cfg = tp.TrainConfig(
+        **_given(seed=seed, epochs=epochs, max_clips=max_clips, renders_per_type=renders)
+    )
+    types = tuple(dict.fromkeys((*tp.halmstad_types().values(), *cfg.render_types)))
+    with _progress(quiet, "crops") as bar:
+        crops = tp.build_crops(data, cfg, types, (lambda w, d, n: bar(d, n, w)) if bar else None)
+    if cfg.renders_per_type:
+        with tempfile.TemporaryDirectory() as work, _progress(quiet, "renders") as bar:
+            rendered = tp.render_crops(
+                cfg, types, Path(work), (lambda w, d, n: bar(d, n, w)) if bar else None
+            )
+        crops = tp.concat([crops, rendered])
+    with _progress(quiet, "training") as bar:
+        report = tp.train(crops, types, cfg, out, (lambda w, d, n: bar(d, n, w)) if bar else None)
+    typer.echo(
+        f"{len(crops)} crops from {report.train_clips + report.val_clips} clips; best epoch "
+        f"{report.best_epoch}, validation balanced accuracy {report.val_balanced_accuracy:.3f} "
+        f"({report.seconds:.0f} s)"
+    )
+    dev = (
+        tp.evaluate_clips(report_on, PatchClassifier(str(out)), ClassifyConfig())
+        if report_on
+        else None
+    )
+    if dev is not None:
+        typer.echo(
+            f"{report_on}: clip category accuracy {dev['category_accuracy']:.3f}, negatives "
+            f"voted drone {dev['negatives_called_drone']}/{dev['negatives']}, type accuracy "
+            f"{dev['type_accuracy']:.3f}"
+        )
+    typer.echo(f"wrote {tp.write_model_card(out, data, report, dev, report_on)}")
 
 
 @app.command()

@@ -21,6 +21,10 @@ _BUILTIN: dict[str, dict[str, str]] = {
         "sky-contrast": "skytrace.experts.sky_contrast:SkyContrastExpert",
         "tracker": "skytrace.experts.tracker:CorrelationTrackerExpert",
     },
+    "classifiers": {
+        "patch": "skytrace.models.patch:PatchClassifier",
+        "clip": "skytrace.models.clip:ClipCropClassifier",
+    },
     "scorers": {
         "offline": "skytrace.acquire.offline_scorer:OfflineScorer",
         "clip": "skytrace.models.clip:HFClipScorer",

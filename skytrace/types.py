@@ -291,12 +291,25 @@ class Track3D:
 
 @dataclass(frozen=True)
 class ClipLabel:
-    """The drone type given to a clip and where it came from."""
+    """What a clip shows, and where each part of that came from.
+
+    ``category`` is drone, bird, airplane, helicopter, clutter or uncertain (the crop
+    vote); ``drone_class`` the catalog slug that sets the size prior (``generic`` for a
+    drone of unknown type); ``votes`` the tally of categories over the sampled crops and
+    ``samples`` every vote as (frame, t_s, category, confidence, drone type).
+    ``dropped`` says why the track was removed (it voted non-drone), else None.
+    """
 
     drone_class: str
     confidence: float
     source: Literal["given", "classifier", "prior"]
     votes: dict[str, int] = field(default_factory=dict)
+    category: str = "uncertain"
+    category_confidence: float = 0.0
+    classifier: str | None = None
+    samples: tuple[tuple[int, float, str, float, str], ...] = ()
+    dropped: str | None = None
+    voted_class: str | None = None  # the classifier's type vote, even where one was given
 
 
 @dataclass(frozen=True)

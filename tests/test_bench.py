@@ -64,7 +64,12 @@ def test_quick_bench_json_has_every_table_i_column(quick):
     for entry in doc["methods"].values():
         for scope in [entry["overall"], *entry["per_type"].values()]:
             assert all(c in scope for c in TABLE_I_COLUMNS)
-        assert entry["overall"]["accuracy"] == "n/a"  # no classifier: never a made-up number
+        # Accuracy: the share of 30-frame pieces whose crop vote names the true type.
+        seqs = entry["per_sequence"].values()
+        chunks = sum(q["chunks"] for q in seqs)
+        assert chunks == sum(-(-len_ // 30) for len_ in (q["frames"] for q in seqs))
+        acc = entry["overall"]["accuracy"]
+        assert 0.0 <= acc <= 1.0 and acc == sum(q["chunks_correct"] for q in seqs) / chunks
         assert entry["overall"]["frames_scored"] > 0
     default = doc["methods"]["skytrace (box model + RTS)"]["overall"]
     assert (

@@ -18,6 +18,7 @@ import numpy as np
 from scipy.special import expit as _expit
 
 from skytrace.geometry.camera import DEFAULT_HFOV_DEG
+from skytrace.label.classify import CATEGORIES, make_classifier
 from skytrace.types import Burst, Detections, FrameScore
 
 
@@ -54,6 +55,9 @@ class OfflineScorerConfig:
     )
     large_min_px: float = 40.0
     max_blobs: int = 60  # per cue: cloud edges must not crowd the drone out
+    # The crop classifier (a "classifiers" name; None: off) must see a drone where the cues
+    # agree, so birds, airplanes and helicopters do not make a video "drone visible".
+    classifier: str | None = "patch"
 
 
 @dataclass
@@ -89,6 +93,7 @@ class OfflineScorer:
         history: list[tuple[float, np.ndarray, np.ndarray]] = []  # (t, full grey, small float grey)
         track: tuple[float, np.ndarray, float] | None = None  # (last agreement t, box, last seen t)
         fx_small = cfg.analysis_width_px / (2 * math.tan(math.radians(cfg.hfov_deg) / 2))
+        classifier = make_classifier(cfg.classifier) if cfg.classifier else None
         for burst in bursts:
             frame = burst.frames[-1]
             gray = as_gray(frame.image)
@@ -125,6 +130,14 @@ class OfflineScorer:
             agreed = _agreement(sky_dets, motion_dets, gray, cfg)
             fired = [len(sky_dets) > 0, motion_dets is not None and len(motion_dets) > 0]
             p_drone = _visibility(agreed is not None, agreed[0] if agreed else 0.0, fired)
+            crop_p_drone = float("nan")
+            if agreed is not None and classifier is not None:
+                cat_p, _ = classifier.predict(classifier.crop(gray, agreed[1])[None])
+                crop_p_drone = float(cat_p[0, CATEGORIES.index("drone")])
+                if CATEGORIES[int(np.argmax(cat_p[0]))] != "drone":
+                    # Both cues agree on something that does not look like a drone: a bird,
+                    # an airplane, a helicopter or clutter. That is "no drone", not ambiguous.
+                    agreed, track, p_drone = None, None, 0.1
             if agreed is not None:
                 track = (burst.t_s, agreed[1], burst.t_s)
             elif track is not None and burst.t_s - track[0] <= cfg.continuation_s:
@@ -152,6 +165,7 @@ class OfflineScorer:
                 extra={
                     "camera_deg_s": speed,
                     "agreed": float(agreed is not None),
+                    "crop_p_drone": crop_p_drone,
                     "box_size_px": float(
                         max(agreed[1][2] - agreed[1][0], agreed[1][3] - agreed[1][1])
                     )

@@ -13,6 +13,7 @@ Difficulty sets range, speed, field of view, tilt, clutter and distractors.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from collections.abc import Callable, Sequence
@@ -27,6 +28,15 @@ from skytrace.eval.metrics import center_in_box, trajectory_errors
 from skytrace.eval.synth import GroundTruth, SceneConfig, load_truth, render, save_mmaud
 from skytrace.geometry.camera import from_hfov
 from skytrace.label import drones
+from skytrace.label.classify import (
+    CATEGORIES,
+    ClassifyConfig,
+    CropPrediction,
+    CropSampler,
+    drone_preference,
+    make_classifier,
+    verdict,
+)
 from skytrace.label.fusion import FusionConfig, fuse_frame
 from skytrace.refine.config import RefineConfig
 from skytrace.refine.ekf import refine
@@ -158,14 +168,22 @@ class SequenceRun:
     seq: BenchSequence
     truth: GroundTruth
     raw: list[Detections]  # per frame, all experts
-    fused: list[FusedBox]
+    fused: list[FusedBox]  # the paper's fusion (highest mean confidence)
     fps: float
     detect_s: float
+    ranked: list[FusedBox]  # fusion with competing clusters weighed by the crops' p(drone)
+    predictions: list[CropPrediction]  # the classifier on every ranked fused box
+    drone_types: tuple[str, ...]  # the classifier's type order
 
 
 def _cache_key(seq: BenchSequence, experts: Sequence[str]) -> str:
+    from skytrace.models.patch import WEIGHTS, weights_dir
+
+    onnx = weights_dir() / WEIGHTS
+    classifier = hashlib.sha256(onnx.read_bytes()).hexdigest()[:16] if onnx.exists() else None
     return json.dumps(
-        {"scene": asdict(seq.scene), "experts": list(experts), "v": 1}, sort_keys=True
+        {"scene": asdict(seq.scene), "experts": list(experts), "classifier": classifier, "v": 2},
+        sort_keys=True,
     )
 
 
@@ -185,11 +203,20 @@ def run_sequence(seq: BenchSequence, work: Path, experts: Sequence[str]) -> Path
     truth = render(video, seq.scene)
     save_mmaud(truth, work / f"{seq.name}.mmaud")
     raw: list[Detections] = []
+    classifier = make_classifier("patch")
+    every_frame = CropSampler(classifier, sample_hz=1e6)  # a crop of every fused box
     t0 = time.perf_counter()
     fused, _ = detect_and_fuse(
-        iter_frames(video, "gray"), build_experts(experts), FusionConfig(), record=raw
+        iter_frames(video, "gray"),
+        build_experts(experts),
+        FusionConfig(),
+        record=raw,
+        on_fused=every_frame,
+        prefer=drone_preference(classifier),
     )
     detect_s = time.perf_counter() - t0
+    preds = every_frame.predictions()
+    n_types = len(classifier.drone_types)
     names = sorted(set(experts))
     frame = np.repeat(np.arange(len(raw)), [len(d) for d in raw]).astype(np.int32)
     np.savez_compressed(
@@ -202,6 +229,15 @@ def run_sequence(seq: BenchSequence, work: Path, experts: Sequence[str]) -> Path
         n_frames=len(raw),
         detect_s=detect_s,
         t_s=np.array([f.t_s for f in fused]),
+        ranked_xyxy=np.array([f.xyxy_px for f in fused], np.float64).reshape(-1, 4),
+        ranked_conf=np.array([f.confidence for f in fused], np.float64),
+        ranked_support=np.array([f.support for f in fused], np.int64),
+        cls_frame=np.array([p.frame_index for p in preds], np.int64),
+        cls_category=np.array([p.category_p for p in preds], np.float32).reshape(
+            -1, len(CATEGORIES)
+        ),
+        cls_type=np.array([p.type_p for p in preds], np.float32).reshape(-1, n_types),
+        cls_types=np.array(classifier.drone_types),
     )
     stamp.write_text(key)
     return cache
@@ -228,8 +264,24 @@ def load_run(seq: BenchSequence, work: Path) -> SequenceRun:
     ]
     fused = [_fuse(d, FusionConfig()) for d in raw]
     detect_s = float(z["detect_s"])
+    ranked = [
+        FusedBox(i, float(t_s[i]), z["ranked_xyxy"][i], float(z["ranked_conf"][i]), int(s))
+        for i, s in enumerate(z["ranked_support"])
+    ]
+    preds = [
+        CropPrediction(int(f), float(t_s[int(f)]), c, k)
+        for f, c, k in zip(z["cls_frame"], z["cls_category"], z["cls_type"], strict=True)
+    ]
     return SequenceRun(
-        seq, load_truth(work / f"{seq.name}.mp4"), raw, fused, n / max(detect_s, 1e-9), detect_s
+        seq,
+        load_truth(work / f"{seq.name}.mp4"),
+        raw,
+        fused,
+        n / max(detect_s, 1e-9),
+        detect_s,
+        ranked,
+        preds,
+        tuple(str(t) for t in z["cls_types"]),
     )
 
 
@@ -275,6 +327,8 @@ class Method:
     experts: tuple[str, ...] | None = None  # None: all; a subset re-fuses the cached detections
     intrinsics: str = "given"  # given | fov-prior (65°)
     oracle: str | None = None  # None | "boxes" | "centres" | "sizes": truth replaces that part
+    rank_clusters: bool = False  # fusion weighs competing clusters by the crops' p(drone)
+    size_prior: str = "truth"  # truth | classifier (the type the crop vote chose)
 
 
 TABLE_I_METHODS = (
@@ -284,6 +338,9 @@ TABLE_I_METHODS = (
     Method(
         name="raw depth cue (h, no filter)", refine=RefineConfig(method="none", observation="paper")
     ),
+    Method(
+        name="skytrace + classifier (no type given)", rank_clusters=True, size_prior="classifier"
+    ),
 )
 
 
@@ -291,7 +348,7 @@ def _track2d(run: SequenceRun, method: Method):
     from skytrace.label.spline import SplineConfig
     from skytrace.label.track2d import track_from_fused
 
-    fused = run.fused
+    fused = run.ranked if method.rank_clusters else run.fused
     if method.experts is not None:
         cfg = FusionConfig(min_support=min(2, len(method.experts)))
         fused = [_fuse(d, cfg, method.experts) for d in run.raw]
@@ -336,7 +393,8 @@ def score_method(run: SequenceRun, method: Method) -> dict[str, Any]:
     t0 = time.perf_counter()
     track = _track2d(run, method)
     cfg = replace(method.refine, camera_pitch_deg=run.truth.camera_pitch_deg)
-    t3 = refine(track, _intrinsics(run, method), run.seq.drone, run.seq.scene.fps, cfg)
+    slug = run.seq.drone if method.size_prior == "truth" else voted_type(run)
+    t3 = refine(track, _intrinsics(run, method), slug, run.seq.scene.fps, cfg)
     traj_s = time.perf_counter() - t0
     err = trajectory_errors(t3.position_m, run.truth.position_cam_m)
     vis = run.truth.visible
@@ -353,7 +411,33 @@ def score_method(run: SequenceRun, method: Method) -> dict[str, Any]:
         "z_cue": t3.raw_depth_m,
         "h_est": np.where(track.measured, track.xyxy_px[:, 3] - track.xyxy_px[:, 1], np.nan),
         "on_target": on,
+        "chunks": len(chunk_hits(run)),
+        "chunks_correct": int(sum(chunk_hits(run))),
     }
+
+
+def voted_type(run: SequenceRun) -> str:
+    """The drone type the labeller's vote picks from crops at its sample rate (or generic)."""
+    cfg = ClassifyConfig()
+    step = max(int(round(run.seq.scene.fps / cfg.sample_hz)), 1)
+    sampled = [p for p in run.predictions if p.frame_index % step == 0]
+    return verdict(sampled, run.drone_types, cfg).drone_type.label
+
+
+def chunk_hits(run: SequenceRun, frames: int = 30) -> list[bool]:
+    """Per 30-frame piece of the sequence (the paper's clip-level accuracy, Sec. IV-B): does
+    the majority of the crops' type votes name the true type? A piece without crops misses."""
+    n = len(run.fused)
+    votes: dict[int, list[str]] = {}
+    for p in run.predictions:
+        votes.setdefault(p.frame_index // frames, []).append(
+            run.drone_types[int(np.argmax(p.type_p))]
+        )
+    hits = []
+    for c in range(max((n + frames - 1) // frames, 0)):
+        v = votes.get(c, [])
+        hits.append(bool(v) and max(set(v), key=v.count) == run.seq.drone)
+    return hits
 
 
 def _on_target(track, truth_xyxy: np.ndarray) -> np.ndarray:
@@ -377,7 +461,7 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
             for k in (*_ERR_KEYS, "depth_rel", "mean_range_m", "fps_trajectory", "fps_end_to_end")
         } | {
             "frames_scored": 0,
-            "accuracy": "n/a",
+            "accuracy": _accuracy(rows),
             "box_rate": float(np.mean([r.get("box_rate", 0.0) for r in rows])) if rows else 0.0,
             "on_target_rate": 0.0,
         }
@@ -408,9 +492,15 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
         frames_scored=int(w.sum()),
         fps_trajectory=frames / max(traj, 1e-9),
         fps_end_to_end=frames / max(e2e, 1e-9),
-        accuracy="n/a",
+        accuracy=_accuracy(rows),
     )
     return out
+
+
+def _accuracy(rows: list[dict[str, Any]]) -> float | str:
+    """Share of 30-frame pieces whose crop vote names the true type; n/a without crops."""
+    chunks = sum(r.get("chunks", 0) for r in rows)
+    return sum(r.get("chunks_correct", 0) for r in rows) / chunks if chunks else "n/a"
 
 
 def table(runs: list[SequenceRun], methods: Sequence[Method]) -> dict[str, Any]:
@@ -445,13 +535,15 @@ PAPER_OURS = {
 
 
 def format_table(result: dict[str, Any], title: str) -> str:
-    head = f"{'method':34s} {'D_x':>6s} {'D_y':>6s} {'D_z':>6s} {'e3D':>6s} {'RMSE':>6s} {'MSE':>7s} {'Acc':>5s} {'FPS traj':>9s} {'FPS e2e':>8s}"
+    head = f"{'method':38s} {'D_x':>6s} {'D_y':>6s} {'D_z':>6s} {'e3D':>6s} {'RMSE':>6s} {'MSE':>7s} {'Acc':>5s} {'FPS traj':>9s} {'FPS e2e':>8s}"
     lines = [title, head, "-" * len(head)]
 
     def row(name: str, r: dict[str, Any]) -> str:
+        acc = r["accuracy"]
+        acc_text = f"{acc:5.2f}" if isinstance(acc, float) else f"{acc:>5s}"
         return (
-            f"{name:34s} {r['D_x_m']:6.2f} {r['D_y_m']:6.2f} {r['D_z_m']:6.2f} {r['e3d_mean_m']:6.2f} "
-            f"{r['e3d_rmse_m']:6.2f} {r['e3d_paper_m2']:7.2f} {'n/a':>5s} {r['fps_trajectory']:9.0f} "
+            f"{name:38s} {r['D_x_m']:6.2f} {r['D_y_m']:6.2f} {r['D_z_m']:6.2f} {r['e3d_mean_m']:6.2f} "
+            f"{r['e3d_rmse_m']:6.2f} {r['e3d_paper_m2']:7.2f} {acc_text} {r['fps_trajectory']:9.0f} "
             f"{r['fps_end_to_end']:8.1f}"
         )
 
@@ -459,19 +551,20 @@ def format_table(result: dict[str, Any], title: str) -> str:
         lines.append(row(name, entry["overall"]))
     p = PAPER_OURS
     lines.append(
-        f"{'paper Table I, Ours (MMAUD)':34s} {p['D_x_m']:6.2f} {p['D_y_m']:6.2f} {p['D_z_m']:6.2f} "
+        f"{'paper Table I, Ours (MMAUD)':38s} {p['D_x_m']:6.2f} {p['D_y_m']:6.2f} {p['D_z_m']:6.2f} "
         f"{p['e3d']:6.2f} {'':>6s} {'':>7s} {p['accuracy']:5.2f} {p['fps']:9.1f}"
     )
-    first = next(iter(result.values()))
-    lines.append("")
-    lines.append(f"per drone type ({next(iter(result))}):")
-    for slug, r in first["per_type"].items():
-        lines.append(row(f"  {slug}", r))
-    lines.append("per difficulty:")
-    for diff, r in first["per_difficulty"].items():
-        lines.append(row(f"  {diff}", r))
+    for name, entry in list(result.items())[:1] + list(result.items())[-1:]:
+        lines.append("")
+        lines.append(f"per drone type ({name}):")
+        for slug, r in entry["per_type"].items():
+            lines.append(row(f"  {slug}", r))
+        lines.append("per difficulty:")
+        for diff, r in entry["per_difficulty"].items():
+            lines.append(row(f"  {diff}", r))
     lines.append(
-        "errors in metres (MSE: the paper's e_3D formula, mean squared norm, m²); Acc n/a: no crop "
-        "classifier is configured; FPS traj: spline + refinement only; e2e: with the experts"
+        "errors in metres (MSE: the paper's e_3D formula, mean squared norm, m²); Acc: share of "
+        "30-frame pieces whose crop vote names the true type (the crop classifier, every row); "
+        "FPS traj: spline + refinement only; e2e: with the experts and the classifier"
     )
     return "\n".join(lines)

@@ -36,6 +36,9 @@ class ClipScore:
     false_box_rate: float  # fused boxes with no overlap with the label, over fused frames
     fps: float
     median_depth_m: float
+    category: str  # what the crop vote said (uncertain without a classifier)
+    voted_class: str | None  # the classifier's drone-type vote
+    dropped: bool  # the track was dropped as not a drone
 
 
 def read_clips(root: Path) -> list[dict[str, str]]:
@@ -96,6 +99,9 @@ def score_clip(root: Path, meta: dict[str, str], config: LabelConfig) -> ClipSco
         float(false_box.sum() / fused.sum()) if fused.any() else 0.0,
         result.frames / result.seconds["total"],
         float(np.nanmedian(z)) if np.isfinite(z).any() else float("nan"),
+        result.label.category,
+        result.label.voted_class,
+        result.label.dropped is not None,
     )
 
 
@@ -172,11 +178,52 @@ def suite(root: Path, config: LabelConfig | None = None) -> dict[str, Any]:
         }
     negatives = [s for s in scores if s.cls != "DRONE"]
     return {
+        **classification_summary(scores, rows),
         "clips": [asdict(s) for s in scores],
         "static_drone_overall": overall(static),
         "per_bin": bins,
         "depth_ordering": ordering,
         "negatives_box_rate": {s.clip: s.fused_frames / max(s.frames, 1) for s in negatives},
+    }
+
+
+def classification_summary(scores: list[ClipScore], rows: list[dict[str, str]]) -> dict[str, Any]:
+    """Clip-level confusion over categories and over drone types, and how many negative
+    clips still come out with a drone track (boxes that were not dropped)."""
+    from skytrace.label.classify import CATEGORIES, UNCERTAIN
+
+    voted = (*CATEGORIES, UNCERTAIN)
+    truths = sorted({s.cls.lower() for s in scores})
+    confusion = {t: dict.fromkeys(voted, 0) for t in truths}
+    for s in scores:
+        confusion[s.cls.lower()][s.category if s.category in voted else UNCERTAIN] += 1
+    types = {}
+    for s, r in zip(scores, rows, strict=True):
+        truth = (
+            drone_slug(r)
+            if r["class"] == "DRONE"
+            and "," not in r["drone_type_or_source"]
+            and " and " not in r["drone_type_or_source"]
+            else None
+        )
+        if truth is not None:
+            types[s.clip] = (truth, s.voted_class)
+    type_confusion: dict[str, dict[str, int]] = {}
+    for truth, got in types.values():
+        row = type_confusion.setdefault(truth, {})
+        row[str(got)] = row.get(str(got), 0) + 1
+    negatives = [s for s in scores if s.cls != "DRONE"]
+    return {
+        "category_confusion": confusion,
+        "category_accuracy": sum(confusion[t].get(t, 0) for t in truths) / max(len(scores), 1),
+        "type_confusion": type_confusion,
+        "type_accuracy": (
+            sum(t == g for t, g in types.values()) / len(types) if types else float("nan")
+        ),
+        "negatives_with_drone_track": sum(
+            (not s.dropped) and s.fused_frames > 0 for s in negatives
+        ),
+        "negatives": len(negatives),
     }
 
 
@@ -205,4 +252,21 @@ def format_suite(result: dict[str, Any]) -> str:
         lines.append(
             f"  depth ordering {slug}: {meds} -> {'ordered' if o['ordered'] else 'NOT ordered'}"
         )
+    lines += format_classification(result)
     return "\n".join(lines)
+
+
+def format_classification(result: dict[str, Any]) -> list[str]:
+    """The clip-level confusion tables of :func:`classification_summary`, as text."""
+    conf = result["category_confusion"]
+    voted = list(next(iter(conf.values())))
+    lines = [
+        f"clip category accuracy {result['category_accuracy']:.3f}; negative clips with a drone "
+        f"track {result['negatives_with_drone_track']}/{result['negatives']}; drone-type "
+        f"accuracy {result['type_accuracy']:.3f}",
+        "  truth \\ voted " + " ".join(f"{v:>10s}" for v in voted),
+    ]
+    lines += [f"  {t:14s}" + " ".join(f"{row[v]:10d}" for v in voted) for t, row in conf.items()]
+    for truth, row in result["type_confusion"].items():
+        lines.append(f"  type {truth}: " + ", ".join(f"{k} {n}" for k, n in row.items()))
+    return lines

@@ -66,9 +66,19 @@ def label_document(result: LabelResult, parameters: dict[str, Any]) -> dict[str,
             "duration_s": result.video.duration_s,
             "rotation_deg": result.video.rotation_deg,
         },
+        "category": result.label.category,
+        "category_confidence": round(result.label.category_confidence, 4),
         "class": slug,
-        "class_confidence": result.label.confidence,
+        "class_confidence": round(result.label.confidence, 4),
         "class_source": result.label.source,
+        "voted_class": result.label.voted_class,
+        "classifier": result.label.classifier,
+        "votes": result.label.votes,
+        "vote_samples": [
+            dict(zip(("frame", "time_s", "category", "confidence", "drone_type"), s, strict=True))
+            for s in result.label.samples
+        ],
+        "dropped": result.label.dropped,
         "size_prior": {
             "slug": slug,
             "name": d.name,

@@ -8,6 +8,7 @@ boxes are averaged into the fused box.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,19 +41,25 @@ def cluster_labels(xyxy_px: np.ndarray, iou_threshold: float) -> np.ndarray:
     return dense
 
 
-def fuse_frame(dets: Detections, config: FusionConfig = FusionConfig()) -> FusedBox:
+def fuse_frame(
+    dets: Detections,
+    config: FusionConfig = FusionConfig(),
+    prefer: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> FusedBox:
     """The fused box of one frame, or an empty ``FusedBox`` when no cluster has enough support.
 
     Within a cluster each expert contributes its most confident box, so one
     expert firing twice cannot inflate support or weight. Ties in mean
-    confidence go to the larger support, then to the earliest box.
+    confidence go to the larger support, then to the earliest box. When several
+    clusters qualify and ``prefer`` is given, it maps their averaged boxes (C, 4) to
+    weights (C,) in [0, 1] (a crop classifier's p(drone)) that multiply the clusters'
+    confidences, so a confident bird loses to a drone.
     """
     none = FusedBox(dets.frame_index, dets.t_s, np.full(4, np.nan), 0.0, 0)
     if len(dets) < config.min_support:
         return none
     labels = cluster_labels(dets.xyxy_px, config.iou_threshold)
-    best: tuple[float, int, int] | None = None
-    best_box = None
+    candidates: list[tuple[np.ndarray, float, int, int]] = []
     for c in range(labels.max() + 1):
         idx = np.flatnonzero(labels == c)
         experts = dets.expert[idx]
@@ -66,11 +73,16 @@ def fuse_frame(dets: Detections, config: FusionConfig = FusionConfig()) -> Fused
             )
         )
         score = float(dets.confidence[chosen].mean())
-        key = (score, len(unique), -int(chosen[0]))
-        if best is None or key > best:
-            best = key
-            best_box = (dets.xyxy_px[chosen].astype(np.float64).mean(axis=0), score, len(unique))
-    if best_box is None:
+        box = dets.xyxy_px[chosen].astype(np.float64).mean(axis=0)
+        candidates.append((box, score, len(unique), int(chosen[0])))
+    if not candidates:
         return none
-    box, score, support = best_box
+    weights = np.ones(len(candidates))
+    if prefer is not None and len(candidates) > 1:
+        weights = np.asarray(prefer(np.stack([c[0] for c in candidates])), np.float64)
+    best = max(
+        range(len(candidates)),
+        key=lambda i: (candidates[i][1] * weights[i], candidates[i][2], -candidates[i][3]),
+    )
+    box, score, support, _ = candidates[best]
     return FusedBox(dets.frame_index, dets.t_s, box, score, support)

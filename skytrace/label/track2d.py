@@ -9,6 +9,7 @@ sizes (:mod:`skytrace.label.spline`).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Iterator, Sequence
 
 import numpy as np
@@ -49,11 +50,16 @@ def detect_and_fuse(
     progress: Progress | None = None,
     total: int = 0,
     record: list[Detections] | None = None,
+    on_fused: Callable[[Frame, FusedBox], None] | None = None,
+    prefer: Callable[[Frame, np.ndarray], np.ndarray] | None = None,
 ) -> tuple[list[FusedBox], dict[str, int]]:
     """Run the experts in lock-step over ``frames`` and fuse each frame's boxes.
 
     With ``record``, every frame's raw detections (all experts) are appended to it,
-    so studies can re-fuse subsets of experts without running them again.
+    so studies can re-fuse subsets of experts without running them again. ``on_fused``
+    sees every frame with its fused box while the frame is still decoded (crops for the
+    classifier are cut there, so no frame has to be kept). ``prefer(frame, boxes)`` weighs
+    competing clusters (see :func:`skytrace.label.fusion.fuse_frame`).
     """
     slot = _Slot()
     consensus = _LatestConsensus()
@@ -69,11 +75,14 @@ def detect_and_fuse(
             raw = Detections.concat(parts)
             if record is not None:
                 record.append(raw)
-            box = fuse_frame(raw, fusion)
+            rank = None if prefer is None else functools.partial(prefer, frame)
+            box = fuse_frame(raw, fusion, rank)
             box = FusedBox(frame.index, frame.t_s, box.xyxy_px, box.confidence, box.support)
             if box.found:
                 consensus.box = box
             fused.append(box)
+            if on_fused is not None:
+                on_fused(frame, box)
             if progress is not None:
                 progress(n, total)
     finally:
@@ -83,6 +92,20 @@ def detect_and_fuse(
             if close is not None:
                 close()
     return fused, counts
+
+
+def without_boxes(track: Track2D) -> Track2D:
+    """The same frames with no box at all (a track that is not a drone is dropped whole)."""
+    nan = np.full_like(track.xyxy_px, np.nan)
+    return Track2D(
+        track.frame_index,
+        track.t_s,
+        nan,
+        np.zeros_like(track.confidence),
+        np.zeros_like(track.support),
+        np.full_like(track.center_px, np.nan),
+        np.full_like(track.size_px, np.nan),
+    )
 
 
 def track_from_fused(fused: Sequence[FusedBox], spline: SplineConfig) -> Track2D:

@@ -206,3 +206,73 @@ class OpenClipScorer:
                 img = img / img.norm(dim=-1, keepdim=True)
                 logits = (net.logit_scale.exp() * img @ txt.T).float().cpu().numpy()
             yield from scores_from_logits([burst.t_s], logits, self.prompts)
+
+
+#: One prompt per category, in the order of :data:`skytrace.label.classify.CATEGORIES`.
+CATEGORY_PROMPTS: tuple[str, ...] = (
+    "a photo of a small drone flying in the sky",
+    "a photo of a bird flying in the sky",
+    "a photo of an airplane in the sky",
+    "a photo of a helicopter in the sky",
+    "a photo of clouds and empty sky",
+)
+
+
+@dataclass
+class ClipCropClassifier:
+    """Zero-shot crop classification with a CLIP-family model (``--classifier clip``).
+
+    Categories come from :data:`CATEGORY_PROMPTS`, drone types from the catalog's names
+    ("a photo of a DJI Mavic 3 drone"). Probabilities are the softmax of the model's own
+    scaled logits over each prompt set, as in the frame scorer. Crops are taken with more
+    context than the patch network's (the model resizes them to its input anyway).
+    """
+
+    model: str = "openai/clip-vit-base-patch32"
+    device: str = "cpu"
+    local_files_only: bool = False
+    crop_px: int = 96
+    context: float = 2.5
+    name: str = "clip"
+    _loaded: Any = field(default=None, init=False, repr=False)
+
+    @property
+    def drone_types(self) -> tuple[str, ...]:
+        from skytrace.label import drones
+
+        return tuple(d.slug for d in drones.catalog() if d.slug != "generic")
+
+    def _load(self) -> Any:
+        if self._loaded is None:
+            from skytrace.label import drones
+
+            loaded = load_clip(self.model, self.device, self.local_files_only)
+            names = [drones.get(s).name for s in self.drone_types]
+            type_prompts = [f"a photo of a {n} drone" for n in names]
+            tokens = loaded.tokens([*CATEGORY_PROMPTS, *type_prompts])
+            with loaded.torch.inference_mode():
+                text = loaded.net.get_text_features(**tokens)
+                text = getattr(text, "pooler_output", text)
+                text = text / text.norm(dim=-1, keepdim=True)
+            self._loaded = (loaded, text)
+        return self._loaded
+
+    def crop(self, gray: np.ndarray, xyxy_px: np.ndarray) -> np.ndarray:
+        from skytrace.models.patch import crop_patch
+
+        return crop_patch(gray, xyxy_px, self.crop_px, self.context)
+
+    def predict(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        loaded, text = self._load()
+        torch, net = loaded.torch, loaded.net
+        n_cat = len(CATEGORY_PROMPTS)
+        if len(crops) == 0:
+            return np.zeros((0, n_cat)), np.zeros((0, len(self.drone_types)))
+        rgb = [np.repeat(c[..., None], 3, axis=2) for c in crops]
+        pixels = loaded.processor(images=rgb, return_tensors="pt")["pixel_values"].to(self.device)
+        with torch.inference_mode():
+            image = net.get_image_features(pixel_values=pixels)
+            image = getattr(image, "pooler_output", image)
+            image = image / image.norm(dim=-1, keepdim=True)
+            logits = (net.logit_scale.exp() * image @ text.T).float().cpu().numpy()
+        return softmax(logits[:, :n_cat], axis=1), softmax(logits[:, n_cat:], axis=1)

@@ -1,0 +1,223 @@
+"""What is in the box: crop classification and the paper's temporal vote (Sec. III-B, IV-A).
+
+A :class:`CropClassifier` answers, per crop of a fused box, a probability over
+:data:`CATEGORIES` and, for drones, over the drone types it knows. The clip's label comes
+from a vote over the sampled crops: the majority category wins only if it holds an
+agreement of at least ρ over some N consecutive samples (paper: N = 5, ρ = 0.9, so all
+five must agree); otherwise the clip is ``uncertain``. The drone type is voted the same
+way over the samples that voted "drone"; a type that fails the vote is ``generic``.
+
+Backends are found by name in the ``classifiers`` registry (``patch``: the weight-free
+default shipped with skytrace, :mod:`skytrace.models.patch`).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Literal, Protocol
+
+import numpy as np
+
+from skytrace import registry
+from skytrace.types import ClipLabel, Frame, FusedBox
+
+#: What a box can hold. "clutter" is anything that is not a flying object (cloud edges,
+#: glare, insects on the lens, branches).
+CATEGORIES: tuple[str, ...] = ("drone", "bird", "airplane", "helicopter", "clutter")
+UNCERTAIN = "uncertain"
+
+
+@dataclass(frozen=True, kw_only=True)
+class ClassifyConfig:
+    classifier: str | None = "patch"  # a name in the "classifiers" registry; None: off
+    sample_hz: float = 2.0  # crops classified per second (paper: 0.1 Hz on long videos)
+    window: int = 5  # N, consecutive samples the dominant label must hold
+    agreement: float = 0.9  # ρ, its share within such a window
+    drop_non_drone: bool = True  # a track voted bird/airplane/helicopter/clutter is dropped
+    rank_clusters: bool = True  # fusion weighs competing clusters by their crops' p(drone)
+
+
+@dataclass(frozen=True)
+class CropPrediction:
+    """One classified crop: ``category_p`` (len(CATEGORIES),) and ``type_p`` (len(types),)."""
+
+    frame_index: int
+    t_s: float
+    category_p: np.ndarray
+    type_p: np.ndarray
+
+    @property
+    def category(self) -> str:
+        return CATEGORIES[int(np.argmax(self.category_p))]
+
+    @property
+    def confidence(self) -> float:
+        return float(np.max(self.category_p))
+
+
+class CropClassifier(Protocol):
+    """Crops in, probabilities out. Crops are (N, S, S) uint8 grey patches (see ``crop``)."""
+
+    name: str
+    drone_types: tuple[str, ...]  # catalog slugs, in the order of ``type_p``
+
+    def crop(self, gray: np.ndarray, xyxy_px: np.ndarray) -> np.ndarray:
+        """The patch this classifier wants around box ``xyxy_px`` (pixels) of a grey frame."""
+        ...
+
+    def predict(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, len(CATEGORIES)) category and (N, len(drone_types)) type probabilities."""
+        ...
+
+
+def make_classifier(name: str) -> CropClassifier:
+    classifier: CropClassifier = registry.create("classifiers", name)
+    return classifier
+
+
+@dataclass(frozen=True)
+class Vote:
+    """The outcome of :func:`temporal_vote`: the label, its mean confidence, the tally."""
+
+    label: str
+    confidence: float
+    counts: dict[str, int]
+
+
+def temporal_vote(
+    labels: Sequence[str], confidences: Sequence[float], window: int = 5, agreement: float = 0.9
+) -> Vote:
+    """The paper's vote: majority label, kept when it holds ≥ ``agreement`` of ``window``
+    consecutive votes somewhere in the sequence; else :data:`UNCERTAIN`.
+
+    Ties in count go to the larger summed confidence; an exact tie is uncertain. A
+    sequence shorter than ``window`` is judged as one window. ``confidence`` is the mean
+    self-reported confidence of the winning votes (0 when uncertain).
+    """
+    counts = dict(Counter(labels))
+    if not labels:
+        return Vote(UNCERTAIN, 0.0, counts)
+    conf = np.asarray(confidences, dtype=np.float64)
+    lab = np.asarray(labels, dtype=object)
+    score = {k: (n, float(conf[lab == k].sum())) for k, n in counts.items()}
+    ranked = sorted(score.items(), key=lambda kv: kv[1], reverse=True)
+    if len(ranked) > 1 and ranked[0][1] == ranked[1][1]:
+        return Vote(UNCERTAIN, 0.0, counts)
+    best = ranked[0][0]
+    hits = (lab == best).astype(np.float64)
+    n = min(window, len(hits))
+    shares = np.convolve(hits, np.ones(n), mode="valid") / n
+    if shares.max() < agreement - 1e-9:
+        return Vote(UNCERTAIN, 0.0, counts)
+    return Vote(best, float(conf[lab == best].mean()), counts)
+
+
+@dataclass(frozen=True)
+class ClipVerdict:
+    """What the crops of one track say: category, drone type and every vote."""
+
+    category: Vote
+    drone_type: Vote  # label "generic" when the type vote fails or the clip is no drone
+    predictions: tuple[CropPrediction, ...]
+
+
+def verdict(
+    predictions: Sequence[CropPrediction], drone_types: Sequence[str], cfg: ClassifyConfig
+) -> ClipVerdict:
+    """Vote the category over all crops, then the drone type over the crops voted drone."""
+    category = temporal_vote(
+        [p.category for p in predictions],
+        [p.confidence for p in predictions],
+        cfg.window,
+        cfg.agreement,
+    )
+    drone = [p for p in predictions if p.category == "drone" and len(p.type_p)]
+    kind = Vote("generic", 0.0, {})
+    if category.label == "drone" and drone:
+        typed = temporal_vote(
+            [drone_types[int(np.argmax(p.type_p))] for p in drone],
+            [float(np.max(p.type_p)) for p in drone],
+            cfg.window,
+            cfg.agreement,
+        )
+        kind = typed if typed.label != UNCERTAIN else Vote("generic", 0.0, typed.counts)
+    return ClipVerdict(category, kind, tuple(predictions))
+
+
+class CropSampler:
+    """Cuts a crop of the fused box every ``1 / sample_hz`` seconds while frames stream by.
+
+    Use its bound :meth:`__call__` as ``on_fused`` of
+    :func:`skytrace.label.track2d.detect_and_fuse`; frames without a box are skipped and
+    the next frame with one is taken.
+    """
+
+    def __init__(self, classifier: CropClassifier, sample_hz: float) -> None:
+        self.classifier = classifier
+        self.period_s = 1.0 / sample_hz
+        self.next_t_s = float("-inf")
+        self.crops: list[np.ndarray] = []
+        self.frames: list[tuple[int, float]] = []
+
+    def __call__(self, frame: Frame, box: FusedBox) -> None:
+        if not box.found or frame.t_s < self.next_t_s - 1e-9:
+            return
+        gray = frame.image if frame.image.ndim == 2 else frame.image.mean(axis=2)
+        self.crops.append(self.classifier.crop(gray.astype(np.uint8), box.xyxy_px))
+        self.frames.append((frame.index, frame.t_s))
+        self.next_t_s = frame.t_s + self.period_s
+
+    def predictions(self) -> list[CropPrediction]:
+        if not self.crops:
+            return []
+        cat_p, type_p = self.classifier.predict(np.stack(self.crops))
+        return [CropPrediction(i, t, cat_p[k], type_p[k]) for k, (i, t) in enumerate(self.frames)]
+
+
+def clip_label(
+    result: ClipVerdict, drone_types: Sequence[str], classifier: str, given_class: str | None
+) -> ClipLabel:
+    """The clip's :class:`~skytrace.types.ClipLabel` from a verdict; ``given_class`` wins the type."""
+    samples = tuple(
+        (
+            p.frame_index,
+            round(p.t_s, 3),
+            p.category,
+            round(p.confidence, 4),
+            drone_types[int(np.argmax(p.type_p))] if len(p.type_p) else "generic",
+        )
+        for p in result.predictions
+    )
+    cat = result.category
+    source: Literal["given", "classifier", "prior"]
+    if given_class:
+        slug, conf, source = given_class, 1.0, "given"
+    elif result.drone_type.label != "generic":
+        slug, conf, source = result.drone_type.label, result.drone_type.confidence, "classifier"
+    else:
+        slug, conf, source = "generic", 0.0, "prior"
+    return ClipLabel(
+        slug,
+        conf,
+        source,
+        cat.counts,
+        cat.label,
+        cat.confidence,
+        classifier,
+        samples,
+        voted_class=result.drone_type.label,
+    )
+
+
+def drone_preference(classifier: CropClassifier) -> Callable[[Frame, np.ndarray], np.ndarray]:
+    """``prefer`` for fusion: p(drone) of each candidate box's crop in ``frame``."""
+    drone = CATEGORIES.index("drone")
+
+    def prefer(frame: Frame, boxes: np.ndarray) -> np.ndarray:
+        gray = frame.image if frame.image.ndim == 2 else frame.image.mean(axis=2).astype(np.uint8)
+        cat_p, _ = classifier.predict(np.stack([classifier.crop(gray, b) for b in boxes]))
+        return cat_p[:, drone]
+
+    return prefer

@@ -1,0 +1,120 @@
+"""The ``patch`` crop classifier: a small CNN that skytrace trains itself and ships.
+
+The network sees a grey patch around the box, with context (``context`` times the box's
+longer side, so a bird's wings or a helicopter's rotor fit), resized to ``size`` pixels
+and standardised per patch (zero mean, unit variance), which makes visible and thermal
+footage look alike to it. It runs through OpenCV's dnn module from an ONNX file, so
+labelling needs no torch. The file and its metadata (classes, drone types, patch
+geometry) live in ``skytrace/models/weights/``; ``skytrace train classifier`` rebuilds
+them (:mod:`skytrace.models.train_patch`), and ``MODEL_CARD.md`` beside them says on
+what data and how well.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from skytrace.types import SkytraceError
+
+WEIGHTS = "patch_classifier.onnx"
+META = "patch_classifier.json"
+STATE = "patch_classifier.pt"  # the same weights for torch, so tests can compare the two
+
+
+def weights_dir() -> Path:
+    return Path(str(resources.files("skytrace.models") / "weights"))
+
+
+def crop_patch(gray: np.ndarray, xyxy_px: np.ndarray, size: int, context: float) -> np.ndarray:
+    """(size, size) uint8: a square ``context`` times the box's longer side (+4 px) around its
+    centre, edge pixels replicated where it leaves the frame, resized with area averaging."""
+    import cv2
+
+    x0, y0, x1, y1 = (float(v) for v in xyxy_px)
+    side = max(x1 - x0, y1 - y0) * context + 4.0
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    # An affine map from the square onto the output grid samples and pads in one call.
+    scale = size / side
+    m = np.array(
+        [[scale, 0.0, size / 2 - scale * cx], [0.0, scale, size / 2 - scale * cy]], np.float64
+    )
+    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+    return cv2.warpAffine(gray, m, (size, size), flags=interp, borderMode=cv2.BORDER_REPLICATE)
+
+
+def standardise(crops: np.ndarray) -> np.ndarray:
+    """(N, 1, S, S) float32 network input: each patch minus its mean, over its std (+2 grey)."""
+    x = np.asarray(crops, np.float32).reshape(len(crops), 1, *np.shape(crops)[1:])
+    mean = x.mean(axis=(2, 3), keepdims=True)
+    std = x.std(axis=(2, 3), keepdims=True)
+    return (x - mean) / (std + 2.0)
+
+
+def softmax(logits: np.ndarray) -> np.ndarray:
+    z = np.exp(logits - logits.max(axis=1, keepdims=True))
+    return z / z.sum(axis=1, keepdims=True)
+
+
+@dataclass
+class PatchClassifier:
+    """The shipped network (or another ``folder`` holding the same two files)."""
+
+    folder: str | None = None
+    name: str = "patch"
+    _net: Any = field(default=None, init=False, repr=False)
+    _meta: dict[str, Any] = field(default_factory=dict, init=False, repr=False)
+
+    def _load(self) -> None:
+        if self._net is not None:
+            return
+        import cv2
+
+        folder = Path(self.folder) if self.folder else weights_dir()
+        onnx, meta = folder / WEIGHTS, folder / META
+        if not onnx.exists() or not meta.exists():
+            raise SkytraceError(
+                f"no patch classifier in {folder} (needs {WEIGHTS} and {META}); "
+                "build one with 'skytrace train classifier'"
+            )
+        self._meta = json.loads(meta.read_text())
+        from skytrace.label.classify import CATEGORIES
+
+        if tuple(self._meta.get("categories", ())) != CATEGORIES:
+            raise SkytraceError(
+                f"{meta}: categories {self._meta.get('categories')} are not skytrace's "
+                f"{list(CATEGORIES)}; retrain with 'skytrace train classifier'"
+            )
+        self._net = cv2.dnn.readNetFromONNX(str(onnx))
+
+    @property
+    def drone_types(self) -> tuple[str, ...]:
+        self._load()
+        return tuple(self._meta["drone_types"])
+
+    @property
+    def categories(self) -> tuple[str, ...]:
+        self._load()
+        return tuple(self._meta["categories"])
+
+    def crop(self, gray: np.ndarray, xyxy_px: np.ndarray) -> np.ndarray:
+        self._load()
+        return crop_patch(gray, xyxy_px, int(self._meta["size"]), float(self._meta["context"]))
+
+    def logits(self, crops: np.ndarray) -> np.ndarray:
+        """(N, C + T) raw network outputs: category logits, then drone-type logits."""
+        self._load()
+        if len(crops) == 0:
+            return np.zeros((0, len(self.categories) + len(self.drone_types)), np.float32)
+        self._net.setInput(standardise(crops))
+        return np.asarray(self._net.forward(), np.float32)
+
+    def predict(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        out = self.logits(crops)
+        c = len(self.categories)
+        return softmax(out[:, :c]), softmax(out[:, c:])

@@ -1,0 +1,558 @@
+"""Train the ``patch`` crop classifier (``skytrace train classifier``) and export it to ONNX.
+
+Data: a folder in the Halmstad layout (``clips.csv``, ``labels/<clip>_LABELS.csv``,
+``videos/<clip>.mp4``). From every ``stride_frames``-th frame it takes a crop around each
+hand-drawn box (its category from the label; its drone type from ``clips.csv`` when the
+clip holds one type only) and two kinds of "clutter": random patches of object size
+away from every labelled box, and what the sky-contrast expert finds away from them
+(cloud edges and the like: the false boxes the labeller actually meets). Clips, never
+frames, are split into training and validation, stratified by category, so a clip's
+near-identical frames never sit on both sides.
+
+Torch is needed here only (``pip install 'skytrace[train]'``); the export runs through
+OpenCV's dnn module at label time. Seeded: the same data, seed and thread count give the
+same weights.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import time
+import warnings
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from skytrace.geometry.boxes import iou_matrix
+from skytrace.label.classify import CATEGORIES
+from skytrace.models.patch import META, STATE, WEIGHTS, crop_patch, standardise
+from skytrace.types import SkytraceError
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str, int, int], None]
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    size: int = 40  # patch side fed to the network, pixels
+    context: float = 2.0  # patch side / the box's longer side
+    stride_frames: int = 3  # every 3rd labelled frame (neighbours are near-duplicates)
+    hard_negatives_every: int = 6  # sky-contrast false boxes from every 6th frame
+    epochs: int = 14
+    batch_size: int = 128
+    learning_rate: float = 2e-3
+    type_loss_weight: float = 0.5
+    invert_probability: float = 0.3  # grey-level inversion, for thermal footage
+    val_fraction: float = 0.2  # of the clips of each category
+    seed: int = 0
+    max_clips: int | None = None  # for quick runs and tests
+    # Rendered clips per catalog type (skytrace/eval/synth): drones of every type, at ranges
+    # and sizes the real clips lack, over clouds and skylines that make hard clutter.
+    renders_per_type: int = 3
+    render_types: tuple[str, ...] = (
+        "dji-f450",
+        "hubsan-h107d",
+        "dji-phantom-4",
+        "dji-mavic-2",
+        "dji-mavic-3",
+        "dji-avata",
+        "dji-m300",
+    )
+
+
+@dataclass(frozen=True)
+class CropSet:
+    """(N, S, S) uint8 crops with their category index, drone-type index (-1: unknown), clip."""
+
+    crops: np.ndarray
+    category: np.ndarray
+    drone_type: np.ndarray
+    clip: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.crops)
+
+    def subset(self, mask: np.ndarray) -> CropSet:
+        return CropSet(
+            self.crops[mask], self.category[mask], self.drone_type[mask], self.clip[mask]
+        )
+
+
+def halmstad_types() -> dict[str, str]:
+    from skytrace.eval.halmstad import HALMSTAD_TYPES
+
+    return HALMSTAD_TYPES
+
+
+def single_type(meta: dict[str, str]) -> str | None:
+    """The catalog slug of a clip's drone when the clip holds exactly one known type."""
+    name = meta.get("drone_type_or_source", "").upper()
+    found = [slug for key, slug in halmstad_types().items() if key in name]
+    return found[0] if len(found) == 1 else None
+
+
+def _labels(path: Path) -> dict[int, list[tuple[str, np.ndarray]]]:
+    out: dict[int, list[tuple[str, np.ndarray]]] = {}
+    with path.open() as fh:
+        for row in csv.DictReader(fh):
+            if not row.get("x"):
+                continue
+            x, y, w, h = (float(row[k]) for k in ("x", "y", "width", "height"))
+            out.setdefault(int(row["frame"]), []).append(
+                (row["label"].lower(), np.array([x, y, x + w, y + h]))
+            )
+    return out
+
+
+def build_crops(
+    root: Path,
+    cfg: TrainConfig,
+    drone_types: tuple[str, ...],
+    progress: Progress | None = None,
+) -> CropSet:
+    """Crops of every clip in ``root`` (see the module docstring)."""
+    from skytrace.eval.halmstad import read_clips
+    from skytrace.experts.base import NoConsensus
+    from skytrace.experts.sky_contrast import SkyContrastExpert
+    from skytrace.io.video import iter_frames
+
+    rng = np.random.default_rng(cfg.seed)
+    sky = SkyContrastExpert()
+    clips = read_clips(root)[: cfg.max_clips]
+    crops: list[np.ndarray] = []
+    cats: list[int] = []
+    types: list[int] = []
+    names: list[str] = []
+    for n, meta in enumerate(clips):
+        if progress:
+            progress(meta["clip"], n, len(clips))
+        labels = _labels(root / "labels" / f"{meta['clip']}_LABELS.csv")
+        slug = single_type(meta)
+        t_index = drone_types.index(slug) if slug in drone_types else -1
+        for frame in iter_frames(root / "videos" / f"{meta['clip']}.mp4", "gray"):
+            objects = labels.get(frame.index, [])
+            if frame.index % cfg.stride_frames or not objects:
+                continue
+            boxes = np.array([b for _, b in objects])
+            for label, box in objects:
+                if label not in CATEGORIES:
+                    continue
+                crops.append(crop_patch(frame.image, box, cfg.size, cfg.context))
+                cats.append(CATEGORIES.index(label))
+                types.append(t_index if label == "drone" else -1)
+                names.append(meta["clip"])
+            negatives: list[np.ndarray | None] = [_random_box(frame.image.shape, boxes, rng)]
+            if frame.index % cfg.hard_negatives_every == 0:
+                found = next(iter(sky.detect([frame], NoConsensus())))
+                if len(found):
+                    far = iou_matrix(found.xyxy_px, _grown(boxes)).max(axis=1) == 0
+                    negatives += list(found.xyxy_px[far])
+            for negative in negatives:
+                if negative is None:
+                    continue
+                crops.append(crop_patch(frame.image, negative, cfg.size, cfg.context))
+                cats.append(CATEGORIES.index("clutter"))
+                types.append(-1)
+                names.append(meta["clip"])
+    if not crops:
+        raise SkytraceError(f"{root}: no labelled boxes found")
+    return CropSet(np.stack(crops), np.array(cats), np.array(types), np.array(names, dtype=object))
+
+
+def render_crops(
+    cfg: TrainConfig, drone_types: tuple[str, ...], work: Path, progress: Progress | None = None
+) -> CropSet:
+    """Crops from rendered clips: the drone (truth box, its type) and sky-contrast clutter."""
+    from skytrace.eval.synth import SceneConfig, render
+    from skytrace.experts.base import NoConsensus
+    from skytrace.experts.sky_contrast import SkyContrastExpert
+    from skytrace.io.video import iter_frames
+
+    rng = np.random.default_rng([cfg.seed, 7])
+    sky = SkyContrastExpert()
+    crops: list[np.ndarray] = []
+    cats: list[int] = []
+    types: list[int] = []
+    names: list[str] = []
+    jobs = [(slug, k) for slug in cfg.render_types for k in range(cfg.renders_per_type)]
+    for n, (slug, k) in enumerate(jobs):
+        name = f"render_{slug}_{k}"
+        if progress:
+            progress(name, n, len(jobs))
+        scene = SceneConfig(
+            drone=slug,
+            seed=int(rng.integers(1 << 30)),
+            duration_s=4.0,
+            width_px=640,
+            height_px=360,
+            hfov_deg=float(rng.uniform(40, 80)),
+            pitch_deg=float(rng.uniform(0, 30)),
+            min_range_m=float(rng.uniform(3, 10)),
+            max_range_m=float(rng.uniform(15, 60)),
+            clouds=float(rng.uniform(0, 0.9)),
+            horizon=bool(rng.random() < 0.5),
+        )
+        truth = render(work / f"{name}.mp4", scene)
+        t_index = drone_types.index(slug) if slug in drone_types else -1
+        for frame in iter_frames(work / f"{name}.mp4", "gray"):
+            box = truth.box_xyxy_px[frame.index] if frame.index < len(truth.visible) else None
+            if frame.index % cfg.stride_frames or box is None or not np.all(np.isfinite(box)):
+                continue
+            crops.append(crop_patch(frame.image, box, cfg.size, cfg.context))
+            cats.append(CATEGORIES.index("drone"))
+            types.append(t_index)
+            names.append(name)
+            if frame.index % cfg.hard_negatives_every == 0:
+                found = next(iter(sky.detect([frame], NoConsensus())))
+                far = iou_matrix(found.xyxy_px, _grown(box[None])).max(axis=1) == 0
+                for negative in found.xyxy_px[far] if len(found) else []:
+                    crops.append(crop_patch(frame.image, negative, cfg.size, cfg.context))
+                    cats.append(CATEGORIES.index("clutter"))
+                    types.append(-1)
+                    names.append(name)
+    size = cfg.size
+    return CropSet(
+        np.stack(crops) if crops else np.zeros((0, size, size), np.uint8),
+        np.array(cats, dtype=np.int64),
+        np.array(types, dtype=np.int64),
+        np.array(names, dtype=object),
+    )
+
+
+def concat(parts: list[CropSet]) -> CropSet:
+    return CropSet(
+        np.concatenate([p.crops for p in parts]),
+        np.concatenate([p.category for p in parts]),
+        np.concatenate([p.drone_type for p in parts]),
+        np.concatenate([p.clip for p in parts]),
+    )
+
+
+def _grown(boxes: np.ndarray) -> np.ndarray:
+    """Boxes doubled around their centres: a negative must not touch an object's context."""
+    c = (boxes[:, :2] + boxes[:, 2:]) / 2
+    half = (boxes[:, 2:] - boxes[:, :2]).max(axis=1, keepdims=True)
+    return np.concatenate([c - half, c + half], axis=1)
+
+
+def _random_box(
+    shape: tuple[int, ...], objects: np.ndarray, rng: np.random.Generator
+) -> np.ndarray | None:
+    """An object-sized box (6-60 px, log-uniform) that overlaps no grown object box."""
+    h, w = shape[:2]
+    for _ in range(10):
+        side = math.exp(rng.uniform(math.log(6), math.log(60)))
+        x, y = rng.uniform(0, w - side), rng.uniform(0, h - side)
+        box = np.array([x, y, x + side, y + side])
+        if iou_matrix(box[None], _grown(objects)).max() == 0:
+            return box
+    return None
+
+
+def split_by_clip(data: CropSet, val_fraction: float, seed: int) -> np.ndarray:
+    """Boolean mask of validation crops: ``val_fraction`` of each category's clips."""
+    rng = np.random.default_rng(seed)
+    clip_category: dict[str, int] = {}
+    for clip, cat in zip(data.clip, data.category, strict=True):
+        if cat != CATEGORIES.index("clutter"):
+            clip_category.setdefault(str(clip), int(cat))
+    val: set[str] = set()
+    for cat in sorted(set(clip_category.values())):
+        members = sorted(c for c, k in clip_category.items() if k == cat)
+        take = int(round(val_fraction * len(members)))
+        if len(members) > 1:
+            take = min(max(take, 1), len(members) - 1)
+        else:
+            take = 0
+        val.update(rng.choice(members, size=take, replace=False).tolist())
+    return np.array([str(c) in val for c in data.clip])
+
+
+def build_network(n_categories: int, n_types: int) -> Any:
+    import torch.nn as nn
+
+    def block(i: int, o: int, pool: bool) -> list[Any]:
+        layers: list[Any] = [nn.Conv2d(i, o, 3, padding=1), nn.BatchNorm2d(o), nn.ReLU()]
+        return layers + ([nn.MaxPool2d(2)] if pool else [])
+
+    return nn.Sequential(
+        *block(1, 16, True),
+        *block(16, 32, True),
+        *block(32, 64, True),
+        *block(64, 96, False),
+        nn.AdaptiveAvgPool2d(1),
+        nn.Flatten(),
+        nn.Dropout(0.2),
+        nn.Linear(96, n_categories + n_types),
+    )
+
+
+@dataclass(frozen=True)
+class TrainReport:
+    crops: dict[str, int]
+    train_clips: int
+    val_clips: int
+    best_epoch: int
+    val_balanced_accuracy: float  # per crop, mean of per-category recall
+    val_confusion: list[list[int]]  # rows truth, columns prediction, CATEGORIES order
+    seconds: float
+
+
+def train(
+    data: CropSet,
+    drone_types: tuple[str, ...],
+    cfg: TrainConfig,
+    out: Path,
+    progress: Progress | None = None,
+) -> TrainReport:
+    """Train on ``data``, keep the epoch with the best validation balanced accuracy, export."""
+    try:
+        import torch
+    except ImportError:
+        raise SkytraceError("training needs torch: pip install 'skytrace[train]'") from None
+    t0 = time.perf_counter()
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    val = split_by_clip(data, cfg.val_fraction, cfg.seed)
+    tr, va = data.subset(~val), data.subset(val)
+    if not len(va):  # too few clips to hold any out: validate on the training clips
+        va = tr
+    n_cat, n_type = len(CATEGORIES), len(drone_types)
+    net = build_network(n_cat, n_type)
+    counts = np.bincount(tr.category, minlength=n_cat).astype(np.float64)
+    weight = torch.tensor(counts.sum() / np.maximum(counts, 1) / n_cat, dtype=torch.float32)
+    cat_loss = torch.nn.CrossEntropyLoss(weight=weight)
+    type_loss = torch.nn.CrossEntropyLoss(ignore_index=-1)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.epochs, 1))
+    x_tr = torch.from_numpy(standardise(tr.crops))
+    y_tr = torch.from_numpy(tr.category.astype(np.int64))
+    t_tr = torch.from_numpy(tr.drone_type.astype(np.int64))
+    x_va = torch.from_numpy(standardise(va.crops))
+    best: tuple[float, int, dict[str, Any], np.ndarray] | None = None
+    for epoch in range(cfg.epochs):
+        net.train()
+        order = torch.from_numpy(rng.permutation(len(tr)))
+        for i in range(0, len(order), cfg.batch_size):
+            idx = order[i : i + cfg.batch_size]
+            xb = x_tr[idx]
+            flip = torch.from_numpy(rng.random(len(idx)) < 0.5)
+            xb = torch.where(flip[:, None, None, None], xb.flip(-1), xb)
+            # Thermal footage shows warm objects bright on a dark sky, visible footage dark on
+            # a bright one: inverting some patches teaches the shape, not the polarity.
+            invert = torch.from_numpy(rng.random(len(idx)) < cfg.invert_probability)
+            xb = torch.where(invert[:, None, None, None], -xb, xb)
+            xb = xb + 0.05 * torch.randn_like(xb)
+            logits = net(xb)
+            loss = cat_loss(logits[:, :n_cat], y_tr[idx])
+            if n_type and (t_tr[idx] >= 0).any():
+                loss = loss + cfg.type_loss_weight * type_loss(logits[:, n_cat:], t_tr[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        sched.step()
+        net.eval()
+        with torch.no_grad():
+            pred = net(x_va)[:, :n_cat].argmax(1).numpy()
+        confusion = np.zeros((n_cat, n_cat), np.int64)
+        np.add.at(confusion, (va.category, pred), 1)
+        present = confusion.sum(1) > 0
+        bal = float(np.mean(np.diag(confusion)[present] / confusion.sum(1)[present]))
+        log.info("epoch %d: validation balanced accuracy %.3f", epoch, bal)
+        if progress:
+            progress(f"epoch {epoch + 1}: val {bal:.3f}", epoch + 1, cfg.epochs)
+        if best is None or bal > best[0]:
+            best = (bal, epoch, {k: v.clone() for k, v in net.state_dict().items()}, confusion)
+    assert best is not None
+    net.load_state_dict(best[2])
+    net.eval()
+    export(net, drone_types, cfg, out)
+    report = TrainReport(
+        crops={c: int((data.category == i).sum()) for i, c in enumerate(CATEGORIES)},
+        train_clips=len(set(tr.clip)),
+        val_clips=len(set(va.clip)) if va is not tr else 0,
+        best_epoch=best[1] + 1,
+        val_balanced_accuracy=best[0],
+        val_confusion=best[3].tolist(),
+        seconds=time.perf_counter() - t0,
+    )
+    meta = json.loads((out / META).read_text())
+    meta["training"] = asdict(report)
+    (out / META).write_text(json.dumps(meta, indent=2))
+    return report
+
+
+def export(net: Any, drone_types: tuple[str, ...], cfg: TrainConfig, out: Path) -> None:
+    """Write ``patch_classifier.onnx``, its torch state and its metadata into ``out``."""
+    import torch
+
+    out.mkdir(parents=True, exist_ok=True)
+    dummy = torch.zeros(2, 1, cfg.size, cfg.size)
+    with warnings.catch_warnings():
+        # torch warns that the TorchScript exporter is legacy; it is the one whose graphs
+        # OpenCV's dnn module reads, and it needs no onnxscript.
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            net,
+            (dummy,),
+            str(out / WEIGHTS),
+            input_names=["crops"],
+            output_names=["logits"],
+            dynamic_axes={"crops": {0: "n"}, "logits": {0: "n"}},
+            opset_version=17,
+            dynamo=False,
+        )
+    torch.save(net.state_dict(), out / STATE)
+    meta = {
+        "categories": list(CATEGORIES),
+        "drone_types": list(drone_types),
+        "size": cfg.size,
+        "context": cfg.context,
+        "input": "grey patch, standardised: (x - mean) / (std + 2)",
+        "config": asdict(cfg),
+    }
+    (out / META).write_text(json.dumps(meta, indent=2))
+
+
+def clip_votes(
+    root: Path, classifier: Any, every: int = 15
+) -> list[tuple[str, str, str | None, list[str], list[str]]]:
+    """Per clip of ``root``: (clip, true category, true type, crop categories, crop types)
+    from crops of the hand-drawn boxes every ``every`` frames (the classifier alone)."""
+    from skytrace.eval.halmstad import read_clips
+    from skytrace.io.video import iter_frames
+
+    out = []
+    for meta in read_clips(root):
+        labels = _labels(root / "labels" / f"{meta['clip']}_LABELS.csv")
+        crops = []
+        for frame in iter_frames(root / "videos" / f"{meta['clip']}.mp4", "gray"):
+            if frame.index % every == 0 and frame.index in labels:
+                crops += [classifier.crop(frame.image, b) for _, b in labels[frame.index]]
+        cat_p, type_p = classifier.predict(np.stack(crops) if crops else np.zeros((0, 1, 1)))
+        cats = [CATEGORIES[int(i)] for i in cat_p.argmax(1)]
+        kinds = [classifier.drone_types[int(i)] for i in type_p.argmax(1)] if len(type_p) else []
+        out.append((meta["clip"], meta["class"].lower(), single_type(meta), cats, kinds))
+    return out
+
+
+def summarise_counts(values: list[str]) -> str:
+    return ", ".join(f"{k} {n}" for k, n in Counter(values).most_common())
+
+
+def evaluate_clips(root: Path, classifier: Any, cfg: Any) -> dict[str, Any]:
+    """Clip-level category and type accuracy of the classifier alone, on hand-drawn boxes.
+
+    The vote is the labeller's (:func:`skytrace.label.classify.verdict` with ``cfg``).
+    """
+    from skytrace.label.classify import UNCERTAIN, CropPrediction, verdict
+
+    names = (*CATEGORIES, UNCERTAIN)
+    confusion = {t: dict.fromkeys(names, 0) for t in CATEGORIES}
+    rows = []
+    type_hits = type_total = 0
+    for clip, truth, kind, cats, kinds in clip_votes(root, classifier):
+        preds = [
+            CropPrediction(i, float(i), np.eye(len(CATEGORIES))[CATEGORIES.index(c)], np.zeros(0))
+            for i, c in enumerate(cats)
+        ]
+        v = verdict(preds, classifier.drone_types, cfg)
+        confusion[truth][v.category.label] += 1
+        drone_votes = [k for c, k in zip(cats, kinds, strict=True) if c == "drone"]
+        voted_type = max(set(drone_votes), key=drone_votes.count) if drone_votes else None
+        if truth == "drone" and kind is not None and kind in classifier.drone_types:
+            type_total += 1
+            type_hits += int(voted_type == kind)
+        rows.append(
+            {
+                "clip": clip,
+                "truth": truth,
+                "type": kind,
+                "voted": v.category.label,
+                "crops": summarise_counts(cats),
+                "voted_type": voted_type,
+            }
+        )
+    total = sum(sum(r.values()) for r in confusion.values())
+    correct = sum(confusion[c][c] for c in CATEGORIES)
+    negatives = [r for r in rows if r["truth"] != "drone"]
+    return {
+        "clips": rows,
+        "confusion": confusion,
+        "category_accuracy": correct / max(total, 1),
+        "negatives_called_drone": sum(r["voted"] == "drone" for r in negatives),
+        "negatives": len(negatives),
+        "type_accuracy": type_hits / type_total if type_total else float("nan"),
+        "typed_drone_clips": type_total,
+    }
+
+
+def write_model_card(
+    out: Path,
+    data_root: Path,
+    report: TrainReport,
+    dev: dict[str, Any] | None,
+    dev_root: Path | None,
+) -> Path:
+    meta = json.loads((out / META).read_text())
+    lines = [
+        "# Model card: skytrace `patch` crop classifier",
+        "",
+        f"- Files: `{WEIGHTS}` (ONNX, run by OpenCV's dnn module) and `{META}`.",
+        "- Task: a grey patch around a box -> category "
+        f"({', '.join(meta['categories'])}) and drone type ({', '.join(meta['drone_types'])}).",
+        f"- Input: {meta['size']}x{meta['size']} grey, {meta['context']}x the box's longer side"
+        " (+4 px), standardised per patch.",
+        "- Network: four 3x3 conv blocks (16/32/64/96 channels, batch norm, ReLU, max-pool),"
+        " global average pooling, one linear layer for both heads.",
+        f"- Training data: `{data_root.name}` ({report.train_clips} training and"
+        f" {report.val_clips} validation clips, split by clip). Crops:"
+        f" {', '.join(f'{k} {v}' for k, v in report.crops.items())}. Clutter is random"
+        " object-sized sky patches plus the sky-contrast expert's boxes away from every"
+        " labelled object.",
+        f"- Training: seed {meta['config']['seed']}, {meta['config']['epochs']} epochs, best"
+        f" epoch {report.best_epoch} by validation balanced accuracy"
+        f" ({report.val_balanced_accuracy:.3f} per crop), {report.seconds:.0f} s on CPU.",
+        "- Rebuild: `skytrace train classifier --data ../shared/data/halmstad-train"
+        " --out skytrace/models/weights --report-on ../shared/data/halmstad`.",
+        "- Licence: the weights are derived from the Halmstad drone-detection dataset"
+        " (Svanström, Alonso-Fernandez, Englund; CC0 1.0) and are released under the project's"
+        " licence (Apache-2.0).",
+        "- Drone types it was never shown are reported as `generic` (drone, type unknown).",
+        "",
+    ]
+    if dev is not None and dev_root is not None:
+        lines += [
+            f"## Held-out clips: `{dev_root.name}` (never trained on)",
+            "",
+            "The classifier alone, on crops of the hand-drawn boxes every 15 frames, with the"
+            " labeller's temporal vote (N = 5, rho = 0.9):",
+            "",
+            f"- Clip-level category accuracy: {dev['category_accuracy']:.3f}"
+            f" ({len(dev['clips'])} clips).",
+            f"- Negative clips (bird, airplane, helicopter) voted drone:"
+            f" {dev['negatives_called_drone']} of {dev['negatives']}.",
+            f"- Drone-type accuracy (majority of drone votes, single-type clips):"
+            f" {dev['type_accuracy']:.3f} of {dev['typed_drone_clips']} clips.",
+            "",
+            "| truth \\ voted | " + " | ".join((*CATEGORIES, "uncertain")) + " |",
+            "| --- |" + " --- |" * (len(CATEGORIES) + 1),
+        ]
+        for t, row in dev["confusion"].items():
+            if sum(row.values()):
+                lines.append(f"| {t} | " + " | ".join(str(v) for v in row.values()) + " |")
+        lines += ["", "| clip | truth | voted | crops |", "| --- | --- | --- | --- |"]
+        lines += [
+            f"| {r['clip']} | {r['truth']} | {r['voted']} | {r['crops']} |" for r in dev["clips"]
+        ]
+    path = out / "MODEL_CARD.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path

@@ -1,0 +1,199 @@
+"""The crop classifier: the paper's vote, the training command, and the shipped network."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import HALMSTAD
+
+from skytrace.label.classify import (
+    CATEGORIES,
+    UNCERTAIN,
+    ClassifyConfig,
+    CropPrediction,
+    temporal_vote,
+    verdict,
+)
+from skytrace.models.patch import PatchClassifier, crop_patch, standardise, weights_dir
+
+# -- the vote ------------------------------------------------------------------------------
+
+
+def test_vote_needs_n_consecutive_agreeing_samples():
+    five = ["drone"] * 5
+    assert temporal_vote(five, [0.8] * 5).label == "drone"
+    assert temporal_vote(five, [0.8] * 5).confidence == pytest.approx(0.8)
+    # 4 of every 5 agree: 0.8 < rho = 0.9, so uncertain; with rho = 0.8 it passes (edge).
+    mixed = ["drone", "drone", "bird", "drone", "drone", "drone", "bird", "drone"]
+    assert temporal_vote(mixed, [0.9] * len(mixed), 5, 0.9).label == UNCERTAIN
+    assert temporal_vote(mixed, [0.9] * len(mixed), 5, 0.8).label == "drone"
+    # One clean run of five anywhere is enough, whatever surrounds it.
+    run = ["bird", "drone", "drone", "drone", "drone", "drone", "bird"]
+    assert temporal_vote(run, [0.9] * 7).label == "drone"
+
+
+def test_vote_ties_and_empty_and_short_sequences():
+    assert temporal_vote([], []).label == UNCERTAIN
+    # Equal counts: the larger summed confidence wins; an exact tie is uncertain.
+    assert temporal_vote(["bird", "drone"], [0.6, 0.9], window=1, agreement=0.9).label == "drone"
+    assert temporal_vote(["bird", "drone"], [0.7, 0.7], window=1).label == UNCERTAIN
+    # Shorter than N: judged as one window.
+    assert temporal_vote(["airplane"] * 3, [0.7] * 3).label == "airplane"
+    assert temporal_vote(["airplane", "airplane", "bird"], [0.7] * 3).label == UNCERTAIN
+    counts = temporal_vote(["bird", "bird", "clutter"], [0.5] * 3).counts
+    assert counts == {"bird": 2, "clutter": 1}
+
+
+def _pred(category: str, kind: int, n_types: int = 3) -> CropPrediction:
+    return CropPrediction(
+        0, 0.0, np.eye(len(CATEGORIES))[CATEGORIES.index(category)], np.eye(n_types)[kind]
+    )
+
+
+def test_verdict_votes_the_type_over_drone_crops_only():
+    types = ("dji-f450", "hubsan-h107d", "dji-phantom-4")
+    preds = [_pred("drone", 2)] * 6 + [_pred("bird", 0)]
+    v = verdict(preds, types, ClassifyConfig())
+    assert v.category.label == "drone" and v.drone_type.label == "dji-phantom-4"
+    # Types that never agree leave the size prior generic.
+    preds = [_pred("drone", k % 3) for k in range(6)]
+    assert verdict(preds, types, ClassifyConfig()).drone_type.label == "generic"
+    # A clip voted bird gets no drone type at all.
+    assert verdict([_pred("bird", 1)] * 6, types, ClassifyConfig()).drone_type.label == "generic"
+
+
+# -- the patch geometry --------------------------------------------------------------------
+
+
+def test_crop_is_centred_on_the_box_with_context():
+    gray = np.zeros((100, 200), np.uint8)
+    gray[40:50, 90:110] = 255  # a 20 x 10 box
+    patch = crop_patch(gray, np.array([90.0, 40.0, 110.0, 50.0]), size=44, context=2.0)
+    assert patch.shape == (44, 44)
+    ys, xs = np.nonzero(patch > 128)
+    # Side = 2 x 20 + 4 = 44 px: scale 1, so the box spans the middle 20 x 10 pixels.
+    assert xs.min() == 12 and xs.max() == 31 and ys.min() == 17 and ys.max() == 26
+    x = standardise(patch[None])
+    assert x.shape == (1, 1, 44, 44) and abs(float(x.mean())) < 1e-5
+
+
+# -- the shipped network -------------------------------------------------------------------
+
+
+def test_shipped_network_equals_torch_on_the_same_crops():
+    torch = pytest.importorskip("torch")
+    from skytrace.models.train_patch import build_network
+
+    clf = PatchClassifier()
+    meta = json.loads((weights_dir() / "patch_classifier.json").read_text())
+    net = build_network(len(CATEGORIES), len(meta["drone_types"]))
+    net.load_state_dict(torch.load(weights_dir() / "patch_classifier.pt"))
+    net.eval()
+    from skytrace.io.video import iter_frames
+
+    labels = list(csv.DictReader((HALMSTAD / "labels" / "V_DRONE_001_LABELS.csv").open()))
+    frames = {
+        f.index: f.image
+        for f in iter_frames(HALMSTAD / "videos" / "V_DRONE_001.mp4")
+        if f.index < 60
+    }
+    crops = []
+    for row in labels[:60]:
+        x, y, w, h = (float(row[k]) for k in ("x", "y", "width", "height"))
+        crops.append(clf.crop(frames[int(row["frame"])], np.array([x, y, x + w, y + h])))
+    crops = np.stack(crops)
+    with torch.no_grad():
+        ref = net(torch.from_numpy(standardise(crops))).numpy()
+    np.testing.assert_allclose(clf.logits(crops), ref, atol=1e-4)
+    cat_p, type_p = clf.predict(crops)
+    np.testing.assert_allclose(cat_p.sum(1), 1.0, atol=1e-5)
+    assert type_p.shape == (len(crops), len(meta["drone_types"]))
+
+
+# -- training ------------------------------------------------------------------------------
+
+
+def _tiny_dataset(root: Path) -> None:
+    """Four clips in the Halmstad layout: dark crosses ("drones") and V shapes ("birds")."""
+    import cv2
+
+    from skytrace.io.files import VideoWriter
+
+    (root / "videos").mkdir(parents=True)
+    (root / "labels").mkdir()
+    rows = []
+    rng = np.random.default_rng(0)
+    for n, cls in enumerate(["DRONE", "DRONE", "BIRD", "BIRD"]):
+        name = f"V_{cls}_{n:03d}"
+        rows.append(
+            {
+                "clip": name,
+                "sensor": "V",
+                "class": cls,
+                "number": n,
+                "distance_bin": "CLOSE",
+                "inter_bin_number": 1,
+                "drone_type_or_source": "F450" if cls == "DRONE" else "",
+            }
+        )
+        with (root / "labels" / f"{name}_LABELS.csv").open("w") as fh:
+            fh.write("frame,label,x,y,width,height\n")
+            with VideoWriter(root / "videos" / f"{name}.mp4", 160, 128, 30.0) as video:
+                for f in range(24):
+                    img = np.full((128, 160, 3), 200, np.uint8)
+                    x, y = int(30 + 3 * f + rng.integers(0, 3)), 50
+                    if cls == "DRONE":
+                        cv2.line(img, (x, y), (x + 16, y + 16), (40, 40, 40), 2)
+                        cv2.line(img, (x + 16, y), (x, y + 16), (40, 40, 40), 2)
+                    else:
+                        cv2.line(img, (x, y), (x + 8, y + 10), (40, 40, 40), 2)
+                        cv2.line(img, (x + 8, y + 10), (x + 16, y), (40, 40, 40), 2)
+                    video.write(img)
+                    fh.write(f"{f},{cls},{x},{y},17,17\n")
+    with (root / "clips.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def test_train_command_on_a_tiny_dataset(tmp_path):
+    pytest.importorskip("torch")
+    from typer.testing import CliRunner
+
+    from skytrace.cli import app
+
+    _tiny_dataset(tmp_path / "data")
+    out = tmp_path / "model"
+    args = [
+        "train",
+        "classifier",
+        "--data",
+        str(tmp_path / "data"),
+        "--out",
+        str(out),
+        "--epochs",
+        "2",
+        "--report-on",
+        str(tmp_path / "data"),
+        "--quiet",
+    ]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    meta = json.loads((out / "patch_classifier.json").read_text())
+    assert meta["categories"] == list(CATEGORIES) and meta["training"]["best_epoch"] >= 1
+    card = (out / "MODEL_CARD.md").read_text()
+    assert "Clip-level category accuracy" in card and "Licence" in card
+    # The exported model runs through OpenCV and answers for every crop.
+    clf = PatchClassifier(str(out))
+    cat_p, _ = clf.predict(np.zeros((3, meta["size"], meta["size"]), np.uint8))
+    assert cat_p.shape == (3, len(CATEGORIES))
+    # Seeded: the same command gives the same weights.
+    again = tmp_path / "again"
+    assert CliRunner().invoke(app, [*args[:5], str(again), *args[6:]]).exit_code == 0
+    assert (out / "patch_classifier.onnx").read_bytes() == (
+        again / "patch_classifier.onnx"
+    ).read_bytes()

@@ -9,7 +9,7 @@ import dataclasses
 import logging
 import sys
 from pathlib import Path
-from typing import Any, get_args
+from typing import Any, NoReturn, get_args
 
 import typer
 
@@ -51,7 +51,7 @@ def _with_default(text: str, value: object) -> str:
     return rf"{text} \[default: {value}]"  # escaped: rich would read [..] as markup
 
 
-def _fail(message: str) -> None:
+def _fail(message: str) -> NoReturn:
     typer.echo(f"skytrace: error: {message}", err=True)
     raise typer.Exit(2)
 
@@ -92,12 +92,26 @@ def label(
     classifier: str | None = typer.Option(
         None,
         "--classifier",
-        help=_help("Crop classifier: patch | none", ClassifyConfig, "classifier"),
+        help=_help("Crop classifier: patch | clip | vlm | none", ClassifyConfig, "classifier"),
     ),
     classify_hz: float | None = typer.Option(
         None,
         "--classify-hz",
         help=_help("Crops classified per second (paper: 0.1)", ClassifyConfig, "sample_hz"),
+    ),
+    classifier_model: str | None = typer.Option(
+        None, "--classifier-model", help="Model id or folder for --classifier clip."
+    ),
+    chat_model: str | None = typer.Option(
+        None, "--chat-model", help="Vision chat model for --classifier vlm (e.g. gpt-4o)."
+    ),
+    chat_base_url: str | None = typer.Option(
+        None, "--chat-base-url", help="OpenAI-compatible endpoint, e.g. http://localhost:8000/v1."
+    ),
+    chat_key_env: str | None = typer.Option(
+        None,
+        "--chat-key-env",
+        help=_help("Environment variable holding the API key", ChatConfig, "api_key_env"),
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
@@ -119,7 +133,17 @@ def label(
     refine = RefineConfig(
         **_given(method=refine_method, observation=observation, camera_pitch_deg=camera_pitch)
     )
-    classify = ClassifyConfig(**_given(sample_hz=classify_hz))
+    options: tuple[tuple[str, object], ...] = ()
+    if classifier == "vlm":
+        if not chat_model:
+            _fail("--classifier vlm needs --chat-model (and --chat-base-url for a local server)")
+        vlm = ChatConfig(
+            model=chat_model, base_url=chat_base_url, **_given(api_key_env=chat_key_env)
+        )
+        options = (("chat", vlm),)
+    elif classifier == "clip" and classifier_model:
+        options = (("model", classifier_model),)
+    classify = ClassifyConfig(**_given(sample_hz=classify_hz), classifier_options=options)
     if classifier is not None:
         classify = dataclasses.replace(
             classify, classifier=None if classifier == "none" else classifier

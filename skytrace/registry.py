@@ -24,6 +24,7 @@ _BUILTIN: dict[str, dict[str, str]] = {
     "classifiers": {
         "patch": "skytrace.models.patch:PatchClassifier",
         "clip": "skytrace.models.clip:ClipCropClassifier",
+        "vlm": "skytrace.models.vlm:VlmCropClassifier",
     },
     "scorers": {
         "offline": "skytrace.acquire.offline_scorer:OfflineScorer",

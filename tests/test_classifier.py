@@ -197,3 +197,139 @@ def test_train_command_on_a_tiny_dataset(tmp_path):
     assert (out / "patch_classifier.onnx").read_bytes() == (
         again / "patch_classifier.onnx"
     ).read_bytes()
+
+
+# -- the CLIP backend ----------------------------------------------------------------------
+
+
+def test_clip_crop_classifier_matches_an_independent_pass(tiny_clip, monkeypatch):
+    torch = pytest.importorskip("torch")
+    from transformers import CLIPModel, CLIPTokenizer
+    from transformers.models.clip.image_processing_pil_clip import CLIPImageProcessorPil
+
+    from skytrace.label import drones
+    from skytrace.models.clip import CATEGORY_PROMPTS, ClipCropClassifier
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")  # nothing may be fetched
+    clf = ClipCropClassifier(model=str(tiny_clip), local_files_only=True)
+    rng = np.random.default_rng(0)
+    gray = rng.integers(0, 255, (120, 160), dtype=np.uint8)
+    crops = np.stack(
+        [
+            clf.crop(gray, np.array([40.0, 30.0, 60.0, 44.0])),
+            clf.crop(gray, np.array([100.0, 70.0, 130.0, 90.0])),
+        ]
+    )
+    cat_p, type_p = clf.predict(crops)
+    assert cat_p.shape == (2, len(CATEGORIES)) and type_p.shape == (2, len(clf.drone_types))
+
+    net = CLIPModel.from_pretrained(tiny_clip).eval()
+    tok = CLIPTokenizer.from_pretrained(tiny_clip)
+    proc = CLIPImageProcessorPil(size={"shortest_edge": 32}, crop_size={"height": 32, "width": 32})
+    names = [drones.get(s).name for s in clf.drone_types]
+    texts = [*CATEGORY_PROMPTS, *(f"a photo of a {n} drone" for n in names)]
+    with torch.no_grad():
+        t = net.get_text_features(**tok(texts, padding=True, return_tensors="pt"))
+        t = getattr(t, "pooler_output", t)
+        rgb = [np.repeat(c[..., None], 3, axis=2) for c in crops]
+        px = torch.from_numpy(proc(images=rgb, return_tensors="np")["pixel_values"])
+        i = net.get_image_features(pixel_values=px)
+        i = getattr(i, "pooler_output", i)
+    t = t / t.norm(dim=-1, keepdim=True)
+    i = i / i.norm(dim=-1, keepdim=True)
+    logits = (net.logit_scale.exp() * i @ t.T).detach().numpy()
+    n = len(CATEGORY_PROMPTS)
+    ref_cat = np.exp(logits[:, :n]) / np.exp(logits[:, :n]).sum(1, keepdims=True)
+    ref_type = np.exp(logits[:, n:]) / np.exp(logits[:, n:]).sum(1, keepdims=True)
+    np.testing.assert_allclose(cat_p, ref_cat, atol=1e-4)
+    np.testing.assert_allclose(type_p, ref_type, atol=1e-4)
+
+
+# -- the VLM backend, against a chat server on 127.0.0.1 -----------------------------------
+
+
+def _vlm(base: str, **chat: object):
+    from skytrace.models.chat import ChatConfig
+    from skytrace.models.vlm import VlmCropClassifier
+
+    cfg = ChatConfig(
+        model="vision-test", base_url=f"{base}/v1", api_key_env="NO_SUCH_KEY_VAR", **chat
+    )  # type: ignore[arg-type]
+    return VlmCropClassifier(chat=cfg)
+
+
+_CROP = np.full((1, 32, 32), 200, np.uint8)
+
+
+@pytest.mark.parametrize(
+    ("replies", "category", "kind", "requests"),
+    [
+        (
+            ['{"category": "drone", "drone_type": "dji-mavic-3", "confidence": 0.8}'],
+            "drone",
+            "dji-mavic-3",
+            1,
+        ),
+        # Prose, then a fenced answer: asked again once.
+        (
+            [
+                "It looks like a bird to me.",
+                '```json\n{"category": "bird", "drone_type": "unknown", "confidence": 0.7}\n```',
+            ],
+            "bird",
+            "generic",
+            2,
+        ),
+        # A type the catalog lacks is a drone of unknown type.
+        (
+            ['{"category": "drone", "drone_type": "Autel EVO II", "confidence": 0.9}'],
+            "drone",
+            "generic",
+            1,
+        ),
+        # A category outside the five, then a valid one.
+        (
+            [
+                '{"category": "kite", "confidence": 0.9}',
+                '{"category": "clutter", "confidence": 0.6}',
+            ],
+            "clutter",
+            "generic",
+            2,
+        ),
+        # Never valid: the crop is uncertain, not guessed.
+        (["no"], "uncertain", "generic", 3),
+    ],
+)
+def test_vlm_answers_are_validated_and_retried(replies, category, kind, requests):
+    from servers import ChatScript, Reply, chat_server, serve
+
+    from skytrace.label.classify import CropPrediction
+
+    script = ChatScript([Reply(content=r) for r in replies])
+    with serve(chat_server(script)) as base:
+        clf = _vlm(base)
+        cat_p, type_p = clf.predict(_CROP)
+    p = CropPrediction(0, 0.0, cat_p[0], type_p[0])
+    assert (p.category, p.drone_type(clf.drone_types)) == (category, kind)
+    assert len(script.requests) == requests
+    user = script.requests[0]["messages"][1]["content"]
+    assert user[1]["image_url"]["url"].startswith("data:image/png;base64,")
+    assert "dji-mavic-3" in user[0]["text"]  # the catalog's types are offered
+
+
+def test_vlm_rate_limit_is_retried_and_errors_make_the_crop_uncertain():
+    from servers import ChatScript, Reply, chat_server, serve
+
+    good = '{"category": "helicopter", "confidence": 0.9}'
+    script = ChatScript([Reply(status=429), Reply(content=good)])
+    with serve(chat_server(script)) as base:
+        cat_p, _ = _vlm(base).predict(_CROP)
+    assert CATEGORIES[int(np.argmax(cat_p[0]))] == "helicopter" and len(script.requests) == 2
+    for reply, chat in (
+        (Reply(status=500), {}),
+        (Reply(content=good, delay_s=2.0), {"timeout_s": 0.3, "max_retries": 0}),
+    ):
+        with serve(chat_server(ChatScript([reply]))) as base:
+            cat_p, type_p = _vlm(base, **chat).predict(_CROP)
+        assert not cat_p.any() and not type_p.any()  # uncertain

@@ -16,7 +16,7 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
@@ -32,6 +32,7 @@ UNCERTAIN = "uncertain"
 @dataclass(frozen=True, kw_only=True)
 class ClassifyConfig:
     classifier: str | None = "patch"  # a name in the "classifiers" registry; None: off
+    classifier_options: tuple[tuple[str, Any], ...] = ()  # e.g. (("model", "openai/clip-..."),)
     sample_hz: float = 2.0  # crops classified per second (paper: 0.1 Hz on long videos)
     window: int = 5  # N, consecutive samples the dominant label must hold
     agreement: float = 0.9  # ρ, its share within such a window
@@ -50,7 +51,17 @@ class CropPrediction:
 
     @property
     def category(self) -> str:
+        """The most likely category; :data:`UNCERTAIN` when the classifier gave no answer
+        (all probabilities zero, e.g. a chat model that failed)."""
+        if not np.any(self.category_p > 0):
+            return UNCERTAIN
         return CATEGORIES[int(np.argmax(self.category_p))]
+
+    def drone_type(self, types: Sequence[str]) -> str:
+        """The most likely type, or ``generic`` when no known type has any probability."""
+        if not len(self.type_p) or not np.any(self.type_p > 0):
+            return "generic"
+        return types[int(np.argmax(self.type_p))]
 
     @property
     def confidence(self) -> float:
@@ -72,8 +83,8 @@ class CropClassifier(Protocol):
         ...
 
 
-def make_classifier(name: str) -> CropClassifier:
-    classifier: CropClassifier = registry.create("classifiers", name)
+def make_classifier(name: str, **options: Any) -> CropClassifier:
+    classifier: CropClassifier = registry.create("classifiers", name, **options)
     return classifier
 
 
@@ -137,7 +148,7 @@ def verdict(
     kind = Vote("generic", 0.0, {})
     if category.label == "drone" and drone:
         typed = temporal_vote(
-            [drone_types[int(np.argmax(p.type_p))] for p in drone],
+            [p.drone_type(drone_types) for p in drone],
             [float(np.max(p.type_p)) for p in drone],
             cfg.window,
             cfg.agreement,
@@ -186,7 +197,7 @@ def clip_label(
             round(p.t_s, 3),
             p.category,
             round(p.confidence, 4),
-            drone_types[int(np.argmax(p.type_p))] if len(p.type_p) else "generic",
+            p.drone_type(drone_types),
         )
         for p in result.predictions
     )

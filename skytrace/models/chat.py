@@ -92,7 +92,7 @@ class OpenAIChat:
             max_retries=config.max_retries,
         )
 
-    def complete(self, messages: list[dict[str, str]]) -> str:
+    def complete(self, messages: list[dict[str, Any]]) -> str:
         try:
             reply = self._client.chat.completions.create(
                 model=self.config.model,

@@ -74,7 +74,9 @@ def label_video(
         drones.get(config.drone_class)  # fail early on an unknown name
     experts = build_experts(config.experts)
     cc = config.classify
-    classifier = make_classifier(cc.classifier) if cc.classifier else None
+    classifier = (
+        make_classifier(cc.classifier, **dict(cc.classifier_options)) if cc.classifier else None
+    )
     sampler = CropSampler(classifier, cc.sample_hz) if classifier else None
     fused, counts = detect_and_fuse(
         iter_frames(path, "gray"),

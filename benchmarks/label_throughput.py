@@ -4,7 +4,7 @@
 
 Renders 1280x720 Mavic 3 clips of the given lengths (cached in the work
 folder), then for each runs, in a fresh process, (a) decode-only and (b)
-the full `label` pipeline, and reports frames/s, their ratio and the peak
+the full `label` pipeline with and without the crop classifier, and reports frames/s, their ratio and the peak
 resident memory (ru_maxrss) of each process.
 """
 
@@ -25,8 +25,10 @@ if mode == "decode":
     from skytrace.io.video import iter_frames
     n = sum(1 for _ in iter_frames(path, "gray"))
 else:
+    from skytrace.label.classify import ClassifyConfig
     from skytrace.run.label import LabelConfig, label_video
-    n = label_video(path, LabelConfig(drone_class="dji-mavic-3")).frames
+    classify = ClassifyConfig() if mode == "label" else ClassifyConfig(classifier=None)
+    n = label_video(path, LabelConfig(drone_class="dji-mavic-3", classify=classify)).frames
 dt = time.perf_counter() - t
 print(json.dumps({"frames": n, "seconds": dt, "fps": n / dt,
                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
@@ -56,12 +58,20 @@ def main() -> None:
             print(f"rendering {seconds:.0f} s clip -> {clip}", flush=True)
             render(clip, SceneConfig(duration_s=seconds, seed=3))
         dec, lab = measure("decode", clip), measure("label", clip)
+        bare = measure("label-no-classifier", clip)
         rows.append(
-            {"clip_s": seconds, "decode": dec, "label": lab, "ratio": lab["fps"] / dec["fps"]}
+            {
+                "clip_s": seconds,
+                "decode": dec,
+                "label": lab,
+                "label_no_classifier": bare,
+                "ratio": lab["fps"] / dec["fps"],
+            }
         )
         print(
             f"{seconds:6.0f} s clip: decode {dec['fps']:7.1f} fps ({dec['peak_rss_mb']:.0f} MB)  "
-            f"label {lab['fps']:6.1f} fps ({lab['peak_rss_mb']:.0f} MB)  label/decode {lab['fps'] / dec['fps']:.3f}",
+            f"label {lab['fps']:6.1f} fps ({lab['peak_rss_mb']:.0f} MB), without the classifier "
+            f"{bare['fps']:6.1f} fps ({bare['peak_rss_mb']:.0f} MB)  label/decode {lab['fps'] / dec['fps']:.3f}",
             flush=True,
         )
     if args.json:

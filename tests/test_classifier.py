@@ -333,3 +333,75 @@ def test_vlm_rate_limit_is_retried_and_errors_make_the_crop_uncertain():
         with serve(chat_server(ChatScript([reply]))) as base:
             cat_p, type_p = _vlm(base, **chat).predict(_CROP)
         assert not cat_p.any() and not type_p.any()  # uncertain
+
+
+# -- the stage inside `label` -------------------------------------------------------------
+
+
+class _Always:
+    """A stand-in classifier that answers one category (and type) for every crop."""
+
+    drone_types = ("dji-f450", "dji-m300")
+
+    def __init__(self, category: str, kind: int = 0) -> None:
+        self.name, self.category, self.kind = f"always-{category}", category, kind
+
+    def crop(self, gray, xyxy_px):
+        return crop_patch(gray, xyxy_px, 16, 2.0)
+
+    def predict(self, crops):
+        n = len(crops)
+        cat = np.zeros((n, len(CATEGORIES)))
+        cat[:, CATEGORIES.index(self.category)] = 0.9
+        kind = np.zeros((n, len(self.drone_types)))
+        kind[:, self.kind] = 1.0
+        return cat, kind
+
+
+def always_bird() -> _Always:
+    return _Always("bird")
+
+
+def always_m300() -> _Always:
+    return _Always("drone", 1)
+
+
+@pytest.mark.slow
+def test_label_drops_a_track_voted_bird_and_takes_the_voted_type(tmp_path, monkeypatch):
+    from conftest import render_small
+
+    from skytrace import registry
+    from skytrace.io.dataset import write_outputs
+    from skytrace.run.label import LabelConfig, label_video
+
+    clip = render_small(tmp_path / "clip.mp4", duration_s=4.0)
+    builtin = dict(registry._BUILTIN["classifiers"])
+    builtin.update(bird="test_classifier:always_bird", m300="test_classifier:always_m300")
+    monkeypatch.setitem(registry._BUILTIN, "classifiers", builtin)
+
+    bird = label_video(clip, LabelConfig(classify=ClassifyConfig(classifier="bird")))
+    assert bird.label.category == "bird" and "voted bird" in (bird.label.dropped or "")
+    assert not bird.track2d.measured.any() and not np.isfinite(bird.track3d.state).any()
+    doc = json.loads(
+        write_outputs(bird, {"refine": {"observation": "box"}}, tmp_path / "b")["label"].read_text()
+    )
+    assert doc["category"] == "bird" and doc["dropped"] and doc["class_source"] == "prior"
+    times = [v["time_s"] for v in doc["vote_samples"]]
+    assert len(times) >= 3 and doc["votes"] == {"bird": len(times)}
+    assert min(np.diff(times)) >= 0.5 - 1e-6  # 2 Hz: one crop per half second at most
+
+    m300 = label_video(clip, LabelConfig(classify=ClassifyConfig(classifier="m300")))
+    assert m300.label.category == "drone" and m300.label.dropped is None
+    assert (m300.label.drone_class, m300.label.source) == ("dji-m300", "classifier")
+    # Kept whole: a constant p(drone) changes no cluster ranking, so the boxes are those of
+    # a run without classifier.
+    generic = label_video(clip, LabelConfig(classify=ClassifyConfig(classifier=None)))
+    assert m300.track2d.measured.any()
+    np.testing.assert_array_equal(m300.track2d.xyxy_px, generic.track2d.xyxy_px)
+    # The size prior follows the type: an M300 is larger than the generic prior, so farther.
+    assert np.nanmedian(m300.track3d.raw_depth_m) > np.nanmedian(generic.track3d.raw_depth_m)
+    # --drone-class still sets the type; the vote is kept for the record.
+    given = label_video(
+        clip, LabelConfig(drone_class="dji-f450", classify=ClassifyConfig(classifier="m300"))
+    )
+    assert (given.label.drone_class, given.label.voted_class) == ("dji-f450", "dji-m300")

@@ -43,7 +43,11 @@ Progress = Callable[[str, int, int], None]
 @dataclass(frozen=True, kw_only=True)
 class TrainConfig:
     size: int = 40  # patch side fed to the network, pixels
-    context: float = 2.0  # patch side / the box's longer side
+    context: float = 2.0  # patch side / the box's longer side, at label time
+    # Training crops take a random context in [context / jitter, context * jitter]: hand-drawn
+    # boxes are looser than the experts' boxes the classifier sees when labelling, and other
+    # detectors draw boxes tighter or looser still.
+    context_jitter: float = 1.6
     stride_frames: int = 3  # every 3rd labelled frame (neighbours are near-duplicates)
     hard_negatives_every: int = 6  # sky-contrast false boxes from every 6th frame
     epochs: int = 14
@@ -145,7 +149,7 @@ def build_crops(
             for label, box in objects:
                 if label not in CATEGORIES:
                     continue
-                crops.append(crop_patch(frame.image, box, cfg.size, cfg.context))
+                crops.append(crop_patch(frame.image, box, cfg.size, _context(cfg, rng)))
                 cats.append(CATEGORIES.index(label))
                 types.append(t_index if label == "drone" else -1)
                 names.append(meta["clip"])
@@ -206,7 +210,7 @@ def render_crops(
             box = truth.box_xyxy_px[frame.index] if frame.index < len(truth.visible) else None
             if frame.index % cfg.stride_frames or box is None or not np.all(np.isfinite(box)):
                 continue
-            crops.append(crop_patch(frame.image, box, cfg.size, cfg.context))
+            crops.append(crop_patch(frame.image, box, cfg.size, _context(cfg, rng)))
             cats.append(CATEGORIES.index("drone"))
             types.append(t_index)
             names.append(name)
@@ -234,6 +238,10 @@ def concat(parts: list[CropSet]) -> CropSet:
         np.concatenate([p.drone_type for p in parts]),
         np.concatenate([p.clip for p in parts]),
     )
+
+
+def _context(cfg: TrainConfig, rng: np.random.Generator) -> float:
+    return cfg.context * math.exp(rng.uniform(-1.0, 1.0) * math.log(cfg.context_jitter))
 
 
 def _grown(boxes: np.ndarray) -> np.ndarray:

@@ -56,7 +56,7 @@ def decisions_of(dataset: Path) -> dict[str, dict]:
             clips = [c for c in cat.clips(v.id) if c.state in ("cut", "labelled")]
             out[name] = {
                 "decision": d.decision if d else "failed",
-                "reason": (d or {}).get("reason", v.reason),
+                "reason": d.reason if d else v.reason,
                 "kept": sum(s.kept for s in scores),
                 "samples": len(scores),
                 "clips": [(c.start_s, c.end_s) for c in clips],

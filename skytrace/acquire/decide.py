@@ -18,7 +18,13 @@ from typing import Any, Literal
 
 from skytrace.acquire.aggregate import FilterConfig, VideoSummary
 from skytrace.acquire.catalog import VideoRow
-from skytrace.models.chat import ChatError, ChatModel, first_line, parse_json_object
+from skytrace.models.chat import (
+    ChatError,
+    ChatModel,
+    first_line,
+    parse_json_object,
+    validate_answer,
+)
 
 log = logging.getLogger(__name__)
 
@@ -87,19 +93,14 @@ def decision_messages(summary: dict[str, Any]) -> list[dict[str, str]]:
 
 
 def _validate_decision(obj: dict[str, Any]) -> tuple[str, str]:
-    from pydantic import BaseModel, ConfigDict, ValidationError
+    from pydantic import BaseModel, ConfigDict
 
     class Answer(BaseModel):
         model_config = ConfigDict(extra="ignore")
         decision: Literal["accept", "reject"]
         reason: str
 
-    try:
-        a = Answer.model_validate(obj)
-    except ValidationError as exc:
-        raise ValueError(
-            f"answer does not match the schema ({exc.error_count()} error(s))"
-        ) from None
+    a = validate_answer(Answer, obj)
     return a.decision, a.reason.strip()[:500] or "(no reason given)"
 
 

@@ -18,14 +18,17 @@ import logging
 import os
 import re
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol, cast
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar, cast
 
 from skytrace.types import SkytraceError
 
 if TYPE_CHECKING:
     from openai.types.chat import ChatCompletionMessageParam
+    from pydantic import BaseModel
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T", bound="BaseModel")
 
 
 class ChatError(Exception):
@@ -116,6 +119,18 @@ class OpenAIChat:
 
 def first_line(text: str) -> str:
     return (text or "").strip().splitlines()[0][:300] if (text or "").strip() else "error"
+
+
+def validate_answer(schema: type[T], obj: dict[str, Any]) -> T:
+    """``obj`` as the pydantic model ``schema``, or a one-line ValueError saying how it is off."""
+    from pydantic import ValidationError
+
+    try:
+        return schema.model_validate(obj)
+    except ValidationError as exc:
+        raise ValueError(
+            f"answer does not match the schema ({exc.error_count()} error(s))"
+        ) from None
 
 
 def parse_json_object(text: str) -> dict[str, Any]:

@@ -19,7 +19,14 @@ from typing import Any
 
 import numpy as np
 
-from skytrace.models.chat import ChatConfig, ChatError, OpenAIChat, first_line, parse_json_object
+from skytrace.models.chat import (
+    ChatConfig,
+    ChatError,
+    OpenAIChat,
+    first_line,
+    parse_json_object,
+    validate_answer,
+)
 
 log = logging.getLogger(__name__)
 
@@ -117,7 +124,7 @@ class VlmCropClassifier:
 
 
 def _validate(obj: dict[str, Any]) -> tuple[str, str, float]:
-    from pydantic import BaseModel, ConfigDict, Field, ValidationError
+    from pydantic import BaseModel, ConfigDict, Field
 
     from skytrace.label.classify import CATEGORIES
 
@@ -127,12 +134,7 @@ def _validate(obj: dict[str, Any]) -> tuple[str, str, float]:
         drone_type: str = "unknown"
         confidence: float = Field(ge=0.0, le=1.0)
 
-    try:
-        a = Answer.model_validate(obj)
-    except ValidationError as exc:
-        raise ValueError(
-            f"answer does not match the schema ({exc.error_count()} error(s))"
-        ) from None
+    a = validate_answer(Answer, obj)
     category = a.category.strip().lower()
     if category not in CATEGORIES:
         raise ValueError(f"unknown category {json.dumps(a.category)}")

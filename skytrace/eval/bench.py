@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
@@ -338,6 +339,7 @@ TABLE_I_METHODS = (
     Method(
         name="raw depth cue (h, no filter)", refine=RefineConfig(method="none", observation="paper")
     ),
+    Method(name="skytrace + classifier fusion (type given)", rank_clusters=True),
     Method(
         name="skytrace + classifier (no type given)", rank_clusters=True, size_prior="classifier"
     ),
@@ -436,7 +438,8 @@ def chunk_hits(run: SequenceRun, frames: int = 30) -> list[bool]:
     hits = []
     for c in range(max((n + frames - 1) // frames, 0)):
         v = votes.get(c, [])
-        hits.append(bool(v) and max(set(v), key=v.count) == run.seq.drone)
+        # most_common breaks ties by first appearance: the same answer in every process.
+        hits.append(bool(v) and Counter(v).most_common(1)[0][0] == run.seq.drone)
     return hits
 
 

@@ -475,7 +475,7 @@ def evaluate_clips(root: Path, classifier: Any, cfg: Any) -> dict[str, Any]:
         v = verdict(preds, classifier.drone_types, cfg)
         confusion[truth][v.category.label] += 1
         drone_votes = [k for c, k in zip(cats, kinds, strict=True) if c == "drone"]
-        voted_type = max(set(drone_votes), key=drone_votes.count) if drone_votes else None
+        voted_type = Counter(drone_votes).most_common(1)[0][0] if drone_votes else None
         if truth == "drone" and kind is not None and kind in classifier.drone_types:
             type_total += 1
             type_hits += int(voted_type == kind)

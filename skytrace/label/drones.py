@@ -236,6 +236,11 @@ def catalog() -> tuple[DroneType, ...]:
     return _CATALOG
 
 
+def named_types() -> tuple[str, ...]:
+    """Slugs of every type a classifier can name: the catalog without ``generic``."""
+    return tuple(d.slug for d in _CATALOG if d.slug != "generic")
+
+
 def get(slug: str) -> DroneType:
     for d in _CATALOG:
         if d.slug == slug:

@@ -240,7 +240,7 @@ class ClipCropClassifier:
     def drone_types(self) -> tuple[str, ...]:
         from skytrace.label import drones
 
-        return tuple(d.slug for d in drones.catalog() if d.slug != "generic")
+        return drones.named_types()
 
     def _load(self) -> Any:
         if self._loaded is None:

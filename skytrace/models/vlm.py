@@ -55,7 +55,7 @@ class VlmCropClassifier:
     def drone_types(self) -> tuple[str, ...]:
         from skytrace.label import drones
 
-        return tuple(d.slug for d in drones.catalog() if d.slug != "generic")
+        return drones.named_types()
 
     def crop(self, gray: np.ndarray, xyxy_px: np.ndarray) -> np.ndarray:
         from skytrace.models.patch import crop_patch

@@ -577,6 +577,11 @@ def train_classifier(
         "--renders-per-type",
         help=_help("Rendered clips per catalog type", TrainConfig, "renders_per_type"),
     ),
+    render_types: str | None = typer.Option(
+        None,
+        "--render-types",
+        help=_with_default("Catalog types to render", ",".join(TrainConfig().render_types)),
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Train the patch crop classifier (drone, bird, airplane, helicopter, clutter; drone type)."""
@@ -587,7 +592,13 @@ def train_classifier(
     from skytrace.models.patch import PatchClassifier
 
     cfg = tp.TrainConfig(
-        **_given(seed=seed, epochs=epochs, max_clips=max_clips, renders_per_type=renders)
+        **_given(
+            seed=seed,
+            epochs=epochs,
+            max_clips=max_clips,
+            renders_per_type=renders,
+            render_types=None if render_types is None else _names(render_types),
+        )
     )
     types = tuple(dict.fromkeys((*tp.halmstad_types().values(), *cfg.render_types)))
     with _progress(quiet, "crops") as bar:

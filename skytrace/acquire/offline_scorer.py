@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.special import expit as _expit
 
+from skytrace.geometry.boxes import centers, longest_side
 from skytrace.geometry.camera import DEFAULT_HFOV_DEG
 from skytrace.label.classify import CATEGORIES, make_classifier
 from skytrace.types import Burst, Detections, FrameScore
@@ -111,10 +112,7 @@ class OfflineScorer:
             sky_dets = next(iter(sky.detect(one, NoConsensus())))
             if sky_large is not None:  # close, large drones (> 60 px) in a second, coarse pass
                 large = next(iter(sky_large.detect(one, NoConsensus())))
-                sizes = np.maximum(
-                    large.xyxy_px[:, 2] - large.xyxy_px[:, 0],
-                    large.xyxy_px[:, 3] - large.xyxy_px[:, 1],
-                )
+                sizes = longest_side(large.xyxy_px)
                 sky_dets = Detections.concat([sky_dets, large[sizes >= cfg.large_min_px]])
             motion_dets = None
             if len(history) == cfg.history_samples:
@@ -166,11 +164,7 @@ class OfflineScorer:
                     "camera_deg_s": speed,
                     "agreed": float(agreed is not None),
                     "crop_p_drone": crop_p_drone,
-                    "box_size_px": float(
-                        max(agreed[1][2] - agreed[1][0], agreed[1][3] - agreed[1][1])
-                    )
-                    if agreed
-                    else float("nan"),
+                    "box_size_px": float(longest_side(agreed[1])) if agreed else float("nan"),
                 },
             )
 
@@ -240,10 +234,9 @@ def _nearest(
     boxes = a.xyxy_px if b is None else np.concatenate([a.xyxy_px, b.xyxy_px])
     if not len(boxes):
         return None
-    size = max(box[2] - box[0], box[3] - box[1], 1.0)
-    centres = (boxes[:, :2] + boxes[:, 2:]) / 2
-    d = np.hypot(*(centres - (box[:2] + box[2:]) / 2).T)
-    sizes = np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
+    size = max(float(longest_side(box)), 1.0)
+    d = np.hypot(*(centers(boxes) - centers(box)).T)
+    sizes = longest_side(boxes)
     ok = (
         (
             d

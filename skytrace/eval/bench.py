@@ -27,6 +27,7 @@ import numpy as np
 
 from skytrace.eval.metrics import center_in_box, trajectory_errors
 from skytrace.eval.synth import GroundTruth, SceneConfig, load_truth, render, save_mmaud
+from skytrace.geometry import boxes
 from skytrace.geometry.camera import from_hfov
 from skytrace.label import drones
 from skytrace.label.classify import (
@@ -402,6 +403,7 @@ def score_method(run: SequenceRun, method: Method) -> dict[str, Any]:
     vis = run.truth.visible
     n = len(track)
     on = _on_target(track, run.truth.box_xyxy_px)
+    hits = chunk_hits(run)
     return {
         **err.as_dict(),
         "frames": n,
@@ -413,8 +415,8 @@ def score_method(run: SequenceRun, method: Method) -> dict[str, Any]:
         "z_cue": t3.raw_depth_m,
         "h_est": np.where(track.measured, track.xyxy_px[:, 3] - track.xyxy_px[:, 1], np.nan),
         "on_target": on,
-        "chunks": len(chunk_hits(run)),
-        "chunks_correct": int(sum(chunk_hits(run))),
+        "chunks": len(hits),
+        "chunks_correct": int(sum(hits)),
     }
 
 
@@ -445,9 +447,7 @@ def chunk_hits(run: SequenceRun, frames: int = 30) -> list[bool]:
 
 def _on_target(track, truth_xyxy: np.ndarray) -> np.ndarray:
     """(T,) the fused box's centre lies inside the true box (the experts found the drone, not a bird)."""
-    return track.measured & center_in_box(
-        (track.xyxy_px[:, :2] + track.xyxy_px[:, 2:]) / 2, truth_xyxy
-    )
+    return track.measured & center_in_box(boxes.centers(track.xyxy_px), truth_xyxy)
 
 
 _ARRAYS = ("z_est", "z_cue", "h_est", "on_target")

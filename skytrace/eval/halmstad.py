@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from skytrace.eval.metrics import center_in_box
+from skytrace.geometry.boxes import centers as box_centers
 from skytrace.run.label import LabelConfig, label_video
 from skytrace.types import SkytraceError
 
@@ -68,17 +69,14 @@ def score_clip(root: Path, meta: dict[str, str], config: LabelConfig) -> ClipSco
     result = label_video(root / "videos" / f"{clip}.mp4", config)
     t2 = result.track2d
     labels = read_labels(root / "labels" / f"{clip}_LABELS.csv", len(t2))
-    centers = np.where(
-        np.isfinite(t2.center_px), t2.center_px, (t2.xyxy_px[:, :2] + t2.xyxy_px[:, 2:]) / 2
-    )
-    centers = np.where(t2.measured[:, None], centers, np.nan)
+    centers = t2.observed_center_px
     labelled = np.all(np.isfinite(labels), axis=1)
     fused = t2.measured
     inside = np.zeros(len(t2), bool)
     both = labelled & fused
     if both.any():
         inside[both] = center_in_box(centers[both], labels[both])
-    lc = (labels[:, :2] + labels[:, 2:]) / 2
+    lc = box_centers(labels)
     err = np.linalg.norm(centers - lc, axis=1)
     fb = t2.xyxy_px
     overlap = (np.minimum(fb[:, 2], labels[:, 2]) > np.maximum(fb[:, 0], labels[:, 0])) & (
@@ -135,6 +133,13 @@ DISTANCE_BINS = ("CLOSE", "MEDIUM", "DISTANT")
 def drone_slug(meta: dict[str, str]) -> str | None:
     name = meta.get("drone_type_or_source", "").upper()
     return next((slug for key, slug in HALMSTAD_TYPES.items() if key in name), None)
+
+
+def single_type(meta: dict[str, str]) -> str | None:
+    """The catalog slug of a clip's drone when the clip holds exactly one known type."""
+    name = meta.get("drone_type_or_source", "").upper()
+    found = [slug for key, slug in HALMSTAD_TYPES.items() if key in name]
+    return found[0] if len(found) == 1 else None
 
 
 def suite(root: Path, config: LabelConfig | None = None) -> dict[str, Any]:
@@ -199,13 +204,7 @@ def classification_summary(scores: list[ClipScore], rows: list[dict[str, str]]) 
         confusion[s.cls.lower()][s.category if s.category in voted else UNCERTAIN] += 1
     types = {}
     for s, r in zip(scores, rows, strict=True):
-        truth = (
-            drone_slug(r)
-            if r["class"] == "DRONE"
-            and "," not in r["drone_type_or_source"]
-            and " and " not in r["drone_type_or_source"]
-            else None
-        )
+        truth = single_type(r) if r["class"] == "DRONE" else None
         if truth is not None:
             types[s.clip] = (truth, s.voted_class)
     type_confusion: dict[str, dict[str, int]] = {}

@@ -27,6 +27,7 @@ from skytrace.experts.base import (
     merge_overlapping,
     robust_sigma,
 )
+from skytrace.geometry.boxes import centers, longest_side
 from skytrace.types import Detections, Frame
 
 
@@ -107,13 +108,8 @@ class SkyContrastExpert:
         """Fraction of above-threshold pixels around each blob that are not the blob itself."""
         integral = cv2.integral(mask.astype(np.uint8))
         h, w = mask.shape
-        cx, cy = (boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2
-        half = (
-            np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
-            * self.config.clutter_window
-            / 2
-            + 4
-        )
+        cx, cy = centers(boxes).T
+        half = longest_side(boxes) * self.config.clutter_window / 2 + 4
         x0 = np.clip(cx - half, 0, w).astype(int)
         x1 = np.clip(cx + half, 0, w).astype(int)
         y0 = np.clip(cy - half, 0, h).astype(int)

@@ -175,8 +175,7 @@ class CropSampler:
     def __call__(self, frame: Frame, box: FusedBox) -> None:
         if not box.found or frame.t_s < self.next_t_s - 1e-9:
             return
-        gray = frame.image if frame.image.ndim == 2 else frame.image.mean(axis=2)
-        self.crops.append(self.classifier.crop(gray.astype(np.uint8), box.xyxy_px))
+        self.crops.append(self.classifier.crop(_gray(frame), box.xyxy_px))
         self.frames.append((frame.index, frame.t_s))
         self.next_t_s = frame.t_s + self.period_s
 
@@ -227,8 +226,14 @@ def drone_preference(classifier: CropClassifier) -> Callable[[Frame, np.ndarray]
     drone = CATEGORIES.index("drone")
 
     def prefer(frame: Frame, boxes: np.ndarray) -> np.ndarray:
-        gray = frame.image if frame.image.ndim == 2 else frame.image.mean(axis=2).astype(np.uint8)
+        gray = _gray(frame)
         cat_p, _ = classifier.predict(np.stack([classifier.crop(gray, b) for b in boxes]))
         return cat_p[:, drone]
 
     return prefer
+
+
+def _gray(frame: Frame) -> np.ndarray:
+    from skytrace.experts.base import as_gray  # OpenCV: imported on first use, not at start-up
+
+    return as_gray(frame.image)

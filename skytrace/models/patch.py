@@ -56,11 +56,6 @@ def standardise(crops: np.ndarray) -> np.ndarray:
     return (x - mean) / (std + 2.0)
 
 
-def softmax(logits: np.ndarray) -> np.ndarray:
-    z = np.exp(logits - logits.max(axis=1, keepdims=True))
-    return z / z.sum(axis=1, keepdims=True)
-
-
 @dataclass
 class PatchClassifier:
     """The shipped network (or another ``folder`` holding the same two files)."""
@@ -115,6 +110,8 @@ class PatchClassifier:
         return np.asarray(self._net.forward(), np.float32)
 
     def predict(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        from scipy.special import softmax
+
         out = self.logits(crops)
         c = len(self.categories)
-        return softmax(out[:, :c]), softmax(out[:, c:])
+        return softmax(out[:, :c], axis=1), softmax(out[:, c:], axis=1)

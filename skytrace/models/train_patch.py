@@ -96,13 +96,6 @@ def halmstad_types() -> dict[str, str]:
     return HALMSTAD_TYPES
 
 
-def single_type(meta: dict[str, str]) -> str | None:
-    """The catalog slug of a clip's drone when the clip holds exactly one known type."""
-    name = meta.get("drone_type_or_source", "").upper()
-    found = [slug for key, slug in halmstad_types().items() if key in name]
-    return found[0] if len(found) == 1 else None
-
-
 def _labels(path: Path) -> dict[int, list[tuple[str, np.ndarray]]]:
     out: dict[int, list[tuple[str, np.ndarray]]] = {}
     with path.open() as fh:
@@ -123,7 +116,7 @@ def build_crops(
     progress: Progress | None = None,
 ) -> CropSet:
     """Crops of every clip in ``root`` (see the module docstring)."""
-    from skytrace.eval.halmstad import read_clips
+    from skytrace.eval.halmstad import read_clips, single_type
     from skytrace.experts.base import NoConsensus
     from skytrace.experts.sky_contrast import SkyContrastExpert
     from skytrace.io.video import iter_frames
@@ -435,7 +428,7 @@ def clip_votes(
 ) -> list[tuple[str, str, str | None, list[str], list[str]]]:
     """Per clip of ``root``: (clip, true category, true type, crop categories, crop types)
     from crops of the hand-drawn boxes every ``every`` frames (the classifier alone)."""
-    from skytrace.eval.halmstad import read_clips
+    from skytrace.eval.halmstad import read_clips, single_type
     from skytrace.io.video import iter_frames
 
     out = []

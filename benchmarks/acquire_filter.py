@@ -20,8 +20,8 @@ import sys
 import time
 from pathlib import Path
 
-from skytrace.acquire.catalog import Catalog
-from skytrace.acquire.sources import FolderSource
+from skytrace.acquisition.catalog import Catalog
+from skytrace.acquisition.sources import FolderSource
 from skytrace.eval import filter_bench
 from skytrace.run.acquire import AcquireConfig, acquire
 

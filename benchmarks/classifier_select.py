@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from skytrace.eval.halmstad import classification_summary, read_clips, score_clip
-from skytrace.label.classify import CATEGORIES, ClassifyConfig
+from skytrace.labelling.classify import CATEGORIES, ClassifyConfig
 from skytrace.models.train_patch import CropSet, TrainConfig, split_by_clip
 from skytrace.run.label import LabelConfig
 

@@ -18,7 +18,7 @@ from skytrace.eval.halmstad import (
     score_clip,
     static_drone_clips,
 )
-from skytrace.label.classify import ClassifyConfig
+from skytrace.labelling.classify import ClassifyConfig
 from skytrace.run.label import LabelConfig
 
 

@@ -25,7 +25,7 @@ if mode == "decode":
     from skytrace.io.video import iter_frames
     n = sum(1 for _ in iter_frames(path, "gray"))
 else:
-    from skytrace.label.classify import ClassifyConfig
+    from skytrace.labelling.classify import ClassifyConfig
     from skytrace.run.label import LabelConfig, label_video
     classify = ClassifyConfig() if mode == "label" else ClassifyConfig(classifier=None)
     n = label_video(path, LabelConfig(drone_class="dji-mavic-3", classify=classify)).frames

@@ -13,12 +13,12 @@ from typing import Any, NoReturn, get_args
 
 import typer
 
-from skytrace.acquire.aggregate import FilterConfig
-from skytrace.acquire.sources import DownloadLimits, DownloadPolicy
+from skytrace.acquisition.aggregate import FilterConfig
+from skytrace.acquisition.sources import DownloadLimits, DownloadPolicy
 from skytrace.eval.synth.scene import SceneConfig
 from skytrace.experts import DEFAULT_EXPERTS
 from skytrace.geometry.camera import DEFAULT_HFOV_DEG
-from skytrace.label.classify import ClassifyConfig
+from skytrace.labelling.classify import ClassifyConfig
 from skytrace.models.chat import ChatConfig
 from skytrace.models.train_patch import TrainConfig
 from skytrace.refine.config import ObservationName, RefineConfig, RefineName
@@ -180,7 +180,7 @@ def drones() -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from skytrace.label import drones as catalog
+    from skytrace.labelling import drones as catalog
 
     table = Table(title="drone catalog (metres)")
     for col in ("slug", "name", "length", "width", "height", "diagonal", "prop"):
@@ -223,7 +223,7 @@ def render(
 ) -> None:
     """Render a synthetic clip with exact ground truth (<out>.truth.csv/json)."""
     from skytrace.eval.synth import render as do_render
-    from skytrace.label import drones as catalog
+    from skytrace.labelling import drones as catalog
 
     cfg = SceneConfig(
         **_given(
@@ -352,7 +352,7 @@ def acquire(
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Find drone videos, keep the static-view segments with a visible drone, cut them into clips."""
-    from skytrace.acquire.sources import FolderSource, UrlListSource
+    from skytrace.acquisition.sources import FolderSource, UrlListSource
     from skytrace.run.acquire import acquire as run_acquire
 
     if not (folder or urls or topic):
@@ -378,7 +378,7 @@ def acquire(
     )
     label_cfg = None
     if drone_class or camera_pitch is not None:
-        from skytrace.label import drones as catalog
+        from skytrace.labelling import drones as catalog
         from skytrace.run.label import LabelConfig
 
         if drone_class:
@@ -420,7 +420,7 @@ def catalog(
     """Counts by state, failures with reasons, and every decision of a dataset."""
     import json
 
-    from skytrace.acquire.catalog import Catalog, iter_json_rows
+    from skytrace.acquisition.catalog import Catalog, iter_json_rows
 
     path = dataset / "catalog.sqlite" if dataset.is_dir() else dataset
     if not path.exists():
@@ -587,7 +587,7 @@ def train_classifier(
     """Train the patch crop classifier (drone, bird, airplane, helicopter, clutter; drone type)."""
     import tempfile
 
-    from skytrace.label.classify import ClassifyConfig
+    from skytrace.labelling.classify import ClassifyConfig
     from skytrace.models import train_patch as tp
     from skytrace.models.patch import PatchClassifier
 

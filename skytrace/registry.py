@@ -27,7 +27,7 @@ _BUILTIN: dict[str, dict[str, str]] = {
         "vlm": "skytrace.models.vlm:VlmCropClassifier",
     },
     "scorers": {
-        "offline": "skytrace.acquire.offline_scorer:OfflineScorer",
+        "offline": "skytrace.acquisition.offline_scorer:OfflineScorer",
         "clip": "skytrace.models.clip:HFClipScorer",
         "open-clip": "skytrace.models.clip:OpenClipScorer",
     },

@@ -15,12 +15,12 @@ import pytest
 from conftest import render_small, write_video
 from test_video_and_cli import assert_one_line_error, run_cli
 
-from skytrace.acquire.aggregate import FilterConfig, summarize
-from skytrace.acquire.catalog import Catalog, CatalogError
-from skytrace.acquire.decide import rule_decision
-from skytrace.acquire.offline_scorer import OfflineScorer
-from skytrace.acquire.queries import TemplateQueries
-from skytrace.acquire.sample import SampleStats, sample_bursts
+from skytrace.acquisition.aggregate import FilterConfig, summarize
+from skytrace.acquisition.catalog import Catalog, CatalogError
+from skytrace.acquisition.decide import rule_decision
+from skytrace.acquisition.offline_scorer import OfflineScorer
+from skytrace.acquisition.queries import TemplateQueries
+from skytrace.acquisition.sample import SampleStats, sample_bursts
 from skytrace.io.cut import cut_clip, keyframe_times
 from skytrace.io.video import iter_frames, probe
 from skytrace.models.clip import Prompts, scores_from_logits
@@ -337,7 +337,7 @@ def test_rotated_and_tiny_videos_are_handled(tmp_path):
 def test_edge_sharpness_separates_hard_edges_from_soft_clouds():
     import cv2
 
-    from skytrace.acquire.offline_scorer import OfflineScorerConfig, edge_sharpness
+    from skytrace.acquisition.offline_scorer import OfflineScorerConfig, edge_sharpness
 
     sky = np.full((120, 160), 170, np.uint8)
     drone = sky.copy()

@@ -11,11 +11,11 @@ from pathlib import Path
 import pytest
 from servers import ChatScript, Reply, chat_server, serve, video_host
 
-from skytrace.acquire.aggregate import FilterConfig
-from skytrace.acquire.catalog import Catalog
-from skytrace.acquire.decide import decide_with_chat
-from skytrace.acquire.queries import ChatQueries
-from skytrace.acquire.sources import Candidate, DownloadPolicy, FolderSource, UrlListSource
+from skytrace.acquisition.aggregate import FilterConfig
+from skytrace.acquisition.catalog import Catalog
+from skytrace.acquisition.decide import decide_with_chat
+from skytrace.acquisition.queries import ChatQueries
+from skytrace.acquisition.sources import Candidate, DownloadPolicy, FolderSource, UrlListSource
 from skytrace.models.chat import ChatConfig, OpenAIChat
 from skytrace.run.acquire import AcquireConfig, acquire
 
@@ -175,7 +175,7 @@ def test_api_key_never_reaches_catalog_logs_or_errors(acquisition_folder, tmp_pa
                 "-c",
                 "import logging, os, sys\n"
                 "from skytrace.models.chat import *\n"
-                "from skytrace.acquire.decide import decide_with_chat\n"
+                "from skytrace.acquisition.decide import decide_with_chat\n"
                 "logging.basicConfig(level=logging.DEBUG)\n"
                 f"c = OpenAIChat(ChatConfig(model='m', base_url='{base}/v1', "
                 "api_key_env='SKYTRACE_TEST_KEY', max_retries=0))\n"

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import HALMSTAD
 
-from skytrace.label.classify import (
+from skytrace.labelling.classify import (
     CATEGORIES,
     UNCERTAIN,
     ClassifyConfig,
@@ -211,7 +211,7 @@ def test_clip_crop_classifier_matches_an_independent_pass(tiny_clip, monkeypatch
     from transformers import CLIPModel, CLIPTokenizer
     from transformers.models.clip.image_processing_pil_clip import CLIPImageProcessorPil
 
-    from skytrace.label import drones
+    from skytrace.labelling import drones
     from skytrace.models.clip import CATEGORY_PROMPTS, ClipCropClassifier
 
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")  # nothing may be fetched
@@ -308,7 +308,7 @@ _CROP = np.full((1, 32, 32), 200, np.uint8)
 def test_vlm_answers_are_validated_and_retried(replies, category, kind, requests):
     from servers import ChatScript, Reply, chat_server, serve
 
-    from skytrace.label.classify import CropPrediction
+    from skytrace.labelling.classify import CropPrediction
 
     script = ChatScript([Reply(content=r) for r in replies])
     with serve(chat_server(script)) as base:

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from skytrace.acquire.catalog import Catalog
-from skytrace.acquire.sample import sample_bursts
-from skytrace.acquire.sources import FolderSource
+from skytrace.acquisition.catalog import Catalog
+from skytrace.acquisition.sample import sample_bursts
+from skytrace.acquisition.sources import FolderSource
 from skytrace.models.clip import HFClipScorer, Prompts
 from skytrace.run.acquire import AcquireConfig, acquire
 

@@ -5,7 +5,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from skytrace.geometry.boxes import iou_matrix
-from skytrace.label.fusion import FusionConfig, cluster_labels, fuse_frame
+from skytrace.labelling.fusion import FusionConfig, cluster_labels, fuse_frame
 from skytrace.types import Detections
 
 

@@ -15,7 +15,7 @@ from skytrace.geometry.camera import (
     project,
     project_jacobian,
 )
-from skytrace.label.depth import size_prior_m
+from skytrace.labelling.depth import size_prior_m
 from skytrace.refine.config import RefineConfig
 from skytrace.refine.ekf import refine
 from skytrace.refine.filter import (

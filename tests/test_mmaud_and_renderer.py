@@ -125,7 +125,7 @@ def test_truth_projects_inside_its_box_and_shrinks_as_one_over_z(tilted_clip):
     assert inside.mean() > 0.98
     # Box size ∝ 1/Z: the metric size a box implies, diagonal·Z/f, stays within the drone's own
     # extent over a 5-50 m flight (it varies with attitude and elevation, not with range).
-    from skytrace.label import drones
+    from skytrace.labelling import drones
 
     d = drones.get("dji-m300")
     diag = np.hypot(b[:, 2] - b[:, 0], b[:, 3] - b[:, 1])

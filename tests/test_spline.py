@@ -3,7 +3,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.interpolate import make_lsq_spline
 
-from skytrace.label.spline import (
+from skytrace.labelling.spline import (
     SplineConfig,
     clamped_knots,
     fit_lsq_spline,
@@ -20,7 +20,7 @@ def test_lsq_spline_matches_scipy_on_the_same_knots(rng):
     for d in range(2):
         ref = make_lsq_spline(x, y[:, d], knots, k=3)
         np.testing.assert_allclose(ours[:, d], ref.c, atol=1e-8)
-        from skytrace.label.spline import bspline_basis
+        from skytrace.labelling.spline import bspline_basis
 
         np.testing.assert_allclose(bspline_basis(x, knots, 3) @ ours[:, d], ref(x), atol=1e-8)
 
@@ -30,7 +30,7 @@ def test_default_ridge_changes_a_well_posed_fit_by_far_less_than_a_pixel(rng):
     y = rng.normal(0, 3, (40, 1)) + x[:, None]
     knots = clamped_knots(0, 39, 5, 3)
     ref = make_lsq_spline(x, y[:, 0], knots, k=3)
-    from skytrace.label.spline import bspline_basis
+    from skytrace.labelling.spline import bspline_basis
 
     fit = bspline_basis(x, knots, 3) @ fit_lsq_spline(x, y, knots, 3)
     assert np.abs(fit[:, 0] - ref(x)).max() < 1e-2

@@ -29,8 +29,8 @@ from skytrace.eval.metrics import center_in_box, trajectory_errors
 from skytrace.eval.synth import GroundTruth, SceneConfig, load_truth, render, save_mmaud
 from skytrace.geometry import boxes
 from skytrace.geometry.camera import from_hfov
-from skytrace.label import drones
-from skytrace.label.classify import (
+from skytrace.labelling import drones
+from skytrace.labelling.classify import (
     CATEGORIES,
     ClassifyConfig,
     CropPrediction,
@@ -39,7 +39,7 @@ from skytrace.label.classify import (
     make_classifier,
     verdict,
 )
-from skytrace.label.fusion import FusionConfig, fuse_frame
+from skytrace.labelling.fusion import FusionConfig, fuse_frame
 from skytrace.refine.config import RefineConfig
 from skytrace.refine.ekf import refine
 from skytrace.types import Detections, FusedBox, Intrinsics, SkytraceError
@@ -193,7 +193,7 @@ def run_sequence(seq: BenchSequence, work: Path, experts: Sequence[str]) -> Path
     """Render (if needed) and run the experts over ``seq``; write ``<work>/<name>.npz``."""
     from skytrace.experts.base import build_experts
     from skytrace.io.video import iter_frames
-    from skytrace.label.track2d import detect_and_fuse
+    from skytrace.labelling.track2d import detect_and_fuse
 
     work.mkdir(parents=True, exist_ok=True)
     video = work / f"{seq.name}.mp4"
@@ -348,8 +348,8 @@ TABLE_I_METHODS = (
 
 
 def _track2d(run: SequenceRun, method: Method):
-    from skytrace.label.spline import SplineConfig
-    from skytrace.label.track2d import track_from_fused
+    from skytrace.labelling.spline import SplineConfig
+    from skytrace.labelling.track2d import track_from_fused
 
     fused = run.ranked if method.rank_clusters else run.fused
     if method.experts is not None:

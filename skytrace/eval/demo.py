@@ -92,8 +92,8 @@ def _render(args: tuple[Path, SceneConfig]) -> None:
 def run_demo(out: Path, duration_s: float = 10.0, echo: Callable[[str], None] = print) -> None:
     import pyarrow.csv as pacsv
 
-    from skytrace.acquire.catalog import Catalog
-    from skytrace.acquire.sources import FolderSource
+    from skytrace.acquisition.catalog import Catalog
+    from skytrace.acquisition.sources import FolderSource
     from skytrace.run.acquire import AcquireConfig, acquire
 
     videos = out / "videos"

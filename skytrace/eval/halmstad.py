@@ -195,7 +195,7 @@ def suite(root: Path, config: LabelConfig | None = None) -> dict[str, Any]:
 def classification_summary(scores: list[ClipScore], rows: list[dict[str, str]]) -> dict[str, Any]:
     """Clip-level confusion over categories and over drone types, and how many negative
     clips still come out with a drone track (boxes that were not dropped)."""
-    from skytrace.label.classify import CATEGORIES, UNCERTAIN
+    from skytrace.labelling.classify import CATEGORIES, UNCERTAIN
 
     voted = (*CATEGORIES, UNCERTAIN)
     truths = sorted({s.cls.lower() for s in scores})

@@ -15,8 +15,8 @@ import numpy as np
 from skytrace import __version__
 from skytrace.geometry import boxes
 from skytrace.io.files import write_json, write_table
-from skytrace.label import drones
-from skytrace.label.depth import size_prior_m
+from skytrace.labelling import drones
+from skytrace.labelling.depth import size_prior_m
 from skytrace.types import LabelResult
 
 

@@ -7,8 +7,8 @@ logged or put in an error message (:func:`redact` scrubs it from any text
 that leaves this module).
 
 What is asked of the model lives with the stage that asks: the accept/reject
-decision in :mod:`skytrace.acquire.decide`, query proposals in
-:mod:`skytrace.acquire.queries`.
+decision in :mod:`skytrace.acquisition.decide`, query proposals in
+:mod:`skytrace.acquisition.queries`.
 """
 
 from __future__ import annotations

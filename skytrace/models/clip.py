@@ -208,7 +208,7 @@ class OpenClipScorer:
             yield from scores_from_logits([burst.t_s], logits, self.prompts)
 
 
-#: One prompt per category, in the order of :data:`skytrace.label.classify.CATEGORIES`.
+#: One prompt per category, in the order of :data:`skytrace.labelling.classify.CATEGORIES`.
 CATEGORY_PROMPTS: tuple[str, ...] = (
     "a photo of a small drone flying in the sky",
     "a photo of a bird flying in the sky",
@@ -238,13 +238,13 @@ class ClipCropClassifier:
 
     @property
     def drone_types(self) -> tuple[str, ...]:
-        from skytrace.label import drones
+        from skytrace.labelling import drones
 
         return drones.named_types()
 
     def _load(self) -> Any:
         if self._loaded is None:
-            from skytrace.label import drones
+            from skytrace.labelling import drones
 
             loaded = load_clip(self.model, self.device, self.local_files_only)
             names = [drones.get(s).name for s in self.drone_types]

@@ -78,7 +78,7 @@ class PatchClassifier:
                 "build one with 'skytrace train classifier'"
             )
         self._meta = json.loads(meta.read_text())
-        from skytrace.label.classify import CATEGORIES
+        from skytrace.labelling.classify import CATEGORIES
 
         if tuple(self._meta.get("categories", ())) != CATEGORIES:
             raise SkytraceError(

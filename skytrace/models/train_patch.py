@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from skytrace.geometry.boxes import iou_matrix
-from skytrace.label.classify import CATEGORIES
+from skytrace.labelling.classify import CATEGORIES
 from skytrace.models.patch import META, STATE, WEIGHTS, crop_patch, standardise
 from skytrace.types import SkytraceError
 
@@ -452,9 +452,9 @@ def summarise_counts(values: list[str]) -> str:
 def evaluate_clips(root: Path, classifier: Any, cfg: Any) -> dict[str, Any]:
     """Clip-level category and type accuracy of the classifier alone, on hand-drawn boxes.
 
-    The vote is the labeller's (:func:`skytrace.label.classify.verdict` with ``cfg``).
+    The vote is the labeller's (:func:`skytrace.labelling.classify.verdict` with ``cfg``).
     """
-    from skytrace.label.classify import UNCERTAIN, CropPrediction, verdict
+    from skytrace.labelling.classify import UNCERTAIN, CropPrediction, verdict
 
     names = (*CATEGORIES, UNCERTAIN)
     confusion = {t: dict.fromkeys(names, 0) for t in CATEGORIES}

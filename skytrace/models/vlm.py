@@ -53,7 +53,7 @@ class VlmCropClassifier:
 
     @property
     def drone_types(self) -> tuple[str, ...]:
-        from skytrace.label import drones
+        from skytrace.labelling import drones
 
         return drones.named_types()
 
@@ -63,7 +63,7 @@ class VlmCropClassifier:
         return crop_patch(gray, xyxy_px, self.crop_px, self.context)
 
     def predict(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        from skytrace.label.classify import CATEGORIES
+        from skytrace.labelling.classify import CATEGORIES
 
         if self._client is None:
             self._client = OpenAIChat(self.chat)
@@ -88,7 +88,7 @@ class VlmCropClassifier:
         if not ok:
             raise ValueError("cannot encode the crop as PNG")
         url = "data:image/png;base64," + base64.b64encode(png.tobytes()).decode("ascii")
-        from skytrace.label import drones
+        from skytrace.labelling import drones
 
         types = ", ".join(f"{s} ({drones.get(s).name})" for s in self.drone_types)
         return [
@@ -126,7 +126,7 @@ class VlmCropClassifier:
 def _validate(obj: dict[str, Any]) -> tuple[str, str, float]:
     from pydantic import BaseModel, ConfigDict, Field
 
-    from skytrace.label.classify import CATEGORIES
+    from skytrace.labelling.classify import CATEGORIES
 
     class Answer(BaseModel):
         model_config = ConfigDict(extra="ignore")

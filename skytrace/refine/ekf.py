@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from skytrace.geometry.camera import backproject
-from skytrace.label.depth import raw_depth
+from skytrace.labelling.depth import raw_depth
 from skytrace.refine.config import RefineConfig
 from skytrace.refine.filter import (
     Gaussian,

@@ -22,8 +22,8 @@ import numpy as np
 
 from skytrace.geometry import boxes
 from skytrace.geometry.camera import image_offsets, project, project_jacobian
-from skytrace.label import drones
-from skytrace.label.depth import SizeSide, size_prior_m
+from skytrace.labelling import drones
+from skytrace.labelling.depth import SizeSide, size_prior_m
 from skytrace.refine.config import ObservationName, RefineConfig
 from skytrace.types import Intrinsics, SkytraceError, Track2D
 

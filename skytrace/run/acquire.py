@@ -24,13 +24,13 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from skytrace.acquire.aggregate import FilterConfig, is_kept, summarize
-from skytrace.acquire.catalog import Catalog, VideoRow
-from skytrace.acquire.decide import decide
-from skytrace.acquire.queries import ChatQueries, QueryProposer, TemplateQueries
-from skytrace.acquire.sample import SampleStats, sample_bursts
-from skytrace.acquire.score import FrameScorer, make_scorer
-from skytrace.acquire.sources import (
+from skytrace.acquisition.aggregate import FilterConfig, is_kept, summarize
+from skytrace.acquisition.catalog import Catalog, VideoRow
+from skytrace.acquisition.decide import decide
+from skytrace.acquisition.queries import ChatQueries, QueryProposer, TemplateQueries
+from skytrace.acquisition.sample import SampleStats, sample_bursts
+from skytrace.acquisition.score import FrameScorer, make_scorer
+from skytrace.acquisition.sources import (
     DownloadPolicy,
     FetchError,
     PlatformSearchSource,

@@ -1,7 +1,7 @@
 """Label one video end to end: experts → fusion → B-spline → depth cue → EKF/RTS.
 
 This module composes the stages and holds no algorithm: the 2D track is built in
-:mod:`skytrace.label.track2d`, the 3D one in :mod:`skytrace.refine.ekf`, and
+:mod:`skytrace.labelling.track2d`, the 3D one in :mod:`skytrace.refine.ekf`, and
 :mod:`skytrace.io.dataset` writes the result.
 """
 
@@ -17,8 +17,8 @@ from skytrace.experts import DEFAULT_EXPERTS
 from skytrace.experts.base import build_experts
 from skytrace.geometry.camera import PinholeSpec, resolve_intrinsics
 from skytrace.io.video import iter_frames, probe
-from skytrace.label import drones
-from skytrace.label.classify import (
+from skytrace.labelling import drones
+from skytrace.labelling.classify import (
     CATEGORIES,
     ClassifyConfig,
     CropSampler,
@@ -27,9 +27,9 @@ from skytrace.label.classify import (
     make_classifier,
     verdict,
 )
-from skytrace.label.fusion import FusionConfig
-from skytrace.label.spline import SplineConfig
-from skytrace.label.track2d import Progress, detect_and_fuse, track_from_fused, without_boxes
+from skytrace.labelling.fusion import FusionConfig
+from skytrace.labelling.spline import SplineConfig
+from skytrace.labelling.track2d import Progress, detect_and_fuse, track_from_fused, without_boxes
 from skytrace.refine.config import RefineConfig
 from skytrace.refine.ekf import refine
 from skytrace.types import ClipLabel, Intrinsics, LabelResult

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from skytrace.label import drones
+from skytrace.labelling import drones
 
 
 def _box_parts(center: np.ndarray, size: np.ndarray) -> list[np.ndarray]:

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from skytrace.io.files import atomic_path, write_table
-from skytrace.label import drones
+from skytrace.labelling import drones
 from skytrace.types import Intrinsics
 
 

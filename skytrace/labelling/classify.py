@@ -161,7 +161,7 @@ class CropSampler:
     """Cuts a crop of the fused box every ``1 / sample_hz`` seconds while frames stream by.
 
     Use its bound :meth:`__call__` as ``on_fused`` of
-    :func:`skytrace.label.track2d.detect_and_fuse`; frames without a box are skipped and
+    :func:`skytrace.labelling.track2d.detect_and_fuse`; frames without a box are skipped and
     the next frame with one is taken.
     """
 

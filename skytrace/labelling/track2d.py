@@ -1,10 +1,10 @@
 """The 2D track of one clip: K experts in lock-step, fused per frame, smoothed (paper III-B, IV-A).
 
 :func:`detect_and_fuse` runs the experts over one stream of decoded frames, fuses each
-frame's boxes (:mod:`skytrace.label.fusion`) and feeds the latest consensus back to
+frame's boxes (:mod:`skytrace.labelling.fusion`) and feeds the latest consensus back to
 experts that re-initialise from it (the tracker). :func:`track_from_fused` turns the
 fused boxes into a :class:`~skytrace.types.Track2D` with B-spline-smoothed centres and
-sizes (:mod:`skytrace.label.spline`).
+sizes (:mod:`skytrace.labelling.spline`).
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ import numpy as np
 
 from skytrace.experts.base import Expert
 from skytrace.geometry import boxes
-from skytrace.label.fusion import FusionConfig, fuse_frame
-from skytrace.label.spline import SplineConfig, smooth_track
+from skytrace.labelling.fusion import FusionConfig, fuse_frame
+from skytrace.labelling.spline import SplineConfig, smooth_track
 from skytrace.types import Detections, Frame, FusedBox, Track2D
 
 Progress = Callable[[int, int], None]  # (frames done, frames in all)
@@ -59,7 +59,7 @@ def detect_and_fuse(
     so studies can re-fuse subsets of experts without running them again. ``on_fused``
     sees every frame with its fused box while the frame is still decoded (crops for the
     classifier are cut there, so no frame has to be kept). ``prefer(frame, boxes)`` weighs
-    competing clusters (see :func:`skytrace.label.fusion.fuse_frame`).
+    competing clusters (see :func:`skytrace.labelling.fusion.fuse_frame`).
     """
     slot = _Slot()
     consensus = _LatestConsensus()

@@ -19,7 +19,7 @@ from scipy.special import expit as _expit
 
 from skytrace.geometry.boxes import centers, longest_side
 from skytrace.geometry.camera import DEFAULT_HFOV_DEG
-from skytrace.label.classify import CATEGORIES, make_classifier
+from skytrace.labelling.classify import CATEGORIES, make_classifier
 from skytrace.types import Burst, Detections, FrameScore
 
 

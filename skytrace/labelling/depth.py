@@ -1,6 +1,6 @@
 """The monocular depth cue of the paper (Sec. III-B): ẑ = f · H_real / h, in metres.
 
-``H_real`` is the drone type's apparent size from the catalog (:mod:`skytrace.label.drones`),
+``H_real`` is the drone type's apparent size from the catalog (:mod:`skytrace.labelling.drones`),
 ``h`` the box side in pixels and ``f`` the focal length along that side (f_y for heights,
 f_x for widths). The EKF uses the cue to initialise and to gate; the unfiltered baseline
 is the cue itself.
@@ -13,7 +13,7 @@ from typing import Literal
 import numpy as np
 
 from skytrace.geometry import boxes
-from skytrace.label import drones
+from skytrace.labelling import drones
 from skytrace.types import Intrinsics, Track2D
 
 SizeSide = Literal["width", "height"]

@@ -16,8 +16,8 @@ import logging
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from skytrace.acquire.aggregate import FilterConfig, VideoSummary
-from skytrace.acquire.catalog import VideoRow
+from skytrace.acquisition.aggregate import FilterConfig, VideoSummary
+from skytrace.acquisition.catalog import VideoRow
 from skytrace.models.chat import (
     ChatError,
     ChatModel,

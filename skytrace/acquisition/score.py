@@ -1,10 +1,10 @@
 """Scoring sampled frames: is a drone visible, and is the camera static? (paper III-A, IV-A)
 
-A :class:`FrameScorer` turns the 2 Hz samples of one video (:mod:`skytrace.acquire.sample`)
+A :class:`FrameScorer` turns the 2 Hz samples of one video (:mod:`skytrace.acquisition.sample`)
 into one :class:`~skytrace.types.FrameScore` per sample; the aggregation and the decision
-(:mod:`skytrace.acquire.aggregate`, :mod:`skytrace.acquire.decide`) only see those scores.
+(:mod:`skytrace.acquisition.aggregate`, :mod:`skytrace.acquisition.decide`) only see those scores.
 Scorers are found by name in the ``scorers`` registry: ``offline`` (no weights,
-:mod:`skytrace.acquire.offline_scorer`), ``clip`` and ``open-clip``
+:mod:`skytrace.acquisition.offline_scorer`), ``clip`` and ``open-clip``
 (:mod:`skytrace.models.clip`), or a plugin.
 """
 

@@ -211,6 +211,10 @@ def test_acquire_folder_end_to_end_and_rerun_is_idempotent(acquisition_folder, t
         for c in clips:
             assert Path(c.path).exists() and (Path(c.label_dir) / "trajectory.csv").exists()
             assert c.end_s - c.start_s >= 3.0
+            video = cat.video(c.video_id)
+            assert c.end_s <= (video.duration_s or 0) + 1e-6  # clip times stay inside the video
+            end_in_name = float(Path(c.path).stem.rsplit("-", 1)[1])
+            assert end_in_name <= (video.duration_s or 0) + 0.005
         before = (len(cat.videos()), len(cat.decisions()), len(cat.clips()), len(cat.scores(2)))
         failed = cat.videos("failed")[0]
         assert "not a readable video" in (failed.reason or "")

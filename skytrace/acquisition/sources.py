@@ -14,6 +14,7 @@ import os
 import re
 import shutil
 import time
+import urllib.parse
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -104,6 +105,7 @@ class DownloadPolicy:
     sleep_between_s: float = 2.0  # between downloads from a platform
     rate_limit_bytes_s: int | None = None
     socket_timeout_s: float = 30.0
+    url_schemes: tuple[str, ...] = ("http", "https")  # what a URL list may fetch
     limits: DownloadLimits = field(default_factory=DownloadLimits)
 
 
@@ -173,12 +175,7 @@ class UrlListSource:
     name: str = "urls"
 
     def discover(self) -> Iterator[Candidate]:
-        try:
-            lines = Path(self.file).read_text().splitlines()
-        except OSError as exc:
-            raise SourceError(f"{self.file}: cannot read URL list ({exc.strerror})") from None
-        urls = [ln.split("#", 1)[0].strip() for ln in lines]
-        urls = [u for u in urls if u]
+        urls = read_url_list(Path(self.file))
         if not urls:
             raise SourceError(f"{self.file}: no URLs in the list")
         for url in urls:
@@ -188,6 +185,42 @@ class UrlListSource:
         self, url_or_path: str, video_id: int, dest_dir: Path, tmp_dir: Path
     ) -> tuple[Path, dict[str, Any]]:
         return download(url_or_path, video_id, dest_dir, tmp_dir, self.policy)
+
+
+def read_url_list(path: Path) -> list[str]:
+    """The URLs of a list file, UTF-8, ``#`` comments; a line that is not UTF-8 is skipped
+    with a warning naming its line number (one bad byte must not hide the other lines)."""
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise SourceError(f"{path}: cannot read URL list ({exc.strerror})") from None
+    urls = []
+    for number, line in enumerate(raw.splitlines(), start=1):
+        try:
+            text = line.decode("utf-8-sig" if number == 1 else "utf-8")
+        except UnicodeDecodeError as exc:
+            log.warning(
+                "%s:%d: not UTF-8 text (byte 0x%02x at column %d); line skipped",
+                path,
+                number,
+                line[exc.start],
+                exc.start + 1,
+            )
+            continue
+        url = text.split("#", 1)[0].strip()
+        if url:
+            urls.append(url)
+    return urls
+
+
+def check_scheme(url: str, allowed: tuple[str, ...]) -> None:
+    """Refuse URLs outside ``allowed`` schemes (by default no ``file:``, ``ftp:``, …)."""
+    scheme = urllib.parse.urlsplit(url).scheme.lower()
+    if scheme not in allowed:
+        raise FetchError(
+            f"refused {scheme or 'scheme-less'} URL: only {', '.join(allowed)} are fetched "
+            "(a local video belongs in --folder)"
+        )
 
 
 @dataclass(frozen=True)
@@ -298,6 +331,7 @@ def download(
     url: str, video_id: int, dest_dir: Path, tmp_dir: Path, policy: DownloadPolicy
 ) -> tuple[Path, dict[str, Any]]:
     """Download ``url`` to ``dest_dir/v{id:06d}.<ext>``; return the path and its provenance."""
+    check_scheme(url, policy.url_schemes)
     from yt_dlp import YoutubeDL
     from yt_dlp.utils import match_filter_func
 

@@ -38,7 +38,7 @@ from skytrace.acquisition.sources import (
     SourceError,
     download,
 )
-from skytrace.io.video import VideoError, probe
+from skytrace.io.video import probe
 from skytrace.models.chat import ChatConfig, ChatModel, OpenAIChat
 from skytrace.types import FrameScore, SkytraceError
 
@@ -252,6 +252,15 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def failure_reason(exc: Exception) -> str:
+    """One line for the catalog: a user-facing error as it is, anything else with its type."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    if isinstance(exc, SkytraceError | FetchError):
+        return text or type(exc).__name__
+    log.debug("unexpected failure", exc_info=exc)
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
 def fetch_step(ctx: StepContext, video: VideoRow) -> None:
     """discovered → downloaded: file present, readable, within limits, not a duplicate."""
     paths, catalog, cfg = ctx.paths, ctx.catalog, ctx.cfg
@@ -271,8 +280,8 @@ def fetch_step(ctx: StepContext, video: VideoRow) -> None:
         else:
             raise FetchError("nothing to fetch: no path and no URL")
         info = probe(local)
-    except (FetchError, VideoError) as exc:
-        catalog.fail(video.id, str(exc))
+    except Exception as exc:  # any source's failure is this video's, never the run's
+        catalog.fail(video.id, failure_reason(exc))
         return
     lim = cfg.policy.limits
     too = None
@@ -323,8 +332,8 @@ def score_step(ctx: StepContext, video: VideoRow) -> None:
             video.path or "", cfg.filter.sample_hz, burst_frames=scorer.burst_frames, stats=stats
         )
         scores = list(scorer.score(bursts))
-    except VideoError as exc:
-        catalog.fail(video.id, str(exc))
+    except Exception as exc:
+        catalog.fail(video.id, failure_reason(exc))
         return
     rows = [
         {
@@ -381,7 +390,8 @@ def decide_step(ctx: StepContext, video: VideoRow) -> None:
         )
         if decision == "accept":
             for seg in segments:
-                catalog.add_clip(video.id, seg.start_s, seg.end_s)
+                end_s = min(seg.end_s, video.duration_s) if video.duration_s else seg.end_s
+                catalog.add_clip(video.id, seg.start_s, end_s)
         catalog.update_video(
             video.id,
             state="accepted" if decision == "accept" else "rejected",
@@ -404,8 +414,8 @@ def cut_step(ctx: StepContext, video: VideoRow) -> None:
         dst = paths.clips / clip_name(video.id, clip.start_s, clip.end_s)
         try:
             res = cut_clip(video.path or "", dst, clip.start_s, clip.end_s)
-        except (VideoError, ValueError, OSError) as exc:
-            catalog.update_clip(clip.id, state="failed", reason=str(exc).splitlines()[0])
+        except Exception as exc:
+            catalog.update_clip(clip.id, state="failed", reason=failure_reason(exc))
             continue
         catalog.update_clip(
             clip.id,
@@ -432,8 +442,8 @@ def label_step(ctx: StepContext, video: VideoRow) -> None:
         try:
             result = label_video(clip.path, label_cfg)
             write_outputs(result, label_cfg.to_dict(), out)
-        except SkytraceError as exc:
-            catalog.update_clip(clip.id, state="failed", reason=str(exc))
+        except Exception as exc:
+            catalog.update_clip(clip.id, state="failed", reason=failure_reason(exc))
             continue
         catalog.update_clip(clip.id, state="labelled", label_dir=str(out))
     clips = catalog.clips(video.id)

@@ -85,14 +85,33 @@ def test_unknown_drone_class_and_bad_intrinsics(tmp_path):
 
 def test_truncated_mp4_keeps_what_decodes(tmp_path, mavic_clip):
     data = Path(mavic_clip).read_bytes()
+    assert data[4:8] == b"ftyp" and data.find(b"moov") < data.find(b"mdat")  # skytrace: faststart
     cut = tmp_path / "cut.mp4"
     cut.write_bytes(data[: len(data) // 2])
     proc = run_cli("label", str(cut), "--out", str(tmp_path / "o"), "-q")
-    if proc.returncode == 0:  # moov atom at the front: frames up to the cut decode
-        rows = (tmp_path / "o" / "trajectory.csv").read_text().splitlines()
-        assert 1 < len(rows) < 301
-    else:
-        assert_one_line_error(proc, "cut.mp4")
+    assert proc.returncode == 0, proc.stderr
+    assert "looks cut off" in proc.stderr
+    rows = (tmp_path / "o" / "trajectory.csv").read_text().splitlines()
+    assert 1 < len(rows) < 301
+
+
+def test_mp4_cut_before_its_index_says_so(tmp_path):
+    import av
+
+    path = tmp_path / "camera.mp4"  # as most cameras write it: the moov box last
+    with av.open(str(path), "w", format="mp4") as out:
+        stream = out.add_stream("libx264", rate=30)
+        stream.width, stream.height, stream.pix_fmt = 160, 120, "yuv420p"
+        for frame in sky_frames(30):
+            out.mux(stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")))
+        out.mux(stream.encode())
+    data = path.read_bytes()
+    assert data.find(b"mdat") < data.find(b"moov")
+    cut = tmp_path / "cut.mp4"
+    cut.write_bytes(data[: data.find(b"moov") - 100])
+    assert_one_line_error(
+        run_cli("label", str(cut), "--out", str(tmp_path / "o")), "cut off before its index"
+    )
 
 
 def test_video_with_no_drone_gives_an_empty_well_formed_result(tmp_path):

@@ -114,21 +114,34 @@ def load_intrinsics_file(path: str | Path, width_px: int, height_px: int) -> Int
     """
     p = Path(path)
     try:
-        data = json.loads(p.read_text())
+        data = json.loads(p.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise SkytraceError(f"intrinsics file {p} does not exist") from None
+    except IsADirectoryError:
+        raise SkytraceError(f"intrinsics file {p} is a folder") from None
+    except UnicodeDecodeError:
+        raise SkytraceError(f"intrinsics file {p} is not UTF-8 text") from None
     except json.JSONDecodeError as exc:
         raise SkytraceError(f"intrinsics file {p} is not valid JSON: {exc}") from None
+    except RecursionError:
+        raise SkytraceError(f"intrinsics file {p} nests too deeply to be intrinsics") from None
+    needs = f"intrinsics file {p} needs an object with fx, fy, cx, cy (pixels) or a 3x3 K"
+    if not isinstance(data, dict):
+        raise SkytraceError(needs)
     try:
         if "K" in data:
             kmat = np.asarray(data["K"], dtype=float).reshape(3, 3)
-            fx, fy, cx, cy = kmat[0, 0], kmat[1, 1], kmat[0, 2], kmat[1, 2]
+            fx, fy, cx, cy = (float(v) for v in (kmat[0, 0], kmat[1, 1], kmat[0, 2], kmat[1, 2]))
         else:
             fx, fy, cx, cy = (float(data[key]) for key in ("fx", "fy", "cx", "cy"))
-    except (KeyError, ValueError, TypeError):
-        raise SkytraceError(f"intrinsics file {p} needs fx, fy, cx, cy or a 3x3 K") from None
-    sx = width_px / float(data.get("width", width_px))
-    sy = height_px / float(data.get("height", height_px))
+        calibrated = [
+            float(data.get(key, size)) for key, size in (("width", width_px), ("height", height_px))
+        ]
+    except (KeyError, ValueError, TypeError, OverflowError):
+        raise SkytraceError(needs) from None
+    if not all(math.isfinite(v) and v > 0 for v in calibrated):
+        raise SkytraceError(f"intrinsics file {p}: width and height must be positive pixels")
+    sx, sy = width_px / calibrated[0], height_px / calibrated[1]
     return Intrinsics(fx * sx, fy * sy, cx * sx, cy * sy, width_px, height_px, "file")
 
 

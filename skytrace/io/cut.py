@@ -14,7 +14,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from skytrace.io.files import VideoWriter, atomic_path
+from skytrace.io.files import FASTSTART, VideoWriter, atomic_path
 from skytrace.io.video import iter_frames, keyframe_times, open_container, probe
 
 log = logging.getLogger(__name__)
@@ -39,6 +39,8 @@ def cut_clip(
     crf: int = 18,
 ) -> CutResult:
     info = probe(src)
+    if info.duration_s > 0:  # a segment's last sample window may reach past the end
+        end_s = min(end_s, info.duration_s)
     keys = keyframe_times(src)
     after = keys[(keys >= start_s - 1e-6) & (keys <= start_s + snap_s)]
     if len(after) and info.rotation_deg == 0 and end_s - after[0] > 0.5:
@@ -62,7 +64,7 @@ def _copy(src: str | os.PathLike[str], dst: Path, start_s: float, end_s: float) 
         end_pts = first_pts + int(round(end_s / float(tb)))
         container.seek(start_pts, stream=stream, backward=True, any_frame=False)
         with atomic_path(dst) as tmp:
-            out = av.open(str(tmp), "w", format="mp4")
+            out = av.open(str(tmp), "w", format="mp4", options=FASTSTART)
             try:
                 for key, value in container.metadata.items():
                     out.metadata[key] = value

@@ -14,19 +14,53 @@ import numpy as np
 
 from skytrace import __version__
 from skytrace.geometry import boxes
-from skytrace.io.files import write_json, write_table
+from skytrace.io.files import stale_temporaries, write_json, write_table
 from skytrace.labelling import drones
 from skytrace.labelling.depth import size_prior_m
 from skytrace.types import LabelResult
 
+#: The unit of every trajectory column (Parquet field metadata ``unit``).
+UNITS = {
+    "frame": "frame index",
+    "time_s": "s",
+    **dict.fromkeys(("u", "v", "w", "h", "x0", "y0", "x1", "y1"), "px"),
+    **dict.fromkeys(("raw_x0", "raw_y0", "raw_x1", "raw_y1"), "px"),
+    "support": "experts",
+    "confidence": "1",
+    **dict.fromkeys(("X", "Y", "Z", "sigma_X", "sigma_Y", "sigma_Z", "z_cue"), "m"),
+    **dict.fromkeys(("VX", "VY", "VZ"), "m/s"),
+    "measured": "bool",
+}
+
+#: Decimals kept in the CSV: a microsecond, a thousandth of a pixel, a tenth of a millimetre.
+CSV_DECIMALS = {
+    name: {"s": 6, "px": 3, "m": 4, "m/s": 4, "1": 4}[unit]
+    for name, unit in UNITS.items()
+    if unit in ("s", "px", "m", "m/s", "1")
+}
+
+FRAME_CONVENTION = (
+    "camera frame: metres, x right, y down, z forward (optical axis); image: pixels, origin at "
+    "the top-left corner of the top-left pixel, u right, v down"
+)
+
 
 def trajectory_columns(result: LabelResult) -> dict[str, np.ndarray]:
-    """The per-frame table of the output contract (ARCHITECTURE.md)."""
+    """The per-frame table of the output contract (ARCHITECTURE.md).
+
+    ``u, v, w, h`` and the corners ``x0, y0, x1, y1`` are the B-spline-smoothed box (the
+    fused box itself where no spline segment covers the frame); ``raw_*`` is the fused box
+    as the experts gave it. Box columns are empty in frames without a box; 3D columns are
+    empty beyond the refinement's report horizon from a measurement.
+    """
     t2, t3 = result.track2d, result.track3d
     has_box = t2.measured
     nan = np.full(len(t2), np.nan)
     center = t2.observed_center_px
-    wh = boxes.sizes(t2.xyxy_px)
+    raw_wh = boxes.sizes(t2.xyxy_px)
+    wh = np.where(has_box[:, None] & np.isfinite(t2.size_px), t2.size_px, raw_wh)
+    wh = np.where(has_box[:, None], wh, np.nan)
+    smoothed = boxes.from_cxcywh(np.column_stack([center, wh]))
     sigma = t3.sigma_m
     return {
         "frame": t2.frame_index,
@@ -35,8 +69,16 @@ def trajectory_columns(result: LabelResult) -> dict[str, np.ndarray]:
         "v": center[:, 1],
         "w": wh[:, 0],
         "h": wh[:, 1],
+        "x0": smoothed[:, 0],
+        "y0": smoothed[:, 1],
+        "x1": smoothed[:, 2],
+        "y1": smoothed[:, 3],
         "support": t2.support,
         "confidence": np.where(has_box, t2.confidence, nan),
+        "raw_x0": t2.xyxy_px[:, 0],
+        "raw_y0": t2.xyxy_px[:, 1],
+        "raw_x1": t2.xyxy_px[:, 2],
+        "raw_y1": t2.xyxy_px[:, 3],
         "X": t3.state[:, 0],
         "Y": t3.state[:, 1],
         "Z": t3.state[:, 2],
@@ -49,6 +91,28 @@ def trajectory_columns(result: LabelResult) -> dict[str, np.ndarray]:
         "measured": t3.measured,
         "z_cue": t3.raw_depth_m,
     }
+
+
+def table_metadata(result: LabelResult) -> dict[str, Any]:
+    """What a reader of the Parquet file needs besides the columns (schema key ``skytrace``)."""
+    return {
+        "skytrace_version": __version__,
+        "video": result.video.path,
+        "fps": result.video.fps,
+        "frames": result.frames,
+        "frame_convention": FRAME_CONVENTION,
+        "intrinsics": result.intrinsics.to_dict(),
+        "class": result.label.drone_class,
+        "category": result.label.category,
+        "units": UNITS,
+    }
+
+
+def trajectory_table(result: LabelResult):
+    """The trajectory as a ``pyarrow.Table`` with units and metadata, as the Parquet file."""
+    from skytrace.io.files import arrow_table
+
+    return arrow_table(trajectory_columns(result), units=UNITS, metadata=table_metadata(result))
 
 
 def label_document(result: LabelResult, parameters: dict[str, Any]) -> dict[str, Any]:
@@ -114,6 +178,15 @@ def write_outputs(
         "parquet": out / "trajectory.parquet",
         "label": out / "label.json",
     }
-    write_table(trajectory_columns(result), paths["csv"], paths["parquet"])
-    write_json(paths["label"], label_document(result, parameters))
+    for stale in stale_temporaries(out, *(p.name for p in paths.values())):
+        stale.unlink(missing_ok=True)  # left by a run that was killed while writing
+    write_table(
+        trajectory_columns(result),
+        paths["csv"],
+        paths["parquet"],
+        units=UNITS,
+        metadata=table_metadata(result),
+        csv_decimals=CSV_DECIMALS,
+    )
+    write_json(paths["label"], label_document(result, parameters))  # last: it says "done"
     return paths

@@ -12,6 +12,9 @@ from typing import Any
 
 import numpy as np
 
+from skytrace.io.frame_size import check_frame_size
+from skytrace.types import SkytraceError
+
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
@@ -27,10 +30,47 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        # mkstemp makes the file 0600; the final file gets what open() would have given it.
+        tmp_path.chmod(0o666 & ~current_umask())
         os.replace(tmp_path, final)
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+def ensure_output_dir(path: str | os.PathLike[str], what: str = "--out") -> Path:
+    """Create ``path`` if needed and prove it writable, before any work is spent on it."""
+    folder = Path(path)
+    if folder.exists() and not folder.is_dir():
+        raise SkytraceError(f"{what} {folder}: exists and is not a folder")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+        raise SkytraceError(f"{what} {folder}: cannot write there ({reason})") from None
+    return folder
+
+
+#: mp4 muxer options that write the index (moov atom) before the media data.
+FASTSTART = {"movflags": "+faststart"}
+
+
+def current_umask() -> int:
+    """The process's file-mode creation mask, read without changing it where Linux allows."""
+    with contextlib.suppress(OSError, ValueError):
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    mask = os.umask(0o022)  # elsewhere: set and restore (not thread-safe, but brief)
+    os.umask(mask)
+    return mask
+
+
+def stale_temporaries(folder: Path, *names: str) -> list[Path]:
+    """The temporaries a killed :func:`atomic_path` left for ``names`` in ``folder``."""
+    return [p for name in names for p in folder.glob(f".{name}.*") if p.is_file()]
 
 
 def write_json(path: str | os.PathLike[str], obj: Any) -> None:
@@ -48,23 +88,56 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"cannot serialise {type(obj).__name__}")
 
 
-def write_table(
-    columns: dict[str, np.ndarray], csv_path: Path | None, parquet_path: Path | None
-) -> None:
-    """Write equal-length columns as CSV (empty cell for NaN) and/or Parquet (null for NaN)."""
+def arrow_table(
+    columns: dict[str, np.ndarray],
+    *,
+    units: dict[str, str] | None = None,
+    metadata: dict[str, Any] | None = None,
+):
+    """Equal-length columns as a ``pyarrow.Table``: NaN becomes null; each field carries its
+    ``unit`` and the schema carries ``metadata`` as JSON under the key ``skytrace``."""
     import pyarrow as pa
+
+    fields, arrays = [], []
+    for name, values in columns.items():
+        values = np.asarray(values)
+        mask = np.isnan(values) if values.dtype.kind == "f" else None
+        array = pa.array(values, mask=mask)
+        unit = (units or {}).get(name)
+        fields.append(pa.field(name, array.type, metadata={"unit": unit} if unit else None))
+        arrays.append(array)
+    schema = pa.schema(
+        fields,
+        metadata={"skytrace": json.dumps(metadata, default=_json_default)} if metadata else None,
+    )
+    return pa.Table.from_arrays(arrays, schema=schema)
+
+
+def write_table(
+    columns: dict[str, np.ndarray],
+    csv_path: Path | None,
+    parquet_path: Path | None,
+    *,
+    units: dict[str, str] | None = None,
+    metadata: dict[str, Any] | None = None,
+    csv_decimals: dict[str, int] | None = None,
+) -> None:
+    """Write equal-length columns as CSV (empty cell for NaN) and/or Parquet (null for NaN).
+
+    ``csv_decimals`` rounds float columns in the CSV only (``3.3``, not
+    ``3.3000000000000003``); Parquet keeps full precision, the units and the metadata.
+    """
     import pyarrow.csv as pacsv
     import pyarrow.parquet as pq
 
-    arrays = {}
-    for name, values in columns.items():
-        values = np.asarray(values)
-        if values.dtype.kind == "f":
-            arrays[name] = pa.array(values, mask=np.isnan(values))
-        else:
-            arrays[name] = pa.array(values)
-    table = pa.table(arrays)
     if csv_path is not None:
+        rounded = {
+            name: np.round(values, csv_decimals[name])
+            if csv_decimals and name in csv_decimals and np.asarray(values).dtype.kind == "f"
+            else values
+            for name, values in columns.items()
+        }
+        table = arrow_table(rounded)
         # pyarrow quotes header names whatever quoting_style says; plain names read better.
         with atomic_path(csv_path) as tmp, tmp.open("wb") as fh:
             fh.write((",".join(table.column_names) + "\n").encode())
@@ -73,7 +146,7 @@ def write_table(
             )
     if parquet_path is not None:
         with atomic_path(parquet_path) as tmp:
-            pq.write_table(table, tmp)
+            pq.write_table(arrow_table(columns, units=units, metadata=metadata), tmp)
 
 
 class VideoWriter:
@@ -102,9 +175,11 @@ class VideoWriter:
 
         import av
 
+        check_frame_size(width, height)
         self._cm = atomic_path(path)
         self._tmp = self._cm.__enter__()
-        self._container = av.open(str(self._tmp), "w", format="mp4")
+        # The index (moov) first: a copy cut off in transfer still decodes up to the cut.
+        self._container = av.open(str(self._tmp), "w", format="mp4", options=FASTSTART)
         for key, value in (metadata or {}).items():
             self._container.metadata[key] = value
         rate = Fraction(fps).limit_denominator(1001)

@@ -41,6 +41,13 @@ def open_container(path: str | os.PathLike[str]):
     try:
         container = av.open(str(p), metadata_errors="ignore")
     except av.error.InvalidDataError as exc:
+        if iso_media_without_index(p):
+            raise VideoError(
+                f"{p}: the file was cut off before its index (the mp4/mov 'moov' box, written "
+                "last by most cameras) so no frame can be located; re-download or re-copy it "
+                "(truncated files whose index comes first, or mkv/webm/ts, are labelled up to "
+                "the cut)"
+            ) from None
         raise VideoError(f"{p}: not a readable video ({exc.strerror or exc})") from None
     except av.error.FFmpegError as exc:
         raise VideoError(f"{p}: cannot open ({exc})") from None
@@ -48,6 +55,29 @@ def open_container(path: str | os.PathLike[str]):
         container.close()
         raise VideoError(f"{p}: has no video stream")
     return container
+
+
+def iso_media_without_index(path: Path) -> bool:
+    """True for an mp4/mov (ISO base media) file whose top-level boxes hold no ``moov``."""
+    try:
+        with path.open("rb") as fh:
+            size_total = path.stat().st_size
+            offset, seen = 0, list[bytes]()
+            while offset + 8 <= size_total and len(seen) < 1000:
+                fh.seek(offset)
+                header = fh.read(16)
+                size, kind = int.from_bytes(header[:4], "big"), header[4:8]
+                if size == 1 and len(header) == 16:  # 64-bit box size
+                    size = int.from_bytes(header[8:16], "big")
+                seen.append(kind)
+                if kind == b"moov":
+                    return False
+                if size < 8:  # 0: the box runs to the end of the file
+                    break
+                offset += size
+    except OSError:
+        return False
+    return bool(seen) and seen[0] == b"ftyp"
 
 
 def rotation_of(stream, first_frame=None) -> int:

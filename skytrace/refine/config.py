@@ -7,8 +7,10 @@ R = diag(0.5², 0.5², γ_R,h²·5.0²) in pixels (the size row(s) share γ_R,h)
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Literal
+
+from skytrace.types import SkytraceError
 
 ObservationName = Literal["paper", "width", "box"]
 RefineName = Literal["none", "ekf", "rts"]
@@ -32,3 +34,20 @@ class RefineConfig:
     init_velocity_sigma_mps: float = 3.0
     camera_pitch_deg: float = 0.0  # camera tilt above the horizon, for the box model
     hover_speed_mps: float = 1.0  # below this, the box model averages over headings
+    # A 3D state is reported only within this many seconds of a measurement (ARCHITECTURE:
+    # skytrace never reports a position that no measurement supports).
+    report_horizon_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not -90.0 <= self.camera_pitch_deg <= 90.0:
+            raise SkytraceError(
+                f"camera pitch must be between -90 and 90 degrees, got {self.camera_pitch_deg:g}"
+            )
+        if not 0.0 < self.gate_probability < 1.0:
+            raise SkytraceError(
+                f"gate_probability must be inside (0, 1), got {self.gate_probability:g}"
+            )
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.type == "float" and f.name != "camera_pitch_deg" and not value >= 0:
+                raise SkytraceError(f"{f.name} must be a number >= 0, got {value}")

@@ -94,7 +94,25 @@ def refine(
         means[i], covs[i] = g.mean, g.cov
     if config.method == "rts":
         means, covs = rts_smooth(means, covs, pred_means, pred_covs, fs, starts)
+    unsupported = ~near_measurement(track.t_s, used, config.report_horizon_s)
+    means[unsupported], covs[unsupported] = np.nan, np.nan
     return Track3D(track.frame_index.copy(), track.t_s.copy(), means, covs, used, depth_cue)
+
+
+def near_measurement(t_s: np.ndarray, used: np.ndarray, horizon_s: float) -> np.ndarray:
+    """(T,) bool: frames at most ``horizon_s`` seconds from a frame whose measurement was used.
+
+    Beyond that the filter only extrapolates its constant-velocity model, so its state is
+    not reported (a drone that left the view must not appear to dive or drift).
+    """
+    times = np.asarray(t_s, dtype=np.float64)[used]
+    if len(times) == 0:
+        return np.zeros(len(t_s), dtype=bool)
+    i = np.searchsorted(times, t_s)
+    before = times[np.clip(i - 1, 0, len(times) - 1)]
+    after = times[np.clip(i, 0, len(times) - 1)]
+    gap = np.minimum(np.abs(t_s - before), np.abs(after - t_s))
+    return gap <= horizon_s + 1e-9
 
 
 def unfiltered(track: Track2D, k: Intrinsics, depth_cue: np.ndarray, fps: float) -> Track3D:

@@ -10,7 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from skytrace.geometry.camera import pixel_rays
-from skytrace.types import Intrinsics
+from skytrace.io.frame_size import check_frame_size
+from skytrace.types import Intrinsics, SkytraceError
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -51,6 +52,27 @@ class SceneConfig:
     bitrate_kbps: int | None = (
         None  # encode at a fixed bitrate (phones: ~8000 at 1080p) instead of CRF
     )
+
+    def __post_init__(self) -> None:
+        check_frame_size(self.width_px, self.height_px)
+        problems = [
+            f"{name} must be > 0, got {value:g}"
+            for name, value in (
+                ("--duration", self.duration_s),
+                ("fps", self.fps),
+                ("--min-range", self.min_range_m),
+            )
+            if not value > 0
+        ]
+        if not self.max_range_m > self.min_range_m:
+            problems.append(
+                f"--max-range ({self.max_range_m:g} m) must exceed --min-range "
+                f"({self.min_range_m:g} m)"
+            )
+        if not 1.0 < self.hfov_deg < 179.0:
+            problems.append(f"hfov_deg must be between 1 and 179, got {self.hfov_deg:g}")
+        if problems:
+            raise SkytraceError("; ".join(problems))
 
 
 def camera_rotation(pitch_deg: float, yaw_deg: float = 0.0, roll_deg: float = 0.0) -> np.ndarray:

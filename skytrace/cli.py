@@ -28,8 +28,18 @@ from skytrace.types import SkytraceError
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
+    pretty_exceptions_enable=False,
     help="Turn videos of flying drones into 3D trajectories and drone-type labels.",
 )
+
+
+@app.callback()
+def _root(
+    debug: bool = typer.Option(
+        False, "--debug", help="Show the traceback of an error, and debug logging."
+    ),
+) -> None:
+    """Turn videos of flying drones into 3D trajectories and drone-type labels."""
 
 
 def _given(**options: Any) -> dict[str, Any]:
@@ -116,20 +126,17 @@ def label(
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Label one video: per-frame box and 3D trajectory (trajectory.csv/.parquet, label.json)."""
-    from skytrace.geometry.camera import parse_pinhole
+    from skytrace.api import intrinsics_argument
     from skytrace.io.dataset import write_outputs
+    from skytrace.io.files import ensure_output_dir
     from skytrace.run.label import LabelConfig, label_video
 
     if refine_method is not None and refine_method not in get_args(RefineName):
         _fail(f"--refine must be ekf, rts or none, got {refine_method!r}")
     if observation is not None and observation not in get_args(ObservationName):
         _fail(f"--observation must be box, paper or width, got {observation!r}")
-    given, file = None, None
-    if intrinsics:
-        if Path(intrinsics).suffix == ".json" or Path(intrinsics).is_file():
-            file = intrinsics
-        else:
-            given = parse_pinhole(intrinsics)
+    given, file = intrinsics_argument(intrinsics or None)
+    ensure_output_dir(out)
     refine = RefineConfig(
         **_given(method=refine_method, observation=observation, camera_pitch_deg=camera_pitch)
     )
@@ -237,6 +244,7 @@ def render(
         )
     )
     catalog.get(cfg.drone)
+    _writable_file(out)
     do_render(out, cfg)
     typer.echo(f"wrote {out} and its ground truth")
 
@@ -248,7 +256,9 @@ def demo(
 ) -> None:
     """Render a Mavic 3 clip with known truth, label it, print its errors (offline, no GPU)."""
     from skytrace.eval.demo import run_demo
+    from skytrace.io.files import ensure_output_dir
 
+    ensure_output_dir(out)
     run_demo(out, duration_s=duration, echo=typer.echo)
 
 
@@ -336,6 +346,14 @@ def acquire(
             "Retries for transient download errors, with backoff", DownloadPolicy, "retries"
         ),
     ),
+    url_schemes: str | None = typer.Option(
+        None,
+        "--url-schemes",
+        help=_with_default(
+            "URL schemes a URL list may fetch, comma-separated",
+            ",".join(DownloadPolicy().url_schemes),
+        ),
+    ),
     label_clips: bool = typer.Option(
         False, "--label", help="Label every accepted clip (skytrace label)."
     ),
@@ -353,14 +371,20 @@ def acquire(
 ) -> None:
     """Find drone videos, keep the static-view segments with a visible drone, cut them into clips."""
     from skytrace.acquisition.sources import FolderSource, UrlListSource
+    from skytrace.io.files import ensure_output_dir
     from skytrace.run.acquire import acquire as run_acquire
 
     if not (folder or urls or topic):
         _fail(
             "say where videos come from: --folder DIR, --urls FILE or --topic TEXT --platform NAME"
         )
+    ensure_output_dir(out)
     policy = DownloadPolicy(
-        **_given(retries=retries, sleep_between_s=sleep),
+        **_given(
+            retries=retries,
+            sleep_between_s=sleep,
+            url_schemes=None if url_schemes is None else _names(url_schemes.lower()),
+        ),
         limits=DownloadLimits(
             **_given(
                 max_duration_s=max_duration,
@@ -433,6 +457,7 @@ def catalog(
                 typer.echo(json.dumps(row, ensure_ascii=False))
             return
         from rich.console import Console
+        from rich.markup import escape
         from rich.table import Table
 
         console = Console()
@@ -448,7 +473,7 @@ def catalog(
             for col in ("id", "video", "reason"):
                 table.add_column(col)
             for v in failed:
-                table.add_row(str(v.id), _video_name(v), v.reason or "")
+                table.add_row(str(v.id), escape(_video_name(v)), escape(v.reason or ""))
             console.print(table)
         table = Table(title="decisions")
         for col in ("id", "video", "decision", "by", "relevance", "static", "clips"):
@@ -463,13 +488,13 @@ def catalog(
             clips = [c for c in cat.clips(v.id) if c.state in ("cut", "labelled")]
             table.add_row(
                 str(v.id),
-                _video_name(v),
+                escape(_video_name(v)),
                 d.decision,
-                d.decider + (" (fallback)" if d.fallback else ""),
+                escape(d.decider + (" (fallback)" if d.fallback else "")),
                 "" if rel is None else f"{rel:.2f}",
                 "" if sta is None else f"{sta:+.2f}",
                 f"{len(clips)} / {sum(c.end_s - c.start_s for c in clips):.1f} s",
-                d.reason,
+                escape(d.reason),
             )
         console.print(table)
 
@@ -504,6 +529,8 @@ def bench(
     from skytrace.io.files import write_json
 
     t0 = time.perf_counter()
+    if json_path:
+        _writable_file(json_path)
     if suite_name == "halmstad":
         from skytrace.eval import halmstad
 
@@ -587,6 +614,7 @@ def train_classifier(
     """Train the patch crop classifier (drone, bird, airplane, helicopter, clutter; drone type)."""
     import tempfile
 
+    from skytrace.io.files import ensure_output_dir
     from skytrace.labelling.classify import ClassifyConfig
     from skytrace.models import train_patch as tp
     from skytrace.models.patch import PatchClassifier
@@ -600,6 +628,7 @@ def train_classifier(
             render_types=None if render_types is None else _names(render_types),
         )
     )
+    ensure_output_dir(out)
     types = tuple(dict.fromkeys((*tp.halmstad_types().values(), *cfg.render_types)))
     with _progress(quiet, "crops") as bar:
         crops = tp.build_crops(data, cfg, types, (lambda w, d, n: bar(d, n, w)) if bar else None)
@@ -650,7 +679,9 @@ def study(
     from skytrace.eval import bench as b
     from skytrace.eval import studies
     from skytrace.experts import DEFAULT_EXPERTS
+    from skytrace.io.files import ensure_output_dir
 
+    ensure_output_dir(out)
     names = studies.STUDIES if name == "all" else (name,)
     for n in names:
         if n not in studies.STUDIES:
@@ -670,11 +701,21 @@ def study(
         typer.echo(f"  -> {out / suite_name}/study_{n}.*\n")
 
 
+def _writable_file(path: Path) -> None:
+    """Fail now, not after the work, when ``path`` cannot be written."""
+    from skytrace.io.files import ensure_output_dir
+
+    if path.is_dir():
+        _fail(f"{path}: is a folder; give a file name")
+    ensure_output_dir(path.parent if str(path.parent) else Path("."), "folder")
+
+
 def _progress(quiet: bool, description: str):
     import contextlib
 
     if quiet or not sys.stderr.isatty():
         return contextlib.nullcontext(None)
+    from rich.markup import escape
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     @contextlib.contextmanager
@@ -686,14 +727,14 @@ def _progress(quiet: bool, description: str):
             TimeRemainingColumn(),
             transient=True,
         ) as p:
-            task = p.add_task(description, total=None)
+            task = p.add_task(escape(description), total=None)
 
             def update(done: int, total: int, what: str | None = None) -> None:
                 p.update(
                     task,
                     completed=done,
                     total=total or None,
-                    description=description if what is None else f"{description}: {what}",
+                    description=escape(description if what is None else f"{description}: {what}"),
                 )
 
             yield update
@@ -701,16 +742,54 @@ def _progress(quiet: bool, description: str):
     return bar()
 
 
-def main() -> None:
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+def run(argv: list[str], *, debug: bool = False) -> int:
+    """Run the command line ``argv``; return its exit code (0 ok, 2 bad input, 1 a bug).
+
+    Every error is one line on stderr; ``debug`` adds its traceback.
+    """
+    import traceback
+
     try:
-        app()  # standalone: usage errors print their message and exit 2
-    except SkytraceError as exc:
-        typer.echo(f"skytrace: error: {exc}", err=True)
-        sys.exit(2)
+        app(args=argv, prog_name="skytrace")  # standalone: usage errors print and exit 2
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     except KeyboardInterrupt:
         typer.echo("skytrace: aborted", err=True)
-        sys.exit(130)
+        return 130
+    except SkytraceError as exc:
+        if debug:
+            traceback.print_exc()
+        typer.echo(f"skytrace: error: {exc}", err=True)
+        return 2
+    except OSError as exc:  # the disk or the system said no: the user can act on it
+        if debug:
+            traceback.print_exc()
+        where = f": {exc.filename}" if exc.filename else ""
+        typer.echo(f"skytrace: error: {exc.strerror or exc}{where}", err=True)
+        return 2
+    except Exception as exc:
+        if debug:
+            traceback.print_exc()
+        text = str(exc).strip().splitlines()
+        typer.echo(
+            f"skytrace: internal error: {type(exc).__name__}"
+            + (f": {text[0]}" if text else "")
+            + " (a bug: rerun with --debug for the traceback and report it)",
+            err=True,
+        )
+        return 1
+    return 0
+
+
+def main() -> None:
+    """The console script. ``--debug`` anywhere on the line: tracebacks and debug logging."""
+    args = sys.argv[1:]
+    debug = "--debug" in args
+    logging.basicConfig(
+        level=logging.DEBUG if debug else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    sys.exit(run([a for a in args if a != "--debug"], debug=debug))
 
 
 if __name__ == "__main__":

@@ -12,9 +12,11 @@ This module imports numpy and nothing heavier.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -84,10 +86,21 @@ class Intrinsics:
     source: IntrinsicsSource = "given"
 
     def __post_init__(self) -> None:
+        if not all(np.isfinite((self.fx, self.fy, self.cx, self.cy))):
+            raise SkytraceError(
+                f"intrinsics must be finite numbers, got fx={self.fx}, fy={self.fy}, "
+                f"cx={self.cx}, cy={self.cy}"
+            )
         if not (self.fx > 0 and self.fy > 0):
             raise SkytraceError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
         if self.width_px <= 0 or self.height_px <= 0:
             raise SkytraceError("image size must be positive")
+        # A principal point off the sensor is a typo or intrinsics of another camera.
+        if not (0 <= self.cx <= self.width_px and 0 <= self.cy <= self.height_px):
+            raise SkytraceError(
+                f"principal point ({self.cx:g}, {self.cy:g}) lies outside the "
+                f"{self.width_px}x{self.height_px} image; cx, cy are pixels of this video"
+            )
 
     @property
     def matrix(self) -> np.ndarray:
@@ -323,10 +336,32 @@ class LabelResult:
     track3d: Track3D
     detections_per_expert: dict[str, int]
     seconds: dict[str, float]  # wall time per stage
+    parameters: dict[str, Any] = field(default_factory=dict)  # every setting used (label.json)
 
     @property
     def frames(self) -> int:
         return len(self.track2d)
+
+    def to_arrow(self) -> Any:
+        """The per-frame trajectory as a ``pyarrow.Table`` (the columns, units and metadata
+        of ``trajectory.parquet``)."""
+        from skytrace.io.dataset import trajectory_table
+
+        return trajectory_table(self)
+
+    def to_pandas(self) -> Any:
+        """The per-frame trajectory as a ``pandas.DataFrame`` (NaN where a value is empty)."""
+        try:
+            import pandas  # noqa: F401 - pyarrow's own message names no way out
+        except ImportError:
+            raise SkytraceError("to_pandas needs pandas: pip install 'skytrace[pandas]'") from None
+        return self.to_arrow().to_pandas()
+
+    def write(self, out_dir: str | os.PathLike[str]) -> dict[str, Path]:
+        """Write ``trajectory.csv``, ``trajectory.parquet`` and ``label.json`` into ``out_dir``."""
+        from skytrace.io.dataset import write_outputs
+
+        return write_outputs(self, self.parameters, Path(out_dir))
 
 
 @dataclass(frozen=True)

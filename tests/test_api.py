@@ -17,6 +17,10 @@ def test_public_api_is_stable():
         [
             "ClipLabel",
             "Detections",
+            "LabelResult",
+            "acquire",
+            "label",
+            "label_frames",
             "FusedBox",
             "Intrinsics",
             "SkytraceError",
@@ -25,6 +29,28 @@ def test_public_api_is_stable():
             "__version__",
         ]
     )
+
+
+def test_api_signatures_are_stable():
+    import importlib
+    import inspect
+
+    def keywords(fn) -> list[str]:
+        return [
+            p.name for p in inspect.signature(fn).parameters.values() if p.kind is p.KEYWORD_ONLY
+        ]
+
+    shared = ["drone_class", "intrinsics", "camera_pitch_deg", "experts", "classifier", "refine"]
+    assert keywords(skytrace.label)[:6] == shared
+    assert keywords(skytrace.label_frames)[:7] == ["fps", *shared]
+    assert keywords(skytrace.acquire)[:5] == ["folders", "urls", "topic", "platform", "label"]
+    for method in ("to_arrow", "to_pandas", "write"):
+        assert callable(getattr(skytrace.LabelResult, method))
+    # A stage import must not rebind the verbs (the stage packages are nouns).
+    importlib.import_module("skytrace.acquisition.catalog")
+    importlib.import_module("skytrace.labelling.fusion")
+
+    assert inspect.isfunction(skytrace.label) and inspect.isfunction(skytrace.acquire)
 
 
 def test_import_is_light_and_silent():

@@ -7,14 +7,18 @@ This module composes the stages and holds no algorithm: the 2D track is built in
 
 from __future__ import annotations
 
+import itertools
 import logging
 import time
+from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from skytrace.experts import DEFAULT_EXPERTS
-from skytrace.experts.base import build_experts
+from skytrace.experts.base import as_gray, build_experts
 from skytrace.geometry.camera import PinholeSpec, resolve_intrinsics
 from skytrace.io.video import iter_frames, probe
 from skytrace.labelling import drones
@@ -32,7 +36,7 @@ from skytrace.labelling.spline import SplineConfig
 from skytrace.labelling.track2d import Progress, detect_and_fuse, track_from_fused, without_boxes
 from skytrace.refine.config import RefineConfig
 from skytrace.refine.ekf import refine
-from skytrace.types import ClipLabel, Intrinsics, LabelResult
+from skytrace.types import ClipLabel, Frame, Intrinsics, LabelResult, SkytraceError, VideoInfo
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +54,20 @@ class LabelConfig:
     hfov_deg: float | None = None  # forces the FOV prior when set
     classify: ClassifyConfig = field(default_factory=ClassifyConfig)
 
+    def __post_init__(self) -> None:
+        named = tuple(dict.fromkeys(e for e in self.experts if e))
+        if not named:
+            raise SkytraceError(
+                f"no expert named; choose at least {self.fusion.min_support}, e.g. "
+                f"--experts {','.join(DEFAULT_EXPERTS)}"
+            )
+        if len(named) < self.fusion.min_support:
+            raise SkytraceError(
+                f"--experts {','.join(named)}: fusion keeps a box only where "
+                f"{self.fusion.min_support} different experts agree, so name at least "
+                f"{self.fusion.min_support} (default {','.join(DEFAULT_EXPERTS)})"
+            )
+
     def to_dict(self) -> dict[str, Any]:
         """Every parameter, as ``label.json`` records it."""
         return asdict(self)
@@ -58,10 +76,87 @@ class LabelConfig:
 def label_video(
     path: str | Path, config: LabelConfig = LabelConfig(), *, progress: Progress | None = None
 ) -> LabelResult:
-    """Label ``path``; nothing is written (see :func:`skytrace.io.dataset.write_outputs`)."""
-    seconds: dict[str, float] = {}
+    """Label ``path``; nothing is written (see :meth:`LabelResult.write`)."""
     t0 = time.perf_counter()
     info = probe(path)
+    result = _label(iter_frames(path, "gray"), info, config, progress, t0)
+    if result.frames < 0.9 * info.frame_count:
+        log.warning(
+            "%s: decoded %d of the %d frames its container announces; the file looks cut "
+            "off and is labelled up to where it stops",
+            path,
+            result.frames,
+            info.frame_count,
+        )
+    return result
+
+
+def label_frames(
+    frames: Iterable[np.ndarray],
+    fps: float,
+    config: LabelConfig = LabelConfig(),
+    *,
+    frame_count: int | None = None,
+    name: str = "<frames>",
+    progress: Progress | None = None,
+) -> LabelResult:
+    """Label frames the caller already decoded: (H, W) grey or (H, W, 3) RGB uint8 arrays,
+    all the same size, at ``fps`` frames per second. They are consumed one at a time, so a
+    generator keeps memory flat; ``frame_count`` only sizes the progress bar."""
+    if not fps > 0:
+        raise SkytraceError(f"fps must be > 0, got {fps}")
+    t0 = time.perf_counter()
+    it = iter(frames)
+    first = next(it, None)
+    if first is None:
+        raise SkytraceError("no frames to label")
+    shape = _frame_shape(first, 0)
+    info = VideoInfo(
+        name,
+        shape[1],
+        shape[0],
+        float(fps),
+        (frame_count or 0) / fps,
+        frame_count or 0,
+        0,
+        "frames",
+    )
+
+    def decoded() -> Iterator[Frame]:
+        for i, image in enumerate(itertools.chain([first], it)):
+            if _frame_shape(image, i)[:2] != shape[:2]:
+                raise SkytraceError(
+                    f"frame {i} is {image.shape[1]}x{image.shape[0]}, frame 0 was "
+                    f"{shape[1]}x{shape[0]}: all frames must have one size"
+                )
+            yield Frame(i, i / fps, as_gray(image))
+
+    result = _label(decoded(), info, config, progress, t0)
+    seen = replace(info, duration_s=result.frames / fps, frame_count=result.frames)
+    return replace(result, video=seen)
+
+
+def _frame_shape(image: np.ndarray, index: int) -> tuple[int, ...]:
+    shape: tuple[int, ...] = tuple(getattr(image, "shape", ()))
+    ok = getattr(image, "dtype", None) == np.uint8 and (
+        len(shape) == 2 or (len(shape) == 3 and shape[2] == 3)
+    )
+    if not ok:
+        raise SkytraceError(
+            f"frame {index}: expected an (H, W) or (H, W, 3) uint8 array, got "
+            f"{type(image).__name__} {getattr(image, 'dtype', '')} {shape}"
+        )
+    return tuple(shape)
+
+
+def _label(
+    frames: Iterator[Frame],
+    info: VideoInfo,
+    config: LabelConfig,
+    progress: Progress | None,
+    t0: float,
+) -> LabelResult:
+    seconds: dict[str, float] = {}
     k = resolve_intrinsics(
         width_px=info.width,
         height_px=info.height,
@@ -79,7 +174,7 @@ def label_video(
     )
     sampler = CropSampler(classifier, cc.sample_hz) if classifier else None
     fused, counts = detect_and_fuse(
-        iter_frames(path, "gray"),
+        frames,
         experts,
         config.fusion,
         progress,
@@ -108,4 +203,4 @@ def label_video(
     seconds.update(
         detect_fuse=t1 - t0, spline=t2 - t1, classify=t3 - t2, refine=t4 - t3, total=t4 - t0
     )
-    return LabelResult(info, k, label, track2d, track3d, counts, seconds)
+    return LabelResult(info, k, label, track2d, track3d, counts, seconds, config.to_dict())

@@ -166,6 +166,13 @@ def test_3d_state_only_near_a_measurement():
         assert not reported[:30].any() and reported[30:90].all() and reported[150:].all()
         assert np.array_equal(out.measured, support > 0)
         assert np.array_equal(near_measurement(t, support > 0, horizon), gap <= horizon + 1e-9)
+    # The forward filter alone: only the time since the last measurement counts.
+    out = refine(track, k, "generic", fps, RefineConfig(method="ekf"))
+    measured_t = t[support > 0]
+    since = np.array(
+        [np.min(t[i] - measured_t[measured_t <= t[i]], initial=np.inf) for i in range(n)]
+    )
+    assert np.array_equal(np.isfinite(out.state[:, 2]), since <= 0.5 + 1e-9)
 
 
 def test_trajectory_table_columns_precision_and_metadata(tmp_path, small_clip):

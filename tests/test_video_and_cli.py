@@ -110,7 +110,7 @@ def test_mp4_cut_before_its_index_says_so(tmp_path):
     cut = tmp_path / "cut.mp4"
     cut.write_bytes(data[: data.find(b"moov") - 100])
     assert_one_line_error(
-        run_cli("label", str(cut), "--out", str(tmp_path / "o")), "cut off before its index"
+        run_cli("label", str(cut), "--out", str(tmp_path / "o")), "has no index"
     )
 
 

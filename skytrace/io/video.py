@@ -43,10 +43,10 @@ def open_container(path: str | os.PathLike[str]):
     except av.error.InvalidDataError as exc:
         if iso_media_without_index(p):
             raise VideoError(
-                f"{p}: the file was cut off before its index (the mp4/mov 'moov' box, written "
-                "last by most cameras) so no frame can be located; re-download or re-copy it "
-                "(truncated files whose index comes first, or mkv/webm/ts, are labelled up to "
-                "the cut)"
+                f"{p}: not a readable video: the mp4/mov has no index ('moov' box, which most "
+                "cameras write last), so it was most likely cut off before its end and no "
+                "frame can be located; re-download or re-copy it (a truncated file whose "
+                "index comes first, or mkv/webm/ts, is labelled up to the cut)"
             ) from None
         raise VideoError(f"{p}: not a readable video ({exc.strerror or exc})") from None
     except av.error.FFmpegError as exc:

@@ -43,9 +43,9 @@ class RefineConfig:
             raise SkytraceError(
                 f"camera pitch must be between -90 and 90 degrees, got {self.camera_pitch_deg:g}"
             )
-        if not 0.0 < self.gate_probability < 1.0:
+        if not 0.0 < self.gate_probability <= 1.0:  # 1: no gating
             raise SkytraceError(
-                f"gate_probability must be inside (0, 1), got {self.gate_probability:g}"
+                f"gate_probability must be inside (0, 1], got {self.gate_probability:g}"
             )
         for f in fields(self):
             value = getattr(self, f.name)

@@ -94,24 +94,31 @@ def refine(
         means[i], covs[i] = g.mean, g.cov
     if config.method == "rts":
         means, covs = rts_smooth(means, covs, pred_means, pred_covs, fs, starts)
-    unsupported = ~near_measurement(track.t_s, used, config.report_horizon_s)
+    # The RTS smoother carries later measurements backwards; the forward filter does not.
+    unsupported = ~near_measurement(
+        track.t_s, used, config.report_horizon_s, after_too=config.method == "rts"
+    )
     means[unsupported], covs[unsupported] = np.nan, np.nan
     return Track3D(track.frame_index.copy(), track.t_s.copy(), means, covs, used, depth_cue)
 
 
-def near_measurement(t_s: np.ndarray, used: np.ndarray, horizon_s: float) -> np.ndarray:
-    """(T,) bool: frames at most ``horizon_s`` seconds from a frame whose measurement was used.
+def near_measurement(
+    t_s: np.ndarray, used: np.ndarray, horizon_s: float, *, after_too: bool = True
+) -> np.ndarray:
+    """(T,) bool: frames at most ``horizon_s`` seconds after a frame whose measurement was
+    used (or before one, with ``after_too``: a smoother's estimate leans on both sides).
 
     Beyond that the filter only extrapolates its constant-velocity model, so its state is
     not reported (a drone that left the view must not appear to dive or drift).
     """
-    times = np.asarray(t_s, dtype=np.float64)[used]
+    t = np.asarray(t_s, dtype=np.float64)
+    times = t[used]
     if len(times) == 0:
-        return np.zeros(len(t_s), dtype=bool)
-    i = np.searchsorted(times, t_s)
-    before = times[np.clip(i - 1, 0, len(times) - 1)]
-    after = times[np.clip(i, 0, len(times) - 1)]
-    gap = np.minimum(np.abs(t_s - before), np.abs(after - t_s))
+        return np.zeros(len(t), dtype=bool)
+    i = np.searchsorted(times, t, side="right")  # times[i - 1] <= t < times[i]
+    since = np.where(i > 0, t - times[np.clip(i - 1, 0, None)], np.inf)
+    until = np.where(i < len(times), times[np.clip(i, None, len(times) - 1)] - t, np.inf)
+    gap = np.minimum(since, until) if after_too else since
     return gap <= horizon_s + 1e-9
 
 

@@ -13,7 +13,7 @@ This module imports numpy and nothing heavier.
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -35,6 +35,25 @@ def _check_shape(name: str, array: np.ndarray, shape: tuple[int | None, ...]) ->
         want is not None and got != want for got, want in zip(array.shape, shape, strict=True)
     ):
         raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
+
+
+Rule = tuple[str, Callable[[Any], bool]]
+POSITIVE: Rule = ("> 0", lambda v: v > 0)
+NON_NEGATIVE: Rule = (">= 0", lambda v: v >= 0)
+AT_LEAST_ONE: Rule = (">= 1", lambda v: v >= 1)
+SHARE: Rule = ("in (0, 1]", lambda v: 0 < v <= 1)
+
+
+def check_fields(config: object, **rules: Rule) -> None:
+    """Raise one :class:`SkytraceError` naming every field of ``config`` that breaks its
+    rule (``None`` passes: an unset option; NaN fails every rule)."""
+    problems = [
+        f"{name} must be {text}, got {getattr(config, name)!r}"
+        for name, (text, ok) in rules.items()
+        if getattr(config, name) is not None and not ok(getattr(config, name))
+    ]
+    if problems:
+        raise SkytraceError(f"{type(config).__name__}: " + "; ".join(problems))
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from skytrace.types import FrameScore
+from skytrace.types import NON_NEGATIVE, POSITIVE, FrameScore, check_fields
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -31,6 +31,17 @@ class FilterConfig:
     min_visible_fraction: float = 0.5  # share of a segment's samples that must be kept frames
     min_clip_s: float = 3.0
     max_clip_s: float = 120.0  # longer static runs are cut into pieces of at most this length
+
+    def __post_init__(self) -> None:
+        check_fields(
+            self,
+            sample_hz=POSITIVE,
+            tau_margin=NON_NEGATIVE,
+            min_relevance=NON_NEGATIVE,
+            min_visible_fraction=NON_NEGATIVE,
+            min_clip_s=NON_NEGATIVE,
+            max_clip_s=POSITIVE,
+        )
 
 
 @dataclass(frozen=True)

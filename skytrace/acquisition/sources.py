@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from skytrace.types import SkytraceError
+from skytrace.types import NON_NEGATIVE, POSITIVE, SkytraceError, check_fields
 
 log = logging.getLogger(__name__)
 
@@ -95,6 +95,15 @@ class DownloadLimits:
     max_height_px: int = 2160
     min_height_px: int = 240
 
+    def __post_init__(self) -> None:
+        check_fields(
+            self,
+            max_duration_s=POSITIVE,
+            max_filesize_mb=POSITIVE,
+            max_height_px=POSITIVE,
+            min_height_px=NON_NEGATIVE,
+        )
+
 
 @dataclass(frozen=True, kw_only=True)
 class DownloadPolicy:
@@ -107,6 +116,16 @@ class DownloadPolicy:
     socket_timeout_s: float = 30.0
     url_schemes: tuple[str, ...] = ("http", "https")  # what a URL list may fetch
     limits: DownloadLimits = field(default_factory=DownloadLimits)
+
+    def __post_init__(self) -> None:
+        check_fields(
+            self,
+            retries=NON_NEGATIVE,
+            backoff_s=NON_NEGATIVE,
+            sleep_between_s=NON_NEGATIVE,
+            socket_timeout_s=POSITIVE,
+            rate_limit_bytes_s=POSITIVE,
+        )
 
 
 class Source(Protocol):
@@ -324,6 +343,11 @@ def _with_retries(what: str, policy: DownloadPolicy, call):
             wait = policy.backoff_s * 2**attempt
             log.info("%s: %s; retry %d in %.1f s", what, reason, attempt + 1, wait)
             time.sleep(wait)
+        except FetchError:
+            raise
+        except Exception as exc:  # yt-dlp raises more than DownloadError (RequestError, …)
+            log.debug("%s: yt-dlp failed", what, exc_info=exc)
+            raise FetchError(f"{type(exc).__name__}: {_one_line(exc)}") from None
     raise AssertionError("unreachable")
 
 

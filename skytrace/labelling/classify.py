@@ -21,7 +21,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 from skytrace import registry
-from skytrace.types import ClipLabel, Frame, FusedBox
+from skytrace.types import AT_LEAST_ONE, POSITIVE, SHARE, ClipLabel, Frame, FusedBox, check_fields
 
 #: What a box can hold. "clutter" is anything that is not a flying object (cloud edges,
 #: glare, insects on the lens, branches).
@@ -38,6 +38,9 @@ class ClassifyConfig:
     agreement: float = 0.9  # ρ, its share within such a window
     drop_non_drone: bool = True  # a track voted bird/airplane/helicopter/clutter is dropped
     rank_clusters: bool = True  # fusion weighs competing clusters by their crops' p(drone)
+
+    def __post_init__(self) -> None:
+        check_fields(self, sample_hz=POSITIVE, window=AT_LEAST_ONE, agreement=SHARE)
 
 
 @dataclass(frozen=True)

@@ -40,7 +40,14 @@ from skytrace.acquisition.sources import (
 )
 from skytrace.io.video import probe
 from skytrace.models.chat import ChatConfig, ChatModel, OpenAIChat
-from skytrace.types import FrameScore, SkytraceError
+from skytrace.types import (
+    AT_LEAST_ONE,
+    NON_NEGATIVE,
+    POSITIVE,
+    FrameScore,
+    SkytraceError,
+    check_fields,
+)
 
 if TYPE_CHECKING:
     from skytrace.run.label import LabelConfig
@@ -65,6 +72,15 @@ class AcquireConfig:
     per_query: int = 10
     label: bool = False  # label every cut clip (skytrace label)
     label_config: LabelConfig | None = None  # None: skytrace label's defaults
+
+    def __post_init__(self) -> None:
+        check_fields(
+            self,
+            target_seconds=POSITIVE,
+            queries_per_round=AT_LEAST_ONE,
+            max_rounds=NON_NEGATIVE,
+            per_query=AT_LEAST_ONE,
+        )
 
 
 @dataclass(frozen=True)

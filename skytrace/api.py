@@ -15,7 +15,7 @@ import dataclasses
 import os
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, get_args
 
 import numpy as np
 
@@ -123,12 +123,12 @@ def label_config(
     from skytrace.refine.config import ObservationName, RefineName
     from skytrace.run.label import LabelConfig
 
-    if refine is not None and refine not in _literal_values(RefineName):
-        raise SkytraceError(f"refine must be one of {_literal_values(RefineName)}, got {refine!r}")
-    if observation is not None and observation not in _literal_values(ObservationName):
-        raise SkytraceError(
-            f"observation must be one of {_literal_values(ObservationName)}, got {observation!r}"
-        )
+    for name, value, allowed in (
+        ("refine", refine, get_args(RefineName)),
+        ("observation", observation, get_args(ObservationName)),
+    ):
+        if value is not None and value not in allowed:
+            raise SkytraceError(f"{name} must be {' | '.join(allowed)}, got {value!r}")
     if drone_class is not None:
         drone_type(drone_class)
     base = config or LabelConfig()
@@ -217,9 +217,3 @@ def acquire(
     sources: list[Source] = [FolderSource(Path(f)) for f in folders]
     sources += [UrlListSource(Path(u), cfg.policy) for u in urls]
     return run_acquire(Path(out), sources, cfg, topic=topic, platform=platform, progress=progress)
-
-
-def _literal_values(alias: Any) -> tuple[str, ...]:
-    from typing import get_args
-
-    return get_args(alias)

@@ -9,7 +9,7 @@ import dataclasses
 import logging
 import sys
 from pathlib import Path
-from typing import Any, NoReturn, get_args
+from typing import Any, NoReturn
 
 import typer
 
@@ -21,7 +21,7 @@ from skytrace.geometry.camera import DEFAULT_HFOV_DEG
 from skytrace.labelling.classify import ClassifyConfig
 from skytrace.models.chat import ChatConfig
 from skytrace.models.train_patch import TrainConfig
-from skytrace.refine.config import ObservationName, RefineConfig, RefineName
+from skytrace.refine.config import RefineConfig
 from skytrace.run.acquire import AcquireConfig
 from skytrace.types import SkytraceError
 
@@ -126,20 +126,12 @@ def label(
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Label one video: per-frame box and 3D trajectory (trajectory.csv/.parquet, label.json)."""
-    from skytrace.api import intrinsics_argument
+    from skytrace.api import label_config
     from skytrace.io.dataset import write_outputs
     from skytrace.io.files import ensure_output_dir
     from skytrace.run.label import LabelConfig, label_video
 
-    if refine_method is not None and refine_method not in get_args(RefineName):
-        _fail(f"--refine must be ekf, rts or none, got {refine_method!r}")
-    if observation is not None and observation not in get_args(ObservationName):
-        _fail(f"--observation must be box, paper or width, got {observation!r}")
-    given, file = intrinsics_argument(intrinsics or None)
     ensure_output_dir(out)
-    refine = RefineConfig(
-        **_given(method=refine_method, observation=observation, camera_pitch_deg=camera_pitch)
-    )
     options: tuple[tuple[str, object], ...] = ()
     if classifier == "vlm":
         if not chat_model:
@@ -151,18 +143,16 @@ def label(
     elif classifier == "clip" and classifier_model:
         options = (("model", classifier_model),)
     classify = ClassifyConfig(**_given(sample_hz=classify_hz), classifier_options=options)
-    if classifier is not None:
-        classify = dataclasses.replace(
-            classify, classifier=None if classifier == "none" else classifier
-        )
-    cfg = LabelConfig(
-        **_given(experts=None if experts is None else _names(experts)),
-        classify=classify,
+    cfg = label_config(
         drone_class=drone_class,
-        intrinsics=given,
-        intrinsics_file=file,
+        intrinsics=intrinsics or None,
+        camera_pitch_deg=camera_pitch,
+        experts=None if experts is None else _names(experts),
+        classifier=classifier,
+        refine=refine_method,
+        observation=observation,
         hfov_deg=hfov,
-        refine=refine,
+        config=LabelConfig(classify=classify),
     )
     with _progress(quiet, f"labelling {video.name}") as progress:
         result = label_video(video, cfg, progress=progress)

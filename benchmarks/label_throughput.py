@@ -4,8 +4,9 @@
 
 Renders 1280x720 Mavic 3 clips of the given lengths (cached in the work
 folder), then for each runs, in a fresh process, (a) decode-only and (b)
-the full `label` pipeline with and without the crop classifier, and reports frames/s, their ratio and the peak
-resident memory (ru_maxrss) of each process.
+the full `label` pipeline with and without the crop classifier, and (c) the same without
+decoding ahead in a thread, and reports frames/s, their ratio and the peak
+resident memory (VmHWM) of each process.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import tempfile
 from pathlib import Path
 
 CHILD = r"""
-import json, resource, sys, time
+import json, sys, time
 mode, path = sys.argv[1], sys.argv[2]
 t = time.perf_counter()
 if mode == "decode":
@@ -27,11 +28,15 @@ if mode == "decode":
 else:
     from skytrace.labelling.classify import ClassifyConfig
     from skytrace.run.label import LabelConfig, label_video
-    classify = ClassifyConfig() if mode == "label" else ClassifyConfig(classifier=None)
-    n = label_video(path, LabelConfig(drone_class="dji-mavic-3", classify=classify)).frames
+    classify = ClassifyConfig(classifier=None) if mode == "label-no-classifier" else ClassifyConfig()
+    serial = dict(prefetch_frames=0) if mode == "label-serial" else {}
+    cfg = LabelConfig(drone_class="dji-mavic-3", classify=classify, **serial)
+    n = label_video(path, cfg).frames
 dt = time.perf_counter() - t
-print(json.dumps({"frames": n, "seconds": dt, "fps": n / dt,
-                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+# VmHWM, not ru_maxrss: exec keeps the parent's high-water mark in ru_maxrss, and the
+# parent may just have rendered a long clip.
+hwm = next(l for l in open("/proc/self/status") if l.startswith("VmHWM:")).split()[1]
+print(json.dumps({"frames": n, "seconds": dt, "fps": n / dt, "peak_rss_mb": int(hwm) / 1024}))
 """
 
 
@@ -59,19 +64,22 @@ def main() -> None:
             render(clip, SceneConfig(duration_s=seconds, seed=3))
         dec, lab = measure("decode", clip), measure("label", clip)
         bare = measure("label-no-classifier", clip)
+        serial = measure("label-serial", clip)
         rows.append(
             {
                 "clip_s": seconds,
                 "decode": dec,
                 "label": lab,
                 "label_no_classifier": bare,
+                "label_serial": serial,
                 "ratio": lab["fps"] / dec["fps"],
             }
         )
         print(
             f"{seconds:6.0f} s clip: decode {dec['fps']:7.1f} fps ({dec['peak_rss_mb']:.0f} MB)  "
             f"label {lab['fps']:6.1f} fps ({lab['peak_rss_mb']:.0f} MB), without the classifier "
-            f"{bare['fps']:6.1f} fps ({bare['peak_rss_mb']:.0f} MB)  label/decode {lab['fps'] / dec['fps']:.3f}",
+            f"{bare['fps']:6.1f} fps ({bare['peak_rss_mb']:.0f} MB), no decode thread "
+            f"{serial['fps']:6.1f} fps  label/decode {lab['fps'] / dec['fps']:.3f}",
             flush=True,
         )
     if args.json:

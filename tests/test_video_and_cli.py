@@ -109,9 +109,7 @@ def test_mp4_cut_before_its_index_says_so(tmp_path):
     assert data.find(b"mdat") < data.find(b"moov")
     cut = tmp_path / "cut.mp4"
     cut.write_bytes(data[: data.find(b"moov") - 100])
-    assert_one_line_error(
-        run_cli("label", str(cut), "--out", str(tmp_path / "o")), "has no index"
-    )
+    assert_one_line_error(run_cli("label", str(cut), "--out", str(tmp_path / "o")), "has no index")
 
 
 def test_video_with_no_drone_gives_an_empty_well_formed_result(tmp_path):

@@ -45,9 +45,35 @@ def as_gray(image: np.ndarray) -> np.ndarray:
 
 def robust_sigma(values: np.ndarray, stride: int = 7) -> float:
     """Noise standard deviation from the median absolute deviation of a subsample."""
-    sample = values.reshape(-1)[::stride].astype(np.float32)
-    mad = float(np.median(np.abs(sample - np.median(sample))))
+    sample = values.reshape(-1)[::stride]
+    if sample.dtype == np.uint8 and len(sample):
+        mad = _uint8_mad(sample)
+    else:
+        sample = sample.astype(np.float32)
+        mad = float(np.median(np.abs(sample - np.median(sample))))
     return max(1.4826 * mad, 0.5)
+
+
+_LEVELS = np.arange(256, dtype=np.float64)
+
+
+def _uint8_mad(sample: np.ndarray) -> float:
+    """``median(|x - median(x)|)`` of uint8 values from their histogram: the same number as
+    sorting (every value involved is a whole or half grey level, exact in float32), in one
+    pass over the pixels instead of two partitions."""
+    counts = np.bincount(sample, minlength=256)
+    med = _weighted_median(_LEVELS, counts)
+    return _weighted_median(np.abs(_LEVELS - med), counts)
+
+
+def _weighted_median(values: np.ndarray, counts: np.ndarray) -> float:
+    """np.median of the multiset holding ``counts[i]`` copies of ``values[i]``."""
+    order = np.argsort(values, kind="stable")
+    v, cum = values[order], np.cumsum(counts[order])
+    n = int(cum[-1])
+    lo = v[np.searchsorted(cum, (n - 1) // 2, side="right")]  # the ((n-1)//2)-th smallest
+    hi = v[np.searchsorted(cum, n // 2, side="right")]
+    return float((lo + hi) / 2)
 
 
 def blobs_from_mask(
@@ -57,15 +83,25 @@ def blobs_from_mask(
     min_area_px: int,
     max_area_frac: float,
     max_blobs: int,
+    score_divisor: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Boxes (N, 4) xyxy, mean score and area of the connected components of ``mask``.
 
-    ``score_image`` is any per-pixel strength (a contrast SNR); the mean over
-    the component is returned. Components smaller than ``min_area_px`` or
+    ``score_image / score_divisor`` is any per-pixel strength (a contrast SNR); the mean
+    over the component is returned (the division is done on the mask's pixels only). Components smaller than ``min_area_px`` or
     covering more than ``max_area_frac`` of the frame are dropped; at most
     ``max_blobs`` of the strongest come back.
     """
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    on_px = mask if mask.dtype == np.bool_ else mask != 0
+    on = np.flatnonzero(on_px)  # numpy's fast path for booleans
+    if len(on) == 0:
+        return np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64)
+    # Writing the label image dominates on sparse masks; 16-bit labels halve it and
+    # cannot overflow while there are fewer foreground pixels than 16-bit labels.
+    ltype = cv2.CV_16U if len(on) < 65535 else cv2.CV_32S
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(
+        on_px.view(np.uint8), connectivity=8, ltype=ltype
+    )
     if n <= 1:
         return np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64)
     stats = stats[1:]
@@ -82,7 +118,12 @@ def blobs_from_mask(
     keep &= ~(touches & (np.minimum(stats[:, 2], stats[:, 3]) <= 2))
     if not keep.any():
         return np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64)
-    sums = np.bincount(labels.reshape(-1), weights=score_image.reshape(-1), minlength=n)[1:]
+    # Only mask pixels carry a label: summing over them alone gives the same sums, in the
+    # same raster order, as a bincount over the whole frame, at a fraction of the cost.
+    weights = score_image.reshape(-1)[on].astype(np.float32, copy=False)
+    if score_divisor != 1.0:
+        weights = weights / score_divisor  # float32, as the whole-image division was
+    sums = np.bincount(labels.reshape(-1)[on], weights=weights, minlength=n)[1:]
     mean_score = (sums / np.maximum(area, 1))[keep]
     s = stats[keep]
     boxes = np.column_stack([s[:, 0], s[:, 1], s[:, 0] + s[:, 2], s[:, 1] + s[:, 3]]).astype(
@@ -98,11 +139,13 @@ def grow_boxes(
     floor: float | np.ndarray,
     relative: float = 0.3,
     margin: float = 0.5,
+    floor_offset: float = 0.0,
 ) -> np.ndarray:
     """Grow each box over the strong-enough pixels connected to it, within a bounded window.
 
     A pixel is part of the object when its ``strength`` (a contrast image)
-    exceeds both ``floor`` (a noise threshold, scalar or per-pixel) and
+    exceeds both ``floor_offset + floor`` (a noise threshold, scalar or per-pixel; the
+    sum is formed inside the windows only) and
     ``relative`` times the peak strength inside the box. The relative test
     makes the extent independent of contrast: blur and compression halos
     around a high-contrast target do not widen its box.
@@ -122,7 +165,7 @@ def grow_boxes(
         iy0, iy1 = int(y0) - wy0, int(np.ceil(y1)) - wy0
         ix0, ix1 = int(x0) - wx0, int(np.ceil(x1)) - wx0
         peak = float(sub[iy0:iy1, ix0:ix1].max()) if iy1 > iy0 and ix1 > ix0 else 0.0
-        fl = floor[wy0:wy1, wx0:wx1] if isinstance(floor, np.ndarray) else floor
+        fl = floor_offset + floor[wy0:wy1, wx0:wx1] if isinstance(floor, np.ndarray) else floor
         window = ((sub > fl) & (sub > relative * peak)).astype(np.uint8)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(window, connectivity=8)
         if n <= 1:

@@ -80,16 +80,18 @@ class MotionExpert:
             )
             boxes, score, _ = blobs_from_mask(
                 seeds,
-                diff_f / sigma,
+                diff_f,
                 min_area_px=cfg.min_area_px,
                 max_area_frac=cfg.max_area_frac,
                 max_blobs=cfg.max_blobs,
+                score_divisor=sigma,
             )
             boxes = grow_boxes(
                 boxes,
                 diff_f,
-                thresh * cfg.k_sigma_extent / cfg.k_sigma + clutter,
+                clutter,
                 relative=cfg.extent_relative,
+                floor_offset=thresh * cfg.k_sigma_extent / cfg.k_sigma,
             )
             boxes, score = merge_overlapping(boxes, score)
             conf = logistic(score, cfg.confidence_mid_snr, cfg.confidence_scale_snr)

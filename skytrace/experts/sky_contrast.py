@@ -88,7 +88,8 @@ class SkyContrastExpert:
         )
         boxes, score, area = blobs_from_mask(
             seeds,
-            diff.astype(np.float32) / sigma,
+            diff,
+            score_divisor=sigma,
             min_area_px=cfg.min_area_px,
             max_area_frac=cfg.max_area_frac,
             max_blobs=4 * cfg.max_blobs,

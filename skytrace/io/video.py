@@ -13,7 +13,7 @@ import logging
 import os
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 
@@ -22,6 +22,7 @@ from skytrace.types import Frame, SkytraceError, VideoInfo
 log = logging.getLogger(__name__)
 
 PixelFormat = Literal["gray", "rgb24"]  # what PyAV converts each decoded frame to
+T = TypeVar("T")
 
 
 class VideoError(SkytraceError):
@@ -202,3 +203,50 @@ def keyframe_times(path: str | os.PathLike[str]) -> np.ndarray:
         return np.array(sorted(out)) - (t0 or 0.0)
     finally:
         container.close()
+
+
+def prefetch(items: Iterator[T], depth: int = 4) -> Iterator[T]:
+    """``items`` produced by a background thread, at most ``depth`` ahead of the consumer.
+
+    Decoding (FFmpeg) releases the GIL, so the next frames decode while the current one is
+    processed. An exception of the producer is raised in the consumer, at the item where it
+    happened; closing the consumer early stops the producer.
+    """
+    import queue
+    import threading
+
+    box: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize=max(1, depth))
+    stop = threading.Event()
+
+    def put(entry: tuple[str, Any]) -> bool:
+        while not stop.is_set():
+            try:
+                box.put(entry, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce() -> None:
+        try:
+            for item in items:
+                if not put(("item", item)):
+                    return
+        except BaseException as exc:  # handed to the consumer, which raises it
+            put(("error", exc))
+            return
+        put(("end", None))
+
+    worker = threading.Thread(target=produce, name="skytrace-decode", daemon=True)
+    worker.start()
+    try:
+        while True:
+            kind, value = box.get()
+            if kind == "end":
+                return
+            if kind == "error":
+                raise value
+            yield value
+    finally:
+        stop.set()
+        worker.join()

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -52,6 +53,7 @@ def detect_and_fuse(
     record: list[Detections] | None = None,
     on_fused: Callable[[Frame, FusedBox], None] | None = None,
     prefer: Callable[[Frame, np.ndarray], np.ndarray] | None = None,
+    threads: int | None = 1,
 ) -> tuple[list[FusedBox], dict[str, int]]:
     """Run the experts in lock-step over ``frames`` and fuse each frame's boxes.
 
@@ -66,10 +68,17 @@ def detect_and_fuse(
     streams = [e.detect(slot.stream(), consensus) for e in experts]
     fused: list[FusedBox] = []
     counts = {e.name: 0 for e in experts}
+    # With threads > 1 (None: one per expert) the experts run side by side; OpenCV and numpy
+    # release the GIL. Each expert's generator runs on one thread at a time and all have
+    # answered before fusion, so the result is the sequential one. On 2 cores it was not
+    # faster (LabelConfig.expert_threads), hence the default of 1.
+    workers = len(experts) if threads is None else max(1, threads)
+    pool = ThreadPoolExecutor(workers, "skytrace-expert") if workers > 1 else None
+    step = (lambda: list(pool.map(next, streams))) if pool else (lambda: [next(s) for s in streams])
     try:
         for n, frame in enumerate(frames, start=1):
             slot.frame = frame
-            parts = [next(s) for s in streams]
+            parts = step()
             for e, d in zip(experts, parts, strict=True):
                 counts[e.name] += len(d)
             raw = Detections.concat(parts)
@@ -86,6 +95,8 @@ def detect_and_fuse(
             if progress is not None:
                 progress(n, total)
     finally:
+        if pool is not None:
+            pool.shutdown()
         slot.frame = None
         for s in streams:
             close = getattr(s, "close", None)  # a generator-based expert: let it clean up now

@@ -20,7 +20,7 @@ import numpy as np
 from skytrace.experts import DEFAULT_EXPERTS
 from skytrace.experts.base import as_gray, build_experts
 from skytrace.geometry.camera import PinholeSpec, resolve_intrinsics
-from skytrace.io.video import iter_frames, probe
+from skytrace.io.video import iter_frames, prefetch, probe
 from skytrace.labelling import drones
 from skytrace.labelling.classify import (
     CATEGORIES,
@@ -53,6 +53,11 @@ class LabelConfig:
     intrinsics_file: str | None = None
     hfov_deg: float | None = None  # forces the FOV prior when set
     classify: ClassifyConfig = field(default_factory=ClassifyConfig)
+    # Threads running the experts side by side (None: one per expert). Results do not
+    # depend on it. On 2 cores, with decoding in its own thread, 1 was fastest (55 fps
+    # against 45 at 720p, benchmarks/label_throughput.py); more cores may differ.
+    expert_threads: int | None = 1
+    prefetch_frames: int = 4  # decoded ahead by a background thread (0: decode in turn)
 
     def __post_init__(self) -> None:
         named = tuple(dict.fromkeys(e for e in self.experts if e))
@@ -79,7 +84,10 @@ def label_video(
     """Label ``path``; nothing is written (see :meth:`LabelResult.write`)."""
     t0 = time.perf_counter()
     info = probe(path)
-    result = _label(iter_frames(path, "gray"), info, config, progress, t0)
+    frames = iter_frames(path, "gray")
+    if config.prefetch_frames > 0:
+        frames = prefetch(frames, config.prefetch_frames)
+    result = _label(frames, info, config, progress, t0)
     if result.frames < 0.9 * info.frame_count:
         log.warning(
             "%s: decoded %d of the %d frames its container announces; the file looks cut "
@@ -181,6 +189,7 @@ def _label(
         info.frame_count,
         on_fused=sampler,
         prefer=drone_preference(classifier) if classifier and cc.rank_clusters else None,
+        threads=config.expert_threads,
     )
     t1 = time.perf_counter()
     track2d = track_from_fused(fused, config.spline)

@@ -1,0 +1,113 @@
+"""The fast paths give the slow paths' answers: histogram MAD, sparse blob sums, threads,
+decode-ahead (issue 9's speed work must not move a single box)."""
+
+from __future__ import annotations
+
+import threading
+
+import cv2
+import numpy as np
+import pytest
+from conftest import render_small
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from skytrace.experts.base import blobs_from_mask, build_experts, robust_sigma
+from skytrace.io.video import iter_frames, prefetch
+from skytrace.labelling.fusion import FusionConfig
+from skytrace.labelling.track2d import detect_and_fuse
+
+
+@settings(max_examples=200, deadline=None)
+@given(arrays(np.uint8, st.integers(1, 400)), st.integers(1, 9))
+def test_uint8_robust_sigma_equals_the_sorting_one(values, stride):
+    sample = values.reshape(-1)[::stride].astype(np.float32)
+    expected = max(1.4826 * float(np.median(np.abs(sample - np.median(sample)))), 0.5)
+    assert robust_sigma(values, stride) == expected
+
+
+def _reference_blobs(mask, score, **kw):
+    """The former implementation: a bincount over every pixel of the frame."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    sums = np.bincount(labels.reshape(-1), weights=score.reshape(-1), minlength=n)[1:]
+    return n, stats[1:], sums
+
+
+def test_sparse_blob_sums_equal_the_whole_frame_ones(rng):
+    for density in (0.0, 0.001, 0.02, 0.3):
+        mask = rng.random((120, 200)) < density
+        score = rng.random((120, 200)).astype(np.float32) * 20
+        boxes, mean, area = blobs_from_mask(
+            mask, score, min_area_px=1, max_area_frac=1.0, max_blobs=10**6
+        )
+        n, stats, sums = _reference_blobs(mask, score)
+        if n <= 1:
+            assert len(boxes) == 0
+            continue
+        # Every reported blob's mean is the reference mean of the component with its box.
+        ref = {
+            (int(s[0]), int(s[1]), int(s[0] + s[2]), int(s[1] + s[3])): sums[i] / s[4]
+            for i, s in enumerate(stats)
+        }
+        for b, m, a in zip(boxes.astype(int), mean, area, strict=True):
+            assert np.float32(ref[tuple(b)]) == m and a >= 1
+        # uint8 scores divided inside give the float32 the caller's division gave.
+        u8 = (score * 10).astype(np.uint8)
+        _, inside, _ = blobs_from_mask(
+            mask, u8, min_area_px=1, max_area_frac=1.0, max_blobs=10**6, score_divisor=3.7
+        )
+        _, outside, _ = blobs_from_mask(
+            mask, u8.astype(np.float32) / 3.7, min_area_px=1, max_area_frac=1.0, max_blobs=10**6
+        )
+        assert np.array_equal(inside, outside)
+
+
+def test_threads_and_decode_ahead_leave_the_boxes_alone(tmp_path):
+    clip = render_small(tmp_path / "c.mp4", duration_s=3.0, birds=2, seed=11)
+    names = ("motion", "sky-contrast", "tracker")
+
+    def run(threads, ahead):
+        frames = iter_frames(clip, "gray")
+        frames = prefetch(frames, 3) if ahead else frames
+        fused, counts = detect_and_fuse(
+            frames, build_experts(names), FusionConfig(), threads=threads
+        )
+        return np.array([b.xyxy_px for b in fused]), np.array([b.confidence for b in fused]), counts
+
+    serial = run(1, False)
+    for threads, ahead in ((None, True), (2, False), (3, True)):
+        other = run(threads, ahead)
+        assert np.array_equal(serial[0], other[0], equal_nan=True)
+        assert np.array_equal(serial[1], other[1]) and serial[2] == other[2]
+    assert np.isfinite(serial[0]).any()
+
+
+def test_prefetch_keeps_order_raises_where_the_producer_failed_and_stops_early():
+    assert list(prefetch(iter(range(100)), 2)) == list(range(100))
+
+    def failing():
+        yield 1
+        yield 2
+        raise ValueError("frame 3 is broken")
+
+    got = []
+    with pytest.raises(ValueError, match="frame 3"):
+        for x in prefetch(failing(), 4):
+            got.append(x)
+    assert got == [1, 2]
+
+    produced = []
+
+    def endless():
+        i = 0
+        while True:
+            produced.append(i)
+            yield i
+            i += 1
+
+    stream = prefetch(endless(), 2)
+    assert [next(stream) for _ in range(5)] == [0, 1, 2, 3, 4]
+    stream.close()  # the producer thread ends instead of decoding forever
+    assert not any(t.name == "skytrace-decode" for t in threading.enumerate())
+    assert len(produced) <= 5 + 2 + 2

@@ -111,3 +111,28 @@ def test_prefetch_keeps_order_raises_where_the_producer_failed_and_stops_early()
     stream.close()  # the producer thread ends instead of decoding forever
     assert not any(t.name == "skytrace-decode" for t in threading.enumerate())
     assert len(produced) <= 5 + 2 + 2
+
+
+def test_crop_sampler_classifies_in_batches_with_the_same_answers(rng):
+    from skytrace.labelling.classify import CropSampler, make_classifier
+    from skytrace.types import Frame, FusedBox
+
+    classifier = make_classifier("patch")
+    frames = [Frame(i, i / 30, rng.integers(0, 255, (120, 160), dtype=np.uint8)) for i in range(40)]
+    boxes = [
+        FusedBox(f.index, f.t_s, np.array([40.0 + i, 50, 60 + i, 62]), 0.9, 2)
+        for i, f in enumerate(frames)
+    ]
+
+    def run(batch: int):
+        sampler = CropSampler(classifier, sample_hz=15.0, batch=batch)
+        for f, b in zip(frames, boxes, strict=True):
+            sampler(f, b)
+        assert len(sampler.crops) < batch  # classified as they came
+        return sampler.predictions()
+
+    whole, batched = run(10**6), run(3)
+    assert len(whole) == len(batched) == 20
+    for a, b in zip(whole, batched, strict=True):
+        assert (a.frame_index, a.t_s) == (b.frame_index, b.t_s)
+        assert np.array_equal(a.category_p, b.category_p) and np.array_equal(a.type_p, b.type_p)

@@ -76,6 +76,7 @@ def test_quick_bench_json_has_every_table_i_column(quick):
         np.isfinite(default["e3d_mean_m"])
         and default["fps_trajectory"] > default["fps_end_to_end"] > 0
     )
+    assert 0.0 <= default["sigma_coverage"] <= 1.0  # the filter's sigmas against the truth
 
 
 def test_studies_write_tables_json_and_figures(quick, tmp_path):
@@ -209,3 +210,16 @@ def test_a_suite_sequence_reproduces_bit_for_bit(quick, tmp_path):
     a, b = (np.load(d / f"{seq.name}.npz") for d in (tmp_path, work / "cache"))
     for key in ("frame", "xyxy", "conf", "expert"):
         np.testing.assert_array_equal(a[key], b[key])
+
+
+def test_sigma_coverage_is_0_68_for_calibrated_errors(rng):
+    truth = rng.normal(0, 10, (20000, 3))
+    sigma = np.tile([0.5, 1.0, 3.0], (20000, 1))
+    estimate = truth + rng.normal(0, 1, truth.shape) * sigma
+    covered, scored = bench.sigma_coverage(estimate, sigma, truth)
+    assert scored == 60000 and abs(covered - 0.6827) < 0.01
+    over, _ = bench.sigma_coverage(estimate, sigma / 3, truth)  # too confident by 3x
+    assert abs(over - 0.2611) < 0.01
+    estimate[:100] = np.nan  # frames without an estimate are not scored
+    assert bench.sigma_coverage(estimate, sigma, truth)[1] == 60000 - 300
+    assert np.isnan(bench.sigma_coverage(estimate, np.full_like(sigma, np.nan), truth)[0])

@@ -400,6 +400,7 @@ def score_method(run: SequenceRun, method: Method) -> dict[str, Any]:
     t3 = refine(track, _intrinsics(run, method), slug, run.seq.scene.fps, cfg)
     traj_s = time.perf_counter() - t0
     err = trajectory_errors(t3.position_m, run.truth.position_cam_m)
+    covered, scored = sigma_coverage(t3.position_m, t3.sigma_m, run.truth.position_cam_m)
     vis = run.truth.visible
     n = len(track)
     on = _on_target(track, run.truth.box_xyxy_px)
@@ -417,7 +418,24 @@ def score_method(run: SequenceRun, method: Method) -> dict[str, Any]:
         "on_target": on,
         "chunks": len(hits),
         "chunks_correct": int(sum(hits)),
+        "sigma_coverage": covered,
+        "sigma_scored": scored,
     }
+
+
+def sigma_coverage(
+    estimate_m: np.ndarray, sigma_m: np.ndarray, truth_m: np.ndarray
+) -> tuple[float, int]:
+    """Share of (frame, axis) errors within the reported 1σ, and how many were scored.
+
+    For a calibrated Gaussian the share is 0.683; less means the ``sigma_*`` columns are
+    too confident, more that they are too cautious.
+    """
+    err = np.abs(np.asarray(estimate_m, float) - np.asarray(truth_m, float))
+    s = np.asarray(sigma_m, float)
+    ok = np.isfinite(err) & np.isfinite(s) & (s > 0)
+    n = int(ok.sum())
+    return (float((err[ok] <= s[ok]).mean()) if n else float("nan")), n
 
 
 def voted_type(run: SequenceRun) -> str:
@@ -467,6 +485,7 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "accuracy": _accuracy(rows),
             "box_rate": float(np.mean([r.get("box_rate", 0.0) for r in rows])) if rows else 0.0,
             "on_target_rate": 0.0,
+            "sigma_coverage": nan,
         }
     out: dict[str, Any] = {}
     frames_w = np.array([r["frames"] for r in rows], float)
@@ -488,6 +507,12 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
         ok = np.isfinite(v) & (wk > 0)
         out[k] = float((v[ok] * wk[ok]).sum() / wk[ok].sum()) if ok.any() else float("nan")
     out["e3d_rmse_m"] = float(np.sqrt(out["e3d_paper_m2"]))  # RMSE² is the mean squared norm
+    cov = np.array([r.get("sigma_coverage", np.nan) for r in rows], float)
+    n_cov = np.array([r.get("sigma_scored", 0) for r in rows], float)
+    ok = np.isfinite(cov) & (n_cov > 0)
+    out["sigma_coverage"] = (
+        float((cov[ok] * n_cov[ok]).sum() / n_cov[ok].sum()) if ok.any() else float("nan")
+    )
     frames = sum(r["frames"] for r in rows)
     traj = sum(r["frames"] / r["fps_trajectory"] for r in rows)
     e2e = sum(r["frames"] / r["fps_end_to_end"] for r in rows)
@@ -538,7 +563,7 @@ PAPER_OURS = {
 
 
 def format_table(result: dict[str, Any], title: str) -> str:
-    head = f"{'method':38s} {'D_x':>6s} {'D_y':>6s} {'D_z':>6s} {'e3D':>6s} {'RMSE':>6s} {'MSE':>7s} {'Acc':>5s} {'FPS traj':>9s} {'FPS e2e':>8s}"
+    head = f"{'method':38s} {'D_x':>6s} {'D_y':>6s} {'D_z':>6s} {'e3D':>6s} {'RMSE':>6s} {'MSE':>7s} {'Acc':>5s} {'1σ cov':>6s} {'FPS traj':>9s} {'FPS e2e':>8s}"
     lines = [title, head, "-" * len(head)]
 
     def row(name: str, r: dict[str, Any]) -> str:
@@ -546,7 +571,8 @@ def format_table(result: dict[str, Any], title: str) -> str:
         acc_text = f"{acc:5.2f}" if isinstance(acc, float) else f"{acc:>5s}"
         return (
             f"{name:38s} {r['D_x_m']:6.2f} {r['D_y_m']:6.2f} {r['D_z_m']:6.2f} {r['e3d_mean_m']:6.2f} "
-            f"{r['e3d_rmse_m']:6.2f} {r['e3d_paper_m2']:7.2f} {acc_text} {r['fps_trajectory']:9.0f} "
+            f"{r['e3d_rmse_m']:6.2f} {r['e3d_paper_m2']:7.2f} {acc_text} "
+            f"{r.get('sigma_coverage', float('nan')):6.2f} {r['fps_trajectory']:9.0f} "
             f"{r['fps_end_to_end']:8.1f}"
         )
 
@@ -555,7 +581,7 @@ def format_table(result: dict[str, Any], title: str) -> str:
     p = PAPER_OURS
     lines.append(
         f"{'paper Table I, Ours (MMAUD)':38s} {p['D_x_m']:6.2f} {p['D_y_m']:6.2f} {p['D_z_m']:6.2f} "
-        f"{p['e3d']:6.2f} {'':>6s} {'':>7s} {p['accuracy']:5.2f} {p['fps']:9.1f}"
+        f"{p['e3d']:6.2f} {'':>6s} {'':>7s} {p['accuracy']:5.2f} {'':>6s} {p['fps']:9.1f}"
     )
     for name, entry in list(result.items())[:1] + list(result.items())[-1:]:
         lines.append("")
@@ -568,6 +594,7 @@ def format_table(result: dict[str, Any], title: str) -> str:
     lines.append(
         "errors in metres (MSE: the paper's e_3D formula, mean squared norm, m²); Acc: share of "
         "30-frame pieces whose crop vote names the true type (the crop classifier, every row); "
+        "1σ cov: share of per-axis errors within the reported sigma_X/Y/Z (0.68 if calibrated); "
         "FPS traj: spline + refinement only; e2e: with the experts and the classifier"
     )
     return "\n".join(lines)

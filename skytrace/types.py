@@ -342,6 +342,10 @@ class ClipLabel:
     samples: tuple[tuple[int, float, str, float, str], ...] = ()
     dropped: str | None = None
     voted_class: str | None = None  # the classifier's type vote, even where one was given
+    # A type the catalog lacks, sized by the classifier (the paper's g_size): its name and
+    # tip-to-tip width in metres; the size prior is the generic one scaled to that width.
+    sized_type: tuple[str, float] | None = None
+    size_note: str | None = None  # why a g_size answer was not used, when one was refused
 
 
 @dataclass(frozen=True)

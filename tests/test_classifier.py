@@ -409,3 +409,83 @@ def test_label_drops_a_track_voted_bird_and_takes_the_voted_type(tmp_path, monke
         clip, LabelConfig(drone_class="dji-f450", classify=ClassifyConfig(classifier="m300"))
     )
     assert (given.label.drone_class, given.label.voted_class) == ("dji-f450", "dji-m300")
+
+
+# -- g_size: a type the catalog lacks, sized by the VLM -------------------------------------
+
+
+def test_vlm_sizes_a_type_the_catalog_lacks_and_refuses_an_implausible_size():
+    from servers import ChatScript, Reply, chat_server, serve
+
+    from skytrace.models.vlm import sized_type
+
+    answers = [
+        '{"category": "drone", "drone_type": "Skydio X10", "confidence": 0.9, "width_m": 0.79}',
+        '{"category": "drone", "drone_type": "Skydio X10", "confidence": 0.8, "width_m": 0.81}',
+        '{"category": "drone", "drone_type": "Mega Lifter", "confidence": 0.8, "width_m": 40}',
+        '{"category": "drone", "drone_type": "dji-mavic-3", "confidence": 0.9, "width_m": 0.4}',
+    ]
+    script = ChatScript([Reply(content=a) for a in answers])
+    with serve(chat_server(script)) as base:
+        clf = _vlm(base)
+        _, type_p = clf.predict(np.repeat(_CROP, 4, axis=0))
+    # A catalog type is a type vote, not a size; unknown types are sizes, not type votes.
+    assert type_p[3, clf.drone_types.index("dji-mavic-3")] == 1.0 and not type_p[:3].any()
+    assert clf.type_sizes == [
+        ("skydio x10", 0.79, True),
+        ("skydio x10", 0.81, True),
+        ("mega lifter", 40.0, False),
+    ]
+    assert sized_type(clf.type_sizes) == ("skydio x10", 0.80)
+    assert sized_type([("mega lifter", 40.0, False)]) is None
+    assert "tip-to-tip width" in script.requests[0]["messages"][0]["content"]
+
+
+class _Sizing(_Always):
+    """Always a drone of no catalog type, with a size answer per crop (as the VLM gives)."""
+
+    def __init__(self, width_m: float) -> None:
+        super().__init__("drone")
+        self.name, self.width_m = "sizing", width_m
+        self.type_sizes: list[tuple[str, float, bool]] = []
+
+    def predict(self, crops):
+        cat, kind = super().predict(crops)
+        self.type_sizes += [("skydio x10", self.width_m, 0.05 <= self.width_m <= 3.0)] * len(crops)
+        return cat, np.zeros_like(kind)
+
+
+def sizing_ok() -> _Sizing:
+    return _Sizing(1.6)
+
+
+def sizing_implausible() -> _Sizing:
+    return _Sizing(40.0)
+
+
+@pytest.mark.slow
+def test_label_takes_the_models_size_for_an_unknown_type(tmp_path, monkeypatch):
+    from conftest import render_small
+
+    from skytrace import registry
+    from skytrace.labelling import drones
+    from skytrace.run.label import LabelConfig, label_video
+
+    clip = render_small(tmp_path / "clip.mp4", duration_s=3.0)
+    builtin = dict(registry._BUILTIN["classifiers"])
+    builtin.update(ok="test_classifier:sizing_ok", bad="test_classifier:sizing_implausible")
+    monkeypatch.setitem(registry._BUILTIN, "classifiers", builtin)
+
+    sized = label_video(clip, LabelConfig(classify=ClassifyConfig(classifier="ok")))
+    plain = label_video(clip, LabelConfig(classify=ClassifyConfig(classifier="bad")))
+    assert sized.label.sized_type == ("skydio x10", 1.6) and sized.label.drone_class == "generic"
+    assert plain.label.sized_type is None and "outside 0.05-3.0 m" in (plain.label.size_note or "")
+    # A 1.6 m drone is wider than the generic prior (about 0.35 m), so the same boxes are farther.
+    assert drones.get("generic").width_m < 1.6
+    ratio = np.nanmedian(sized.track3d.raw_depth_m) / np.nanmedian(plain.track3d.raw_depth_m)
+    assert ratio == pytest.approx(1.6 / drones.get("generic").width_m, rel=1e-6)
+    doc = sized.write(tmp_path / "o")["label"].read_text()
+    prior = json.loads(doc)["size_prior"]
+    assert prior["from"] == "classifier (g_size)" and prior["width_m"] == 1.6
+    assert json.loads(doc)["class"] == "generic" and json.loads(doc)["voted_class"] == "skydio x10"
+    assert json.loads(plain.write(tmp_path / "p")["label"].read_text())["size_prior"]["note"]

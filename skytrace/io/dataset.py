@@ -118,7 +118,8 @@ def trajectory_table(result: LabelResult):
 def label_document(result: LabelResult, parameters: dict[str, Any]) -> dict[str, Any]:
     """``label.json``: class, size prior, intrinsics, counts, timings and every parameter used."""
     slug = result.label.drone_class
-    d = drones.get(slug)
+    sized = result.label.sized_type
+    d = drones.scaled_type(*sized) if sized else drones.get(slug)
     obs = parameters["refine"]["observation"]
     return {
         "skytrace_version": __version__,
@@ -152,9 +153,11 @@ def label_document(result: LabelResult, parameters: dict[str, Any]) -> dict[str,
             "diagonal_m": d.diagonal_m,
             "prop_m": d.prop_m,
             "observation": obs,
-            "H_real_m": size_prior_m(slug, "height"),
-            "W_real_m": size_prior_m(slug, "width"),
+            "H_real_m": size_prior_m(d, "height"),
+            "W_real_m": size_prior_m(d, "width"),
             "source": d.source,
+            "from": "classifier (g_size)" if sized else "catalog",
+            "note": result.label.size_note,
         },
         "intrinsics": result.intrinsics.to_dict(),
         "frames": result.frames,

@@ -19,7 +19,7 @@ from skytrace.types import Intrinsics, Track2D
 SizeSide = Literal["width", "height"]
 
 
-def size_prior_m(drone_slug: str, side: SizeSide = "height") -> float:
+def size_prior_m(drone_slug: drones.DroneSpec, side: SizeSide = "height") -> float:
     """The physical size H_real (``height``) or W_real (``width``) of a type as boxes see it."""
     w, h = drones.apparent_size_m(drone_slug)
     return w if side == "width" else h
@@ -33,7 +33,7 @@ def depth_from_size(size_px: np.ndarray, focal_px: float, size_m: float) -> np.n
 
 
 def raw_depth(
-    track: Track2D, k: Intrinsics, drone_slug: str, side: SizeSide = "height"
+    track: Track2D, k: Intrinsics, drone_slug: drones.DroneSpec, side: SizeSide = "height"
 ) -> np.ndarray:
     """(T,) the unfiltered per-frame cue ẑ = f·H_real/h (or f_x·W_real/w); NaN where no box."""
     wh = boxes.sizes(track.xyxy_px)

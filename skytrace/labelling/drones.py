@@ -241,7 +241,39 @@ def named_types() -> tuple[str, ...]:
     return tuple(d.slug for d in _CATALOG if d.slug != "generic")
 
 
-def get(slug: str) -> DroneType:
+#: What a drone type is given as: a catalog slug, or a type built here (g_size, see
+#: :func:`scaled_type`).
+DroneSpec = str | DroneType
+
+#: Tip-to-tip widths accepted from a model asked for a type's size (the paper's g_size):
+#: from a 5 cm micro-quad to a 3 m agricultural multirotor.
+PLAUSIBLE_WIDTH_M = (0.05, 3.0)
+
+
+def scaled_type(name: str, width_m: float) -> DroneType:
+    """A type the catalog lacks, known by its tip-to-tip width only: the generic multirotor
+    scaled to that width (every length scales by one factor), for a size prior."""
+    lo, hi = PLAUSIBLE_WIDTH_M
+    if not lo <= width_m <= hi:
+        raise SkytraceError(f"{name}: a width of {width_m:g} m is not a multirotor's ({lo}-{hi} m)")
+    g = get("generic")
+    s = width_m / g.width_m
+    return DroneType(
+        slug=f"sized:{name}",
+        name=name,
+        length_m=g.length_m * s,
+        width_m=width_m,
+        height_m=g.height_m * s,
+        diagonal_m=g.diagonal_m * s,
+        prop_m=g.prop_m * s,
+        landing_gear=g.landing_gear,
+        source=f"generic proportions scaled to a {width_m:g} m width from a model's answer (g_size)",
+    )
+
+
+def get(slug: DroneSpec) -> DroneType:
+    if isinstance(slug, DroneType):
+        return slug
     for d in _CATALOG:
         if d.slug == slug:
             return d
@@ -252,7 +284,7 @@ def get(slug: str) -> DroneType:
 
 
 @cache
-def silhouette_points(slug: str, n_rim: int = 16) -> np.ndarray:
+def silhouette_points(slug: DroneSpec, n_rim: int = 16) -> np.ndarray:
     """(N, 3) points in the body frame whose projection bounds the drone's image.
 
     Rotor-disc rims (spinning propellers read as discs), the body box and,
@@ -299,7 +331,9 @@ def yaw_rotation(yaw_rad: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def apparent_size_m(slug: str, elevation_deg: float = NOMINAL_ELEVATION_DEG) -> tuple[float, float]:
+def apparent_size_m(
+    slug: DroneSpec, elevation_deg: float = NOMINAL_ELEVATION_DEG
+) -> tuple[float, float]:
     """Mean apparent (width, height) in metres of a type seen at ``elevation_deg``, over all headings.
 
     This is the single size prior H_real (and W_real) that the paper's

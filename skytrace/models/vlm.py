@@ -5,7 +5,9 @@ answer one JSON object ``{"category": ..., "drone_type": ..., "confidence": 0-1}
 validated with pydantic. A malformed answer is asked again (``attempts`` in all); an
 HTTP error the client's own retries did not clear, a timeout, or answers that never
 validate make that crop *uncertain* (all probabilities zero) rather than a guess. A
-``drone_type`` outside the catalog counts as a drone of unknown type (``generic``).
+``drone_type`` outside the catalog counts as a drone of unknown type (``generic``); its
+``width_m`` (the paper's g_size) is kept in :attr:`VlmCropClassifier.type_sizes`, marked
+accepted only inside :data:`~skytrace.labelling.drones.PLAUSIBLE_WIDTH_M`.
 Works with OpenAI, or Qwen2.5-VL / LLaVA served by vLLM, Ollama or llama.cpp.
 """
 
@@ -19,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from skytrace.labelling.drones import PLAUSIBLE_WIDTH_M
 from skytrace.models.chat import (
     ChatConfig,
     ChatError,
@@ -34,8 +37,11 @@ SYSTEM = (
     "You classify small image crops cut around objects that a ground camera saw in the sky. "
     "Answer with one JSON object only: "
     '{"category": one of "drone", "bird", "airplane", "helicopter", "clutter"; '
-    '"drone_type": one of the listed drone types, or "unknown" (only for a drone); '
-    '"confidence": your confidence in the category, 0 to 1}. '
+    '"drone_type": one of the listed drone types; for a drone of another type, its make and '
+    'model if you can tell, else "unknown"; '
+    '"confidence": your confidence in the category, 0 to 1; '
+    '"width_m": only for a drone whose type is not listed, its tip-to-tip width in metres, '
+    "propellers included}. "
     '"clutter" is anything that is not a flying object (clouds, glare, branches, insects).'
 )
 
@@ -50,6 +56,9 @@ class VlmCropClassifier:
     context: float = 2.5
     name: str = "vlm"
     _client: Any = field(default=None, init=False, repr=False)
+    #: (type name, width in metres, accepted) for every answer naming a type the catalog
+    #: lacks with a size: what :func:`sized_type` votes on.
+    type_sizes: list[tuple[str, float, bool]] = field(default_factory=list, init=False)
 
     @property
     def drone_types(self) -> tuple[str, ...]:
@@ -73,12 +82,15 @@ class VlmCropClassifier:
             answer = self.ask(crop)
             if answer is None:
                 continue  # uncertain: no probability anywhere
-            category, kind, confidence = answer
+            category, kind, confidence, width_m = answer
             k = CATEGORIES.index(category)
             cat_p[i] = (1.0 - confidence) / (len(CATEGORIES) - 1)
             cat_p[i, k] = confidence
             if category == "drone" and kind in self.drone_types:
                 type_p[i, self.drone_types.index(kind)] = 1.0
+            elif category == "drone" and kind not in ("", "unknown") and width_m is not None:
+                lo, hi = PLAUSIBLE_WIDTH_M
+                self.type_sizes.append((kind, width_m, lo <= width_m <= hi))
         return cat_p, type_p
 
     def messages(self, crop: np.ndarray) -> list[dict[str, Any]]:
@@ -102,8 +114,9 @@ class VlmCropClassifier:
             },
         ]
 
-    def ask(self, crop: np.ndarray) -> tuple[str, str, float] | None:
-        """(category, drone type slug or "unknown", confidence), or None when no valid answer came."""
+    def ask(self, crop: np.ndarray) -> tuple[str, str, float, float | None] | None:
+        """(category, drone type slug, another type's name or "unknown", confidence, width in
+        metres or None), or None when no valid answer came."""
         messages = self.messages(crop)
         for _ in range(self.attempts):
             try:
@@ -123,7 +136,7 @@ class VlmCropClassifier:
         return None
 
 
-def _validate(obj: dict[str, Any]) -> tuple[str, str, float]:
+def _validate(obj: dict[str, Any]) -> tuple[str, str, float, float | None]:
     from pydantic import BaseModel, ConfigDict, Field
 
     from skytrace.labelling.classify import CATEGORIES
@@ -133,9 +146,22 @@ def _validate(obj: dict[str, Any]) -> tuple[str, str, float]:
         category: str
         drone_type: str = "unknown"
         confidence: float = Field(ge=0.0, le=1.0)
+        width_m: float | None = Field(default=None, allow_inf_nan=False)
 
     a = validate_answer(Answer, obj)
     category = a.category.strip().lower()
     if category not in CATEGORIES:
         raise ValueError(f"unknown category {json.dumps(a.category)}")
-    return category, a.drone_type.strip().lower(), float(a.confidence)
+    return category, a.drone_type.strip().lower(), float(a.confidence), a.width_m
+
+
+def sized_type(sizes: list[tuple[str, float, bool]]) -> tuple[str, float] | None:
+    """The type most accepted answers name, with the median of their widths (g_size)."""
+    from collections import Counter
+    from statistics import median
+
+    accepted = [(name, width) for name, width, ok in sizes if ok]
+    if not accepted:
+        return None
+    name = Counter(n for n, _ in accepted).most_common(1)[0][0]
+    return name, float(median(w for n, w in accepted if n == name))

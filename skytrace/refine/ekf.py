@@ -13,6 +13,7 @@ import numpy as np
 
 from skytrace.geometry.camera import backproject
 from skytrace.labelling.depth import raw_depth
+from skytrace.labelling.drones import DroneSpec
 from skytrace.refine.config import RefineConfig
 from skytrace.refine.filter import (
     Gaussian,
@@ -40,7 +41,7 @@ def _initial_state(z0: np.ndarray, depth0: float, k: Intrinsics, config: RefineC
 def refine(
     track: Track2D,
     k: Intrinsics,
-    drone_slug: str,
+    drone_slug: DroneSpec,
     fps: float,
     config: RefineConfig = RefineConfig(),
 ) -> Track3D:

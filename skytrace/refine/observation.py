@@ -76,7 +76,9 @@ class PaperHeightModel(_Pinhole):
         self.size_m = size_m
 
     @classmethod
-    def for_drone(cls, k: Intrinsics, drone_slug: str, config: RefineConfig) -> PaperHeightModel:
+    def for_drone(
+        cls, k: Intrinsics, drone_slug: drones.DroneSpec, config: RefineConfig
+    ) -> PaperHeightModel:
         return cls(k, size_prior_m(drone_slug, cls.cue_side), config)
 
     def h(self, x: np.ndarray) -> np.ndarray:
@@ -132,7 +134,7 @@ class BoxShapeModel(_Pinhole):
     dim = 4
     _yaws = np.linspace(0.0, np.pi, 12, endpoint=False)
 
-    def __init__(self, k: Intrinsics, drone_slug: str, config: RefineConfig) -> None:
+    def __init__(self, k: Intrinsics, drone_slug: drones.DroneSpec, config: RefineConfig) -> None:
         super().__init__(k, config)
         self.points_body = drones.silhouette_points(drone_slug)
         pitch = math.radians(config.camera_pitch_deg)
@@ -145,7 +147,9 @@ class BoxShapeModel(_Pinhole):
         self._avg_points = np.einsum("ij,yjk,nk->yni", self.level_to_cam, rot, self.points_body)
 
     @classmethod
-    def for_drone(cls, k: Intrinsics, drone_slug: str, config: RefineConfig) -> BoxShapeModel:
+    def for_drone(
+        cls, k: Intrinsics, drone_slug: drones.DroneSpec, config: RefineConfig
+    ) -> BoxShapeModel:
         return cls(k, drone_slug, config)
 
     def _box_size(self, pts_cam: np.ndarray) -> np.ndarray:
@@ -210,7 +214,7 @@ def model_class(observation: ObservationName) -> type[PaperHeightModel] | type[B
 
 
 def make_model(
-    observation: ObservationName, k: Intrinsics, drone_slug: str, config: RefineConfig
+    observation: ObservationName, k: Intrinsics, drone_slug: drones.DroneSpec, config: RefineConfig
 ) -> MeasurementModel:
     """The observation model named ``observation`` for a drone of type ``drone_slug``."""
     return model_class(observation).for_drone(k, drone_slug, config)

@@ -170,7 +170,7 @@ def intrinsics_argument(
 
     if value is None or isinstance(value, Intrinsics):
         return value, None
-    if isinstance(value, os.PathLike) or isinstance(value, str):
+    if isinstance(value, str | os.PathLike):
         text = os.fspath(value)
         if isinstance(value, os.PathLike) or text.endswith(".json") or Path(text).is_file():
             return None, text

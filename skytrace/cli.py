@@ -23,7 +23,7 @@ from skytrace.models.chat import ChatConfig
 from skytrace.models.train_patch import TrainConfig
 from skytrace.refine.config import RefineConfig
 from skytrace.run.acquire import AcquireConfig
-from skytrace.types import SkytraceError
+from skytrace.types import SkytraceError, error_line
 
 app = typer.Typer(
     add_completion=False,
@@ -59,6 +59,11 @@ def _help(text: str, config: type, name: str) -> str:
 
 def _with_default(text: str, value: object) -> str:
     return rf"{text} \[default: {value}]"  # escaped: rich would read [..] as markup
+
+
+def _chat_config(model: str, base_url: str | None, key_env: str | None) -> ChatConfig:
+    """The chat model of ``--chat-model``, ``--chat-base-url`` and ``--chat-key-env``."""
+    return ChatConfig(model=model, base_url=base_url, **_given(api_key_env=key_env))
 
 
 def _fail(message: str) -> NoReturn:
@@ -136,10 +141,7 @@ def label(
     if classifier == "vlm":
         if not chat_model:
             _fail("--classifier vlm needs --chat-model (and --chat-base-url for a local server)")
-        vlm = ChatConfig(
-            model=chat_model, base_url=chat_base_url, **_given(api_key_env=chat_key_env)
-        )
-        options = (("chat", vlm),)
+        options = (("chat", _chat_config(chat_model, chat_base_url, chat_key_env)),)
     elif classifier == "clip" and classifier_model:
         options = (("model", classifier_model),)
     classify = ClassifyConfig(**_given(sample_hz=classify_hz), classifier_options=options)
@@ -385,21 +387,12 @@ def acquire(
         ),
     )
     options = (("model", scorer_model),) if scorer_model else ()
-    chat = (
-        ChatConfig(model=chat_model, base_url=chat_base_url, **_given(api_key_env=chat_key_env))
-        if chat_model
-        else None
-    )
+    chat = _chat_config(chat_model, chat_base_url, chat_key_env) if chat_model else None
     label_cfg = None
     if drone_class or camera_pitch is not None:
-        from skytrace.labelling import drones as catalog
-        from skytrace.run.label import LabelConfig
+        from skytrace.api import label_config
 
-        if drone_class:
-            catalog.get(drone_class)
-        label_cfg = LabelConfig(
-            drone_class=drone_class, refine=RefineConfig(**_given(camera_pitch_deg=camera_pitch))
-        )
+        label_cfg = label_config(drone_class=drone_class, camera_pitch_deg=camera_pitch)
     cfg = AcquireConfig(
         filter=FilterConfig(**_given(min_clip_s=min_clip)),
         policy=policy,
@@ -697,7 +690,7 @@ def _writable_file(path: Path) -> None:
 
     if path.is_dir():
         _fail(f"{path}: is a folder; give a file name")
-    ensure_output_dir(path.parent if str(path.parent) else Path("."), "folder")
+    ensure_output_dir(path.parent, "folder")
 
 
 def _progress(quiet: bool, description: str):
@@ -760,11 +753,9 @@ def run(argv: list[str], *, debug: bool = False) -> int:
     except Exception as exc:
         if debug:
             traceback.print_exc()
-        text = str(exc).strip().splitlines()
         typer.echo(
-            f"skytrace: internal error: {type(exc).__name__}"
-            + (f": {text[0]}" if text else "")
-            + " (a bug: rerun with --debug for the traceback and report it)",
+            f"skytrace: internal error: {error_line(exc)} "
+            "(a bug: rerun with --debug for the traceback and report it)",
             err=True,
         )
         return 1

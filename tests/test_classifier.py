@@ -417,7 +417,7 @@ def test_label_drops_a_track_voted_bird_and_takes_the_voted_type(tmp_path, monke
 def test_vlm_sizes_a_type_the_catalog_lacks_and_refuses_an_implausible_size():
     from servers import ChatScript, Reply, chat_server, serve
 
-    from skytrace.models.vlm import sized_type
+    from skytrace.labelling.classify import sized_type
 
     answers = [
         '{"category": "drone", "drone_type": "Skydio X10", "confidence": 0.9, "width_m": 0.79}',

@@ -33,11 +33,8 @@ UNITS = {
 }
 
 #: Decimals kept in the CSV: a microsecond, a thousandth of a pixel, a tenth of a millimetre.
-CSV_DECIMALS = {
-    name: {"s": 6, "px": 3, "m": 4, "m/s": 4, "1": 4}[unit]
-    for name, unit in UNITS.items()
-    if unit in ("s", "px", "m", "m/s", "1")
-}
+_DECIMALS_BY_UNIT = {"s": 6, "px": 3, "m": 4, "m/s": 4, "1": 4}
+CSV_DECIMALS = {n: _DECIMALS_BY_UNIT[u] for n, u in UNITS.items() if u in _DECIMALS_BY_UNIT}
 
 FRAME_CONVENTION = (
     "camera frame: metres, x right, y down, z forward (optical axis); image: pixels, origin at "
@@ -58,8 +55,8 @@ def trajectory_columns(result: LabelResult) -> dict[str, np.ndarray]:
     nan = np.full(len(t2), np.nan)
     center = t2.observed_center_px
     raw_wh = boxes.sizes(t2.xyxy_px)
+    # The fused size where no spline covers a frame; NaN without a box (Track2D's contract).
     wh = np.where(has_box[:, None] & np.isfinite(t2.size_px), t2.size_px, raw_wh)
-    wh = np.where(has_box[:, None], wh, np.nan)
     smoothed = boxes.from_cxcywh(np.column_stack([center, wh]))
     sigma = t3.sigma_m
     return {
@@ -118,8 +115,7 @@ def trajectory_table(result: LabelResult):
 def label_document(result: LabelResult, parameters: dict[str, Any]) -> dict[str, Any]:
     """``label.json``: class, size prior, intrinsics, counts, timings and every parameter used."""
     slug = result.label.drone_class
-    sized = result.label.sized_type
-    d = drones.scaled_type(*sized) if sized else drones.get(slug)
+    d = drones.prior_type(result.label)
     obs = parameters["refine"]["observation"]
     return {
         "skytrace_version": __version__,
@@ -156,7 +152,7 @@ def label_document(result: LabelResult, parameters: dict[str, Any]) -> dict[str,
             "H_real_m": size_prior_m(d, "height"),
             "W_real_m": size_prior_m(d, "width"),
             "source": d.source,
-            "from": "classifier (g_size)" if sized else "catalog",
+            "from": "classifier (g_size)" if result.label.sized_type else "catalog",
             "note": result.label.size_note,
         },
         "intrinsics": result.intrinsics.to_dict(),

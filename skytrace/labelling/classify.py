@@ -15,12 +15,13 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal, Protocol
 
 import numpy as np
 
 from skytrace import registry
+from skytrace.labelling import drones
 from skytrace.types import AT_LEAST_ONE, POSITIVE, SHARE, ClipLabel, Frame, FusedBox, check_fields
 
 #: What a box can hold. "clutter" is anything that is not a flying object (cloud edges,
@@ -253,3 +254,30 @@ def _gray(frame: Frame) -> np.ndarray:
     from skytrace.experts.base import as_gray  # OpenCV: imported on first use, not at start-up
 
     return as_gray(frame.image)
+
+
+def sized_type(sizes: Sequence[tuple[str, float, bool]]) -> tuple[str, float] | None:
+    """The type most accepted (name, width, accepted) answers name, with the median of its
+    widths: the paper's g_size over a clip's crops."""
+    from statistics import median
+
+    accepted = [(name, width) for name, width, ok in sizes if ok]
+    if not accepted:
+        return None
+    name = Counter(n for n, _ in accepted).most_common(1)[0][0]
+    return name, float(median(w for n, w in accepted if n == name))
+
+
+def with_model_size(label: ClipLabel, classifier: object) -> ClipLabel:
+    """With a classifier that sizes types the catalog lacks (``type_sizes``, the VLM): a
+    drone of unknown type gets the size its crops' answers agree on, if plausible."""
+    sizes = getattr(classifier, "type_sizes", None)
+    if not sizes or label.source != "prior" or label.category != "drone":
+        return label
+    chosen = sized_type(sizes)
+    if chosen is None:
+        lo, hi = drones.PLAUSIBLE_WIDTH_M
+        widths = ", ".join(f"{w:g} m" for _, w, _ in sizes[:3])
+        note = f"model sizes ({widths}) outside {lo}-{hi} m: generic prior kept"
+        return replace(label, size_note=note)
+    return replace(label, sized_type=chosen, voted_class=chosen[0])

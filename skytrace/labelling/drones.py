@@ -16,7 +16,7 @@ from functools import cache
 
 import numpy as np
 
-from skytrace.types import SkytraceError
+from skytrace.types import ClipLabel, SkytraceError
 
 
 @dataclass(frozen=True)
@@ -269,6 +269,12 @@ def scaled_type(name: str, width_m: float) -> DroneType:
         landing_gear=g.landing_gear,
         source=f"generic proportions scaled to a {width_m:g} m width from a model's answer (g_size)",
     )
+
+
+def prior_type(label: ClipLabel) -> DroneType:
+    """The type whose size prior a clip's depth cue uses: the catalog's, or one the
+    classifier sized (g_size)."""
+    return scaled_type(*label.sized_type) if label.sized_type else get(label.drone_class)
 
 
 def get(slug: DroneSpec) -> DroneType:

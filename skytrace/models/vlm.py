@@ -57,7 +57,7 @@ class VlmCropClassifier:
     name: str = "vlm"
     _client: Any = field(default=None, init=False, repr=False)
     #: (type name, width in metres, accepted) for every answer naming a type the catalog
-    #: lacks with a size: what :func:`sized_type` votes on.
+    #: lacks with a size: what :func:`skytrace.labelling.classify.sized_type` votes on.
     type_sizes: list[tuple[str, float, bool]] = field(default_factory=list, init=False)
 
     @property
@@ -153,15 +153,3 @@ def _validate(obj: dict[str, Any]) -> tuple[str, str, float, float | None]:
     if category not in CATEGORIES:
         raise ValueError(f"unknown category {json.dumps(a.category)}")
     return category, a.drone_type.strip().lower(), float(a.confidence), a.width_m
-
-
-def sized_type(sizes: list[tuple[str, float, bool]]) -> tuple[str, float] | None:
-    """The type most accepted answers name, with the median of their widths (g_size)."""
-    from collections import Counter
-    from statistics import median
-
-    accepted = [(name, width) for name, width, ok in sizes if ok]
-    if not accepted:
-        return None
-    name = Counter(n for n, _ in accepted).most_common(1)[0][0]
-    return name, float(median(w for n, w in accepted if n == name))

@@ -30,6 +30,7 @@ from skytrace.labelling.classify import (
     drone_preference,
     make_classifier,
     verdict,
+    with_model_size,
 )
 from skytrace.labelling.fusion import FusionConfig
 from skytrace.labelling.spline import SplineConfig
@@ -144,28 +145,6 @@ def label_frames(
     return replace(result, video=seen)
 
 
-def prior_type(label: ClipLabel) -> drones.DroneSpec:
-    """The drone type whose size prior the depth cue uses: the catalog's, or a sized one."""
-    return drones.scaled_type(*label.sized_type) if label.sized_type else label.drone_class
-
-
-def _with_model_size(label: ClipLabel, classifier: object) -> ClipLabel:
-    """With a classifier that sizes types the catalog lacks (``type_sizes``, the VLM): a
-    drone of unknown type gets the size its crops' answers agree on, if plausible."""
-    from skytrace.models.vlm import sized_type
-
-    sizes = getattr(classifier, "type_sizes", None)
-    if not sizes or label.source != "prior" or label.category != "drone":
-        return label
-    chosen = sized_type(sizes)
-    if chosen is None:
-        lo, hi = drones.PLAUSIBLE_WIDTH_M
-        widths = ", ".join(f"{w:g} m" for _, w, _ in sizes[:3])
-        note = f"model sizes ({widths}) outside {lo}-{hi} m: generic prior kept"
-        return replace(label, size_note=note)
-    return replace(label, sized_type=chosen, voted_class=chosen[0])
-
-
 def _frame_shape(image: np.ndarray, index: int) -> tuple[int, ...]:
     shape: tuple[int, ...] = tuple(getattr(image, "shape", ()))
     ok = getattr(image, "dtype", None) == np.uint8 and (
@@ -176,7 +155,7 @@ def _frame_shape(image: np.ndarray, index: int) -> tuple[int, ...]:
             f"frame {index}: expected an (H, W) or (H, W, 3) uint8 array, got "
             f"{type(image).__name__} {getattr(image, 'dtype', '')} {shape}"
         )
-    return tuple(shape)
+    return shape
 
 
 def _label(
@@ -220,7 +199,7 @@ def _label(
         types = sampler.classifier.drone_types
         result = verdict(sampler.predictions(), types, cc)
         label = clip_label(result, types, sampler.classifier.name, config.drone_class)
-        label = _with_model_size(label, sampler.classifier)
+        label = with_model_size(label, sampler.classifier)
         if cc.drop_non_drone and label.category in CATEGORIES and label.category != "drone":
             track2d = without_boxes(track2d)
             reason = f"crops voted {label.category} ({label.category_confidence:.2f})"
@@ -230,7 +209,7 @@ def _label(
     else:
         label = ClipLabel("generic", 0.0, "prior")
     t3 = time.perf_counter()
-    track3d = refine(track2d, k, prior_type(label), info.fps, config.refine)
+    track3d = refine(track2d, k, drones.prior_type(label), info.fps, config.refine)
     t4 = time.perf_counter()
     seconds.update(
         detect_fuse=t1 - t0, spline=t2 - t1, classify=t3 - t2, refine=t4 - t3, total=t4 - t0

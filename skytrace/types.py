@@ -30,6 +30,15 @@ class SkytraceError(Exception):
     """An error the user can fix; the CLI prints it as one line and exits with code 2."""
 
 
+def error_line(exc: BaseException, *, with_type: bool = True) -> str:
+    """``exc`` in one line: the first line of its message, after its type name unless
+    ``with_type`` is off (messages written for users); the type name for an empty message."""
+    lines = str(exc).strip().splitlines()
+    if not lines:
+        return type(exc).__name__
+    return f"{type(exc).__name__}: {lines[0]}" if with_type else lines[0]
+
+
 def _check_shape(name: str, array: np.ndarray, shape: tuple[int | None, ...]) -> None:
     if array.ndim != len(shape) or any(
         want is not None and got != want for got, want in zip(array.shape, shape, strict=True)

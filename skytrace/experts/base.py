@@ -165,7 +165,7 @@ def grow_boxes(
         iy0, iy1 = int(y0) - wy0, int(np.ceil(y1)) - wy0
         ix0, ix1 = int(x0) - wx0, int(np.ceil(x1)) - wx0
         peak = float(sub[iy0:iy1, ix0:ix1].max()) if iy1 > iy0 and ix1 > ix0 else 0.0
-        fl = floor_offset + floor[wy0:wy1, wx0:wx1] if isinstance(floor, np.ndarray) else floor
+        fl = floor_offset + (floor[wy0:wy1, wx0:wx1] if isinstance(floor, np.ndarray) else floor)
         window = ((sub > fl) & (sub > relative * peak)).astype(np.uint8)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(window, connectivity=8)
         if n <= 1:

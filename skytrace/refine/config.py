@@ -7,10 +7,10 @@ R = diag(0.5², 0.5², γ_R,h²·5.0²) in pixels (the size row(s) share γ_R,h)
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Literal
 
-from skytrace.types import SkytraceError
+from skytrace.types import NON_NEGATIVE, SHARE, Rule, check_fields
 
 ObservationName = Literal["paper", "width", "box"]
 RefineName = Literal["none", "ekf", "rts"]
@@ -39,15 +39,27 @@ class RefineConfig:
     report_horizon_s: float = 0.5
 
     def __post_init__(self) -> None:
-        if not -90.0 <= self.camera_pitch_deg <= 90.0:
-            raise SkytraceError(
-                f"camera pitch must be between -90 and 90 degrees, got {self.camera_pitch_deg:g}"
-            )
-        if not 0.0 < self.gate_probability <= 1.0:  # 1: no gating
-            raise SkytraceError(
-                f"gate_probability must be inside (0, 1], got {self.gate_probability:g}"
-            )
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.type == "float" and f.name != "camera_pitch_deg" and not value >= 0:
-                raise SkytraceError(f"{f.name} must be a number >= 0, got {value}")
+        check_fields(
+            self,
+            camera_pitch_deg=_PITCH,
+            gate_probability=SHARE,  # 1: no gating
+            **dict.fromkeys(_SCALES, NON_NEGATIVE),
+        )
+
+
+_PITCH: Rule = ("between -90 and 90 degrees", lambda v: -90.0 <= v <= 90.0)
+#: The noise scales, sigmas, speeds and times of the config: none can be negative.
+_SCALES = (
+    "gamma_q_z",
+    "gamma_r_h",
+    "q_pos_m",
+    "q_z_m",
+    "q_vel_mps",
+    "q_vz_mps",
+    "r_center_px",
+    "r_size_px",
+    "init_depth_rel_sigma",
+    "init_velocity_sigma_mps",
+    "hover_speed_mps",
+    "report_horizon_s",
+)

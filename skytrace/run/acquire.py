@@ -47,6 +47,7 @@ from skytrace.types import (
     FrameScore,
     SkytraceError,
     check_fields,
+    error_line,
 )
 
 if TYPE_CHECKING:
@@ -270,11 +271,10 @@ def _sha256(path: Path) -> str:
 
 def failure_reason(exc: Exception) -> str:
     """One line for the catalog: a user-facing error as it is, anything else with its type."""
-    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-    if isinstance(exc, SkytraceError | FetchError):
-        return text or type(exc).__name__
-    log.debug("unexpected failure", exc_info=exc)
-    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+    written_for_users = isinstance(exc, SkytraceError | FetchError)
+    if not written_for_users:
+        log.debug("unexpected failure", exc_info=exc)
+    return error_line(exc, with_type=not written_for_users)
 
 
 def fetch_step(ctx: StepContext, video: VideoRow) -> None:

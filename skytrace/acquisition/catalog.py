@@ -5,6 +5,11 @@ One file, ``DATASET/catalog.sqlite``, in WAL mode. A video moves through
     discovered → downloaded → scored → accepted | rejected → labelled
                        ↘ failed (with a reason) from any step
 
+and each clip of an accepted video ``pending → cut → labelling → labelled`` (or
+``failed``). ``labelling`` is a claim held by one run (table ``runs``): a run that
+stops heartbeating, or whose process is gone, loses its claims to the next run, so
+corpus runs on many machines never label one clip twice and a killed run resumes.
+
 and each step commits its outputs together with the state change in one
 transaction, so a killed run leaves every video in the last state it fully
 reached and a re-run picks up from there. Rows are keyed by where a video
@@ -15,6 +20,8 @@ Secrets never enter the catalog: callers store metadata and scores only.
 from __future__ import annotations
 
 import json
+import os
+import socket
 import sqlite3
 import time
 from collections.abc import Iterator, Sequence
@@ -24,7 +31,7 @@ from typing import Any
 
 from skytrace.types import SkytraceError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: clip claims (runs table, clips.run_id/claimed_at/frames/attempts)
 
 STATES = ("discovered", "downloaded", "scored", "accepted", "rejected", "labelled", "failed")
 
@@ -69,9 +76,18 @@ CREATE TABLE IF NOT EXISTS clips (
     video_id INTEGER NOT NULL REFERENCES videos(id),
     start_s REAL NOT NULL, end_s REAL NOT NULL,   -- in the source video
     path TEXT, method TEXT,               -- copy | reencode
-    state TEXT NOT NULL DEFAULT 'pending',  -- pending | cut | labelled | failed
+    state TEXT NOT NULL DEFAULT 'pending',  -- pending | cut | labelling | labelled | failed
     reason TEXT, label_dir TEXT,
+    run_id INTEGER,                       -- the run holding or last holding its claim
+    claimed_at REAL, frames INTEGER,
+    label_attempts INTEGER NOT NULL DEFAULT 0,
     UNIQUE (video_id, start_s)
+);
+CREATE TABLE IF NOT EXISTS runs (
+    id INTEGER PRIMARY KEY,
+    host TEXT NOT NULL, pid INTEGER NOT NULL,
+    executor TEXT NOT NULL, workers INTEGER NOT NULL,
+    started_at REAL NOT NULL, heartbeat_at REAL NOT NULL, finished_at REAL
 );
 CREATE TABLE IF NOT EXISTS queries (
     id INTEGER PRIMARY KEY,
@@ -80,6 +96,14 @@ CREATE TABLE IF NOT EXISTS queries (
     UNIQUE (text, platform)
 );
 """
+
+# Columns a schema-1 catalog lacks (ALTER TABLE adds them; SQLite cannot add them in CREATE).
+_CLIP_COLUMNS_V2 = {
+    "run_id": "INTEGER",
+    "claimed_at": "REAL",
+    "frames": "INTEGER",
+    "label_attempts": "INTEGER NOT NULL DEFAULT 0",
+}
 
 
 class CatalogError(SkytraceError):
@@ -150,9 +174,13 @@ class ClipRow:
     end_s: float
     path: str | None
     method: str | None  # copy | reencode
-    state: str  # pending | cut | labelled | failed
+    state: str  # pending | cut | labelling | labelled | failed
     reason: str | None
     label_dir: str | None
+    run_id: int | None = None
+    claimed_at: float | None = None
+    frames: int | None = None
+    label_attempts: int = 0
 
 
 @dataclass(frozen=True)
@@ -208,16 +236,22 @@ class Catalog:
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=NORMAL")
             self._db.execute("PRAGMA foreign_keys=ON")
-            self._db.executescript(_SCHEMA)
+            self._db.executescript(_SCHEMA)  # creates only what is missing
             found = self._db.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
-            if found is None:
-                self._db.execute(
-                    "INSERT INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),)
-                )
-            elif int(found[0]) > SCHEMA_VERSION:
+            if found is not None and int(found[0]) > SCHEMA_VERSION:
                 raise CatalogError(
                     f"{self.path}: written by a newer skytrace (schema {found[0]}); upgrade skytrace"
                 )
+            if found is None or int(found[0]) < SCHEMA_VERSION:
+                with self.transaction():
+                    have = {r[1] for r in self._db.execute("PRAGMA table_info(clips)")}
+                    for name, kind in _CLIP_COLUMNS_V2.items():
+                        if name not in have:
+                            self._db.execute(f"ALTER TABLE clips ADD COLUMN {name} {kind}")
+                    self._db.execute(
+                        "INSERT OR REPLACE INTO meta VALUES ('schema_version', ?)",
+                        (str(SCHEMA_VERSION),),
+                    )
         except sqlite3.DatabaseError as exc:
             raise CatalogError(
                 f"{self.path}: not a usable skytrace catalog ({exc}); "
@@ -393,9 +427,112 @@ class Catalog:
 
     def accepted_seconds(self) -> float:
         row = self._exec(
-            "SELECT COALESCE(SUM(end_s - start_s), 0) FROM clips WHERE state IN ('cut', 'labelled')"
+            "SELECT COALESCE(SUM(end_s - start_s), 0) FROM clips WHERE state IN ('cut', 'labelling', 'labelled')"
         )
         return float(row.fetchone()[0])
+
+    # -- corpus runs and clip claims ------------------------------------------------------
+
+    def start_run(self, executor: str, workers: int) -> int:
+        """Register a labelling run of this process; its claims live while it heartbeats."""
+        now = time.time()
+        cur = self._exec(
+            "INSERT INTO runs (host, pid, executor, workers, started_at, heartbeat_at) "
+            "VALUES (?, ?, ?, ?, ?, ?)",
+            [socket.gethostname(), os.getpid(), executor, workers, now, now],
+        )
+        return int(cur.lastrowid or 0)
+
+    def heartbeat(self, run_id: int) -> None:
+        self._exec("UPDATE runs SET heartbeat_at=? WHERE id=?", [time.time(), run_id])
+
+    def finish_run(self, run_id: int) -> None:
+        """End a run; a clip it still claims (an interrupted one) goes back to ``cut``."""
+        with self.transaction():
+            self._exec(
+                "UPDATE clips SET state='cut', run_id=NULL WHERE state='labelling' AND run_id=?",
+                [run_id],
+            )
+            self._exec("UPDATE runs SET finished_at=? WHERE id=?", [time.time(), run_id])
+
+    def _lost_runs(self, lease_s: float) -> list[int]:
+        """Runs whose claims may be taken: finished, silent for ``lease_s``, or (on this
+        host) whose process is gone."""
+        host, now, lost = socket.gethostname(), time.time(), []
+        for r in self._exec("SELECT id, host, pid, heartbeat_at, finished_at FROM runs"):
+            gone = r["host"] == host and r["pid"] != os.getpid() and not _alive(r["pid"])
+            if r["finished_at"] is not None or now - r["heartbeat_at"] > lease_s or gone:
+                lost.append(int(r["id"]))
+        return lost
+
+    def claim_clip(self, run_id: int, lease_s: float) -> ClipRow | None:
+        """Claim the next clip to label for ``run_id``: a cut clip, or one whose claim was
+        lost (see :meth:`_lost_runs`). None when nothing is left."""
+        with self.transaction():
+            lost = self._lost_runs(lease_s)
+            marks = ",".join("?" * len(lost)) or "NULL"
+            row = self._exec(
+                "SELECT id FROM clips WHERE state='cut' OR (state='labelling' AND "
+                f"(run_id IS NULL OR run_id IN ({marks}))) ORDER BY id LIMIT 1",
+                lost,
+            ).fetchone()
+            if row is None:
+                return None
+            self._exec(
+                "UPDATE clips SET state='labelling', run_id=?, claimed_at=?, "
+                "label_attempts=label_attempts+1 WHERE id=?",
+                [run_id, time.time(), row[0]],
+            )
+            return self.clip(int(row[0]))
+
+    def claimable_clips(self, lease_s: float) -> int:
+        lost = self._lost_runs(lease_s)
+        marks = ",".join("?" * len(lost)) or "NULL"
+        row = self._exec(
+            "SELECT COUNT(*) FROM clips WHERE state='cut' OR (state='labelling' AND "
+            f"(run_id IS NULL OR run_id IN ({marks})))",
+            lost,
+        ).fetchone()
+        return int(row[0])
+
+    def clip(self, clip_id: int) -> ClipRow:
+        row = self._exec("SELECT * FROM clips WHERE id=?", [clip_id]).fetchone()
+        if row is None:
+            raise KeyError(clip_id)
+        return ClipRow(**dict(row))
+
+    def finish_clip(
+        self, clip_id: int, run_id: int, *, label_dir: str | None, frames: int, reason: str | None
+    ) -> bool:
+        """Record a claimed clip as labelled (``reason`` None) or failed; its video is
+        labelled once every clip is. False when ``run_id`` no longer held the claim."""
+        with self.transaction():
+            state = "labelled" if reason is None else "failed"
+            cur = self._exec(
+                "UPDATE clips SET state=?, reason=?, label_dir=?, frames=? "
+                "WHERE id=? AND state='labelling' AND run_id=?",
+                [state, reason, label_dir, frames, clip_id, run_id],
+            )
+            if not cur.rowcount:
+                return False
+            video_id = self.clip(clip_id).video_id
+            open_clips = self._exec(
+                "SELECT COUNT(*) FROM clips WHERE video_id=? AND state NOT IN ('labelled', 'failed')",
+                [video_id],
+            ).fetchone()[0]
+            if not open_clips:
+                self.update_video(video_id, state="labelled")
+            return True
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
 
 
 class _Transaction:

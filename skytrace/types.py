@@ -358,6 +358,31 @@ class ClipLabel:
 
 
 @dataclass(frozen=True)
+class ExpertBoxes:
+    """Every expert's raw boxes over a clip, one row per box, sorted by frame.
+
+    ``frame_index`` (N,) int64, ``xyxy_px`` (N, 4) float32 in pixels, ``confidence`` (N,)
+    float32 in [0, 1], ``expert`` (N,) the name of the expert that gave the box.
+    """
+
+    frame_index: np.ndarray
+    xyxy_px: np.ndarray
+    confidence: np.ndarray
+    expert: np.ndarray
+
+    @classmethod
+    def from_frames(cls, per_frame: Sequence[Detections]) -> ExpertBoxes:
+        """Stack per-frame detections (each with its ``frame_index`` set)."""
+        counts = [len(d) for d in per_frame]
+        frames = np.repeat(np.array([d.frame_index for d in per_frame], np.int64), counts)
+        boxes_ = Detections.concat(list(per_frame))
+        return cls(frames, boxes_.xyxy_px, boxes_.confidence, boxes_.expert)
+
+    def __len__(self) -> int:
+        return len(self.frame_index)
+
+
+@dataclass(frozen=True)
 class LabelResult:
     """Everything ``skytrace label`` found in one video, before it is written anywhere."""
 
@@ -369,6 +394,7 @@ class LabelResult:
     detections_per_expert: dict[str, int]
     seconds: dict[str, float]  # wall time per stage
     parameters: dict[str, Any] = field(default_factory=dict)  # every setting used (label.json)
+    expert_boxes: ExpertBoxes | None = None  # each expert's raw boxes (the dataset's frames table)
 
     @property
     def frames(self) -> int:

@@ -9,6 +9,7 @@ sizes (:mod:`skytrace.labelling.spline`).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -83,7 +84,7 @@ def detect_and_fuse(
                 counts[e.name] += len(d)
             raw = Detections.concat(parts)
             if record is not None:
-                record.append(raw)
+                record.append(dataclasses.replace(raw, frame_index=frame.index, t_s=frame.t_s))
             rank = None if prefer is None else functools.partial(prefer, frame)
             box = fuse_frame(raw, fusion, rank)
             box = FusedBox(frame.index, frame.t_s, box.xyxy_px, box.confidence, box.support)

@@ -6,9 +6,11 @@
     result.to_pandas()            # one row per frame: box (px), X, Y, Z (m), sigmas
     result.write("out/")          # trajectory.csv, trajectory.parquet, label.json
     skytrace.acquire("dataset/", folders=["videos/"], label=True)
+    skytrace.label_dataset("dataset/", executor="process", workers=8)
+    ds = skytrace.open_dataset("dataset/")   # ds.clips, ds.frames: pyarrow tables
 """
 
-from skytrace.api import acquire, label, label_frames
+from skytrace.api import acquire, label, label_dataset, label_frames, open_dataset
 from skytrace.types import (
     ClipLabel,
     Detections,
@@ -26,7 +28,9 @@ __all__ = [
     "ClipLabel",
     "acquire",
     "label",
+    "label_dataset",
     "label_frames",
+    "open_dataset",
     "Detections",
     "FusedBox",
     "Intrinsics",

@@ -1,4 +1,4 @@
-"""The Python API: the ``skytrace label`` and ``skytrace acquire`` commands as functions.
+"""The Python API: ``skytrace label``, ``acquire`` and ``run`` as functions, and the dataset reader.
 
 Importing this module is cheap; each call imports the stages it runs. Results are the
 plain types of :mod:`skytrace.types`: ``label`` returns a :class:`~skytrace.types.LabelResult`
@@ -22,7 +22,9 @@ import numpy as np
 from skytrace.types import Intrinsics, LabelResult, SkytraceError
 
 if TYPE_CHECKING:
+    from skytrace.io.tables import Dataset
     from skytrace.run.acquire import AcquireConfig, AcquireReport
+    from skytrace.run.corpus import RunConfig, RunProgress, RunReport
     from skytrace.run.label import LabelConfig
 
 PathLike = str | os.PathLike[str]
@@ -217,3 +219,51 @@ def acquire(
     sources: list[Source] = [FolderSource(Path(f)) for f in folders]
     sources += [UrlListSource(Path(u), cfg.policy) for u in urls]
     return run_acquire(Path(out), sources, cfg, topic=topic, platform=platform, progress=progress)
+
+
+def label_dataset(
+    dataset: PathLike,
+    *,
+    executor: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
+    drone_class: str | None = None,
+    camera_pitch_deg: float | None = None,
+    classifier: str | None = None,
+    config: RunConfig | None = None,
+    progress: Callable[[RunProgress], None] | None = None,
+) -> RunReport:
+    """Label every clip of ``dataset`` (made by :func:`acquire`) not labelled yet, with
+    ``executor`` ``local``, ``process`` (``workers`` processes) or ``ray`` (``address``: an
+    existing cluster). Writes the ``clips`` and ``frames`` tables, the card and the
+    manifest; read them with :func:`open_dataset`. Safe to run again, or twice at once."""
+    from skytrace.run.corpus import RunConfig, run_corpus
+
+    base = config or RunConfig()
+    label_cfg = label_config(
+        drone_class=drone_class,
+        camera_pitch_deg=camera_pitch_deg,
+        classifier=classifier,
+        config=base.label,
+    )
+    cfg = dataclasses.replace(
+        base,
+        executor=executor,
+        workers=workers if workers is not None else base.workers,
+        address=address or base.address,
+        label=label_cfg,
+    )
+    return run_corpus(Path(dataset), cfg, progress=progress)
+
+
+def open_dataset(path: PathLike, *, as_pandas: bool = False, verify: bool = False) -> Dataset:
+    """The ``clips`` and ``frames`` tables of a labelled dataset (pyarrow tables, or pandas
+    with ``as_pandas``); ``verify`` checks every file against the manifest's sha256 first.
+
+    The same tables with Hugging Face ``datasets``, one table a call (their columns differ)::
+
+        frames = datasets.load_dataset("parquet", data_files="DS/tables/frames/*.parquet", split="train")
+    """
+    from skytrace.io.tables import open_dataset as read
+
+    return read(path, as_pandas=as_pandas, verify=verify)

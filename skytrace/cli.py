@@ -18,6 +18,7 @@ from skytrace.acquisition.sources import DownloadLimits, DownloadPolicy
 from skytrace.eval.synth.scene import SceneConfig
 from skytrace.experts import DEFAULT_EXPERTS
 from skytrace.geometry.camera import DEFAULT_HFOV_DEG
+from skytrace.io.export import ExportConfig
 from skytrace.labelling.classify import ClassifyConfig
 from skytrace.models.chat import ChatConfig
 from skytrace.models.train_patch import TrainConfig
@@ -137,14 +138,9 @@ def label(
     from skytrace.run.label import LabelConfig, label_video
 
     ensure_output_dir(out)
-    options: tuple[tuple[str, object], ...] = ()
-    if classifier == "vlm":
-        if not chat_model:
-            _fail("--classifier vlm needs --chat-model (and --chat-base-url for a local server)")
-        options = (("chat", _chat_config(chat_model, chat_base_url, chat_key_env)),)
-    elif classifier == "clip" and classifier_model:
-        options = (("model", classifier_model),)
-    classify = ClassifyConfig(**_given(sample_hz=classify_hz), classifier_options=options)
+    classify = _classify_config(
+        classifier, classify_hz, classifier_model, chat_model, chat_base_url, chat_key_env
+    )
     cfg = label_config(
         drone_class=drone_class,
         intrinsics=intrinsics or None,
@@ -419,6 +415,190 @@ def acquire(
         )
 
 
+def _classify_config(
+    classifier: str | None,
+    classify_hz: float | None,
+    classifier_model: str | None,
+    chat_model: str | None,
+    chat_base_url: str | None,
+    chat_key_env: str | None,
+) -> ClassifyConfig:
+    options: tuple[tuple[str, object], ...] = ()
+    if classifier == "vlm":
+        if not chat_model:
+            _fail("--classifier vlm needs --chat-model (and --chat-base-url for a local server)")
+        options = (("chat", _chat_config(chat_model, chat_base_url, chat_key_env)),)
+    elif classifier == "clip" and classifier_model:
+        options = (("model", classifier_model),)
+    return ClassifyConfig(**_given(sample_hz=classify_hz), classifier_options=options)
+
+
+@app.command("run")
+def run_dataset(
+    dataset: Path = typer.Argument(..., help="Dataset folder written by 'skytrace acquire'."),
+    executor: str = typer.Option(
+        "local", "--executor", help="local (this process) | process (a pool) | ray"
+    ),
+    workers: int | None = typer.Option(
+        None,
+        "--workers",
+        "-j",
+        help="Clips labelled at once [default: 1 local, every core with process, the cluster's "
+        "CPUs with ray]",
+    ),
+    address: str | None = typer.Option(
+        None, "--address", help="An existing Ray cluster (e.g. auto, ray://head:10001)."
+    ),
+    max_clips: int | None = typer.Option(None, "--max-clips", help="Stop after this many clips."),
+    drone_class: str | None = typer.Option(
+        None, "--drone-class", help="The drone type of every clip, if known."
+    ),
+    camera_pitch: float | None = typer.Option(
+        None,
+        "--camera-pitch",
+        help=_help("Camera tilt above the horizon, degrees", RefineConfig, "camera_pitch_deg"),
+    ),
+    experts: str | None = typer.Option(
+        None,
+        "--experts",
+        help=_with_default("Comma-separated expert names", ",".join(DEFAULT_EXPERTS)),
+    ),
+    classifier: str | None = typer.Option(
+        None,
+        "--classifier",
+        help=_help("Crop classifier: patch | clip | vlm | none", ClassifyConfig, "classifier"),
+    ),
+    classify_hz: float | None = typer.Option(
+        None,
+        "--classify-hz",
+        help=_help("Crops classified per second (paper: 0.1)", ClassifyConfig, "sample_hz"),
+    ),
+    classifier_model: str | None = typer.Option(
+        None, "--classifier-model", help="Model id or folder for --classifier clip."
+    ),
+    chat_model: str | None = typer.Option(
+        None, "--chat-model", help="Vision chat model for --classifier vlm."
+    ),
+    chat_base_url: str | None = typer.Option(
+        None, "--chat-base-url", help="OpenAI-compatible endpoint, e.g. http://localhost:8000/v1."
+    ),
+    chat_key_env: str | None = typer.Option(
+        None,
+        "--chat-key-env",
+        help=_help("Environment variable holding the API key", ChatConfig, "api_key_env"),
+    ),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
+    """Label every clip of a dataset not labelled yet; write its tables, card and manifest.
+
+    Resumable and safe to run twice at once: clips are claimed through the catalog.
+    """
+    from skytrace.api import label_config
+    from skytrace.run.corpus import RunConfig, RunProgress, run_corpus
+    from skytrace.run.label import LabelConfig
+
+    if not (dataset / "catalog.sqlite").exists():
+        _fail(f"{dataset}: no catalog here; run 'skytrace acquire --out {dataset}' first")
+    classify = _classify_config(
+        classifier, classify_hz, classifier_model, chat_model, chat_base_url, chat_key_env
+    )
+    label_cfg = label_config(
+        drone_class=drone_class,
+        camera_pitch_deg=camera_pitch,
+        experts=None if experts is None else _names(experts),
+        classifier=classifier,
+        config=LabelConfig(classify=classify),
+    )
+    cfg = RunConfig(
+        executor=executor, workers=workers, address=address, max_clips=max_clips, label=label_cfg
+    )
+    with _progress(quiet, "clips") as bar:
+
+        def progress(p: RunProgress) -> None:
+            if bar is not None:
+                eta = "" if p.eta_s is None else f", ETA {p.eta_s / 60:.1f} min"
+                bar(p.clips_done, p.clips_total, f"{p.frames_per_s:.0f} frames/s{eta}")
+
+        report = run_corpus(dataset, cfg, progress=progress)
+    if not quiet:
+        typer.echo(
+            f"{dataset}: {report.labelled} clip(s) labelled, {report.failed} failed, "
+            f"{report.left} left; {report.frames} frames in {report.wall_s:.1f} s "
+            f"({report.frames_per_s:.1f} frames/s, {report.clips_per_hour:.0f} clips/hour, "
+            f"{report.executor} x{report.workers})"
+        )
+        for clip_id, name, reason in report.failures:
+            typer.echo(f"  failed: clip {clip_id} {name}: {reason}")
+        typer.echo(f"  tables: {dataset / 'tables'}; read with skytrace.open_dataset")
+
+
+@app.command("export")
+def export_cmd(
+    dataset: Path = typer.Argument(..., help="Dataset folder labelled by 'skytrace run'."),
+    fmt: str = typer.Option(..., "--format", "-f", help="yolo | coco | mot"),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder."),
+    val_fraction: float | None = typer.Option(
+        None,
+        "--val-fraction",
+        help=_help("Share of source videos in the val split", ExportConfig, "val_fraction"),
+    ),
+    category: str | None = typer.Option(
+        None, "--category", help="Keep clips of these categories, e.g. drone [default: all]"
+    ),
+    min_support: int | None = typer.Option(
+        None, "--min-support", help=_help("Experts behind a box", ExportConfig, "min_support")
+    ),
+    min_confidence: float | None = typer.Option(
+        None,
+        "--min-confidence",
+        help=_help("Fused-box confidence", ExportConfig, "min_confidence"),
+    ),
+    every: int | None = typer.Option(
+        None, "--every", help=_help("Every N-th frame", ExportConfig, "every")
+    ),
+    box: str | None = typer.Option(
+        None, "--box", help=_help("smoothed | raw (as the experts fused it)", ExportConfig, "box")
+    ),
+    label_by: str | None = typer.Option(
+        None,
+        "--label-by",
+        help=_help("A box's class: category | class (drone type)", ExportConfig, "label_by"),
+    ),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
+    """Export a labelled dataset for training: YOLO, COCO or MOT, split by source video."""
+    from skytrace.io.export import check_format, export_dataset
+    from skytrace.io.files import ensure_output_dir
+
+    check_format(fmt)
+    cfg = ExportConfig(
+        **_given(
+            val_fraction=val_fraction,
+            categories=None if category is None else _names(category),
+            min_support=min_support,
+            min_confidence=min_confidence,
+            every=every,
+            box=box,
+            label_by=label_by,
+        )
+    )
+    ensure_output_dir(out)
+    with _progress(quiet, f"export {fmt}") as bar:
+        report = export_dataset(
+            dataset, fmt, out, cfg, progress=(lambda d, n: bar(d, n)) if bar else None
+        )
+    if not quiet:
+        per = "; ".join(
+            f"{s}: {report.clips[s]} clips, {report.images[s]} images, {report.boxes[s]} boxes"
+            for s in ("train", "val")
+        )
+        skipped = ", ".join(f"{n} {why}" for why, n in report.skipped.items())
+        typer.echo(
+            f"{out}: {fmt}, classes {', '.join(report.names)}; {per}"
+            + (f"; left out: {skipped}" if skipped else "")
+        )
+
+
 @app.command()
 def catalog(
     dataset: Path = typer.Argument(..., help="Dataset folder written by 'skytrace acquire'."),
@@ -468,7 +648,7 @@ def catalog(
                 continue
             scores = d.inputs.get("scores", {})
             rel, sta = scores.get("relevance"), scores.get("static_confidence")
-            clips = [c for c in cat.clips(v.id) if c.state in ("cut", "labelled")]
+            clips = [c for c in cat.clips(v.id) if c.state in ("cut", "labelling", "labelled")]
             table.add_row(
                 str(v.id),
                 escape(_video_name(v)),

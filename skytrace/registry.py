@@ -26,6 +26,11 @@ _BUILTIN: dict[str, dict[str, str]] = {
         "clip": "skytrace.models.clip:ClipCropClassifier",
         "vlm": "skytrace.models.vlm:VlmCropClassifier",
     },
+    "executors": {
+        "local": "skytrace.run.executors:LocalExecutor",
+        "process": "skytrace.run.executors:ProcessExecutor",
+        "ray": "skytrace.run.executors:RayExecutor",
+    },
     "scorers": {
         "offline": "skytrace.acquisition.offline_scorer:OfflineScorer",
         "clip": "skytrace.models.clip:HFClipScorer",

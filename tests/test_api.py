@@ -21,6 +21,8 @@ def test_public_api_is_stable():
             "acquire",
             "label",
             "label_frames",
+            "label_dataset",
+            "open_dataset",
             "FusedBox",
             "Intrinsics",
             "SkytraceError",
@@ -44,6 +46,8 @@ def test_api_signatures_are_stable():
     assert keywords(skytrace.label)[:6] == shared
     assert keywords(skytrace.label_frames)[:7] == ["fps", *shared]
     assert keywords(skytrace.acquire)[:5] == ["folders", "urls", "topic", "platform", "label"]
+    assert keywords(skytrace.label_dataset)[:3] == ["executor", "workers", "address"]
+    assert keywords(skytrace.open_dataset) == ["as_pandas", "verify"]
     for method in ("to_arrow", "to_pandas", "write"):
         assert callable(getattr(skytrace.LabelResult, method))
     # A stage import must not rebind the verbs (the stage packages are nouns).

@@ -97,9 +97,14 @@ class PatchClassifier:
         self._load()
         return tuple(self._meta["categories"])
 
-    def crop(self, gray: np.ndarray, xyxy_px: np.ndarray) -> np.ndarray:
+    @property
+    def crop_spec(self) -> tuple[int, float]:
+        """(side in pixels, context factor) of :func:`crop_patch`: a served copy cuts the same."""
         self._load()
-        return crop_patch(gray, xyxy_px, int(self._meta["size"]), float(self._meta["context"]))
+        return int(self._meta["size"]), float(self._meta["context"])
+
+    def crop(self, gray: np.ndarray, xyxy_px: np.ndarray) -> np.ndarray:
+        return crop_patch(gray, xyxy_px, *self.crop_spec)
 
     def logits(self, crops: np.ndarray) -> np.ndarray:
         """(N, C + T) raw network outputs: category logits, then drone-type logits."""

@@ -66,6 +66,11 @@ class VlmCropClassifier:
 
         return drones.named_types()
 
+    @property
+    def crop_spec(self) -> tuple[int, float]:
+        """(side in pixels, context factor) of the crops (see :func:`~skytrace.models.patch.crop_patch`)."""
+        return self.crop_px, self.context
+
     def crop(self, gray: np.ndarray, xyxy_px: np.ndarray) -> np.ndarray:
         from skytrace.models.patch import crop_patch
 

@@ -9,7 +9,8 @@ A dataset has one writer at a time (a lock file).
 
 Layout of ``DATASET/``: ``catalog.sqlite``, ``videos/`` (downloads, named by
 catalog id), ``clips/`` (accepted static-view segments), ``labels/<clip>/``
-(``skytrace label`` outputs, with ``--label``).
+(``skytrace label`` outputs, with ``--label``), and
+with ``--label`` or ``skytrace run`` the dataset tables (:mod:`skytrace.io.tables`).
 """
 
 from __future__ import annotations
@@ -118,7 +119,7 @@ class DatasetPaths:
 
 
 @contextlib.contextmanager
-def open_dataset(root: str | Path) -> Iterator[tuple[DatasetPaths, Catalog]]:
+def locked_dataset(root: str | Path) -> Iterator[tuple[DatasetPaths, Catalog]]:
     """Lock the dataset for this process, clear what a killed run left half-done, open the catalog."""
     paths = DatasetPaths(Path(root))
     if paths.root.exists() and not paths.root.is_dir():
@@ -170,7 +171,7 @@ def acquire(
     ``search`` turns one query into a source (default: yt-dlp search on ``platform``).
     """
     chat: ChatModel | None = OpenAIChat(cfg.chat) if cfg.chat else None
-    with open_dataset(root) as (paths, catalog):
+    with locked_dataset(root) as (paths, catalog):
         before = len(catalog.videos())
         ctx = StepContext(
             paths,
@@ -191,10 +192,12 @@ def acquire(
                 lambda q: PlatformSearchSource(platform, (q,), cfg.per_query, cfg.policy)
             )
             run_agent(ctx, proposer, topic, platform, search, progress)
+        if cfg.label:
+            label_clips(ctx)
         return AcquireReport(
             catalog.counts(),
             catalog.accepted_seconds(),
-            len(catalog.clips(state="cut")) + len(catalog.clips(state="labelled")),
+            sum(len(catalog.clips(state=s)) for s in ("cut", "labelling", "labelled")),
             len(catalog.videos()) - before,
         )
 
@@ -252,7 +255,7 @@ def process_pending(ctx: StepContext, progress: Progress | None) -> None:
         name = Path(video.path).name if video.path else (video.url or video.source_key)
         if progress:
             progress(f"{video.state} {name[:40]}", i, len(todo))
-        for step in (fetch_step, score_step, decide_step, cut_step, label_step):
+        for step in (fetch_step, score_step, decide_step, cut_step):
             video = ctx.catalog.video(video.id)
             if video.state in ("failed", "rejected"):
                 break
@@ -443,25 +446,10 @@ def cut_step(ctx: StepContext, video: VideoRow) -> None:
         )
 
 
-def label_step(ctx: StepContext, video: VideoRow) -> None:
-    """With ``label``: run ``skytrace label`` on each cut clip; the video is labelled when all are."""
-    paths, catalog, cfg = ctx.paths, ctx.catalog, ctx.cfg
-    if not cfg.label or video.state != "accepted":
-        return
-    from skytrace.io.dataset import write_outputs
-    from skytrace.run.label import LabelConfig, label_video
+def label_clips(ctx: StepContext) -> None:
+    """With ``label``: label every cut clip through the corpus runner, in this process."""
+    from skytrace.run.corpus import RunConfig, run_corpus
+    from skytrace.run.label import LabelConfig
 
-    label_cfg = cfg.label_config or LabelConfig()
-    for clip in catalog.clips(video.id, state="cut"):
-        assert clip.path is not None  # cut_step records the file with the "cut" state
-        out = paths.labels / Path(clip.path).stem
-        try:
-            result = label_video(clip.path, label_cfg)
-            write_outputs(result, label_cfg.to_dict(), out)
-        except Exception as exc:
-            catalog.update_clip(clip.id, state="failed", reason=failure_reason(exc))
-            continue
-        catalog.update_clip(clip.id, state="labelled", label_dir=str(out))
-    clips = catalog.clips(video.id)
-    if clips and all(c.state in ("labelled", "failed") for c in clips):
-        catalog.update_video(video.id, state="labelled")
+    cfg = RunConfig(label=ctx.cfg.label_config or LabelConfig())
+    run_corpus(ctx.paths.root, cfg, catalog=ctx.catalog)

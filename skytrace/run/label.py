@@ -25,6 +25,7 @@ from skytrace.labelling import drones
 from skytrace.labelling.classify import (
     CATEGORIES,
     ClassifyConfig,
+    CropClassifier,
     CropSampler,
     clip_label,
     drone_preference,
@@ -37,7 +38,16 @@ from skytrace.labelling.spline import SplineConfig
 from skytrace.labelling.track2d import Progress, detect_and_fuse, track_from_fused, without_boxes
 from skytrace.refine.config import RefineConfig
 from skytrace.refine.ekf import refine
-from skytrace.types import ClipLabel, Frame, Intrinsics, LabelResult, SkytraceError, VideoInfo
+from skytrace.types import (
+    ClipLabel,
+    Detections,
+    ExpertBoxes,
+    Frame,
+    Intrinsics,
+    LabelResult,
+    SkytraceError,
+    VideoInfo,
+)
 
 log = logging.getLogger(__name__)
 
@@ -80,15 +90,23 @@ class LabelConfig:
 
 
 def label_video(
-    path: str | Path, config: LabelConfig = LabelConfig(), *, progress: Progress | None = None
+    path: str | Path,
+    config: LabelConfig = LabelConfig(),
+    *,
+    progress: Progress | None = None,
+    classifier: CropClassifier | None = None,
 ) -> LabelResult:
-    """Label ``path``; nothing is written (see :meth:`LabelResult.write`)."""
+    """Label ``path``; nothing is written (see :meth:`LabelResult.write`).
+
+    ``classifier``: use this crop classifier instead of building ``config.classify``'s (a
+    model served to many workers, :mod:`skytrace.run.serving`).
+    """
     t0 = time.perf_counter()
     info = probe(path)
     frames = iter_frames(path, "gray")
     if config.prefetch_frames > 0:
         frames = prefetch(frames, config.prefetch_frames)
-    result = _label(frames, info, config, progress, t0)
+    result = _label(frames, info, config, progress, t0, classifier)
     if result.frames < 0.9 * info.frame_count:
         log.warning(
             "%s: decoded %d of the %d frames its container announces; the file looks cut "
@@ -164,6 +182,7 @@ def _label(
     config: LabelConfig,
     progress: Progress | None,
     t0: float,
+    given: CropClassifier | None = None,
 ) -> LabelResult:
     seconds: dict[str, float] = {}
     k = resolve_intrinsics(
@@ -178,16 +197,18 @@ def _label(
         drones.get(config.drone_class)  # fail early on an unknown name
     experts = build_experts(config.experts)
     cc = config.classify
-    classifier = (
-        make_classifier(cc.classifier, **dict(cc.classifier_options)) if cc.classifier else None
-    )
+    classifier = given
+    if classifier is None and cc.classifier:
+        classifier = make_classifier(cc.classifier, **dict(cc.classifier_options))
     sampler = CropSampler(classifier, cc.sample_hz) if classifier else None
+    raw: list[Detections] = []
     fused, counts = detect_and_fuse(
         frames,
         experts,
         config.fusion,
         progress,
         info.frame_count,
+        record=raw,
         on_fused=sampler,
         prefer=drone_preference(classifier) if classifier and cc.rank_clusters else None,
         threads=config.expert_threads,
@@ -214,4 +235,7 @@ def _label(
     seconds.update(
         detect_fuse=t1 - t0, spline=t2 - t1, classify=t3 - t2, refine=t4 - t3, total=t4 - t0
     )
-    return LabelResult(info, k, label, track2d, track3d, counts, seconds, config.to_dict())
+    per_expert = ExpertBoxes.from_frames(raw)
+    return LabelResult(
+        info, k, label, track2d, track3d, counts, seconds, config.to_dict(), per_expert
+    )

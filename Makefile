@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: demo test lint bench halmstad filter-bench clean
+.PHONY: demo test lint bench halmstad filter-bench browser clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -15,10 +15,19 @@ $(STAMP): pyproject.toml
 	rm -f $(VENV)/.installed-*
 	touch $(STAMP)
 
+# Debian's chromium for the report's browser test (Playwright drives it: no browser download).
+browser:
+	@command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1 || \
+	if command -v apt-get >/dev/null 2>&1; then \
+		SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+		( $$SUDO apt-get update -q && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -q chromium ) \
+		|| echo "WARNING: chromium did not install; the report's browser test will be skipped"; \
+	else echo "no apt-get: install Chromium yourself, or the browser test is skipped"; fi
+
 demo: $(STAMP)
 	$(VENV)/bin/skytrace demo --out demo_out
 
-test: $(STAMP)
+test: $(STAMP) browser
 	$(VENV)/bin/ruff check skytrace tests benchmarks
 	$(VENV)/bin/ruff format --check skytrace tests benchmarks
 	$(VENV)/bin/mypy

@@ -600,6 +600,116 @@ def export_cmd(
 
 
 @app.command()
+def overlay(
+    clip: Path = typer.Argument(..., help="The video that was labelled."),
+    labels: Path = typer.Option(..., "--labels", "-l", help="Folder 'skytrace label' wrote."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output video (.mp4, H.264)."),
+    max_height: int | None = typer.Option(
+        None, "--max-height", help="Scale the overlay down to this height in pixels."
+    ),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
+    """Draw the labels on their video: expert boxes, fused box and support, trail, class, depth."""
+    from skytrace.report.overlay import load_labels, write_overlay
+
+    if out.suffix.lower() != ".mp4":
+        _fail(f"--out {out}: the overlay is an H.264 .mp4; name it e.g. {out.with_suffix('.mp4')}")
+    _writable_file(out)
+    data = load_labels(labels)
+    with _progress(quiet, f"overlay {clip.name}") as bar:
+        write_overlay(clip, data, out, max_height=max_height, progress=bar)
+    if not quiet:
+        typer.echo(f"wrote {out}")
+
+
+@app.command()
+def plot(
+    labels: Path = typer.Argument(..., help="Folder 'skytrace label' wrote."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder for the figures."),
+    truth: Path | None = typer.Option(
+        None, "--truth", help="A rendered video whose truth sidecar (VIDEO.truth.csv) to draw."
+    ),
+) -> None:
+    """Trajectory figures (PNG and SVG): 3D, per axis with 1-σ bands, top and side views."""
+    import json
+
+    import pyarrow.parquet as pq
+
+    from skytrace.io.files import ensure_output_dir
+    from skytrace.report import plots
+
+    path, doc_path = labels / "trajectory.parquet", labels / "label.json"
+    if not path.exists() or not doc_path.exists():
+        _fail(f"{labels}: no trajectory.parquet and label.json here")
+    ensure_output_dir(out)
+    table = pq.read_table(path)
+    cols = {c: table[c].to_numpy(zero_copy_only=False).astype(float) for c in table.column_names}
+    doc = json.loads(doc_path.read_text())
+    method = str(doc["parameters"]["refine"]["method"]).upper()
+    series = [plots.raw_cue_series(cols, doc["intrinsics"]), plots.table_series(method, cols)]
+    if truth is not None:
+        from skytrace.eval.synth import load_truth
+
+        t = load_truth(truth)
+        n = min(len(t.t_s), len(cols["time_s"]))
+        series.insert(0, plots.Series("truth", t.t_s[:n], t.position_cam_m[:n]))
+    for p in plots.trajectory_figures(series, out / labels.name, labels.name):
+        typer.echo(f"wrote {p}")
+
+
+@app.command()
+def report(
+    dataset: Path = typer.Argument(..., help="Dataset folder labelled by 'skytrace run'."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder for the HTML report."),
+    overlays: bool = typer.Option(
+        True, "--overlays/--no-overlays", help="Render an overlay video per clip."
+    ),
+    plots: bool = typer.Option(True, "--plots/--no-plots", help="Trajectory figures per clip."),
+    workers: int = typer.Option(1, "--workers", "-j", help="Clips rendered at once (processes)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
+    """A static HTML report (opens from disk, no network): summary, gallery, a page per clip."""
+    from skytrace.io.files import ensure_output_dir
+    from skytrace.report.html import ReportConfig, build_report
+
+    if workers < 1:
+        _fail(f"--workers must be at least 1, got {workers}")
+    ensure_output_dir(out)
+    with _progress(quiet, "report") as bar:
+        index = build_report(
+            dataset,
+            out,
+            ReportConfig(overlays=overlays, plots=plots),
+            workers=workers,
+            progress=bar,
+        )
+    typer.echo(f"report: {index.resolve()}")
+
+
+@app.command()
+def view(
+    dataset: Path = typer.Argument(..., help="Dataset folder labelled by 'skytrace run'."),
+    port: int = typer.Option(8765, "--port", help="Port on 127.0.0.1."),
+    out: Path | None = typer.Option(
+        None, "--out", help="Report folder [default: DATASET/report, built if missing]."
+    ),
+) -> None:
+    """Serve the dataset's HTML report on 127.0.0.1 (built first if missing or older than
+    the dataset's last run)."""
+    from skytrace.report.html import build_report, serve
+
+    folder = out or dataset / "report"
+    index, manifest = folder / "index.html", dataset / "manifest.json"
+    stale = (
+        manifest.exists() and index.exists() and manifest.stat().st_mtime > index.stat().st_mtime
+    )
+    if not index.exists() or stale:
+        typer.echo(f"writing the report into {folder}", err=True)
+        build_report(dataset, folder)
+    serve(folder, port, echo=typer.echo)
+
+
+@app.command()
 def catalog(
     dataset: Path = typer.Argument(..., help="Dataset folder written by 'skytrace acquire'."),
     as_json: bool = typer.Option(False, "--json", help="One JSON object per video, one per line."),

@@ -272,6 +272,7 @@ def test_python_api_label_frames_equals_label(tmp_path, small_clip):
     assert d.frames == a.frames and d.video.width == 320
     written = d.write(tmp_path / "d")
     assert sorted(p.name for p in written.values()) == [
+        "experts.parquet",
         "label.json",
         "trajectory.csv",
         "trajectory.parquet",
@@ -316,15 +317,18 @@ def test_sigkill_during_label_then_rerun_leaves_complete_files(tmp_path, small_c
             killed += 1
         proc.wait()
         # Whatever is under a final name is whole (each file is renamed into place complete).
-        for name in ("trajectory.csv", "trajectory.parquet", "label.json"):
-            if (out / name).exists() and name.endswith(".parquet"):
+        for name in ("trajectory.csv", "trajectory.parquet", "experts.parquet", "label.json"):
+            if (out / name).exists() and name == "trajectory.parquet":
                 assert pq.read_table(out / name).num_rows == 90
+            elif (out / name).exists() and name == "experts.parquet":
+                assert pq.read_table(out / name).column_names[:2] == ["frame", "expert"]
             elif (out / name).exists() and name.endswith(".json"):
                 assert json.loads((out / name).read_text())["frames"] == 90
     assert killed >= 1
     proc = subprocess.run(args, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert sorted(p.name for p in out.iterdir()) == [
+        "experts.parquet",
         "label.json",
         "trajectory.csv",
         "trajectory.parquet",

@@ -6,7 +6,8 @@
 3. ``skytrace label`` on every accepted clip (class and camera tilt given, as a
    user who filmed a known drone would pass them);
 4. the labels compared with the renderer's truth, and on the first clip the
-   paper's configuration beside skytrace's default.
+   paper's configuration beside skytrace's default;
+5. the HTML report of the dataset (overlay videos, trajectories, scores, provenance).
 
 No network, no GPU, no keys: intrinsics come from the videos' metadata.
 """
@@ -178,3 +179,7 @@ def run_demo(out: Path, duration_s: float = 10.0, echo: Callable[[str], None] = 
             f"{r['e3d_mean_m'] / r['mean_range_m']:9.1%} {r['fps']:6.1f}"
         )
     echo(f"errors in metres over frames with an estimate; outputs under {dataset}/labels/")
+    from skytrace.report.html import build_report
+
+    index = build_report(dataset, out / "report")
+    echo(f"report (opens from disk, no network): {index.resolve()}")

@@ -14,7 +14,7 @@ import numpy as np
 
 from skytrace import __version__
 from skytrace.geometry import boxes
-from skytrace.io.files import stale_temporaries, write_json, write_table
+from skytrace.io.files import atomic_path, stale_temporaries, write_json, write_table
 from skytrace.labelling import drones
 from skytrace.labelling.depth import size_prior_m
 from skytrace.types import LabelResult
@@ -88,6 +88,34 @@ def trajectory_columns(result: LabelResult) -> dict[str, np.ndarray]:
         "measured": t3.measured,
         "z_cue": t3.raw_depth_m,
     }
+
+
+EXPERT_UNITS = {
+    "frame": "frame index",
+    "expert": "name",
+    **dict.fromkeys(("x0", "y0", "x1", "y1"), "px"),
+    "confidence": "1",
+}
+
+
+def expert_table(result: LabelResult) -> Any:
+    """``experts.parquet``: each expert's raw boxes, a row per box (pixels), by frame."""
+    from skytrace.io.files import arrow_table
+
+    eb = result.expert_boxes
+    assert eb is not None
+    order = np.argsort(eb.frame_index, kind="stable")
+    xyxy = eb.xyxy_px[order]
+    columns = {
+        "frame": eb.frame_index[order],
+        "expert": eb.expert[order].astype(str),
+        "x0": xyxy[:, 0],
+        "y0": xyxy[:, 1],
+        "x1": xyxy[:, 2],
+        "y1": xyxy[:, 3],
+        "confidence": eb.confidence[order],
+    }
+    return arrow_table(columns, units=EXPERT_UNITS, metadata={"units": EXPERT_UNITS})
 
 
 def table_metadata(result: LabelResult) -> dict[str, Any]:
@@ -169,12 +197,14 @@ def label_document(result: LabelResult, parameters: dict[str, Any]) -> dict[str,
 def write_outputs(
     result: LabelResult, parameters: dict[str, Any], out_dir: str | Path
 ) -> dict[str, Path]:
-    """Write ``trajectory.csv``, ``trajectory.parquet`` and ``label.json`` into ``out_dir``."""
+    """Write ``trajectory.csv``, ``trajectory.parquet``, ``experts.parquet`` (each expert's
+    raw boxes) and ``label.json`` into ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {
         "csv": out / "trajectory.csv",
         "parquet": out / "trajectory.parquet",
+        "experts": out / "experts.parquet",
         "label": out / "label.json",
     }
     for stale in stale_temporaries(out, *(p.name for p in paths.values())):
@@ -187,5 +217,12 @@ def write_outputs(
         metadata=table_metadata(result),
         csv_decimals=CSV_DECIMALS,
     )
+    if result.expert_boxes is not None:
+        with atomic_path(paths["experts"]) as tmp:
+            import pyarrow.parquet as pq
+
+            pq.write_table(expert_table(result), tmp)
+    else:
+        del paths["experts"]
     write_json(paths["label"], label_document(result, parameters))  # last: it says "done"
     return paths

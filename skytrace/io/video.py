@@ -21,6 +21,9 @@ from skytrace.types import Frame, SkytraceError, VideoInfo
 
 log = logging.getLogger(__name__)
 
+#: Decoder threads per video (unset: FFmpeg picks, one per core); corpus workers set 1.
+DECODE_THREADS_ENV = "SKYTRACE_DECODE_THREADS"
+
 PixelFormat = Literal["gray", "rgb24"]  # what PyAV converts each decoded frame to
 T = TypeVar("T")
 
@@ -151,6 +154,9 @@ def iter_frames(
     try:
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
+        threads = os.environ.get(DECODE_THREADS_ENV)
+        if threads:  # a pool worker: the workers already fill the cores
+            stream.codec_context.thread_count = int(threads)
         time_base = float(stream.time_base) if stream.time_base else 1.0 / 30
         t0: float | None = None
         rotation: int | None = None

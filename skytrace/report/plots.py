@@ -1,4 +1,4 @@
-"""Figures of the studies and benchmarks (matplotlib, written as PNG).
+"""Figures of the studies, the benchmarks and the labels (matplotlib; PNG, and SVG too for trajectories).
 
 Each function draws one figure from numbers already computed elsewhere and writes it to
 ``path``; none computes a label or a metric. matplotlib is imported on first use, with
@@ -7,6 +7,7 @@ the non-interactive Agg backend.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +19,8 @@ def _pyplot() -> Any:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    plt.rcParams["svg.fonttype"] = "none"  # SVG text stays text: searchable, editable
 
     return plt
 
@@ -87,3 +90,148 @@ def distance_curves(
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+# -- trajectories ----------------------------------------------------------------------------
+
+#: Line styles of the trajectory series (matplotlib colours), the same in every figure.
+SERIES_STYLE = {
+    "truth": {"color": "black", "lw": 1.6},
+    "raw cue": {"color": "#999999", "lw": 0.8, "ls": "none", "marker": ".", "ms": 2.5},
+    "EKF": {"color": "#dd8452", "lw": 1.2},
+    "RTS": {"color": "#4c72b0", "lw": 1.4},
+}
+_FALLBACK = ("#55a868", "#c44e52", "#8172b3", "#937860")
+CAMERA_FRAME = "camera frame: x right, y down, z forward"
+
+
+@dataclass(frozen=True)
+class Series:
+    """One trajectory to draw: per-frame time (s) and position (T, 3) in the camera frame
+    (metres); ``sigma`` (T, 3) metres draws a 1-σ band where given."""
+
+    name: str
+    t_s: np.ndarray
+    xyz_m: np.ndarray
+    sigma_m: np.ndarray | None = None
+
+
+def raw_cue_series(columns: dict[str, np.ndarray], k: dict[str, float]) -> Series:
+    """The unfiltered depth cue z = f_y H / h back-projected through the box centre:
+    X = (u − c_x) z / f_x, Y = (v − c_y) z / f_y (the track before refinement)."""
+    z = np.asarray(columns["z_cue"], float)
+    x = (np.asarray(columns["u"], float) - k["cx"]) * z / k["fx"]
+    y = (np.asarray(columns["v"], float) - k["cy"]) * z / k["fy"]
+    return Series("raw cue", np.asarray(columns["time_s"], float), np.column_stack([x, y, z]))
+
+
+def table_series(name: str, columns: dict[str, np.ndarray]) -> Series:
+    """A refined trajectory from the columns of a trajectory table (X, Y, Z, sigma_*)."""
+    xyz = np.column_stack([np.asarray(columns[c], float) for c in ("X", "Y", "Z")])
+    sig = np.column_stack([np.asarray(columns[f"sigma_{c}"], float) for c in ("X", "Y", "Z")])
+    return Series(name, np.asarray(columns["time_s"], float), xyz, sig)
+
+
+def _style(name: str, i: int) -> dict[str, Any]:
+    return dict(SERIES_STYLE.get(name, {"color": _FALLBACK[i % len(_FALLBACK)], "lw": 1.2}))
+
+
+def trajectory_figures(
+    series: list[Series], stem: Path, title: str, formats: tuple[str, ...] = ("png", "svg")
+) -> list[Path]:
+    """Three figures of the same trajectories, each as PNG and SVG:
+
+    - ``<stem>_3d``: the path in 3D (camera at the origin);
+    - ``<stem>_axes``: X, Y, Z over time with 1-σ bands, and, where a ``truth`` series is
+      given, each series' error per axis;
+    - ``<stem>_views``: top (X–Z) and side (Z–Y, y down) views.
+    """
+    plt = _pyplot()
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+
+    def save(fig: Any, suffix: str) -> None:
+        fig.tight_layout()
+        for ext in formats:
+            path = stem.with_name(f"{stem.name}_{suffix}.{ext}")
+            fig.savefig(path, dpi=120)
+            written.append(path)
+        plt.close(fig)
+
+    fig = plt.figure(figsize=(6.4, 5.2))
+    ax = fig.add_subplot(projection="3d")
+    for i, s in enumerate(series):
+        st = _style(s.name, i)
+        # Plotted as (X, Z, −Y) so "up" in the figure is up in the world (y points down).
+        ax.plot(s.xyz_m[:, 0], s.xyz_m[:, 2], -s.xyz_m[:, 1], label=s.name, **st)
+    ax.scatter([0], [0], [0], color="red", marker="^", s=30, label="camera")
+    ax.set_xlabel("X, right (m)")
+    ax.set_ylabel("Z, forward (m)")
+    ax.set_zlabel("−Y, up (m)")
+    ax.set_title(f"{title}\n{CAMERA_FRAME}", fontsize=9)
+    ax.legend(fontsize=7, loc="upper left")
+    save(fig, "3d")
+
+    truth = next((s for s in series if s.name == "truth"), None)
+    rows = 2 if truth is not None else 1
+    fig, axes = plt.subplots(rows, 3, figsize=(11, 3.0 * rows + 0.6), squeeze=False)
+    for j, axis in enumerate("XYZ"):
+        ax = axes[0][j]
+        for i, s in enumerate(series):
+            st = _style(s.name, i)
+            ax.plot(s.t_s, s.xyz_m[:, j], label=s.name, **st)
+            if s.sigma_m is not None:
+                lo, hi = s.xyz_m[:, j] - s.sigma_m[:, j], s.xyz_m[:, j] + s.sigma_m[:, j]
+                ax.fill_between(s.t_s, lo, hi, color=st["color"], alpha=0.18, lw=0)
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel(f"{axis} (m, camera frame)")
+        ax.grid(alpha=0.3)
+        if truth is not None:
+            ax = axes[1][j]
+            for i, s in enumerate(series):
+                if s is truth:
+                    continue
+                err = _on_times(s, truth.t_s)[:, j] - truth.xyz_m[:, j]
+                st = _style(s.name, i)
+                ax.plot(truth.t_s, err, label=s.name, **st)
+                if s.sigma_m is not None:
+                    sig = _on_times(s, truth.t_s, sigma=True)[:, j]
+                    ax.fill_between(truth.t_s, -sig, sig, color=st["color"], alpha=0.15, lw=0)
+            ax.axhline(0, color="black", lw=0.6)
+            ax.set_xlabel("time (s)")
+            ax.set_ylabel(f"{axis} error (m)")
+            ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(f"{title}: position per axis, 1-σ bands ({CAMERA_FRAME})", fontsize=9)
+    save(fig, "axes")
+
+    fig, (top, side) = plt.subplots(1, 2, figsize=(10, 4.2))
+    for i, s in enumerate(series):
+        st = _style(s.name, i)
+        top.plot(s.xyz_m[:, 0], s.xyz_m[:, 2], label=s.name, **st)
+        side.plot(s.xyz_m[:, 2], s.xyz_m[:, 1], label=s.name, **st)
+    for ax in (top, side):
+        ax.plot([0], [0], "r^", ms=7, label="camera")
+        ax.grid(alpha=0.3)
+        ax.set_aspect("equal", adjustable="datalim")
+    top.set_xlabel("X, right (m)")
+    top.set_ylabel("Z, forward (m)")
+    top.set_title("top view (X–Z)", fontsize=9)
+    side.set_xlabel("Z, forward (m)")
+    side.set_ylabel("Y, down (m)")
+    side.invert_yaxis()  # y points down: up in the figure is up in the world
+    side.set_title("side view (Z–Y)", fontsize=9)
+    top.legend(fontsize=7)
+    fig.suptitle(f"{title} ({CAMERA_FRAME})", fontsize=9)
+    save(fig, "views")
+    return written
+
+
+def _on_times(s: Series, t_s: np.ndarray, sigma: bool = False) -> np.ndarray:
+    """``s`` at times ``t_s`` (its own samples where they match; NaN where it has none)."""
+    values = s.sigma_m if sigma and s.sigma_m is not None else s.xyz_m
+    out = np.full((len(t_s), 3), np.nan)
+    idx = np.searchsorted(s.t_s, t_s)
+    ok = (idx < len(s.t_s)) & (np.abs(s.t_s[np.minimum(idx, len(s.t_s) - 1)] - t_s) < 1e-6)
+    out[ok] = values[idx[ok]]
+    return out

@@ -39,7 +39,9 @@ class Executor(Protocol):
 def _single_threaded_libraries() -> None:
     """One thread per worker for OpenCV and BLAS: the workers already fill the cores, and
     oversubscribed thread pools made 2 workers on 2 cores slower than 1."""
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    from skytrace.io.video import DECODE_THREADS_ENV
+
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", DECODE_THREADS_ENV):
         os.environ.setdefault(var, "1")
     try:
         import cv2
@@ -126,6 +128,8 @@ class RayExecutor:
     name = "ray"
 
     def __init__(self, workers: int | None = None, address: str | None = None) -> None:
+        from skytrace.io.video import DECODE_THREADS_ENV
+
         try:
             import ray
         except ImportError:
@@ -139,7 +143,7 @@ class RayExecutor:
                     num_cpus=None if address else (workers or os.cpu_count()),
                     include_dashboard=False,
                     log_to_driver=False,
-                    runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}},
+                    runtime_env={"env_vars": {"OMP_NUM_THREADS": "1", DECODE_THREADS_ENV: "1"}},
                 )
             except ConnectionError as exc:
                 raise SkytraceError(f"--address {address}: no Ray cluster there ({exc})") from None

@@ -62,9 +62,22 @@ def _with_default(text: str, value: object) -> str:
     return rf"{text} \[default: {value}]"  # escaped: rich would read [..] as markup
 
 
-def _chat_config(model: str, base_url: str | None, key_env: str | None) -> ChatConfig:
-    """The chat model of ``--chat-model``, ``--chat-base-url`` and ``--chat-key-env``."""
-    return ChatConfig(model=model, base_url=base_url, **_given(api_key_env=key_env))
+def _chat_config(
+    model: str | None,
+    base_url: str | None,
+    key_env: str | None,
+    base: ChatConfig | None = None,
+) -> ChatConfig:
+    """The chat model of ``--chat-model``, ``--chat-base-url`` and ``--chat-key-env``, over
+    a config file's ``[chat]`` (``base``)."""
+    return dataclasses.replace(
+        base or ChatConfig(), **_given(model=model, base_url=base_url, api_key_env=key_env)
+    )
+
+
+CONFIG_OPTION = typer.Option(
+    None, "--config", "-c", help="A TOML config file (see skytrace config show); flags win."
+)
 
 
 def _fail(message: str) -> NoReturn:
@@ -118,6 +131,7 @@ def label(
     classifier_model: str | None = typer.Option(
         None, "--classifier-model", help="Model id or folder for --classifier clip."
     ),
+    config: Path | None = CONFIG_OPTION,
     chat_model: str | None = typer.Option(
         None, "--chat-model", help="Vision chat model for --classifier vlm (e.g. gpt-4o)."
     ),
@@ -138,19 +152,28 @@ def label(
     from skytrace.run.label import LabelConfig, label_video
 
     ensure_output_dir(out)
+    file = _file_config(config)
+    base = file.label or LabelConfig()
     classify = _classify_config(
-        classifier, classify_hz, classifier_model, chat_model, chat_base_url, chat_key_env
+        base.classify,
+        classifier,
+        classify_hz,
+        classifier_model,
+        chat_model,
+        chat_base_url,
+        chat_key_env,
+        file.chat,
     )
     cfg = label_config(
         drone_class=drone_class,
-        intrinsics=intrinsics or None,
+        intrinsics=intrinsics or file.intrinsics,
         camera_pitch_deg=camera_pitch,
         experts=None if experts is None else _names(experts),
         classifier=classifier,
         refine=refine_method,
         observation=observation,
         hfov_deg=hfov,
-        config=LabelConfig(classify=classify),
+        config=dataclasses.replace(base, classify=classify),
     )
     with _progress(quiet, f"labelling {video.name}") as progress:
         result = label_video(video, cfg, progress=progress)
@@ -355,6 +378,7 @@ def acquire(
             "With --label: camera tilt above the horizon, degrees", RefineConfig, "camera_pitch_deg"
         ),
     ),
+    config: Path | None = CONFIG_OPTION,
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Find drone videos, keep the static-view segments with a visible drone, cut them into clips."""
@@ -367,36 +391,50 @@ def acquire(
             "say where videos come from: --folder DIR, --urls FILE or --topic TEXT --platform NAME"
         )
     ensure_output_dir(out)
-    policy = DownloadPolicy(
+    file = _file_config(config)
+    base = file.acquire or AcquireConfig()
+    policy = dataclasses.replace(
+        base.policy,
         **_given(
             retries=retries,
             sleep_between_s=sleep,
             url_schemes=None if url_schemes is None else _names(url_schemes.lower()),
         ),
-        limits=DownloadLimits(
+        limits=dataclasses.replace(
+            base.policy.limits,
             **_given(
                 max_duration_s=max_duration,
                 max_filesize_mb=max_filesize,
                 max_height_px=max_height,
                 min_height_px=min_height,
-            )
+            ),
         ),
     )
-    options = (("model", scorer_model),) if scorer_model else ()
-    chat = _chat_config(chat_model, chat_base_url, chat_key_env) if chat_model else None
-    label_cfg = None
-    if drone_class or camera_pitch is not None:
+    options = (("model", scorer_model),) if scorer_model else base.scorer_options
+    chat = (
+        _chat_config(chat_model, chat_base_url, chat_key_env, file.chat)
+        if chat_model or file.chat
+        else None
+    )
+    label_cfg = file.label
+    if drone_class or camera_pitch is not None or file.intrinsics is not None:
         from skytrace.api import label_config
 
-        label_cfg = label_config(drone_class=drone_class, camera_pitch_deg=camera_pitch)
-    cfg = AcquireConfig(
-        filter=FilterConfig(**_given(min_clip_s=min_clip)),
+        label_cfg = label_config(
+            drone_class=drone_class,
+            camera_pitch_deg=camera_pitch,
+            intrinsics=file.intrinsics,
+            config=file.label,
+        )
+    cfg = dataclasses.replace(
+        base,
+        filter=dataclasses.replace(base.filter, **_given(min_clip_s=min_clip)),
         policy=policy,
         **_given(scorer=scorer, max_rounds=max_rounds, per_query=per_query),
         scorer_options=options,
         chat=chat,
-        target_seconds=target_seconds,
-        label=label_clips,
+        target_seconds=target_seconds if target_seconds is not None else base.target_seconds,
+        label=label_clips or base.label,
         label_config=label_cfg,
     )
     sources = [FolderSource(f) for f in folder] + [UrlListSource(u, policy) for u in urls]
@@ -416,28 +454,41 @@ def acquire(
 
 
 def _classify_config(
+    base: ClassifyConfig,
     classifier: str | None,
     classify_hz: float | None,
     classifier_model: str | None,
     chat_model: str | None,
     chat_base_url: str | None,
     chat_key_env: str | None,
+    file_chat: ChatConfig | None = None,
 ) -> ClassifyConfig:
-    options: tuple[tuple[str, object], ...] = ()
-    if classifier == "vlm":
-        if not chat_model:
+    """``base`` (a config file's, or the defaults) with what the flags say."""
+    options = base.classifier_options
+    if (classifier or base.classifier) == "vlm" and not dict(options).get("chat"):
+        if not (chat_model or file_chat):
             _fail("--classifier vlm needs --chat-model (and --chat-base-url for a local server)")
-        options = (("chat", _chat_config(chat_model, chat_base_url, chat_key_env)),)
+        chat = _chat_config(chat_model, chat_base_url, chat_key_env, file_chat)
+        options = (*options, ("chat", chat))
     elif classifier == "clip" and classifier_model:
         options = (("model", classifier_model),)
-    return ClassifyConfig(**_given(sample_hz=classify_hz), classifier_options=options)
+    return dataclasses.replace(
+        base, **_given(sample_hz=classify_hz), classifier_options=tuple(options)
+    )
+
+
+def _file_config(path: Path | None):
+    """What ``--config FILE`` says (an empty FileConfig without one)."""
+    from skytrace.config import FileConfig, load
+
+    return load(path) if path is not None else FileConfig()
 
 
 @app.command("run")
 def run_dataset(
     dataset: Path = typer.Argument(..., help="Dataset folder written by 'skytrace acquire'."),
-    executor: str = typer.Option(
-        "local", "--executor", help="local (this process) | process (a pool) | ray"
+    executor: str | None = typer.Option(
+        None, "--executor", help="local (this process) | process (a pool) | ray [default: local]"
     ),
     workers: int | None = typer.Option(
         None,
@@ -476,6 +527,7 @@ def run_dataset(
     classifier_model: str | None = typer.Option(
         None, "--classifier-model", help="Model id or folder for --classifier clip."
     ),
+    config: Path | None = CONFIG_OPTION,
     chat_model: str | None = typer.Option(
         None, "--chat-model", help="Vision chat model for --classifier vlm."
     ),
@@ -499,18 +551,32 @@ def run_dataset(
 
     if not (dataset / "catalog.sqlite").exists():
         _fail(f"{dataset}: no catalog here; run 'skytrace acquire --out {dataset}' first")
+    file = _file_config(config)
+    base = file.label or LabelConfig()
     classify = _classify_config(
-        classifier, classify_hz, classifier_model, chat_model, chat_base_url, chat_key_env
+        base.classify,
+        classifier,
+        classify_hz,
+        classifier_model,
+        chat_model,
+        chat_base_url,
+        chat_key_env,
+        file.chat,
     )
     label_cfg = label_config(
         drone_class=drone_class,
+        intrinsics=file.intrinsics,
         camera_pitch_deg=camera_pitch,
         experts=None if experts is None else _names(experts),
         classifier=classifier,
-        config=LabelConfig(classify=classify),
+        config=dataclasses.replace(base, classify=classify),
     )
     cfg = RunConfig(
-        executor=executor, workers=workers, address=address, max_clips=max_clips, label=label_cfg
+        **(
+            file.run
+            | _given(executor=executor, workers=workers, address=address, max_clips=max_clips)
+        ),
+        label=label_cfg,
     )
     with _progress(quiet, "clips") as bar:
 
@@ -709,6 +775,63 @@ def view(
     serve(folder, port, echo=typer.echo)
 
 
+config_app = typer.Typer(help="The TOML config file: see what a run will use.")
+app.add_typer(config_app, name="config")
+
+
+@config_app.command("show")
+def config_show(
+    config: Path | None = typer.Option(None, "--config", "-c", help="A TOML config file."),
+) -> None:
+    """Print the resolved config (the file over the defaults) as TOML, every key named."""
+    from skytrace.config import as_toml
+    from skytrace.models.chat import ChatConfig
+    from skytrace.run.corpus import RunConfig
+    from skytrace.run.label import LabelConfig
+
+    file = _file_config(config)
+    label = file.label or LabelConfig()
+    if file.intrinsics is not None:
+        from skytrace.api import label_config
+
+        label = label_config(intrinsics=file.intrinsics, config=label)
+    acquire = file.acquire or AcquireConfig()
+    run_cfg = RunConfig(**file.run)
+
+    def table(obj: Any, skip: tuple[str, ...] = ()) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(obj):
+            if f.name in skip:
+                continue
+            value = getattr(obj, f.name)
+            if dataclasses.is_dataclass(value):
+                out[f.name] = table(value)
+            elif f.name in ("classifier_options", "scorer_options"):
+                out["options" if f.name == "classifier_options" else f.name] = {
+                    k: str(v) for k, v in value
+                }
+            elif f.name == "intrinsics" and value is not None:
+                k = (
+                    value.to_dict()
+                    if hasattr(value, "to_dict")
+                    else dict(zip("fx fy cx cy".split(), value, strict=True))
+                )
+                out[f.name] = [k["fx"], k["fy"], k["cx"], k["cy"]]
+            else:
+                out[f.name] = list(value) if isinstance(value, tuple) else value
+        return out
+
+    doc: dict[str, Any] = {"label": table(label, skip=("expert_options",))}
+    doc["experts"] = {name: dict(opts) for name, opts in label.expert_options}
+    doc["chat"] = table(file.chat or ChatConfig())
+    acq = table(acquire, skip=("label", "label_config", "chat"))
+    acq["limits"] = acq.pop("policy")["limits"]
+    doc["acquire"] = acq
+    doc["run"] = table(run_cfg, skip=("label",))
+    typer.echo(f"# resolved from {file.path or 'the defaults'}")
+    typer.echo(as_toml(doc), nl=False)
+
+
 @app.command()
 def catalog(
     dataset: Path = typer.Argument(..., help="Dataset folder written by 'skytrace acquire'."),
@@ -786,6 +909,7 @@ def bench(
         help="Cache of rendered sequences and detections (default bench_work/<suite>-<seed>).",
     ),
     seed: int = typer.Option(0, "--seed", help="Suite seed (recorded in the JSON)."),
+    config: Path | None = CONFIG_OPTION,
     folder: Path | None = typer.Option(
         None, "--folder", help="For --suite halmstad: a folder in that layout."
     ),
@@ -815,17 +939,18 @@ def bench(
         doc = {"suite": "halmstad", "folder": str(root), **result}
     else:
         from skytrace.eval import bench as b
-        from skytrace.experts import DEFAULT_EXPERTS
 
         seqs = b.suite(suite_name, seed)
         work_dir = work or Path("bench_work") / f"{suite_name}-{seed}"
+        experts, options = _bench_experts(config)
         with _progress(quiet, f"suite {suite_name}") as bar:
             runs = b.run_suite(
                 seqs,
                 work_dir,
-                DEFAULT_EXPERTS,
+                experts,
                 workers,
                 progress=(lambda d, n, name: bar(d, n, name)) if bar else None,
+                expert_options=options,
             )
         result = b.table(runs, b.TABLE_I_METHODS)
         typer.echo(
@@ -946,12 +1071,12 @@ def study(
     ),
     seed: int = typer.Option(0, "--seed"),
     workers: int = typer.Option(2, "--workers"),
+    config: Path | None = CONFIG_OPTION,
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """One study over a bench suite: a table (and a figure) plus JSON in --out."""
     from skytrace.eval import bench as b
     from skytrace.eval import studies
-    from skytrace.experts import DEFAULT_EXPERTS
     from skytrace.io.files import ensure_output_dir
 
     ensure_output_dir(out)
@@ -961,17 +1086,28 @@ def study(
             _fail(f"unknown study {n!r}; choose {', '.join(studies.STUDIES)} or all")
     seqs = b.suite(suite_name, seed)
     work_dir = work or Path("bench_work") / f"{suite_name}-{seed}"
+    experts, options = _bench_experts(config)
     with _progress(quiet, f"suite {suite_name}") as bar:
         runs = b.run_suite(
             seqs,
             work_dir,
-            DEFAULT_EXPERTS,
+            experts,
             workers,
             progress=(lambda d, n, s: bar(d, n, s)) if bar else None,
+            expert_options=options,
         )
     for n in names:
         typer.echo(studies.run(n, runs, out / suite_name))
         typer.echo(f"  -> {out / suite_name}/study_{n}.*\n")
+
+
+def _bench_experts(config: Path | None) -> tuple[tuple[str, ...], Any]:
+    """The experts (and their options) a bench suite runs: the config file's [label] and
+    [experts.*], else the defaults. The Table I rows keep their own refinement settings."""
+    from skytrace.experts import DEFAULT_EXPERTS
+
+    label = _file_config(config).label
+    return (label.experts, label.expert_options) if label else (DEFAULT_EXPERTS, ())
 
 
 def _writable_file(path: Path) -> None:

@@ -223,3 +223,15 @@ def test_sigma_coverage_is_0_68_for_calibrated_errors(rng):
     estimate[:100] = np.nan  # frames without an estimate are not scored
     assert bench.sigma_coverage(estimate, sigma, truth)[1] == 60000 - 300
     assert np.isnan(bench.sigma_coverage(estimate, np.full_like(sigma, np.nan), truth)[0])
+
+
+def test_expert_options_reach_the_bench_and_its_cache_key(quick, tmp_path):
+    work, _ = quick
+    seq = bench.suite("quick", 0)[0]
+    experts = ("motion", "sky-contrast", "tracker")
+    deaf = (("motion", (("k_sigma", 1e6), ("min_abs_diff", 255.0))),)  # motion never fires
+    assert bench._cache_key(seq, experts) != bench._cache_key(seq, experts, deaf)
+    bench.run_sequence(seq, tmp_path, experts, deaf)
+    mine, default = (np.load(d / f"{seq.name}.npz") for d in (tmp_path, work / "cache"))
+    motion = list(mine["experts"]).index("motion")
+    assert (mine["expert"] == motion).sum() == 0 < (default["expert"] == motion).sum()

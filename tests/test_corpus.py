@@ -469,3 +469,21 @@ def test_model_server_answers_concurrent_callers_in_one_batch(rng):
         want_cat, want_type = alone.predict(crops)
         np.testing.assert_allclose(cat_p, want_cat, atol=1e-5)
         np.testing.assert_allclose(type_p, want_type, atol=1e-5)
+
+
+def _dies_on_three(x: int) -> int:
+    if x == 3:
+        os._exit(1)  # a crash in native code, as the pool sees it
+    return x * 10
+
+
+def test_process_pool_survives_a_worker_that_dies():
+    from skytrace.run.executors import ProcessExecutor
+
+    pool = ProcessExecutor(workers=1)  # one at a time: only the crashing task is in flight
+    try:
+        out = dict(pool.map_unordered(_dies_on_three, iter(range(6))))
+    finally:
+        pool.close()
+    assert "worker process died" in str(out.pop(3))
+    assert out == {0: 0, 1: 10, 2: 20, 4: 40, 5: 50}

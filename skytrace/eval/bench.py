@@ -178,19 +178,32 @@ class SequenceRun:
     drone_types: tuple[str, ...]  # the classifier's type order
 
 
-def _cache_key(seq: BenchSequence, experts: Sequence[str]) -> str:
+ExpertOptions = tuple[tuple[str, tuple[tuple[str, Any], ...]], ...]
+
+
+def _cache_key(seq: BenchSequence, experts: Sequence[str], options: ExpertOptions = ()) -> str:
     from skytrace.models.patch import WEIGHTS, weights_dir
 
     onnx = weights_dir() / WEIGHTS
     classifier = hashlib.sha256(onnx.read_bytes()).hexdigest()[:16] if onnx.exists() else None
     return json.dumps(
-        {"scene": asdict(seq.scene), "experts": list(experts), "classifier": classifier, "v": 2},
+        {
+            "scene": asdict(seq.scene),
+            "experts": list(experts),
+            "expert_options": [[n, [list(kv) for kv in o]] for n, o in options],
+            "classifier": classifier,
+            "v": 2,
+        },
+        default=str,
         sort_keys=True,
     )
 
 
-def run_sequence(seq: BenchSequence, work: Path, experts: Sequence[str]) -> Path:
-    """Render (if needed) and run the experts over ``seq``; write ``<work>/<name>.npz``."""
+def run_sequence(
+    seq: BenchSequence, work: Path, experts: Sequence[str], options: ExpertOptions = ()
+) -> Path:
+    """Render (if needed) and run the experts over ``seq`` (``options``: per expert, fields of
+    its config, as ``LabelConfig.expert_options``); write ``<work>/<name>.npz``."""
     from skytrace.experts.base import build_experts
     from skytrace.io.video import iter_frames
     from skytrace.labelling.track2d import detect_and_fuse
@@ -198,7 +211,7 @@ def run_sequence(seq: BenchSequence, work: Path, experts: Sequence[str]) -> Path
     work.mkdir(parents=True, exist_ok=True)
     video = work / f"{seq.name}.mp4"
     cache = work / f"{seq.name}.npz"
-    key = _cache_key(seq, experts)
+    key = _cache_key(seq, experts, options)
     stamp = work / f"{seq.name}.key.json"
     if cache.exists() and stamp.exists() and stamp.read_text() == key:
         return cache
@@ -210,7 +223,7 @@ def run_sequence(seq: BenchSequence, work: Path, experts: Sequence[str]) -> Path
     t0 = time.perf_counter()
     fused, _ = detect_and_fuse(
         iter_frames(video, "gray"),
-        build_experts(experts),
+        build_experts(experts, {n: dict(o) for n, o in options}),
         FusionConfig(),
         record=raw,
         on_fused=every_frame,
@@ -300,18 +313,21 @@ def run_suite(
     experts: Sequence[str],
     workers: int = 2,
     progress: Callable[[int, int, str], None] | None = None,
+    expert_options: ExpertOptions = (),
 ) -> list[SequenceRun]:
     """Every sequence rendered and detected (in ``workers`` processes), then loaded from the cache."""
     if workers > 1 and len(seqs) > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = [pool.submit(run_sequence, s, work, tuple(experts)) for s in seqs]
+            futures = [
+                pool.submit(run_sequence, s, work, tuple(experts), expert_options) for s in seqs
+            ]
             for i, (f, s) in enumerate(zip(futures, seqs, strict=True), 1):
                 f.result()
                 if progress:
                     progress(i, len(seqs), s.name)
     else:
         for i, s in enumerate(seqs, 1):
-            run_sequence(s, work, experts)
+            run_sequence(s, work, experts, expert_options)
             if progress:
                 progress(i, len(seqs), s.name)
     return [load_run(s, work) for s in seqs]

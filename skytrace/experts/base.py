@@ -10,7 +10,7 @@ lets a tracker re-initialise from what the other experts agree on.
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator, Sequence
-from typing import Protocol
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
@@ -221,6 +221,17 @@ def logistic(x: np.ndarray, midpoint: float, scale: float) -> np.ndarray:
     )
 
 
-def build_experts(names: Sequence[str]) -> list[Expert]:
-    """One expert per name, from the ``experts`` registry (built-ins and entry points)."""
-    return [registry.create("experts", name) for name in names]
+def build_experts(
+    names: Sequence[str], options: dict[str, dict[str, Any]] | None = None
+) -> list[Expert]:
+    """One expert per name, from the ``experts`` registry (built-ins and entry points);
+    ``options[name]`` fills fields of that expert's config (see :mod:`skytrace.config`)."""
+    from skytrace.config import expert_from_options
+
+    chosen = options or {}
+    return [
+        expert_from_options(name, chosen[name])
+        if chosen.get(name)
+        else registry.create("experts", name)
+        for name in names
+    ]

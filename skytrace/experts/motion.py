@@ -29,7 +29,7 @@ from skytrace.experts.base import (
     merge_overlapping,
     robust_sigma,
 )
-from skytrace.types import Detections, Frame
+from skytrace.types import Detections, Frame, SkytraceError
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -45,6 +45,14 @@ class MotionConfig:
     max_blobs: int = 6
     confidence_mid_snr: float = 8.0  # SNR at which confidence is 0.5
     confidence_scale_snr: float = 2.0
+
+    def __post_init__(self) -> None:
+        lags = self.lags_frames
+        if len(lags) != 3 or any(not isinstance(lag, int) or lag < 1 for lag in lags):
+            raise SkytraceError(
+                f"MotionConfig: lags_frames must be 3 whole frame counts >= 1 (the background "
+                f"is the median of those 3 past frames), got {list(lags)}"
+            )
 
 
 def median3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:

@@ -193,7 +193,7 @@ def acquire(
             )
             run_agent(ctx, proposer, topic, platform, search, progress)
         if cfg.label:
-            label_clips(ctx)
+            label_clips(ctx, progress)
         return AcquireReport(
             catalog.counts(),
             catalog.accepted_seconds(),
@@ -446,10 +446,14 @@ def cut_step(ctx: StepContext, video: VideoRow) -> None:
         )
 
 
-def label_clips(ctx: StepContext) -> None:
+def label_clips(ctx: StepContext, progress: Progress | None = None) -> None:
     """With ``label``: label every cut clip through the corpus runner, in this process."""
-    from skytrace.run.corpus import RunConfig, run_corpus
+    from skytrace.run.corpus import RunConfig, RunProgress, run_corpus
     from skytrace.run.label import LabelConfig
 
+    def report(p: RunProgress) -> None:
+        if progress is not None:
+            progress(f"labelling, {p.frames_per_s:.0f} frames/s", p.clips_done, p.clips_total)
+
     cfg = RunConfig(label=ctx.cfg.label_config or LabelConfig())
-    run_corpus(ctx.paths.root, cfg, catalog=ctx.catalog)
+    run_corpus(ctx.paths.root, cfg, catalog=ctx.catalog, progress=report)

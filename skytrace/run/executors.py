@@ -84,16 +84,18 @@ class ProcessExecutor:
         import multiprocessing
 
         self.workers = workers or os.cpu_count() or 1
-        self._pool = concurrent.futures.ProcessPoolExecutor(
+        self._new_pool = lambda: concurrent.futures.ProcessPoolExecutor(
             self.workers,
             mp_context=multiprocessing.get_context("spawn"),
             initializer=_single_threaded_libraries,
         )
+        self._pool = self._new_pool()
 
     def map_unordered(
         self, fn: Callable[[T], Any], tasks: Iterator[T]
     ) -> Iterator[tuple[T, Outcome]]:
         import concurrent.futures as cf
+        from concurrent.futures.process import BrokenProcessPool
 
         running: dict[cf.Future[Any], T] = {}
         source = iter(tasks)
@@ -108,10 +110,23 @@ class ProcessExecutor:
             if not running:
                 return
             done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+            broken = False
             for future in done:
                 task = running.pop(future)
                 exc = future.exception()
+                if isinstance(exc, BrokenProcessPool):
+                    # A worker died (a crash in native code, the OOM killer): every task in
+                    # flight is lost with it. They fail with this reason; the run goes on
+                    # in a fresh pool.
+                    broken = True
+                    exc = SkytraceError("a worker process died while labelling this clip")
                 yield task, exc if exc is not None else future.result()
+            if broken:
+                for future, task in list(running.items()):
+                    running.pop(future)
+                    yield task, SkytraceError("a worker process died while labelling this clip")
+                self._pool.shutdown(cancel_futures=True)
+                self._pool = self._new_pool()
 
     def close(self) -> None:
         self._pool.shutdown(cancel_futures=True)

@@ -55,6 +55,8 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True, kw_only=True)
 class LabelConfig:
     experts: tuple[str, ...] = DEFAULT_EXPERTS  # K = 3, as the paper
+    # Per expert, the fields of its config to change: (("motion", (("k_sigma", 4.0),)),)
+    expert_options: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
     fusion: FusionConfig = field(default_factory=FusionConfig)
     spline: SplineConfig = field(default_factory=SplineConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
@@ -195,7 +197,7 @@ def _label(
     )
     if config.drone_class:
         drones.get(config.drone_class)  # fail early on an unknown name
-    experts = build_experts(config.experts)
+    experts = build_experts(config.experts, {n: dict(o) for n, o in config.expert_options})
     cc = config.classify
     classifier = given
     if classifier is None and cc.classifier:

@@ -2,7 +2,7 @@
 
     python benchmarks/report_gallery.py [--clips 200] [--workdir DIR] [--overlays] [--json F]
 
-Renders ``--clips`` short 640x360 videos (cached), acquires and labels them
+Renders short 640x360 videos (cached) until acquisition has cut ``--clips`` clips, labels them
 (``skytrace run --executor process``), writes the report (without overlay videos unless
 ``--overlays``: the gallery shows thumbnails only), then opens ``index.html`` from disk in
 Debian's Chromium through Playwright five times, each in a fresh page, and reports the
@@ -27,6 +27,15 @@ def skytrace(*args: str) -> None:
     subprocess.run([sys.executable, "-m", "skytrace.cli", *args], check=True)
 
 
+def _clips(ds: Path) -> int:
+    if not (ds / "catalog.sqlite").exists():
+        return 0
+    from skytrace.acquisition.catalog import Catalog
+
+    with Catalog(ds / "catalog.sqlite") as cat:
+        return sum(c.path is not None for c in cat.clips())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--clips", type=int, default=200)
@@ -38,29 +47,37 @@ def main() -> None:
 
     videos = args.workdir / "gallery_videos"
     videos.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    for i in range(args.clips):
-        path = videos / f"g{i:04d}.mp4"
-        if not path.exists():
-            cfg = SceneConfig(
-                width_px=640,
-                height_px=360,
-                duration_s=4.0,
-                min_range_m=10.0,
-                max_range_m=30.0,
-                horizon=True,
-                pitch_deg=8.0,
-                seed=1000 + i,
-            )
-            render(path, cfg)
-    render_s = time.perf_counter() - t0
-    ds = args.workdir / f"gallery_dataset_{args.clips}"
-    t0 = time.perf_counter()
-    if not (ds / "manifest.json").exists():
+    ds = args.workdir / "gallery_dataset"
+    render_s = label_s = 0.0
+    made = len(list(videos.glob("g*.mp4")))  # g0000 … already rendered
+    # Acquisition rejects some renders (too little of the drone visible): render and
+    # acquire in rounds until the dataset has --clips clips. Both steps are incremental.
+    while _clips(ds) < args.clips or not (ds / "catalog.sqlite").exists():
+        t0 = time.perf_counter()
+        for _ in range(max(args.clips - _clips(ds), 10)):
+            path = videos / f"g{made:04d}.mp4"
+            if not path.exists():
+                cfg = SceneConfig(
+                    width_px=640,
+                    height_px=360,
+                    duration_s=4.0,
+                    min_range_m=10.0,
+                    max_range_m=30.0,
+                    horizon=True,
+                    pitch_deg=8.0,
+                    seed=1000 + made,
+                )
+                render(path, cfg)
+            made += 1
+        render_s += time.perf_counter() - t0
+        t0 = time.perf_counter()
         skytrace("acquire", "--folder", str(videos), "--out", str(ds), "-q")
-        skytrace("run", str(ds), "--executor", "process", "--workers", "2", "-q")
-    label_s = time.perf_counter() - t0
-    out = args.workdir / f"gallery_report_{args.clips}"
+        label_s += time.perf_counter() - t0
+        print(f"{made} videos rendered, {_clips(ds)} clips cut", flush=True)
+    t0 = time.perf_counter()
+    skytrace("run", str(ds), "--executor", "process", "--workers", "2", "-q")
+    label_s += time.perf_counter() - t0
+    out = args.workdir / "gallery_report"
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
     flags = ["--overlays" if args.overlays else "--no-overlays"]

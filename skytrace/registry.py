@@ -20,6 +20,8 @@ _BUILTIN: dict[str, dict[str, str]] = {
         "motion": "skytrace.experts.motion:MotionExpert",
         "sky-contrast": "skytrace.experts.sky_contrast:SkyContrastExpert",
         "tracker": "skytrace.experts.tracker:CorrelationTrackerExpert",
+        "owlv2": "skytrace.experts.learned:Owlv2Expert",
+        "grounding-dino": "skytrace.experts.learned:GroundingDinoExpert",
     },
     "classifiers": {
         "patch": "skytrace.models.patch:PatchClassifier",

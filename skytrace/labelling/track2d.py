@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 
@@ -66,7 +67,13 @@ def detect_and_fuse(
     """
     slot = _Slot()
     consensus = _LatestConsensus()
-    streams = [e.detect(slot.stream(), consensus) for e in experts]
+    # Experts with ``detect_batch`` (learned detectors: no state across frames) see frames
+    # in chunks of their ``batch_size``, run before the frame-by-frame experts step through
+    # the chunk; those keep their lock-step and their per-frame consensus.
+    batched = [i for i, e in enumerate(experts) if callable(getattr(e, "detect_batch", None))]
+    chunk = max((int(getattr(experts[i], "batch_size", 1)) for i in batched), default=1)
+    streaming = [i for i in range(len(experts)) if i not in batched]
+    streams = [experts[i].detect(slot.stream(), consensus) for i in streaming]
     fused: list[FusedBox] = []
     counts = {e.name: 0 for e in experts}
     # With threads > 1 (None: one per expert) the experts run side by side; OpenCV and numpy
@@ -76,10 +83,32 @@ def detect_and_fuse(
     workers = len(experts) if threads is None else max(1, threads)
     pool = ThreadPoolExecutor(workers, "skytrace-expert") if workers > 1 else None
     step = (lambda: list(pool.map(next, streams))) if pool else (lambda: [next(s) for s in streams])
+    ahead: dict[int, list[Detections]] = {}
+
+    def in_order() -> Iterator[tuple[Frame, list[Detections]]]:
+        """Each frame with every expert's detections, in the experts' order."""
+        if not batched:
+            for frame in frames:
+                slot.frame = frame
+                yield frame, step()
+            return
+        it = iter(frames)
+        while True:
+            block = list(itertools.islice(it, chunk))
+            if not block:
+                return
+            for i in batched:
+                ahead[i] = list(experts[i].detect_batch(block))  # type: ignore[attr-defined]
+            for j, frame in enumerate(block):
+                slot.frame = frame
+                mine = iter(step())
+                yield (
+                    frame,
+                    [ahead[i][j] if i in ahead else next(mine) for i in range(len(experts))],
+                )
+
     try:
-        for n, frame in enumerate(frames, start=1):
-            slot.frame = frame
-            parts = step()
+        for n, (frame, parts) in enumerate(in_order(), start=1):
             for e, d in zip(experts, parts, strict=True):
                 counts[e.name] += len(d)
             raw = Detections.concat(parts)

@@ -105,7 +105,7 @@ def label_video(
     """
     t0 = time.perf_counter()
     info = probe(path)
-    frames = iter_frames(path, "gray")
+    frames = iter_frames(path, "rgb24" if wants_rgb(config.experts) else "gray")
     if config.prefetch_frames > 0:
         frames = prefetch(frames, config.prefetch_frames)
     result = _label(frames, info, config, progress, t0, classifier)
@@ -118,6 +118,13 @@ def label_video(
             info.frame_count,
         )
     return result
+
+
+def wants_rgb(experts: Iterable[str]) -> bool:
+    """Whether any of these experts wants colour frames (the learned ones); grey otherwise."""
+    from skytrace import registry
+
+    return any(getattr(registry.resolve("experts", e), "wants_rgb", False) for e in experts)
 
 
 def label_frames(
@@ -151,6 +158,8 @@ def label_frames(
         "frames",
     )
 
+    colour = wants_rgb(config.experts)
+
     def decoded() -> Iterator[Frame]:
         for i, image in enumerate(itertools.chain([first], it)):
             if _frame_shape(image, i)[:2] != shape[:2]:
@@ -158,7 +167,7 @@ def label_frames(
                     f"frame {i} is {image.shape[1]}x{image.shape[0]}, frame 0 was "
                     f"{shape[1]}x{shape[0]}: all frames must have one size"
                 )
-            yield Frame(i, i / fps, as_gray(image))
+            yield Frame(i, i / fps, image if colour else as_gray(image))
 
     result = _label(decoded(), info, config, progress, t0)
     seen = replace(info, duration_s=result.frames / fps, frame_count=result.frames)

@@ -80,6 +80,49 @@ CONFIG_OPTION = typer.Option(
 )
 
 
+CHAT_MODEL_OPTION = typer.Option(
+    None, "--chat-model", help="Vision chat model for --classifier vlm (e.g. gpt-4o)."
+)
+
+CAMERA_PITCH_OPTION = typer.Option(
+    None,
+    "--camera-pitch",
+    help=_help("Camera tilt above the horizon, degrees", RefineConfig, "camera_pitch_deg"),
+)
+
+EXPERTS_OPTION = typer.Option(
+    None,
+    "--experts",
+    help=_with_default("Comma-separated expert names", ",".join(DEFAULT_EXPERTS)),
+)
+
+CLASSIFIER_OPTION = typer.Option(
+    None,
+    "--classifier",
+    help=_help("Crop classifier: patch | clip | vlm | none", ClassifyConfig, "classifier"),
+)
+
+CLASSIFY_HZ_OPTION = typer.Option(
+    None,
+    "--classify-hz",
+    help=_help("Crops classified per second (paper: 0.1)", ClassifyConfig, "sample_hz"),
+)
+
+CLASSIFIER_MODEL_OPTION = typer.Option(
+    None, "--classifier-model", help="Model id or folder for --classifier clip."
+)
+
+CHAT_BASE_URL_OPTION = typer.Option(
+    None, "--chat-base-url", help="OpenAI-compatible endpoint, e.g. http://localhost:8000/v1."
+)
+
+CHAT_KEY_ENV_OPTION = typer.Option(
+    None,
+    "--chat-key-env",
+    help=_help("Environment variable holding the API key", ChatConfig, "api_key_env"),
+)
+
+
 def _fail(message: str) -> NoReturn:
     typer.echo(f"skytrace: error: {message}", err=True)
     raise typer.Exit(2)
@@ -108,72 +151,33 @@ def label(
         "--observation",
         help=_help("box (w,h from 3D shape) | paper (h only) | width", RefineConfig, "observation"),
     ),
-    camera_pitch: float | None = typer.Option(
-        None,
-        "--camera-pitch",
-        help=_help("Camera tilt above the horizon, degrees", RefineConfig, "camera_pitch_deg"),
-    ),
-    experts: str | None = typer.Option(
-        None,
-        "--experts",
-        help=_with_default("Comma-separated expert names", ",".join(DEFAULT_EXPERTS)),
-    ),
-    classifier: str | None = typer.Option(
-        None,
-        "--classifier",
-        help=_help("Crop classifier: patch | clip | vlm | none", ClassifyConfig, "classifier"),
-    ),
-    classify_hz: float | None = typer.Option(
-        None,
-        "--classify-hz",
-        help=_help("Crops classified per second (paper: 0.1)", ClassifyConfig, "sample_hz"),
-    ),
-    classifier_model: str | None = typer.Option(
-        None, "--classifier-model", help="Model id or folder for --classifier clip."
-    ),
+    camera_pitch: float | None = CAMERA_PITCH_OPTION,
+    experts: str | None = EXPERTS_OPTION,
+    classifier: str | None = CLASSIFIER_OPTION,
+    classify_hz: float | None = CLASSIFY_HZ_OPTION,
+    classifier_model: str | None = CLASSIFIER_MODEL_OPTION,
     config: Path | None = CONFIG_OPTION,
-    chat_model: str | None = typer.Option(
-        None, "--chat-model", help="Vision chat model for --classifier vlm (e.g. gpt-4o)."
-    ),
-    chat_base_url: str | None = typer.Option(
-        None, "--chat-base-url", help="OpenAI-compatible endpoint, e.g. http://localhost:8000/v1."
-    ),
-    chat_key_env: str | None = typer.Option(
-        None,
-        "--chat-key-env",
-        help=_help("Environment variable holding the API key", ChatConfig, "api_key_env"),
-    ),
+    chat_model: str | None = CHAT_MODEL_OPTION,
+    chat_base_url: str | None = CHAT_BASE_URL_OPTION,
+    chat_key_env: str | None = CHAT_KEY_ENV_OPTION,
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Label one video: per-frame box and 3D trajectory (trajectory.csv/.parquet, label.json)."""
-    from skytrace.api import label_config
     from skytrace.io.dataset import write_outputs
     from skytrace.io.files import ensure_output_dir
-    from skytrace.run.label import LabelConfig, label_video
+    from skytrace.run.label import label_video
 
     ensure_output_dir(out)
-    file = _file_config(config)
-    base = file.label or LabelConfig()
-    classify = _classify_config(
-        base.classify,
-        classifier,
-        classify_hz,
-        classifier_model,
-        chat_model,
-        chat_base_url,
-        chat_key_env,
-        file.chat,
-    )
-    cfg = label_config(
+    cfg = _label_settings(
+        _file_config(config),
+        (classifier, classify_hz, classifier_model, chat_model, chat_base_url, chat_key_env),
         drone_class=drone_class,
-        intrinsics=intrinsics or file.intrinsics,
+        intrinsics=intrinsics or None,
         camera_pitch_deg=camera_pitch,
         experts=None if experts is None else _names(experts),
-        classifier=classifier,
         refine=refine_method,
         observation=observation,
         hfov_deg=hfov,
-        config=dataclasses.replace(base, classify=classify),
     )
     with _progress(quiet, f"labelling {video.name}") as progress:
         result = label_video(video, cfg, progress=progress)
@@ -340,11 +344,7 @@ def acquire(
     chat_base_url: str | None = typer.Option(
         None, "--chat-base-url", help="OpenAI-compatible endpoint, e.g. http://localhost:11434/v1."
     ),
-    chat_key_env: str | None = typer.Option(
-        None,
-        "--chat-key-env",
-        help=_help("Environment variable holding the API key", ChatConfig, "api_key_env"),
-    ),
+    chat_key_env: str | None = CHAT_KEY_ENV_OPTION,
     sleep: float | None = typer.Option(
         None,
         "--sleep",
@@ -477,6 +477,27 @@ def _classify_config(
     )
 
 
+ClassifyFlags = tuple[str | None, float | None, str | None, str | None, str | None, str | None]
+
+
+def _label_settings(file: Any, classify_flags: ClassifyFlags, **flags: Any) -> Any:
+    """The LabelConfig of ``label`` and ``run``: the config file's, then the flags.
+
+    ``classify_flags``: (classifier, classify_hz, classifier_model, chat_model,
+    chat_base_url, chat_key_env); ``flags``: keywords of :func:`skytrace.api.label_config`.
+    """
+    from skytrace.api import label_config
+    from skytrace.run.label import LabelConfig
+
+    base = file.label or LabelConfig()
+    classify = _classify_config(base.classify, *classify_flags, file.chat)
+    if flags.get("intrinsics") is None:
+        flags["intrinsics"] = file.intrinsics
+    return label_config(
+        classifier=classify_flags[0], config=dataclasses.replace(base, classify=classify), **flags
+    )
+
+
 def _file_config(path: Path | None):
     """What ``--config FILE`` says (an empty FileConfig without one)."""
     from skytrace.config import FileConfig, load
@@ -504,72 +525,32 @@ def run_dataset(
     drone_class: str | None = typer.Option(
         None, "--drone-class", help="The drone type of every clip, if known."
     ),
-    camera_pitch: float | None = typer.Option(
-        None,
-        "--camera-pitch",
-        help=_help("Camera tilt above the horizon, degrees", RefineConfig, "camera_pitch_deg"),
-    ),
-    experts: str | None = typer.Option(
-        None,
-        "--experts",
-        help=_with_default("Comma-separated expert names", ",".join(DEFAULT_EXPERTS)),
-    ),
-    classifier: str | None = typer.Option(
-        None,
-        "--classifier",
-        help=_help("Crop classifier: patch | clip | vlm | none", ClassifyConfig, "classifier"),
-    ),
-    classify_hz: float | None = typer.Option(
-        None,
-        "--classify-hz",
-        help=_help("Crops classified per second (paper: 0.1)", ClassifyConfig, "sample_hz"),
-    ),
-    classifier_model: str | None = typer.Option(
-        None, "--classifier-model", help="Model id or folder for --classifier clip."
-    ),
+    camera_pitch: float | None = CAMERA_PITCH_OPTION,
+    experts: str | None = EXPERTS_OPTION,
+    classifier: str | None = CLASSIFIER_OPTION,
+    classify_hz: float | None = CLASSIFY_HZ_OPTION,
+    classifier_model: str | None = CLASSIFIER_MODEL_OPTION,
     config: Path | None = CONFIG_OPTION,
-    chat_model: str | None = typer.Option(
-        None, "--chat-model", help="Vision chat model for --classifier vlm."
-    ),
-    chat_base_url: str | None = typer.Option(
-        None, "--chat-base-url", help="OpenAI-compatible endpoint, e.g. http://localhost:8000/v1."
-    ),
-    chat_key_env: str | None = typer.Option(
-        None,
-        "--chat-key-env",
-        help=_help("Environment variable holding the API key", ChatConfig, "api_key_env"),
-    ),
+    chat_model: str | None = CHAT_MODEL_OPTION,
+    chat_base_url: str | None = CHAT_BASE_URL_OPTION,
+    chat_key_env: str | None = CHAT_KEY_ENV_OPTION,
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Label every clip of a dataset not labelled yet; write its tables, card and manifest.
 
     Resumable and safe to run twice at once: clips are claimed through the catalog.
     """
-    from skytrace.api import label_config
     from skytrace.run.corpus import RunConfig, RunProgress, run_corpus
-    from skytrace.run.label import LabelConfig
 
     if not (dataset / "catalog.sqlite").exists():
         _fail(f"{dataset}: no catalog here; run 'skytrace acquire --out {dataset}' first")
     file = _file_config(config)
-    base = file.label or LabelConfig()
-    classify = _classify_config(
-        base.classify,
-        classifier,
-        classify_hz,
-        classifier_model,
-        chat_model,
-        chat_base_url,
-        chat_key_env,
-        file.chat,
-    )
-    label_cfg = label_config(
+    label_cfg = _label_settings(
+        file,
+        (classifier, classify_hz, classifier_model, chat_model, chat_base_url, chat_key_env),
         drone_class=drone_class,
-        intrinsics=file.intrinsics,
         camera_pitch_deg=camera_pitch,
         experts=None if experts is None else _names(experts),
-        classifier=classifier,
-        config=dataclasses.replace(base, classify=classify),
     )
     cfg = RunConfig(
         **(

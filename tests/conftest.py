@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -97,6 +98,25 @@ def _bytes_to_unicode() -> list[str]:
     return chars
 
 
+def byte_level_tokenizer(tokenizer_class: Any) -> Any:
+    """A CLIP tokenizer over the 256 byte symbols, no merges: any text, no download."""
+    chars = _bytes_to_unicode()
+    tokens = ["<|startoftext|>", "<|endoftext|>"] + chars + [c + "</w>" for c in chars]
+    return tokenizer_class(vocab={t: i for i, t in enumerate(tokens)}, merges=[])
+
+
+def tiny_text_tower(tokenizer: Any, context: int) -> dict[str, int]:
+    """A 2-layer, 32-wide text transformer for ``tokenizer`` with ``context`` positions."""
+    return {
+        "vocab_size": len(tokenizer.get_vocab()),
+        "hidden_size": 32,
+        "intermediate_size": 64,
+        "num_hidden_layers": 2,
+        "num_attention_heads": 4,
+        "max_position_embeddings": context,
+    }
+
+
 @pytest.fixture(scope="session")
 def tiny_clip(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A random-weight CLIP (32 wide, 2 layers, byte-level vocabulary) saved as a model folder."""
@@ -110,19 +130,11 @@ def tiny_clip(tmp_path_factory: pytest.TempPathFactory) -> Path:
     )
 
     folder = tmp_path_factory.mktemp("tiny-clip")
-    chars = _bytes_to_unicode()
-    tokens = ["<|startoftext|>", "<|endoftext|>"] + chars + [c + "</w>" for c in chars]
-    vocab = {t: i for i, t in enumerate(tokens)}
-    tokenizer = CLIPTokenizer(vocab=vocab, merges=[])
+    tokenizer = byte_level_tokenizer(CLIPTokenizer)
     torch.manual_seed(0)
     config = CLIPConfig(
         text_config={
-            "vocab_size": len(vocab),
-            "hidden_size": 32,
-            "intermediate_size": 64,
-            "num_hidden_layers": 2,
-            "num_attention_heads": 4,
-            "max_position_embeddings": 77,
+            **tiny_text_tower(tokenizer, 77),
             "bos_token_id": 0,
             "eos_token_id": 1,
             "pad_token_id": 1,

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import _bytes_to_unicode, render_small
+from conftest import byte_level_tokenizer, render_small, tiny_text_tower
 from test_video_and_cli import assert_one_line_error, run_cli
 
 from skytrace.types import Frame, SkytraceError
@@ -35,19 +35,11 @@ def tiny_owlv2(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """OWLv2 with 2-layer, 32-wide towers on 64 px inputs (4x4 patches). Its box head's last
     layer is zero, so every box is its patch's prior, which the test can compute."""
     folder = tmp_path_factory.mktemp("tiny-owlv2")
-    chars = _bytes_to_unicode()
-    tokens = ["<|startoftext|>", "<|endoftext|>"] + chars + [c + "</w>" for c in chars]
-    vocab = {t: i for i, t in enumerate(tokens)}
-    tokenizer = transformers.CLIPTokenizer(vocab=vocab, merges=[])
+    tokenizer = byte_level_tokenizer(transformers.CLIPTokenizer)
     torch.manual_seed(0)
     config = transformers.Owlv2Config(
         text_config={
-            "vocab_size": len(vocab),
-            "hidden_size": 32,
-            "intermediate_size": 64,
-            "num_hidden_layers": 2,
-            "num_attention_heads": 4,
-            "max_position_embeddings": 16,
+            **tiny_text_tower(tokenizer, 16),
             "bos_token_id": 0,
             "eos_token_id": 1,
             "pad_token_id": 1,

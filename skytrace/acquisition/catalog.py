@@ -455,45 +455,37 @@ class Catalog:
             )
             self._exec("UPDATE runs SET finished_at=? WHERE id=?", [time.time(), run_id])
 
-    def _lost_runs(self, lease_s: float) -> list[int]:
-        """Runs whose claims may be taken: finished, silent for ``lease_s``, or (on this
-        host) whose process is gone."""
+    def _claimable(self, lease_s: float) -> tuple[str, list[int]]:
+        """The WHERE clause (and its arguments) of clips a run may claim: cut, or held by a
+        run that finished, has been silent for ``lease_s``, or (on this host) is gone."""
         host, now, lost = socket.gethostname(), time.time(), []
         for r in self._exec("SELECT id, host, pid, heartbeat_at, finished_at FROM runs"):
             gone = r["host"] == host and r["pid"] != os.getpid() and not _alive(r["pid"])
             if r["finished_at"] is not None or now - r["heartbeat_at"] > lease_s or gone:
                 lost.append(int(r["id"]))
-        return lost
+        marks = ",".join("?" * len(lost)) or "NULL"
+        where = f"state='cut' OR (state='labelling' AND (run_id IS NULL OR run_id IN ({marks})))"
+        return where, lost
 
     def claim_clip(self, run_id: int, lease_s: float) -> ClipRow | None:
-        """Claim the next clip to label for ``run_id``: a cut clip, or one whose claim was
-        lost (see :meth:`_lost_runs`). None when nothing is left."""
+        """Claim the next clip to label for ``run_id`` (see :meth:`_claimable`); None when
+        nothing is left."""
         with self.transaction():
-            lost = self._lost_runs(lease_s)
-            marks = ",".join("?" * len(lost)) or "NULL"
-            row = self._exec(
-                "SELECT id FROM clips WHERE state='cut' OR (state='labelling' AND "
-                f"(run_id IS NULL OR run_id IN ({marks}))) ORDER BY id LIMIT 1",
-                lost,
-            ).fetchone()
-            if row is None:
+            where, args = self._claimable(lease_s)
+            row = self._exec(f"SELECT id FROM clips WHERE {where} ORDER BY id LIMIT 1", args)
+            found = row.fetchone()
+            if found is None:
                 return None
             self._exec(
                 "UPDATE clips SET state='labelling', run_id=?, claimed_at=?, "
                 "label_attempts=label_attempts+1 WHERE id=?",
-                [run_id, time.time(), row[0]],
+                [run_id, time.time(), found[0]],
             )
-            return self.clip(int(row[0]))
+            return self.clip(int(found[0]))
 
     def claimable_clips(self, lease_s: float) -> int:
-        lost = self._lost_runs(lease_s)
-        marks = ",".join("?" * len(lost)) or "NULL"
-        row = self._exec(
-            "SELECT COUNT(*) FROM clips WHERE state='cut' OR (state='labelling' AND "
-            f"(run_id IS NULL OR run_id IN ({marks})))",
-            lost,
-        ).fetchone()
-        return int(row[0])
+        where, args = self._claimable(lease_s)
+        return int(self._exec(f"SELECT COUNT(*) FROM clips WHERE {where}", args).fetchone()[0])
 
     def clip(self, clip_id: int) -> ClipRow:
         row = self._exec("SELECT * FROM clips WHERE id=?", [clip_id]).fetchone()

@@ -19,7 +19,6 @@ it lists only complete files.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from collections.abc import Iterable
@@ -31,7 +30,7 @@ import numpy as np
 
 from skytrace import __version__
 from skytrace.io.dataset import UNITS, table_metadata, trajectory_columns
-from skytrace.io.files import atomic_path, stale_temporaries, write_json
+from skytrace.io.files import atomic_path, file_sha256, stale_temporaries, write_json
 from skytrace.types import LabelResult, SkytraceError
 
 #: Version of the tables' layout and columns; readers refuse a newer one.
@@ -190,14 +189,6 @@ def _published(root: Path) -> Iterable[Path]:
         yield root / CARD
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def write_manifest(root: str | os.PathLike[str]) -> dict[str, Any]:
     """``manifest.json``: schema version and, per published file, bytes and sha256.
 
@@ -213,7 +204,7 @@ def write_manifest(root: str | os.PathLike[str]) -> dict[str, Any]:
         st = p.stat()
         prev = known.get(rel)
         same = prev and prev["bytes"] == st.st_size and prev.get("mtime_ns") == st.st_mtime_ns
-        sha = prev["sha256"] if same else _sha256(p)
+        sha = prev["sha256"] if same else file_sha256(p)
         files[rel] = {"bytes": st.st_size, "sha256": sha, "mtime_ns": st.st_mtime_ns}
     doc = {
         "schema_version": DATASET_SCHEMA_VERSION,
@@ -247,7 +238,7 @@ def verify_manifest(root: str | os.PathLike[str]) -> list[str]:
         p = base / rel
         if not p.exists():
             problems.append(f"{rel}: missing")
-        elif p.stat().st_size != entry["bytes"] or _sha256(p) != entry["sha256"]:
+        elif p.stat().st_size != entry["bytes"] or file_sha256(p) != entry["sha256"]:
             problems.append(f"{rel}: checksum differs")
     return problems
 

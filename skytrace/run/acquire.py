@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import hashlib
 import logging
 import shutil
 from collections.abc import Callable, Iterator, Sequence
@@ -39,6 +38,7 @@ from skytrace.acquisition.sources import (
     SourceError,
     download,
 )
+from skytrace.io.files import file_sha256
 from skytrace.io.video import probe
 from skytrace.models.chat import ChatConfig, ChatModel, OpenAIChat
 from skytrace.types import (
@@ -264,14 +264,6 @@ def process_pending(ctx: StepContext, progress: Progress | None) -> None:
         progress("done", len(todo), len(todo))
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def failure_reason(exc: Exception) -> str:
     """One line for the catalog: a user-facing error as it is, anything else with its type."""
     written_for_users = isinstance(exc, SkytraceError | FetchError)
@@ -308,7 +300,7 @@ def fetch_step(ctx: StepContext, video: VideoRow) -> None:
         too = f"duration {info.duration_s:.0f} s > limit {lim.max_duration_s:.0f} s"
     elif min(info.width, info.height) < lim.min_height_px:
         too = f"resolution {info.width}x{info.height} below {lim.min_height_px} px"
-    digest = _sha256(local)
+    digest = file_sha256(local)
     fields = {k: v for k, v in prov.items() if getattr(video, k, None) in (None, "")}
     with catalog.transaction():
         catalog.update_video(

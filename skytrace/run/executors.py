@@ -51,6 +51,19 @@ def _single_threaded_libraries() -> None:
         pass
 
 
+def _top_up(
+    running: dict[Any, T], source: Iterator[T], workers: int, submit: Callable[[T], Any]
+) -> bool:
+    """Submit tasks from ``source`` until ``workers`` are in flight or it is exhausted (it
+    is pulled only here, when a worker is free). False when nothing is left to wait for."""
+    while len(running) < workers:
+        task = next(source, None)
+        if task is None:
+            break
+        running[submit(task)] = task
+    return bool(running)
+
+
 class LocalExecutor:
     """Tasks one after another in this process (the default; easiest to debug)."""
 
@@ -99,16 +112,7 @@ class ProcessExecutor:
 
         running: dict[cf.Future[Any], T] = {}
         source = iter(tasks)
-        exhausted = False
-        while True:
-            while not exhausted and len(running) < self.workers:
-                task = next(source, None)
-                if task is None:
-                    exhausted = True
-                    break
-                running[self._pool.submit(fn, task)] = task
-            if not running:
-                return
+        while _top_up(running, source, self.workers, lambda t: self._pool.submit(fn, t)):
             done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
             broken = False
             for future in done:
@@ -171,16 +175,7 @@ class RayExecutor:
         remote = ray.remote(num_cpus=1, max_retries=0)(_in_ray_worker(fn))
         running: dict[Any, T] = {}
         source = iter(tasks)
-        exhausted = False
-        while True:
-            while not exhausted and len(running) < self.workers:
-                task = next(source, None)
-                if task is None:
-                    exhausted = True
-                    break
-                running[remote.remote(task)] = task
-            if not running:
-                return
+        while _top_up(running, source, self.workers, remote.remote):
             done, _ = ray.wait(list(running), num_returns=1)
             for ref in done:
                 task = running.pop(ref)

@@ -176,6 +176,7 @@ class SequenceRun:
     ranked: list[FusedBox]  # fusion with competing clusters weighed by the crops' p(drone)
     predictions: list[CropPrediction]  # the classifier on every ranked fused box
     drone_types: tuple[str, ...]  # the classifier's type order
+    experts: tuple[str, ...] = ()  # every expert that ran, boxes or not
 
 
 ExpertOptions = tuple[tuple[str, tuple[tuple[str, Any], ...]], ...]
@@ -297,6 +298,7 @@ def load_run(seq: BenchSequence, work: Path) -> SequenceRun:
         ranked,
         preds,
         tuple(str(t) for t in z["cls_types"]),
+        tuple(names),
     )
 
 

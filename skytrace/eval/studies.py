@@ -46,7 +46,10 @@ def _fmt(rows: dict[str, dict[str, Any]], title: str) -> str:
 
 
 def experts(runs: list[SequenceRun], out: Path) -> str:
-    names = sorted({e for r in runs for d in r.raw for e in d.expert}) or [
+    # Every expert that ran (the config's), also one that found nothing.
+    names = sorted(
+        {e for r in runs for e in r.experts} | {e for r in runs for d in r.raw for e in d.expert}
+    ) or [
         "motion",
         "sky-contrast",
         "tracker",

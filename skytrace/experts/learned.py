@@ -184,6 +184,7 @@ class Owlv2Expert(_TextPromptedDetector):
 
     def _inputs(self, processor: Any, images: list[np.ndarray]) -> dict[str, Any]:
         prompts = [list(self.config.prompts)] * len(images)
+        images = [self._square(processor, img) for img in images]
         # OWL pads every prompt to its text context (16 tokens), as it was trained.
         length = int(self._loaded[1].config.text_config.max_position_embeddings)
         out: dict[str, Any] = processor(
@@ -195,6 +196,21 @@ class Owlv2Expert(_TextPromptedDetector):
             max_length=length,
         )
         return out
+
+    @staticmethod
+    def _square(processor: Any, image: np.ndarray) -> np.ndarray:
+        """The frame padded bottom/right to a square with OWLv2's grey (0.5) and shrunk to
+        the model's input side with area averaging, as the processor would, but in OpenCV:
+        the processor does it in float at full size (360 ms a 720p frame on a CPU core)."""
+        import cv2
+
+        size = processor.image_processor.size
+        side_in = int(size.get("height", size.get("shortest_edge", 960)))
+        h, w = image.shape[:2]
+        side = max(h, w)
+        square = np.full((side, side, 3), 128, np.uint8)
+        square[:h, :w] = image
+        return cv2.resize(square, (side_in, side_in), interpolation=cv2.INTER_AREA)
 
     def _decode(
         self, outputs: Any, inputs: dict[str, Any], images: list[np.ndarray]

@@ -84,14 +84,12 @@ def load(path: str | os.PathLike[str]) -> FileConfig:
     intrinsics = label_data.pop("intrinsics", None)
     classify = dict(_table(label_data.get("classify", {}), "label.classify"))
     if "options" in classify:
-        options = _table(classify.pop("options"), "label.classify.options")
-        classify["classifier_options"] = tuple(sorted(options.items()))
+        classify["classifier_options"] = _pairs(classify.pop("options"), "label.classify.options")
         label_data["classify"] = classify
     experts = _table(data.get("experts", {}), "experts")
     if experts:
         label_data["expert_options"] = tuple(
-            (name, tuple(sorted(_table(opts, f"experts.{name}").items())))
-            for name, opts in sorted(experts.items())
+            (name, _pairs(opts, f"experts.{name}")) for name, opts in sorted(experts.items())
         )
     label = build(LabelConfig, label_data, "label") if "label" in data or experts else None
     if label is not None:
@@ -108,20 +106,18 @@ def load(path: str | os.PathLike[str]) -> FileConfig:
                     "their own sections; download limits go in [acquire.limits])"
                 )
         if "scorer_options" in raw:
-            options = _table(raw["scorer_options"], "acquire.scorer_options")
-            raw["scorer_options"] = tuple(sorted(options.items()))
+            raw["scorer_options"] = _pairs(raw["scorer_options"], "acquire.scorer_options")
         if limits is not None:
-            raw["policy"] = {
-                "limits": limits
-            }  # built with the rest, errors named acquire.policy.limits
+            # Built with the rest, so its errors are named acquire.policy.limits.
+            raw["policy"] = {"limits": limits}
         acquire = build(AcquireConfig, raw, "acquire")
     run: dict[str, Any] = {}
     if "run" in data:
         raw = _table(data["run"], "run")
         if "label" in raw:
             raise SkytraceError(f"{file}: run.label: the labelling settings go in [label]")
-        run = {f.name: getattr(build(RunConfig, raw, "run"), f.name) for f in _fields(RunConfig)}
-        run = {k: v for k, v in run.items() if k in raw}
+        built = build(RunConfig, raw, "run")
+        run = {key: getattr(built, key) for key in raw}  # what the file set, checked and converted
     return FileConfig(str(file), label, chat, acquire, run, intrinsics)
 
 
@@ -164,6 +160,11 @@ def _hints(cls: type) -> dict[str, Any]:
 
 def _fields(cls: type) -> tuple[dataclasses.Field[Any], ...]:
     return dataclasses.fields(cls)
+
+
+def _pairs(value: object, where: str) -> tuple[tuple[str, Any], ...]:
+    """A table of keyword options as the configs hold them: sorted (key, value) pairs."""
+    return tuple(sorted(_table(value, where).items()))
 
 
 def _table(value: object, where: str) -> dict[str, Any]:

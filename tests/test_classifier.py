@@ -362,6 +362,15 @@ class _Always:
         return cat, kind
 
 
+def _register_classifiers(monkeypatch, **factories: str) -> None:
+    """Built-in classifier names for this test: name -> a factory of this module."""
+    from skytrace import registry
+
+    builtin = dict(registry._BUILTIN["classifiers"])
+    builtin.update({name: f"test_classifier:{f}" for name, f in factories.items()})
+    monkeypatch.setitem(registry._BUILTIN, "classifiers", builtin)
+
+
 def always_bird() -> _Always:
     return _Always("bird")
 
@@ -374,14 +383,11 @@ def always_m300() -> _Always:
 def test_label_drops_a_track_voted_bird_and_takes_the_voted_type(tmp_path, monkeypatch):
     from conftest import render_small
 
-    from skytrace import registry
     from skytrace.io.dataset import write_outputs
     from skytrace.run.label import LabelConfig, label_video
 
     clip = render_small(tmp_path / "clip.mp4", duration_s=4.0)
-    builtin = dict(registry._BUILTIN["classifiers"])
-    builtin.update(bird="test_classifier:always_bird", m300="test_classifier:always_m300")
-    monkeypatch.setitem(registry._BUILTIN, "classifiers", builtin)
+    _register_classifiers(monkeypatch, bird="always_bird", m300="always_m300")
 
     bird = label_video(clip, LabelConfig(classify=ClassifyConfig(classifier="bird")))
     assert bird.label.category == "bird" and "voted bird" in (bird.label.dropped or "")
@@ -467,14 +473,11 @@ def sizing_implausible() -> _Sizing:
 def test_label_takes_the_models_size_for_an_unknown_type(tmp_path, monkeypatch):
     from conftest import render_small
 
-    from skytrace import registry
     from skytrace.labelling import drones
     from skytrace.run.label import LabelConfig, label_video
 
     clip = render_small(tmp_path / "clip.mp4", duration_s=3.0)
-    builtin = dict(registry._BUILTIN["classifiers"])
-    builtin.update(ok="test_classifier:sizing_ok", bad="test_classifier:sizing_implausible")
-    monkeypatch.setitem(registry._BUILTIN, "classifiers", builtin)
+    _register_classifiers(monkeypatch, ok="sizing_ok", bad="sizing_implausible")
 
     sized = label_video(clip, LabelConfig(classify=ClassifyConfig(classifier="ok")))
     plain = label_video(clip, LabelConfig(classify=ClassifyConfig(classifier="bad")))

@@ -487,6 +487,12 @@ class Catalog:
         where, args = self._claimable(lease_s)
         return int(self._exec(f"SELECT COUNT(*) FROM clips WHERE {where}", args).fetchone()[0])
 
+    def claimable_seconds(self, lease_s: float) -> float:
+        """Seconds of source video in the clips :meth:`claimable_clips` counts."""
+        where, args = self._claimable(lease_s)
+        sql = f"SELECT COALESCE(SUM(end_s - start_s), 0) FROM clips WHERE {where}"
+        return float(self._exec(sql, args).fetchone()[0])
+
     def clip(self, clip_id: int) -> ClipRow:
         row = self._exec("SELECT * FROM clips WHERE id=?", [clip_id]).fetchone()
         if row is None:

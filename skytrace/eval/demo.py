@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from skytrace.eval.metrics import trajectory_errors
-from skytrace.eval.synth import GroundTruth, SceneConfig, load_truth, render
+from skytrace.eval.synth import SceneConfig, load_truth, render
+from skytrace.eval.synth.truth import truth_for_clip
 from skytrace.refine.config import RefineConfig
 from skytrace.run.label import LabelConfig, label_video
 from skytrace.types import LabelResult
@@ -75,15 +76,6 @@ def evaluate(
             "box_rate": float(result.track2d.measured.mean()),
         }
     return rows, results
-
-
-def truth_for_clip(truth: GroundTruth, start_s: float, frames: int) -> np.ndarray:
-    """Camera-frame truth (frames, 3) of a clip cut from ``start_s`` of the rendered video."""
-    first = int(np.searchsorted(truth.t_s, start_s - 1e-6))
-    out = np.full((frames, 3), np.nan)
-    part = truth.position_cam_m[first : first + frames]
-    out[: len(part)] = part
-    return out
 
 
 def _render(args: tuple[Path, SceneConfig]) -> None:

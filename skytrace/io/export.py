@@ -22,6 +22,7 @@ import hashlib
 import io
 import json
 import os
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -76,10 +77,14 @@ def check_format(fmt: str) -> str:
     return fmt
 
 
+def _video_hash(source_key: str) -> float:
+    """A source video's place in [0, 1), from a hash of its key alone."""
+    return int.from_bytes(hashlib.sha256(source_key.encode()).digest()[:8], "big") / 2.0**64
+
+
 def split_of(source_key: str, val_fraction: float) -> str:
     """``train`` or ``val`` for a source video, from a hash of its key alone."""
-    h = int.from_bytes(hashlib.sha256(source_key.encode()).digest()[:8], "big") / 2.0**64
-    return "val" if h < val_fraction else "train"
+    return "val" if _video_hash(source_key) < val_fraction else "train"
 
 
 def export_dataset(
@@ -98,13 +103,9 @@ def export_dataset(
     clips = read_clips(base).to_pylist()
     if not clips:
         raise SkytraceError(f"{base}: no labelled clip to export; run 'skytrace run {base}'")
-    skipped: dict[str, int] = {}
-    kept = []
-    for c in clips:
-        if cfg.categories is not None and c["category"] not in cfg.categories:
-            skipped[f"category {c['category']}"] = skipped.get(f"category {c['category']}", 0) + 1
-        else:
-            kept.append(c)
+    wanted = lambda c: cfg.categories is None or c["category"] in cfg.categories  # noqa: E731
+    kept = [c for c in clips if wanted(c)]
+    skipped = dict(Counter(f"category {c['category']}" for c in clips if not wanted(c)))
     if not kept:
         found = sorted({c["category"] for c in clips})
         raise SkytraceError(
@@ -135,7 +136,7 @@ def _assign_splits(clips: Sequence[dict[str, Any]], val_fraction: float) -> dict
     side = {k: split_of(k, val_fraction) for k in keys}
     if val_fraction > 0 and len(keys) >= 2 and "val" not in side.values():
         # Too few videos for the hash to pick one: the lowest hash goes to val.
-        side[min(keys, key=lambda k: hashlib.sha256(k.encode()).digest())] = "val"
+        side[min(keys, key=_video_hash)] = "val"
     return {c["clip_id"]: side[c["source_key"]] for c in clips}
 
 

@@ -60,28 +60,22 @@ def frames_table(result: LabelResult, clip_id: int) -> Any:
     """One row per frame: the trajectory columns, the 6x6 covariance and each expert's boxes."""
     import pyarrow as pa
 
+    from skytrace.io.files import arrow_table
+
     cols = trajectory_columns(result)
     n = result.frames
-    table = {"clip_id": np.full(n, clip_id, np.int64), **cols}
-    arrays = {k: _column(v) for k, v in table.items()}
-    cov = np.asarray(result.track3d.covariance, np.float64).reshape(n, 36)
-    arrays["covariance"] = pa.FixedSizeListArray.from_arrays(_column(cov.reshape(-1)), 36)
-    arrays["expert_boxes"] = _expert_boxes(result, np.asarray(cols["frame"]))
-    fields = [
-        pa.field(k, a.type, metadata={"unit": FRAME_UNITS[k]} if k in FRAME_UNITS else None)
-        for k, a in arrays.items()
-    ]
-    meta = {"skytrace": json.dumps(table_metadata(result) | {"clip_id": clip_id})}
-    return pa.Table.from_arrays(list(arrays.values()), schema=pa.schema(fields, metadata=meta))
-
-
-def _column(values: np.ndarray) -> Any:
-    import pyarrow as pa
-
-    arr = np.asarray(values)
-    if arr.dtype.kind == "f":
-        return pa.array(arr, mask=~np.isfinite(arr))  # empty, not NaN, where there is no value
-    return pa.array(arr)
+    table = arrow_table(
+        {"clip_id": np.full(n, clip_id, np.int64), **cols},
+        units=FRAME_UNITS,
+        metadata=table_metadata(result) | {"clip_id": clip_id},
+    )
+    cov = np.asarray(result.track3d.covariance, np.float64).reshape(-1)
+    covariance = pa.FixedSizeListArray.from_arrays(pa.array(cov, mask=np.isnan(cov)), 36)
+    table = table.append_column(
+        pa.field("covariance", covariance.type, metadata={"unit": FRAME_UNITS["covariance"]}),
+        covariance,
+    )
+    return table.append_column("expert_boxes", _expert_boxes(result, np.asarray(cols["frame"])))
 
 
 def _expert_boxes(result: LabelResult, frame: np.ndarray) -> Any:
@@ -277,11 +271,7 @@ def open_dataset(
     ``pyarrow.dataset.dataset(path / "tables" / "frames")`` lazily or read a clip at a
     time with :func:`clip_frames`.
     """
-    root = Path(path)
-    if not (root / "tables").is_dir():
-        raise SkytraceError(
-            f"{root}: no tables here; label the dataset first with 'skytrace run {root}'"
-        )
+    root = _tables_root(path)
     manifest = _read_manifest(root)
     if manifest and manifest.get("schema_version", 0) > DATASET_SCHEMA_VERSION:
         raise SkytraceError(
@@ -303,12 +293,17 @@ def open_dataset(
 
 def read_clips(root: str | os.PathLike[str]) -> Any:
     """The ``clips`` table alone (small: a row per clip), in clip id order."""
-    base = Path(root)
-    if not (base / "tables").is_dir():
+    return _read_table(_tables_root(root), "clips")
+
+
+def _tables_root(path: str | os.PathLike[str]) -> Path:
+    """``path`` as a dataset folder that has tables (else the one-line error that says how)."""
+    root = Path(path)
+    if not (root / "tables").is_dir():
         raise SkytraceError(
-            f"{base}: no tables here; label the dataset first with 'skytrace run {base}'"
+            f"{root}: no tables here; label the dataset first with 'skytrace run {root}'"
         )
-    return _read_table(base, "clips")
+    return root
 
 
 def _read_table(root: Path, name: str) -> Any:

@@ -83,7 +83,6 @@ def detect_and_fuse(
     workers = len(experts) if threads is None else max(1, threads)
     pool = ThreadPoolExecutor(workers, "skytrace-expert") if workers > 1 else None
     step = (lambda: list(pool.map(next, streams))) if pool else (lambda: [next(s) for s in streams])
-    ahead: dict[int, list[Detections]] = {}
 
     def in_order() -> Iterator[tuple[Frame, list[Detections]]]:
         """Each frame with every expert's detections, in the experts' order."""
@@ -97,8 +96,7 @@ def detect_and_fuse(
             block = list(itertools.islice(it, chunk))
             if not block:
                 return
-            for i in batched:
-                ahead[i] = list(experts[i].detect_batch(block))  # type: ignore[attr-defined]
+            ahead = {i: list(experts[i].detect_batch(block)) for i in batched}  # type: ignore[attr-defined]
             for j, frame in enumerate(block):
                 slot.frame = frame
                 mine = iter(step())

@@ -136,8 +136,9 @@ def _clip_job(job: tuple[Path, Path, dict[str, Any], ReportConfig]) -> str | Non
         decision = cat.decision(clip["video_id"])
         scores = cat.scores(clip["video_id"])
     frames = clip_frames(base, clip["clip_id"])
-    media = _clip_media(base, dest, clip, frames, video, cfg)
-    page = clip_page(clip, frames, video, decision, scores, media)
+    truth = _truth(clip, video, np.asarray(frames["time_s"].to_numpy(zero_copy_only=False), float))
+    media = _clip_media(base, dest, clip, frames, truth, cfg)
+    page = clip_page(clip, frames, truth, decision, scores, media)
     _write(dest / "clips" / f"{clip['clip_id']}.html", page)
     return media.get("thumb")
 
@@ -271,7 +272,7 @@ def _card(c: dict[str, Any]) -> str:
 
 
 def _clip_media(
-    root: Path, dest: Path, clip: dict[str, Any], frames: Any, video: Any, cfg: ReportConfig
+    root: Path, dest: Path, clip: dict[str, Any], frames: Any, truth: Any, cfg: ReportConfig
 ) -> dict[str, str]:
     """Thumbnail, overlay and plots of one clip, relative to the clip page's folder."""
     from skytrace.report.overlay import from_dataset, write_overlay
@@ -293,7 +294,7 @@ def _clip_media(
     if cfg.plots:
         from skytrace.report import plots
 
-        series = _series(clip, frames, video)
+        series = _series(clip, frames, truth)
         plots.trajectory_figures(series, media / f"{cid}", _clip_name(clip), formats=("png", "svg"))
         for kind in ("axes", "views", "3d"):
             out[kind] = f"../media/{cid}_{kind}.png"
@@ -341,7 +342,7 @@ def _write_bytes(path: Path, data: bytes) -> None:
         tmp.write_bytes(data)
 
 
-def _series(clip: dict[str, Any], frames: Any, video: Any) -> list[Any]:
+def _series(clip: dict[str, Any], frames: Any, truth: Any) -> list[Any]:
     """Raw cue, the refined track and, for a rendered source with a truth sidecar, truth."""
     from skytrace.report import plots
 
@@ -353,15 +354,13 @@ def _series(clip: dict[str, Any], frames: Any, video: Any) -> list[Any]:
     method = str(params.get("refine", {}).get("method", "refined")).upper()
     k = {n: float(clip[n]) for n in ("fx", "fy", "cx", "cy")}
     out = [plots.raw_cue_series(cols, k), plots.table_series(method, cols)]
-    truth = _truth(clip, video, cols["time_s"])
-    if truth is not None:
-        out.insert(0, truth)
-    return out
+    return out if truth is None else [truth, *out]
 
 
 def _truth(clip: dict[str, Any], video: Any, t_s: np.ndarray) -> Any:
-    """The renderer's truth of the source video over this clip's span, if it has one."""
-    from skytrace.eval.synth.truth import load_truth, sidecar, truth_path
+    """The renderer's truth of the source video over this clip's span (a plot Series), if
+    the source has a truth sidecar."""
+    from skytrace.eval.synth.truth import load_truth, sidecar, truth_for_clip, truth_path
     from skytrace.report.plots import Series
 
     if not video.path or not sidecar(truth_path(Path(video.path)), ".csv").exists():
@@ -370,27 +369,23 @@ def _truth(clip: dict[str, Any], video: Any, t_s: np.ndarray) -> Any:
         truth = load_truth(Path(video.path))
     except Exception:  # no sidecar, or not ours: no truth line
         return None
-    start = float(clip["start_s"])
-    first = int(np.searchsorted(truth.t_s, start - 1e-6))
-    part = truth.position_cam_m[first : first + len(t_s)]
-    return Series("truth", t_s[: len(part)], part)
+    return Series("truth", t_s, truth_for_clip(truth, float(clip["start_s"]), len(t_s)))
 
 
 def clip_page(
     clip: dict[str, Any],
     frames: Any,
-    video: Any,
+    truth_series: Any,
     decision: Any,
     scores: Iterable[Any],
     media: dict[str, str],
 ) -> str:
     cid = clip["clip_id"]
-    t = _truth(clip, video, np.asarray(frames["time_s"].to_numpy(zero_copy_only=False), float))
     truth = (
         None
-        if t is None
+        if truth_series is None
         else {
-            a: [round(float(v), 4) if np.isfinite(v) else None for v in t.xyz_m[:, j]]
+            a: [round(float(v), 4) if np.isfinite(v) else None for v in truth_series.xyz_m[:, j]]
             for j, a in enumerate("XYZ")
         }
     )

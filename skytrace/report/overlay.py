@@ -152,14 +152,8 @@ def write_overlay(
     painter = _Painter(data, scale, height)
     with VideoWriter(out, width, height, info.fps or 30.0, preset="veryfast", crf=26) as writer:
         for n, frame in enumerate(iter_frames(video, "rgb24"), start=1):
-            image = frame.image
-            if scale != 1.0:
-                import cv2
-
-                image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
-            else:
-                image = np.ascontiguousarray(image)
-            if image.shape[:2] != (height, width):  # rotated video: draw on what it shows
+            image = np.ascontiguousarray(frame.image)
+            if image.shape[:2] != (height, width):  # scaled down, or odd sides made even
                 import cv2
 
                 image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)

@@ -171,9 +171,9 @@ def run_corpus(
     total = catalog.claimable_clips(cfg.lease_s)
     if cfg.max_clips is not None:
         total = min(total, cfg.max_clips)
-    todo_s = _seconds_left(catalog, cfg.lease_s)
+    todo_s = catalog.claimable_seconds(cfg.lease_s)
     done_s = 0.0
-    labelled = failed = frames = 0
+    labelled = frames = 0
     failures: list[tuple[int, str, str]] = []
     claimed: dict[int, ClipRow] = {}
 
@@ -185,26 +185,24 @@ def run_corpus(
             claimed[clip.id] = clip
             yield ClipTask(clip.id, str(clip_file(base, clip)), cfg.label, served)
 
+    def fail(clip: ClipRow, name: str, exc: BaseException) -> None:
+        reason = failure_reason(exc) if isinstance(exc, Exception) else repr(exc)
+        log.warning("%s: %s", name, reason)
+        catalog.finish_clip(clip.id, run_id, label_dir=None, frames=0, reason=reason)
+        failures.append((clip.id, name, reason))
+
     try:
         for task, outcome in executor.map_unordered(label_task, tasks()):
             clip = claimed.pop(task.clip_id)
             done_s += clip.end_s - clip.start_s
+            name = Path(task.path).name
             if isinstance(outcome, BaseException):
-                reason = (
-                    failure_reason(outcome) if isinstance(outcome, Exception) else repr(outcome)
-                )
-                log.warning("%s: %s", Path(task.path).name, reason)
-                catalog.finish_clip(clip.id, run_id, label_dir=None, frames=0, reason=reason)
-                failures.append((clip.id, Path(task.path).name, reason))
-                failed += 1
+                fail(clip, name, outcome)
             else:
                 try:
                     out = write_clip(base, catalog, clip, outcome)
                 except Exception as exc:  # a full disk, a bad path: this clip's, not the run's
-                    reason = failure_reason(exc)
-                    catalog.finish_clip(clip.id, run_id, label_dir=None, frames=0, reason=reason)
-                    failures.append((clip.id, Path(task.path).name, reason))
-                    failed += 1
+                    fail(clip, name, exc)
                 else:
                     if catalog.finish_clip(
                         clip.id, run_id, label_dir=str(out), frames=outcome.frames, reason=None
@@ -216,9 +214,9 @@ def run_corpus(
                 rate = done_s / wall if wall > 0 else 0.0
                 progress(
                     RunProgress(
-                        labelled + failed,
+                        labelled + len(failures),
                         total,
-                        failed,
+                        len(failures),
                         frames,
                         frames / wall if wall > 0 else 0.0,
                         (todo_s - done_s) / rate if rate > 0 else None,
@@ -240,7 +238,7 @@ def run_corpus(
         executor.name,
         executor.workers,
         labelled,
-        failed,
+        len(failures),
         frames,
         done_s,
         wall,
@@ -260,12 +258,6 @@ def _heartbeat(path: Path, run_id: int, every_s: float, stop: threading.Event) -
                 log.debug("heartbeat: %s", exc)
 
 
-def _seconds_left(catalog: Catalog, lease_s: float) -> float:
-    return float(
-        sum(c.end_s - c.start_s for c in catalog.clips() if c.state in ("cut", "labelling"))
-    )
-
-
 def clip_file(root: Path, clip: ClipRow) -> Path:
     """The clip's video: under ``root/clips`` (the dataset may have moved), else as recorded."""
     if clip.path is None:
@@ -281,12 +273,12 @@ def write_clip(root: Path, catalog: Catalog, clip: ClipRow, result: LabelResult)
 
     out = root / "labels" / Path(clip.path or f"clip{clip.id}").stem
     write_outputs(result, result.parameters, out)
-    row = clip_record(root, catalog, clip, result)
+    row = clip_record(catalog, clip, result)
     tables.write_parts(root, clip.id, tables.clips_table(row), tables.frames_table(result, clip.id))
     return out
 
 
-def clip_record(root: Path, catalog: Catalog, clip: ClipRow, result: LabelResult) -> dict[str, Any]:
+def clip_record(catalog: Catalog, clip: ClipRow, result: LabelResult) -> dict[str, Any]:
     """The ``clips`` table's row: provenance, segment, label, prior, intrinsics, scores."""
     from skytrace.io.dataset import label_document
 
@@ -362,6 +354,7 @@ def finish_dataset(root: Path, catalog: Catalog) -> None:
 
 def write_card(root: Path, catalog: Catalog) -> None:
     """``README.md`` of the dataset: what it holds, how it was made, its sources' licences."""
+    from skytrace.io.dataset import FRAME_CONVENTION
     from skytrace.io.files import atomic_path
     from skytrace.io.tables import FRAME_UNITS
 
@@ -390,8 +383,7 @@ def write_card(root: Path, catalog: Catalog) -> None:
         "`label.json`.",
         "- `manifest.json`: schema version, and the size and sha256 of every file.",
         "",
-        "Frames: " + "camera frame, metres, x right, y down, z forward; image pixels, origin "
-        "at the top-left corner.",
+        f"Frames: {FRAME_CONVENTION}.",
         "",
         "| column | unit |",
         "| --- | --- |",

@@ -22,6 +22,7 @@ from skytrace.types import SkytraceError
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
+_WORKER_DIED = "a worker process died while labelling this clip"
 Outcome = Any  # the task's result, or the BaseException it raised
 
 
@@ -123,12 +124,12 @@ class ProcessExecutor:
                     # flight is lost with it. They fail with this reason; the run goes on
                     # in a fresh pool.
                     broken = True
-                    exc = SkytraceError("a worker process died while labelling this clip")
+                    exc = SkytraceError(_WORKER_DIED)
                 yield task, exc if exc is not None else future.result()
             if broken:
                 for future, task in list(running.items()):
                     running.pop(future)
-                    yield task, SkytraceError("a worker process died while labelling this clip")
+                    yield task, SkytraceError(_WORKER_DIED)
                 self._pool.shutdown(cancel_futures=True)
                 self._pool = self._new_pool()
 

@@ -138,3 +138,12 @@ def load_truth(video: str | Path) -> GroundTruth:
         if "camera_yaw_deg" in col
         else None,
     )
+
+
+def truth_for_clip(truth: GroundTruth, start_s: float, frames: int) -> np.ndarray:
+    """Camera-frame truth (frames, 3) of a clip cut from ``start_s`` of the rendered video."""
+    first = int(np.searchsorted(truth.t_s, start_s - 1e-6))
+    out = np.full((frames, 3), np.nan)
+    part = truth.position_cam_m[first : first + frames]
+    out[: len(part)] = part
+    return out

@@ -4,7 +4,15 @@ An expert turns the frames of one clip into per-frame ``Detections``; it may
 keep state across frames (a background model, a tracker). Experts run in
 lock-step: frame t of every expert is produced before frame t+1 of any, and
 ``consensus.latest()`` then holds the fused box of the frames before t, which
-lets a tracker re-initialise from what the other experts agree on.
+lets a tracker re-initialise from what the other experts agree on (and
+:func:`previous_detections`, every expert's boxes of that frame, lets it start
+from one expert that keeps seeing the same object).
+
+Labelling is offline, so an expert may also look ahead: one that sets
+``lookahead_frames`` gets the first that many frames of the clip from
+:func:`head_frames` before its first detection (the motion expert builds the
+background of a clip's first frames from later ones). The driver decodes them
+once and holds no more than that many.
 """
 
 from __future__ import annotations
@@ -28,6 +36,19 @@ class ConsensusFeed(Protocol):
 class NoConsensus:
     def latest(self) -> FusedBox | None:
         return None
+
+
+def previous_detections(consensus: ConsensusFeed) -> Detections | None:
+    """Every expert's boxes of the last frame fused (before fusion), where the feed keeps them."""
+    previous = getattr(consensus, "previous", None)
+    return previous() if callable(previous) else None
+
+
+def head_frames(consensus: ConsensusFeed) -> Sequence[Frame]:
+    """The first frames of the clip, decoded before the lock-step began, for experts with
+    ``lookahead_frames``; empty where the feed offers none (a single-frame caller)."""
+    head = getattr(consensus, "head", None)
+    return head() if callable(head) else ()
 
 
 class Expert(Protocol):

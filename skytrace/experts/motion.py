@@ -9,6 +9,11 @@ pixel counts as changed when it differs from the background by more than
 background's own texture could explain (|∇B|·shift): drifting clouds and
 swaying leaves move a pixel or two over the window and are suppressed. A
 hovering drone is not seen by this expert; the other two cover it.
+
+Labelling is offline, so the first frames of a clip, which have no past,
+take their background from the future: frames t+5, t+10, t+15 (the clip's
+head, see :func:`skytrace.experts.base.head_frames`). No frame is lost to the
+history.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ from skytrace.experts.base import (
     as_gray,
     blobs_from_mask,
     grow_boxes,
+    head_frames,
     logistic,
     merge_overlapping,
     robust_sigma,
@@ -43,6 +49,7 @@ class MotionConfig:
     min_area_px: int = 3
     max_area_frac: float = 0.01
     max_blobs: int = 6
+    look_ahead: bool = True  # the first frames take their background from later ones
     confidence_mid_snr: float = 8.0  # SNR at which confidence is 0.5
     confidence_scale_snr: float = 2.0
 
@@ -65,17 +72,28 @@ class MotionExpert:
     config: MotionConfig = field(default_factory=MotionConfig)
     name: str = "motion"
 
+    @property
+    def lookahead_frames(self) -> int:
+        """Frames of the clip's head it needs: t + lag for every t that has no past yet."""
+        return 2 * max(self.config.lags_frames) if self.config.look_ahead else 0
+
     def detect(self, frames: Iterable[Frame], consensus: ConsensusFeed) -> Iterator[Detections]:
         cfg = self.config
-        history: deque[np.ndarray] = deque(maxlen=max(cfg.lags_frames) + 1)
+        lags = cfg.lags_frames
+        history: deque[np.ndarray] = deque(maxlen=max(lags) + 1)
+        head = [as_gray(f.image) for f in head_frames(consensus)] if cfg.look_ahead else []
         kernel = np.ones((3, 3), np.uint8)
-        for frame in frames:
+        for t, frame in enumerate(frames):
             gray = as_gray(frame.image)
             history.append(gray)
-            if len(history) <= max(cfg.lags_frames):
+            if len(history) > max(lags):
+                head = []  # the past suffices from here on
+                background = median3(*(history[-1 - lag] for lag in lags))
+            elif t + max(lags) < len(head):
+                background = median3(*(head[t + lag] for lag in lags))
+            else:
                 yield Detections.empty(frame.index, frame.t_s)
                 continue
-            background = median3(*(history[-1 - lag] for lag in cfg.lags_frames))
             diff = cv2.absdiff(gray, background)
             sigma = robust_sigma(diff)
             gx = cv2.Sobel(background, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)

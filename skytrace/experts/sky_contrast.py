@@ -43,6 +43,7 @@ class SkyContrastConfig:
     min_area_px: int = 3
     max_area_frac: float = 0.03
     max_blobs: int = 6
+    rank_all: bool = True  # rank every blob by clutter-weighted confidence before the cut
     clutter_window: float = 3.0  # neighbourhood, in box sizes, checked for texture
     confidence_mid_snr: float = 7.0
     confidence_scale_snr: float = 2.0
@@ -86,16 +87,26 @@ class SkyContrastExpert:
             )
             > 0
         )
+        pool = 4 * cfg.max_blobs
         boxes, score, area = blobs_from_mask(
             seeds,
             diff,
             score_divisor=sigma,
             min_area_px=cfg.min_area_px,
             max_area_frac=cfg.max_area_frac,
-            max_blobs=4 * cfg.max_blobs,
+            max_blobs=len(seeds.reshape(-1)) if cfg.rank_all else pool,
         )
         if len(boxes) == 0:
             return boxes, score
+        if cfg.rank_all and len(boxes) > pool:
+            # Textured ground or broken cloud can hold hundreds of strong blobs; ranked by
+            # strength alone they fill the pool and a clean target in open sky is cut. Rank
+            # every blob by its confidence in its surroundings first (cheap: integral image).
+            first = logistic(score, cfg.confidence_mid_snr, cfg.confidence_scale_snr) * (
+                1.0 - self._clutter(seeds, boxes, area)
+            )
+            keep = np.sort(np.argsort(-first, kind="stable")[:pool])
+            boxes, score, area = boxes[keep], score[keep], area[keep]
         boxes = grow_boxes(
             boxes, diff, thresh * cfg.k_sigma_extent / cfg.k_sigma, relative=cfg.extent_relative
         )

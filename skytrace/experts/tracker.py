@@ -8,6 +8,14 @@ and re-initialises whenever a newer consensus disagrees with it or has not
 been taken for ``reinit_every_frames``. The peak normalised
 cross-correlation is the confidence.
 
+Where there is no consensus, one expert that reports the same object
+``seed_frames`` frames running (each box overlapping the one before), moving
+at least ``seed_travel`` of its size along the way, starts the track too
+(a cloud or a mast one expert keeps reporting stays where it is): a drone in front of trees moves, so ``motion`` sees it, but
+``sky-contrast`` cannot, and without this it would never get a box. The
+tracker then checks the object's appearance frame to frame, an independent
+cue, and fusion still needs the two to agree.
+
 OpenCV 5.1's KCF tracker raises on its second ``update`` call and CSRT costs
 about 20 ms a frame on 2 cores, so neither is used; plain NCC is exact,
 fast and gives a score KCF does not.
@@ -15,15 +23,16 @@ fast and gives a score KCF does not.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
-from skytrace.experts.base import ConsensusFeed, as_gray
-from skytrace.geometry.boxes import iou_matrix
-from skytrace.types import Detections, Frame
+from skytrace.experts.base import ConsensusFeed, as_gray, previous_detections
+from skytrace.geometry.boxes import centers, iou_matrix, longest_side
+from skytrace.types import Detections, Frame, FusedBox
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -35,6 +44,10 @@ class TrackerConfig:
     min_ncc: float = 0.5  # below this the track is dropped
     search_factor: float = 1.5  # search window half-size, in template sizes, plus a margin
     search_margin_px: int = 16
+    seed_frames: int = 8  # one expert's box this many frames running starts a track (0: never)
+    seed_iou: float = 0.3  # ... each overlapping its predecessor at least this much
+    seed_min_confidence: float = 0.5
+    seed_travel: float = 0.5  # ... and it moved this many of its sizes along the way (not cloud)
 
 
 def _padded(box: np.ndarray, min_size: float, shape: tuple[int, int]) -> tuple[int, int, int, int]:
@@ -51,6 +64,64 @@ def _patch(gray: np.ndarray, rect: tuple[int, int, int, int]) -> np.ndarray:
     return gray[y : y + h, x : x + w]
 
 
+class _Persistent:
+    """Chains of one expert's boxes over consecutive frames: each box linked to the box of
+    the same expert it overlaps most in the frame before, for the last ``seed_frames``."""
+
+    def __init__(self, config: TrackerConfig, own_name: str) -> None:
+        self.config = config
+        self.own_name = own_name
+        self.boxes = np.zeros((0, 4))
+        self.runs = np.zeros(0, np.int64)
+        self.experts = np.zeros(0, object)
+        self.frame = -(10**9)
+        # Per recent frame: box centres (n, 2) and each box's predecessor index (-1: none).
+        self.history: deque[tuple[np.ndarray, np.ndarray]] = deque(
+            maxlen=max(config.seed_frames, 1)
+        )
+
+    def add(self, dets: Detections | None) -> None:
+        """Extend the chains with one frame's raw boxes (the tracker's own are not evidence)."""
+        cfg = self.config
+        if dets is None or dets.frame_index == self.frame:
+            return
+        take = (dets.expert != self.own_name) & (dets.confidence >= cfg.seed_min_confidence)
+        boxes, experts = dets.xyxy_px[take].astype(np.float64), dets.expert[take]
+        runs = np.ones(len(boxes), np.int64)
+        back = np.full(len(boxes), -1)
+        if len(boxes) and len(self.boxes) and dets.frame_index == self.frame + 1:
+            overlap = iou_matrix(boxes, self.boxes)
+            overlap[experts[:, None] != self.experts[None, :]] = 0.0
+            best = overlap.argmax(axis=1)
+            linked = overlap[np.arange(len(boxes)), best] >= cfg.seed_iou
+            runs[linked] = self.runs[best[linked]] + 1
+            back[linked] = best[linked]
+        else:
+            self.history.clear()
+        self.history.append((centers(boxes), back))
+        self.boxes, self.runs, self.experts, self.frame = boxes, runs, experts, dets.frame_index
+
+    def seed(self, frame_index: int) -> FusedBox | None:
+        """The longest chain ending at ``frame_index`` that is ``seed_frames`` long and moved
+        ``seed_travel`` of its size over those frames (a drifting cloud, seen for a minute,
+        moves far in all but moves little in any 8 frames)."""
+        cfg = self.config
+        n = cfg.seed_frames
+        if n <= 0 or self.frame != frame_index or not len(self.runs) or self.runs.max() < n:
+            return None
+        long = np.flatnonzero(self.runs >= n)
+        idx = long.copy()
+        for _, back in list(self.history)[:0:-1]:  # newest to second oldest: step back n-1
+            idx = back[idx]
+        oldest = self.history[0][0][idx]
+        travel = np.linalg.norm(centers(self.boxes[long]) - oldest, axis=1)
+        ok = travel >= cfg.seed_travel * longest_side(self.boxes[long])
+        if not ok.any():
+            return None
+        i = long[ok][np.argmax(self.runs[long[ok]])]
+        return FusedBox(frame_index, float("nan"), self.boxes[i], 0.0, 1)
+
+
 @dataclass
 class CorrelationTrackerExpert:
     config: TrackerConfig = field(default_factory=TrackerConfig)
@@ -65,10 +136,19 @@ class CorrelationTrackerExpert:
         last_box: np.ndarray | None = None
         init_frame = -(10**9)
         prev_gray: np.ndarray | None = None
+        persistent = _Persistent(cfg, self.name)
+        last_source = -(10**9)  # the last frame with a consensus (or a persistent seed)
         for frame in frames:
             gray = as_gray(frame.image)
             fused = consensus.latest()
-            if fused is not None and fused.frame_index == frame.index - 1 and prev_gray is not None:
+            persistent.add(previous_detections(consensus))
+            if fused is not None:
+                last_source = max(last_source, fused.frame_index)
+            if fused is None or fused.frame_index != frame.index - 1:
+                fused = persistent.seed(frame.index - 1)
+                if fused is not None:
+                    last_source = frame.index - 1
+            if fused is not None and prev_gray is not None:
                 stale = frame.index - init_frame >= cfg.reinit_every_frames
                 disagree = (
                     last_box is None
@@ -81,9 +161,7 @@ class CorrelationTrackerExpert:
                     box_wh = fused.xyxy_px[2:] - fused.xyxy_px[:2]
                     offset = (fused.xyxy_px[:2] + fused.xyxy_px[2:]) / 2 - top_left
                     init_frame = frame.index - 1
-            elif template is not None and (
-                fused is None or frame.index - fused.frame_index > cfg.max_coast_frames
-            ):
+            elif template is not None and frame.index - last_source > cfg.max_coast_frames:
                 template, last_box = None, None
             prev_gray = gray
             if template is None or template.std() < 1e-3:

@@ -27,13 +27,22 @@ Progress = Callable[[int, int], None]  # (frames done, frames in all)
 
 
 class _LatestConsensus:
-    """Holds the last fused box with support, for experts that re-initialise from it."""
+    """Holds the last fused box with support, for experts that re-initialise from it, and
+    the head of the clip for experts that look ahead (:func:`skytrace.experts.base.head_frames`)."""
 
-    def __init__(self) -> None:
+    def __init__(self, head: Sequence[Frame] = ()) -> None:
         self.box: FusedBox | None = None
+        self.raw: Detections | None = None
+        self._head = head
 
     def latest(self) -> FusedBox | None:
         return self.box
+
+    def previous(self) -> Detections | None:
+        return self.raw
+
+    def head(self) -> Sequence[Frame]:
+        return self._head
 
 
 class _Slot:
@@ -66,7 +75,13 @@ def detect_and_fuse(
     competing clusters (see :func:`skytrace.labelling.fusion.fuse_frame`).
     """
     slot = _Slot()
-    consensus = _LatestConsensus()
+    # Experts that look ahead get the clip's first frames before the lock-step starts; the
+    # same frames are then replayed to every expert, so only this many are ever held.
+    lookahead = max((int(getattr(e, "lookahead_frames", 0)) for e in experts), default=0)
+    frames = iter(frames)
+    head = list(itertools.islice(frames, lookahead))
+    consensus = _LatestConsensus(head)
+    frames = itertools.chain(head, frames)
     # Experts with ``detect_batch`` (learned detectors: no state across frames) see frames
     # in chunks of their ``batch_size``, run before the frame-by-frame experts step through
     # the chunk; those keep their lock-step and their per-frame consensus.
@@ -109,9 +124,12 @@ def detect_and_fuse(
         for n, (frame, parts) in enumerate(in_order(), start=1):
             for e, d in zip(experts, parts, strict=True):
                 counts[e.name] += len(d)
-            raw = Detections.concat(parts)
+            raw = dataclasses.replace(
+                Detections.concat(parts), frame_index=frame.index, t_s=frame.t_s
+            )
+            consensus.raw = raw
             if record is not None:
-                record.append(dataclasses.replace(raw, frame_index=frame.index, t_s=frame.t_s))
+                record.append(raw)
             rank = None if prefer is None else functools.partial(prefer, frame)
             box = fuse_frame(raw, fusion, rank)
             box = FusedBox(frame.index, frame.t_s, box.xyxy_px, box.confidence, box.support)

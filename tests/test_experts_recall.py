@@ -1,0 +1,157 @@
+"""The offline experts find what one of them sees clearly: look-ahead background, a track
+started by one expert's moving box, and a clean target not crowded out by clutter."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from skytrace.experts.base import NoConsensus
+from skytrace.experts.motion import MotionConfig, MotionExpert
+from skytrace.experts.sky_contrast import SkyContrastConfig, SkyContrastExpert
+from skytrace.experts.tracker import CorrelationTrackerExpert, TrackerConfig
+from skytrace.labelling.fusion import FusionConfig
+from skytrace.labelling.track2d import detect_and_fuse
+from skytrace.types import Detections, Frame, FusedBox
+
+H, W = 120, 200
+
+
+def _moving_square(n: int, rng: np.random.Generator, textured_rows: int = 0) -> list[Frame]:
+    """A dark 8 px square crossing a noisy sky at 3 px a frame; ``textured_rows`` of random
+    blotches (trees, ground) at the bottom."""
+    ground = rng.integers(40, 200, (textured_rows, W)).astype(np.uint8)
+    frames = []
+    for t in range(n):
+        img = np.clip(rng.normal(170, 2.0, (H, W)), 0, 255).astype(np.uint8)
+        if textured_rows:
+            img[H - textured_rows :] = ground
+        x, y = 20 + 3 * t, 40
+        img[y : y + 8, x : x + 8] = 60
+        frames.append(Frame(t, t / 30.0, img))
+    return frames
+
+
+def _centre_hits(dets: list[Detections], frames: range) -> list[int]:
+    hits = []
+    for t in frames:
+        cx, cy = 20 + 3 * t + 4, 44
+        d = dets[t].xyxy_px
+        if np.any((d[:, 0] <= cx) & (cx <= d[:, 2]) & (d[:, 1] <= cy) & (cy <= d[:, 3])):
+            hits.append(t)
+    return hits
+
+
+def test_motion_sees_the_first_frames_through_the_clips_head(rng):
+    frames = _moving_square(40, rng)
+    for look_ahead, expected in ((True, list(range(15))), (False, [])):
+        expert = MotionExpert(MotionConfig(look_ahead=look_ahead))
+        record: list[Detections] = []
+        detect_and_fuse(iter(frames), [expert], FusionConfig(min_support=1), record=record)
+        assert _centre_hits(record, range(15)) == expected
+        # Past frame 15 the background comes from the past either way.
+        assert _centre_hits(record, range(15, 40)) == list(range(15, 40))
+
+
+def test_the_head_holds_only_what_the_experts_ask_for(rng):
+    frames = _moving_square(40, rng)
+    seen: list[int] = []
+
+    class Peek:
+        name = "peek"
+        lookahead_frames = 7
+
+        def detect(self, stream, consensus):
+            seen.append(len(consensus.head()))
+            for f in stream:
+                yield Detections.empty(f.index, f.t_s)
+
+    fused, _ = detect_and_fuse(iter(frames), [Peek(), MotionExpert()], FusionConfig())
+    assert seen == [30] and len(fused) == 40  # motion's 2 × 15 frames, every frame once
+
+
+class _Feed:
+    """A consensus feed with no consensus at all, only one expert's raw boxes."""
+
+    def __init__(self) -> None:
+        self.raw: Detections | None = None
+
+    def latest(self) -> FusedBox | None:
+        return None
+
+    def previous(self) -> Detections | None:
+        return self.raw
+
+
+def _tracker_boxes(frames: list[Frame], boxes_of_one_expert, config: TrackerConfig) -> list[int]:
+    """Frames where the tracker reports a box when only ``boxes_of_one_expert(t)`` is seen."""
+    feed = _Feed()
+    tracker = CorrelationTrackerExpert(config)
+    out = []
+    stream = iter(frames)
+
+    def frames_with_feed():
+        for f in stream:
+            yield f
+            feed.raw = Detections.from_boxes(boxes_of_one_expert(f.index), [0.9], "motion", f.index)
+
+    for d in tracker.detect(frames_with_feed(), feed):
+        if len(d):
+            out.append(d.frame_index)
+    return out
+
+
+def test_one_expert_following_a_moving_object_starts_the_tracker(rng):
+    frames = _moving_square(40, rng)
+    moving = _tracker_boxes(
+        frames, lambda t: [20 + 3 * t, 40, 28 + 3 * t, 48], TrackerConfig(seed_frames=8)
+    )
+    assert moving and moving[0] == 8 and moving[-1] == 39  # 8 frames of evidence, then on
+    never = _tracker_boxes(
+        frames, lambda t: [20 + 3 * t, 40, 28 + 3 * t, 48], TrackerConfig(seed_frames=0)
+    )
+    assert never == []
+    # The same expert reporting a box that stays put (a cloud, a mast) starts nothing.
+    still = _tracker_boxes(frames, lambda t: [100, 40, 108, 48], TrackerConfig(seed_frames=8))
+    assert still == []
+
+
+TRAIN = Path(__file__).resolve().parents[2] / "shared" / "data" / "halmstad-train"
+
+
+@pytest.mark.skipif(not (TRAIN / "clips.csv").exists(), reason="shared data not present")
+def test_a_drone_above_trees_is_not_crowded_out_by_their_texture():
+    """V_DRONE_047 (training half): a dark quadcopter just above bare trees and a field,
+    which hold hundreds of stronger blobs. Ranked by strength alone they fill the pool and
+    the drone is cut; ranked by confidence in its surroundings it is kept."""
+    from skytrace.eval.halmstad import read_labels
+    from skytrace.io.video import iter_frames
+
+    frames = list(iter_frames(TRAIN / "videos" / "V_DRONE_047.mp4", "gray"))[::5]
+    labels = read_labels(TRAIN / "labels" / "V_DRONE_047_LABELS.csv", 5 * len(frames))[::5]
+    hits = {}
+    for rank_all in (False, True):
+        expert = SkyContrastExpert(SkyContrastConfig(rank_all=rank_all))
+        n = 0
+        for frame, box in zip(frames, labels, strict=True):
+            if np.all(np.isfinite(box)):
+                found, _ = expert.detect_frame(frame.image)
+                cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+                n += bool(
+                    np.any(
+                        (found[:, 0] <= cx)
+                        & (cx <= found[:, 2])
+                        & (found[:, 1] <= cy)
+                        & (cy <= found[:, 3])
+                    )
+                )
+        hits[rank_all] = n
+    assert hits[True] >= 2 * hits[False] + 5, hits
+
+
+def test_single_frame_callers_still_work_without_a_head(rng):
+    frames = _moving_square(20, rng)
+    dets = list(MotionExpert().detect(frames, NoConsensus()))
+    assert all(len(d) == 0 for d in dets[:15]) and len(dets[16]) == 1

@@ -11,6 +11,8 @@ from dataclasses import asdict
 from pathlib import Path
 
 from skytrace.eval.halmstad import (
+    DISTANCE_BINS,
+    HEAD_FRAMES,
     classification_summary,
     format_classification,
     overall,
@@ -52,8 +54,17 @@ def main() -> None:
     tot = overall(static)
     print(
         f"static drone clips ({len(static)}): centre in box {tot['center_in_box']:.3f} (goal >= 0.9), "
-        f"median centre error {tot['median_center_error_px']:.1f} px, false boxes {tot['false_box_rate']:.3f} (goal <= 0.05)"
+        f"median centre error {tot['median_center_error_px']:.1f} px, false boxes {tot['false_box_rate']:.3f} (goal <= 0.02); "
+        f"first {HEAD_FRAMES} frames in box {tot['head_in_box']:.3f}"
     )
+    for b in DISTANCE_BINS:
+        part = [s for s in static if s.distance_bin == b]
+        if part:
+            r = overall(part)
+            print(
+                f"  {b:8s} ({len(part):2d} clips): centre in box {r['center_in_box']:.3f}, false boxes "
+                f"{r['false_box_rate']:.3f}, first {HEAD_FRAMES} frames {r['head_in_box']:.3f}"
+            )
     summary = classification_summary(scores, rows)
     print("\n".join(format_classification(summary)))
     if args.json:

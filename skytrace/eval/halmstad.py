@@ -33,6 +33,8 @@ class ClipScore:
     labelled_frames: int
     fused_frames: int
     center_in_box: float  # over labelled frames (a frame without a fused box counts as a miss)
+    head_in_box: float  # the same over the clip's first HEAD_FRAMES frames (no past to learn from)
+    head_labelled_frames: int
     median_center_error_px: float  # over frames with both
     false_box_rate: float  # fused boxes with no overlap with the label, over fused frames
     fps: float
@@ -64,6 +66,9 @@ def read_labels(path: Path, n_frames: int) -> np.ndarray:
     return boxes
 
 
+HEAD_FRAMES = 15  # a clip's first frames, scored apart: a background model has no past there
+
+
 def score_clip(root: Path, meta: dict[str, str], config: LabelConfig) -> ClipScore:
     clip = meta["clip"]
     result = label_video(root / "videos" / f"{clip}.mp4", config)
@@ -83,6 +88,7 @@ def score_clip(root: Path, meta: dict[str, str], config: LabelConfig) -> ClipSco
         np.minimum(fb[:, 3], labels[:, 3]) > np.maximum(fb[:, 1], labels[:, 1])
     )
     false_box = fused & ~(labelled & overlap)
+    head = labelled & (np.arange(len(t2)) < HEAD_FRAMES)
     z = result.track3d.position_m[:, 2]
     return ClipScore(
         clip,
@@ -93,6 +99,8 @@ def score_clip(root: Path, meta: dict[str, str], config: LabelConfig) -> ClipSco
         int(labelled.sum()),
         int(fused.sum()),
         float(inside[labelled].mean()) if labelled.any() else float("nan"),
+        float(inside[head].mean()) if head.any() else float("nan"),
+        int(head.sum()),
         float(np.median(err[both])) if both.any() else float("nan"),
         float(false_box.sum() / fused.sum()) if fused.any() else 0.0,
         result.frames / result.seconds["total"],
@@ -120,6 +128,10 @@ def overall(scores: list[ClipScore]) -> dict[str, float]:
         / max(lab, 1),
         "median_center_error_px": float(np.nanmedian([s.median_center_error_px for s in scores])),
         "false_box_rate": sum(s.false_box_rate * s.fused_frames for s in scores) / max(fused, 1),
+        "head_in_box": sum(
+            s.head_in_box * s.head_labelled_frames for s in scores if s.head_labelled_frames
+        )
+        / max(sum(s.head_labelled_frames for s in scores), 1),
         "labelled_frames": lab,
         "fused_frames": fused,
     }

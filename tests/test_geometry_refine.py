@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -93,7 +95,15 @@ def _simulated_track(rng, n=120, fps=30.0):
 def test_ekf_and_rts_match_filterpy(rng):
     from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter
 
-    cfg = RefineConfig(method="ekf", observation="paper", gate_probability=1.0)
+    # The filter itself, without the reported scale term (tested on its own below).
+    cfg = RefineConfig(
+        method="ekf",
+        observation="paper",
+        gate_probability=1.0,
+        size_scale_sigma=0.0,
+        center_bias_u_px=0.0,
+        center_bias_v_px=0.0,
+    )
     track, _, uv, h, support = _simulated_track(rng)
     from skytrace.refine import ekf as ekf_mod
 
@@ -126,10 +136,46 @@ def test_ekf_and_rts_match_filterpy(rng):
         K,
         "generic",
         30.0,
-        RefineConfig(method="rts", observation="paper", gate_probability=1.0),
+        dataclasses.replace(cfg, method="rts"),
     )
     np.testing.assert_allclose(ours_rts.state, sm, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(ours_rts.covariance, sp, rtol=1e-4, atol=1e-8)
+
+
+def test_reported_covariance_adds_the_depth_scale_term(rng):
+    track, *_ = _simulated_track(rng)
+    none = {"center_bias_u_px": 0.0, "center_bias_v_px": 0.0}
+    plain = refine(track, K, "generic", 30.0, RefineConfig(size_scale_sigma=0.0, **none))
+    scaled = refine(track, K, "generic", 30.0, RefineConfig(size_scale_sigma=0.2, **none))
+    np.testing.assert_array_equal(plain.state, scaled.state)
+    ok = np.all(np.isfinite(plain.state), axis=1)
+    x = plain.state[ok]
+    np.testing.assert_allclose(
+        scaled.covariance[ok], plain.covariance[ok] + 0.04 * x[:, :, None] * x[:, None, :]
+    )
+    # A trajectory scaled by 1.2 (a box 1/1.2 of the truth all along) is one σ_s off in Z.
+    assert np.all(scaled.sigma_m[ok, 2] >= 0.2 * np.abs(x[:, 2]))
+    # A centre 2 px off all along moves X by Z·2/f_x: the reported σ_X covers it.
+    biased = refine(
+        track, K, "generic", 30.0, RefineConfig(size_scale_sigma=0.0, center_bias_u_px=2.0)
+    )
+    np.testing.assert_allclose(
+        biased.sigma_m[ok, 0] ** 2, plain.sigma_m[ok, 0] ** 2 + (x[:, 2] * 2.0 / K.fx) ** 2
+    )
+
+
+def test_box_model_size_noise_grows_with_the_box():
+    from skytrace.refine.observation import BoxShapeModel
+
+    cfg = RefineConfig()
+    model = BoxShapeModel(K, "dji-mavic-3", cfg)
+    near, far = np.array([0, 0, 10.0, 0, 0, 0]), np.array([0, 0, 40.0, 0, 0, 0])
+    var_near, var_far = np.diag(model.noise(near))[2:], np.diag(model.noise(far))[2:]
+    size_near, size_far = model.size(near), model.size(far)
+    expected = cfg.r_size_floor_px**2 + (cfg.r_size_rel * size_near) ** 2
+    np.testing.assert_allclose(var_near, expected)
+    assert np.all(var_far < var_near) and np.all(size_far < size_near)
+    np.testing.assert_array_equal(np.diag(model.noise(near))[:2], cfg.r_center_box_px**2)
 
 
 @given(st.floats(0.2, 5.0), st.integers(0, 10_000))

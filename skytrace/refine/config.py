@@ -3,6 +3,17 @@
 Noise follows the paper's equations (scaledQ) and (scaledR):
 Q = diag(0.01², 0.01², γ_Q,z²·0.05², 0.10², 0.10², γ_Q,z²·0.50²) per frame,
 R = diag(0.5², 0.5², γ_R,h²·5.0²) in pixels (the size row(s) share γ_R,h).
+
+That fixed R is kept for ``observation="paper"`` (and ``"width"``). The default box model
+uses a size noise that grows with the box, σ = γ_R,h·√(r_size_floor_px² + (r_size_rel·s)²)
+for a predicted side s in pixels, and ``r_center_box_px`` for the centre: a box's extent is off by a share of its size (blur,
+compression halos, rotors seen or not), not by a fixed number of pixels.
+
+``size_scale_sigma`` is the uncertainty no filter can remove: a monocular depth is the size
+prior over the box size, so a box that is too large throughout a clip (or a drone a little
+smaller than its type) scales the whole trajectory. The reported covariance adds
+σ_s²·x xᵀ (x the state), the first-order spread of a trajectory scaled by 1 ± σ_s.
+``benchmarks/refine_noise.py`` measures all of these on rendered truth.
 """
 
 from __future__ import annotations
@@ -28,6 +39,20 @@ class RefineConfig:
     q_vz_mps: float = 0.50  # paper Q, VZ
     r_center_px: float = 0.5  # paper R, u and v
     r_size_px: float = 5.0  # paper R, h (and w)
+    # The box model's noise, measured on rendered truth (benchmarks/refine_noise.py, standard
+    # suite seed 1; the bench reports seed 0): white-noise equivalents of errors that are
+    # correlated from frame to frame.
+    r_center_box_px: float = 3.0  # box model: u and v, pixels
+    r_size_rel: float = 0.18  # box model: size noise as a share of the predicted side
+    r_size_floor_px: float = 0.7  # box model: ... and this floor (edge quantisation), pixels
+    # Relative spread of a whole clip's depth scale, added to the reported σ; None: the
+    # observation model's own (0.15 for box, 0.30 for paper and width: the RMS over sequences
+    # of a clip's median log(Ẑ/Z), also measured).
+    size_scale_sigma: float | None = None
+    # A clip's box centre sits off the projected 3D centre by a steady few pixels (landing
+    # gear, the silhouette's own asymmetry): added to the reported σ of X and Y.
+    center_bias_u_px: float = 1.0
+    center_bias_v_px: float = 2.5
     gate_probability: float = 0.999  # innovations beyond this χ² quantile are rejected
     max_gated_run: int = 8  # after this many rejections in a row the track re-initialises
     init_depth_rel_sigma: float = 0.3  # prior σ_Z as a fraction of the first depth cue
@@ -45,6 +70,8 @@ class RefineConfig:
             gate_probability=SHARE,  # 1: no gating
             **dict.fromkeys(_SCALES, NON_NEGATIVE),
         )
+        if self.size_scale_sigma is not None:
+            check_fields(self, size_scale_sigma=NON_NEGATIVE)
 
 
 _PITCH: Rule = ("between -90 and 90 degrees", lambda v: -90.0 <= v <= 90.0)
@@ -58,6 +85,9 @@ _SCALES = (
     "q_vz_mps",
     "r_center_px",
     "r_size_px",
+    "r_center_box_px",
+    "r_size_rel",
+    "r_size_floor_px",
     "init_depth_rel_sigma",
     "init_velocity_sigma_mps",
     "hover_speed_mps",

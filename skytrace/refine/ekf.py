@@ -100,7 +100,35 @@ def refine(
         track.t_s, used, config.report_horizon_s, after_too=config.method == "rts"
     )
     means[unsupported], covs[unsupported] = np.nan, np.nan
+    scale = config.size_scale_sigma
+    covs = with_scale_uncertainty(means, covs, model.scale_sigma if scale is None else scale)
+    covs = with_center_bias(means, covs, k, config.center_bias_u_px, config.center_bias_v_px)
     return Track3D(track.frame_index.copy(), track.t_s.copy(), means, covs, used, depth_cue)
+
+
+def with_scale_uncertainty(means: np.ndarray, covs: np.ndarray, sigma: float) -> np.ndarray:
+    """Covariances widened by a depth scale known to ±``sigma`` (relative): P + σ²·x xᵀ.
+
+    Monocular depth is size prior over box size, so an error in either scales the whole
+    state (positions and velocities alike); the filter cannot see it, and without this
+    term its σ shrinks with every frame while that error stays."""
+    if sigma <= 0:
+        return covs
+    return covs + sigma**2 * np.einsum("ti,tj->tij", means, means)
+
+
+def with_center_bias(
+    means: np.ndarray, covs: np.ndarray, k: Intrinsics, sigma_u_px: float, sigma_v_px: float
+) -> np.ndarray:
+    """Covariances widened by a steady box-centre offset of σ_u, σ_v pixels: at depth Z it
+    moves X by Z·σ_u/f_x and Y by Z·σ_v/f_y for the whole clip (no velocity)."""
+    if sigma_u_px <= 0 and sigma_v_px <= 0:
+        return covs
+    out = covs.copy()
+    z = means[:, 2]
+    out[:, 0, 0] += (z * sigma_u_px / k.fx) ** 2
+    out[:, 1, 1] += (z * sigma_v_px / k.fy) ** 2
+    return out
 
 
 def near_measurement(

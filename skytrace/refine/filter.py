@@ -59,7 +59,7 @@ def update(g: Gaussian, z: np.ndarray, model: MeasurementModel) -> tuple[Gaussia
     positive definite under round-off where the short form does not.
     """
     hm = model.jacobian(g.mean)
-    r = model.R
+    r = model.noise(g.mean)
     innovation = z - model.h(g.mean)
     s = hm @ g.cov @ hm.T + r
     s_inv = np.linalg.inv(s)
@@ -72,7 +72,7 @@ def update(g: Gaussian, z: np.ndarray, model: MeasurementModel) -> tuple[Gaussia
 
 def mahalanobis2(g: Gaussian, z: np.ndarray, model: MeasurementModel) -> float:
     hm = model.jacobian(g.mean)
-    s = hm @ g.cov @ hm.T + model.R
+    s = hm @ g.cov @ hm.T + model.noise(g.mean)
     nu = z - model.h(g.mean)
     return float(nu @ np.linalg.solve(s, nu))
 

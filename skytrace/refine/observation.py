@@ -29,10 +29,12 @@ from skytrace.types import Intrinsics, SkytraceError, Track2D
 
 
 class MeasurementModel(Protocol):
-    """``h(x)`` predicts the observation, ``jacobian(x)`` is dh/dx, ``R`` its noise (pixels²)."""
+    """``h(x)`` predicts the observation, ``jacobian(x)`` is dh/dx, ``noise(x)`` its noise
+    covariance at state x (pixels²); ``R`` is the paper's fixed one."""
 
     dim: int
     cue_side: ClassVar[SizeSide]
+    scale_sigma: ClassVar[float]  # relative spread of a clip's depth scale it leaves
 
     def h(self, x: np.ndarray) -> np.ndarray: ...
 
@@ -40,6 +42,8 @@ class MeasurementModel(Protocol):
 
     @property
     def R(self) -> np.ndarray: ...  # noqa: N802 (the symbol of the paper)
+
+    def noise(self, x: np.ndarray) -> np.ndarray: ...
 
     def measure(self, track: Track2D) -> np.ndarray: ...
 
@@ -70,6 +74,9 @@ class PaperHeightModel(_Pinhole):
     """The paper's z = [u, v, h], h = H_real f_y / Z."""
 
     dim = 3
+    # Spread of a clip's depth scale with a fixed H_real, whatever the heading and view
+    # (measured: benchmarks/refine_noise.py); see RefineConfig.size_scale_sigma.
+    scale_sigma: ClassVar[float] = 0.30
 
     def __init__(self, k: Intrinsics, size_m: float, config: RefineConfig) -> None:
         super().__init__(k, config)
@@ -94,6 +101,10 @@ class PaperHeightModel(_Pinhole):
     def R(self) -> np.ndarray:  # noqa: N802
         c = self.config
         return np.diag([c.r_center_px**2, c.r_center_px**2, (c.gamma_r_h * c.r_size_px) ** 2])
+
+    def noise(self, x: np.ndarray) -> np.ndarray:
+        """The paper's fixed R, whatever the state."""
+        return self.R
 
     def measure(self, track: Track2D) -> np.ndarray:
         """(T, 3) [u, v, h] in pixels; NaN rows where the track has no box."""
@@ -132,6 +143,7 @@ class BoxShapeModel(_Pinhole):
     """
 
     dim = 4
+    scale_sigma: ClassVar[float] = 0.15  # the silhouette follows heading and view: smaller
     _yaws = np.linspace(0.0, np.pi, 12, endpoint=False)
 
     def __init__(self, k: Intrinsics, drone_slug: drones.DroneSpec, config: RefineConfig) -> None:
@@ -191,6 +203,12 @@ class BoxShapeModel(_Pinhole):
         c = self.config
         s = (c.gamma_r_h * c.r_size_px) ** 2
         return np.diag([c.r_center_px**2, c.r_center_px**2, s, s])
+
+    def noise(self, x: np.ndarray) -> np.ndarray:
+        """R at state x: the size rows grow with the predicted box (see RefineConfig)."""
+        c = self.config
+        size_var = c.gamma_r_h**2 * (c.r_size_floor_px**2 + (c.r_size_rel * self.size(x)) ** 2)
+        return np.diag([c.r_center_box_px**2, c.r_center_box_px**2, *size_var])
 
     def measure(self, track: Track2D) -> np.ndarray:
         """(T, 4) [u, v, w, h] in pixels; NaN rows where the track has no box."""

@@ -164,6 +164,30 @@ def test_reported_covariance_adds_the_depth_scale_term(rng):
     )
 
 
+def test_one_stray_box_does_not_start_the_filter(rng):
+    track, pos, *_ = _simulated_track(rng)
+    xyxy = track.xyxy_px.copy()
+    support = track.support.copy()
+    xyxy[1:12], support[1:12] = np.nan, 0  # frame 0 alone, then nothing until frame 12
+    c = (xyxy[0, :2] + xyxy[0, 2:]) / 2
+    xyxy[0] = [c[0] - 1, c[1] - 1, c[0] + 1, c[1] + 1]  # a 2 px speck: ~10x too far
+    stray = Track2D(
+        track.frame_index,
+        track.t_s,
+        xyxy,
+        track.confidence,
+        support,
+        np.where(support[:, None] > 0, track.center_px, np.nan),
+        xyxy[:, 2:] - xyxy[:, :2],
+    )
+    for runs, started in ((3, False), (1, True)):
+        est = refine(stray, K, "generic", 30.0, RefineConfig(init_min_run=runs))
+        assert bool(est.measured[0]) is started
+        # Either way the track from frame 12 on is found and near the truth.
+        err = np.abs(est.state[60:, 2] - pos[60:, 2])
+        assert np.nanmedian(err) < 0.2 * np.median(pos[60:, 2])
+
+
 def test_box_model_size_noise_grows_with_the_box():
     from skytrace.refine.observation import BoxShapeModel
 

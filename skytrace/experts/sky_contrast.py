@@ -43,7 +43,10 @@ class SkyContrastConfig:
     min_area_px: int = 3
     max_area_frac: float = 0.03
     max_blobs: int = 6
-    rank_all: bool = True  # rank every blob by clutter-weighted confidence before the cut
+    # Rank every blob by clutter-weighted confidence before the pool is cut: finds a drone
+    # above textured trees (real clips) but also every clean bird in open sky (renders with
+    # birds lose the drone to them), so it is off by default.
+    rank_all: bool = False
     clutter_window: float = 3.0  # neighbourhood, in box sizes, checked for texture
     confidence_mid_snr: float = 7.0
     confidence_scale_snr: float = 2.0

@@ -21,7 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from skytrace.types import NON_NEGATIVE, SHARE, Rule, check_fields
+from skytrace.types import AT_LEAST_ONE, NON_NEGATIVE, SHARE, Rule, check_fields
 
 ObservationName = Literal["paper", "width", "box"]
 RefineName = Literal["none", "ekf", "rts"]
@@ -55,6 +55,9 @@ class RefineConfig:
     center_bias_v_px: float = 2.5
     gate_probability: float = 0.999  # innovations beyond this χ² quantile are rejected
     max_gated_run: int = 8  # after this many rejections in a row the track re-initialises
+    # A filter starts only where this many frames in a row have a box: one stray box (a
+    # bird's wing, a speck) would otherwise start it far off and gate the real ones out.
+    init_min_run: int = 3
     init_depth_rel_sigma: float = 0.3  # prior σ_Z as a fraction of the first depth cue
     init_velocity_sigma_mps: float = 3.0
     camera_pitch_deg: float = 0.0  # camera tilt above the horizon, for the box model
@@ -68,6 +71,7 @@ class RefineConfig:
             self,
             camera_pitch_deg=_PITCH,
             gate_probability=SHARE,  # 1: no gating
+            init_min_run=AT_LEAST_ONE,
             **dict.fromkeys(_SCALES, NON_NEGATIVE),
         )
         if self.size_scale_sigma is not None:

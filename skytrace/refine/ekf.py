@@ -63,11 +63,12 @@ def refine(
     used = np.zeros(t_len, dtype=bool)
     starts = np.zeros(t_len, dtype=bool)  # frames where a filter run (re)starts
     valid = np.all(np.isfinite(zs), axis=1) & np.isfinite(depth_cue)
+    can_start = runs_ahead(valid) >= config.init_min_run
     g: Gaussian | None = None
     gated_run = 0
     for i in range(t_len):
         if g is None:
-            if not valid[i]:
+            if not can_start[i]:
                 continue
             g = _initial_state(zs[i], float(depth_cue[i]), k, config)
             used[i] = starts[i] = True
@@ -104,6 +105,17 @@ def refine(
     covs = with_scale_uncertainty(means, covs, model.scale_sigma if scale is None else scale)
     covs = with_center_bias(means, covs, k, config.center_bias_u_px, config.center_bias_v_px)
     return Track3D(track.frame_index.copy(), track.t_s.copy(), means, covs, used, depth_cue)
+
+
+def runs_ahead(valid: np.ndarray) -> np.ndarray:
+    """(T,) how many frames in a row from each frame on are ``valid`` (0 where it is not)."""
+    out = np.zeros(len(valid), dtype=np.int64)
+    # Reverse cumulative count that resets at every invalid frame, without a Python loop.
+    v = valid[::-1].astype(np.int64)
+    csum = np.cumsum(v)
+    reset = np.maximum.accumulate(np.where(v == 0, csum, 0))
+    out[:] = (csum - reset)[::-1]
+    return out
 
 
 def with_scale_uncertainty(means: np.ndarray, covs: np.ndarray, sigma: float) -> np.ndarray:

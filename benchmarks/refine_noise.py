@@ -39,17 +39,21 @@ from skytrace.eval.bench import (
 from skytrace.experts import DEFAULT_EXPERTS
 from skytrace.geometry.camera import project
 from skytrace.labelling.depth import raw_depth
+from skytrace.refine.config import RefineConfig
 from skytrace.refine.ekf import refine
 
-#: The filters' noise before this measurement: every model on the paper's fixed R.
-BEFORE = {
-    "r_center_box_px": 0.5,
-    "r_size_rel": 0.0,
-    "r_size_floor_px": 5.0,
-    "size_scale_sigma": 0.0,
-    "center_bias_u_px": 0.0,
-    "center_bias_v_px": 0.0,
-}
+
+def before(config: RefineConfig) -> RefineConfig:
+    """The filters' noise before this measurement: every model on the paper's fixed R."""
+    return replace(
+        config,
+        r_center_box_px=0.5,
+        r_size_rel=0.0,
+        r_size_floor_px=5.0,
+        size_scale_sigma=0.0,
+        center_bias_u_px=0.0,
+        center_bias_v_px=0.0,
+    )
 
 
 def _autocorrelation(series: list[np.ndarray], lag: int) -> float:
@@ -193,7 +197,7 @@ def main() -> None:
         if method.refine.method == "none":
             continue
         if args.before:
-            method = replace(method, refine=replace(method.refine, **BEFORE))
+            method = replace(method, refine=before(method.refine))
         med, cov, on_cov, spread = nees(method, runs)
         print(f"{method.name:45s} {med:9.2f} {cov:7.2f} {on_cov:9.2f} {spread:9.3f}")
 

@@ -295,6 +295,8 @@ def _expected(ds: Path, cfg: ExportConfig) -> dict[tuple[str, int], np.ndarray]:
     frames = read.frames
     out = {}
     for clip in read.clips.to_pylist():
+        if cfg.categories is not None and clip["category"] not in cfg.categories:
+            continue
         sel = pa.compute.equal(frames["clip_id"], clip["clip_id"])
         part = frames.filter(sel)
         rows = {
@@ -313,11 +315,18 @@ def _video_of(ds: Path) -> dict[str, str]:
     return {Path(c["clip_file"]).stem: c["source_key"] for c in clips}
 
 
+def _category_of(ds: Path) -> dict[str, str]:
+    """Clip stem → its voted category (the class an export gives its boxes by default)."""
+    clips = tables.open_dataset(ds).clips.to_pylist()
+    return {Path(c["clip_file"]).stem: c["category"] for c in clips}
+
+
 def test_yolo_export_box_for_box(labelled, tmp_path):
     cfg = ExportConfig(val_fraction=0.4, every=2)
     report = export_dataset(labelled, "yolo", tmp_path / "yolo", cfg)
     expected = _expected(labelled, cfg)
     assert sum(report.boxes.values()) == len(expected) > 0
+    category = _category_of(labelled)
     found, sides = {}, {}
     for txt in (tmp_path / "yolo" / "labels").rglob("*.txt"):
         stem, frame = txt.stem.rsplit("_", 1)
@@ -333,7 +342,7 @@ def test_yolo_export_box_for_box(labelled, tmp_path):
             ]
         )
         assert (
-            cls == "0"
+            cls == str(report.names.index(category[stem]))
             and (txt.parent.parent.parent / "images" / txt.parent.name / f"{txt.stem}.jpg").exists()
         )
         sides.setdefault(stem, set()).add(txt.parent.name)
@@ -376,6 +385,7 @@ def test_mot_export_box_for_box(labelled, tmp_path):
     cfg = ExportConfig(val_fraction=0.4, every=3)
     report = export_dataset(labelled, "mot", tmp_path / "mot", cfg)
     expected = _expected(labelled, cfg)
+    category = _category_of(labelled)
     found = {}
     for gt in (tmp_path / "mot").glob("*/*/gt/gt.txt"):
         seq = gt.parent.parent
@@ -385,7 +395,8 @@ def test_mot_export_box_for_box(labelled, tmp_path):
         assert len(list((seq / "img1").glob("*.jpg"))) == length
         for line in gt.read_text().splitlines():
             frame, track, x, y, w, h, flag, cls, vis = line.split(",")
-            assert (track, flag, cls, vis) == ("1", "1", "1", "1")
+            class_id = str(report.names.index(category[seq.name]) + 1)
+            assert (track, flag, cls, vis) == ("1", "1", class_id, "1")
             assert (seq / "img1" / f"{int(frame):06d}.jpg").exists()
             found[(seq.name, (int(frame) - 1) * 3)] = np.array(
                 [float(x), float(y), float(x) + float(w), float(y) + float(h)]

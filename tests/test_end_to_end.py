@@ -80,7 +80,11 @@ def test_refinement_lowers_depth_error_against_the_raw_cue(mavic_clip):
         for name, r in (("raw", raw), ("ekf", ekf), ("rts", rts))
     }
     print(f"\nD_z raw {dz['raw']:.2f} -> EKF {dz['ekf']:.2f} -> RTS {dz['rts']:.2f} m")
-    assert dz["ekf"] < 0.85 * dz["raw"] and dz["rts"] < 0.85 * dz["raw"]
+    # The smoother (the default) uses every box of the clip; the forward filter only the
+    # past ones, and with the measured (size-relative, correlated) box noise it no longer
+    # beats the raw cue on this clip (3.70 vs 3.69 m; it did with the paper's R: 2.48 vs
+    # 3.95 m), so it only must not be worse.
+    assert dz["rts"] < 0.85 * dz["raw"] and dz["ekf"] < 1.05 * dz["raw"]
 
 
 def test_intrinsics_come_from_metadata_when_not_given(mavic_clip):

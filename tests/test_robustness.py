@@ -157,8 +157,11 @@ def test_3d_state_only_near_a_measurement():
     xyxy[support == 0] = np.nan
     center = np.where(support[:, None] > 0, uv, np.nan)
     track = Track2D(np.arange(n), t, xyxy, np.ones(n), support, center, xyxy[:, 2:] - xyxy[:, :2])
+    # The paper's model: it observes h alone, which these boxes (a 2:1 oblong, not the
+    # generic silhouette) state consistently, so no measurement is gated after the gap.
+    paper = {"observation": "paper"}
     for horizon in (0.5, 0.2):
-        out = refine(track, k, "generic", fps, RefineConfig(report_horizon_s=horizon))
+        out = refine(track, k, "generic", fps, RefineConfig(report_horizon_s=horizon, **paper))
         reported = np.isfinite(out.state[:, 2])
         gap = np.array([np.min(np.abs(t[i] - t[support > 0])) for i in range(n)])
         # The filter starts at the first measurement: nothing is reported before it.
@@ -167,7 +170,7 @@ def test_3d_state_only_near_a_measurement():
         assert np.array_equal(out.measured, support > 0)
         assert np.array_equal(near_measurement(t, support > 0, horizon), gap <= horizon + 1e-9)
     # The forward filter alone: only the time since the last measurement counts.
-    out = refine(track, k, "generic", fps, RefineConfig(method="ekf"))
+    out = refine(track, k, "generic", fps, RefineConfig(method="ekf", **paper))
     measured_t = t[support > 0]
     since = np.array(
         [np.min(t[i] - measured_t[measured_t <= t[i]], initial=np.inf) for i in range(n)]

@@ -31,16 +31,15 @@ from skytrace.eval.bench import (
     Method,
     _on_target,
     _track2d,
+    refine_run,
     run_suite,
-    score_method,
+    sigma_coverage,
     suite,
-    voted_type,
 )
 from skytrace.experts import DEFAULT_EXPERTS
 from skytrace.geometry.camera import project
 from skytrace.labelling.depth import raw_depth
 from skytrace.refine.config import RefineConfig
-from skytrace.refine.ekf import refine
 
 
 def before(config: RefineConfig) -> RefineConfig:
@@ -80,10 +79,7 @@ def nees(method: Method, runs: list) -> tuple[float, float, float, float]:
     log(Ẑ/Z) on frames with a box on the drone (a common bias counts: σ must cover it)."""
     values, covered, biases, on_covered = [], [], [], []
     for run in runs:
-        track = _track2d(run, method)
-        cfg = replace(method.refine, camera_pitch_deg=run.truth.camera_pitch_deg)
-        slug = run.seq.drone if method.size_prior == "truth" else voted_type(run)
-        t3 = refine(track, run.truth.intrinsics, slug, run.seq.scene.fps, cfg)
+        track, t3 = refine_run(run, method)
         err = t3.position_m - run.truth.position_cam_m
         cov = t3.covariance[:, :3, :3]
         ok = np.all(np.isfinite(err), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
@@ -91,7 +87,7 @@ def nees(method: Method, runs: list) -> tuple[float, float, float, float]:
             continue
         e, c = err[ok], cov[ok]
         values.append(np.einsum("ni,nij,nj->n", e, np.linalg.inv(c), e))
-        covered.append(score_method(run, method)["sigma_coverage"])
+        covered.append(sigma_coverage(t3.position_m, t3.sigma_m, run.truth.position_cam_m)[0])
         on = _on_target(track, run.truth.box_xyxy_px) & ok
         sig = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
         on_covered.append(np.abs(err[on]) <= sig[on])

@@ -42,7 +42,7 @@ from skytrace.labelling.classify import (
 from skytrace.labelling.fusion import FusionConfig, fuse_frame
 from skytrace.refine.config import RefineConfig
 from skytrace.refine.ekf import refine
-from skytrace.types import Detections, FusedBox, Intrinsics, SkytraceError
+from skytrace.types import Detections, FusedBox, Intrinsics, SkytraceError, Track2D, Track3D
 
 SUITES = ("quick", "standard", "hard")
 DIFFICULTIES = ("easy", "medium", "hard")
@@ -410,12 +410,18 @@ def _intrinsics(run: SequenceRun, method: Method) -> Intrinsics:
     return k
 
 
-def score_method(run: SequenceRun, method: Method) -> dict[str, Any]:
-    t0 = time.perf_counter()
+def refine_run(run: SequenceRun, method: Method) -> tuple[Track2D, Track3D]:
+    """The 2D track ``method`` makes of a cached run, and its refinement (the scene's true
+    camera pitch, the method's intrinsics and size prior)."""
     track = _track2d(run, method)
     cfg = replace(method.refine, camera_pitch_deg=run.truth.camera_pitch_deg)
     slug = run.seq.drone if method.size_prior == "truth" else voted_type(run)
-    t3 = refine(track, _intrinsics(run, method), slug, run.seq.scene.fps, cfg)
+    return track, refine(track, _intrinsics(run, method), slug, run.seq.scene.fps, cfg)
+
+
+def score_method(run: SequenceRun, method: Method) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    track, t3 = refine_run(run, method)
     traj_s = time.perf_counter() - t0
     err = trajectory_errors(t3.position_m, run.truth.position_cam_m)
     covered, scored = sigma_coverage(t3.position_m, t3.sigma_m, run.truth.position_cam_m)

@@ -119,22 +119,21 @@ def static_drone_clips(rows: list[dict[str, str]]) -> list[dict[str, str]]:
 
 def overall(scores: list[ClipScore]) -> dict[str, float]:
     """Frame-weighted totals over clips."""
-    lab = sum(s.labelled_frames for s in scores)
-    fused = sum(s.fused_frames for s in scores)
     return {
-        "center_in_box": sum(
-            s.center_in_box * s.labelled_frames for s in scores if s.labelled_frames
-        )
-        / max(lab, 1),
+        "center_in_box": _frame_weighted(scores, "center_in_box", "labelled_frames"),
         "median_center_error_px": float(np.nanmedian([s.median_center_error_px for s in scores])),
-        "false_box_rate": sum(s.false_box_rate * s.fused_frames for s in scores) / max(fused, 1),
-        "head_in_box": sum(
-            s.head_in_box * s.head_labelled_frames for s in scores if s.head_labelled_frames
-        )
-        / max(sum(s.head_labelled_frames for s in scores), 1),
-        "labelled_frames": lab,
-        "fused_frames": fused,
+        "false_box_rate": _frame_weighted(scores, "false_box_rate", "fused_frames"),
+        "head_in_box": _frame_weighted(scores, "head_in_box", "head_labelled_frames"),
+        "labelled_frames": sum(s.labelled_frames for s in scores),
+        "fused_frames": sum(s.fused_frames for s in scores),
     }
+
+
+def _frame_weighted(scores: list[ClipScore], value: str, frames: str) -> float:
+    """Mean of a per-clip rate weighted by the frames it is over (clips with none skipped:
+    their rate is NaN); 0 when no clip has any."""
+    pairs = [(getattr(s, value), getattr(s, frames)) for s in scores if getattr(s, frames)]
+    return sum(v * n for v, n in pairs) / max(sum(n for _, n in pairs), 1)
 
 
 # The dataset's drone types, by the names clips.csv gives them, as catalog slugs.

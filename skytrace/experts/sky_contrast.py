@@ -97,7 +97,7 @@ class SkyContrastExpert:
             score_divisor=sigma,
             min_area_px=cfg.min_area_px,
             max_area_frac=cfg.max_area_frac,
-            max_blobs=len(seeds.reshape(-1)) if cfg.rank_all else pool,
+            max_blobs=seeds.size if cfg.rank_all else pool,  # every blob, or the strongest
         )
         if len(boxes) == 0:
             return boxes, score

@@ -10,9 +10,10 @@ cross-correlation is the confidence.
 
 Where there is no consensus, one expert that reports the same object
 ``seed_frames`` frames running (each box overlapping the one before), moving
-at least ``seed_travel`` of its size along the way, starts the track too
-(a cloud or a mast one expert keeps reporting stays where it is): a drone in front of trees moves, so ``motion`` sees it, but
-``sky-contrast`` cannot, and without this it would never get a box. The
+at least ``seed_travel`` of its size over those frames, starts the track too
+(a cloud or a mast one expert keeps reporting stays where it is). A drone in
+front of trees moves, so ``motion`` sees it, but ``sky-contrast`` cannot, and
+without this it would never get a box. The
 tracker then checks the object's appearance frame to frame, an independent
 cue, and fusion still needs the two to agree.
 

@@ -109,13 +109,11 @@ def refine(
 
 def runs_ahead(valid: np.ndarray) -> np.ndarray:
     """(T,) how many frames in a row from each frame on are ``valid`` (0 where it is not)."""
-    out = np.zeros(len(valid), dtype=np.int64)
     # Reverse cumulative count that resets at every invalid frame, without a Python loop.
     v = valid[::-1].astype(np.int64)
     csum = np.cumsum(v)
     reset = np.maximum.accumulate(np.where(v == 0, csum, 0))
-    out[:] = (csum - reset)[::-1]
-    return out
+    return (csum - reset)[::-1]
 
 
 def with_scale_uncertainty(means: np.ndarray, covs: np.ndarray, sigma: float) -> np.ndarray:

@@ -81,31 +81,71 @@ def test_crop_is_centred_on_the_box_with_context():
     assert x.shape == (1, 1, 44, 44) and abs(float(x.mean())) < 1e-5
 
 
+def test_frame_history_gives_the_frame_nearest_each_lag_and_holds_few():
+    from skytrace.labelling.classify import FrameHistory
+    from skytrace.types import Frame
+
+    history = FrameHistory((0.24, 0.12, 0.0))
+    for i in range(100):  # 25 frames/s: lags of 6 and 3 frames
+        history.push(Frame(i, i / 25, np.full((4, 4), i, np.uint8)))
+        history.push(Frame(i, i / 25, np.full((4, 4), 255, np.uint8)))  # the same frame again
+        held = [int(f[0, 0]) for f in history.frames()]
+        assert held == [max(i - 6, 0), max(i - 3, 0), i]
+        assert len(history) <= 8  # one frame older than 0.24 s, no more
+    frame = history.latest
+    assert int(frame[0, 0]) == 99
+
+
+def test_a_stack_classifier_crops_one_window_in_every_frame():
+    from skytrace.models.patch import crop_stack
+
+    clf = PatchClassifier()
+    k = len(clf.frame_lags_s)
+    frames = [np.full((60, 80), 40 * i, np.uint8) for i in range(k)]
+    box = np.array([30.0, 20.0, 40.0, 30.0])
+    stack = clf.crop(frames, box)
+    size, context = clf.crop_spec
+    assert stack.shape == (k, size, size)
+    np.testing.assert_array_equal(stack, crop_stack(frames, box, size, context))
+    assert [int(c[0, 0]) for c in stack] == [40 * i for i in range(k)]  # oldest first
+    np.testing.assert_array_equal(
+        clf.crop(frames[-1], box), crop_stack([frames[-1]] * k, box, size, context)
+    )
+    if k > 1:
+        with pytest.raises(ValueError, match="frames given"):
+            clf.crop(frames[:-1], box)
+
+
 # -- the shipped network -------------------------------------------------------------------
 
 
 def test_shipped_network_equals_torch_on_the_same_crops():
     torch = pytest.importorskip("torch")
+    import itertools
+
+    from skytrace.io.video import iter_frames
+    from skytrace.labelling.classify import FrameHistory
     from skytrace.models.train_patch import build_network
 
     clf = PatchClassifier()
     meta = json.loads((weights_dir() / "patch_classifier.json").read_text())
-    net = build_network(len(CATEGORIES), len(meta["drone_types"]))
+    net = build_network(len(CATEGORIES), len(meta["drone_types"]), len(clf.frame_lags_s))
     net.load_state_dict(torch.load(weights_dir() / "patch_classifier.pt"))
     net.eval()
-    from skytrace.io.video import iter_frames
-
-    labels = list(csv.DictReader((HALMSTAD / "labels" / "V_DRONE_001_LABELS.csv").open()))
-    frames = {
-        f.index: f.image
-        for f in iter_frames(HALMSTAD / "videos" / "V_DRONE_001.mp4")
-        if f.index < 60
+    labels = {
+        int(r["frame"]): r
+        for r in csv.DictReader((HALMSTAD / "labels" / "V_DRONE_001_LABELS.csv").open())
+        if r.get("x")
     }
+    history = FrameHistory(clf.frame_lags_s)
     crops = []
-    for row in labels[:60]:
-        x, y, w, h = (float(row[k]) for k in ("x", "y", "width", "height"))
-        crops.append(clf.crop(frames[int(row["frame"])], np.array([x, y, x + w, y + h])))
+    for frame in itertools.islice(iter_frames(HALMSTAD / "videos" / "V_DRONE_001.mp4"), 60):
+        history.push(frame)
+        if frame.index in labels:
+            x, y, w, h = (float(labels[frame.index][k]) for k in ("x", "y", "width", "height"))
+            crops.append(history.crop(clf, np.array([x, y, x + w, y + h])))
     crops = np.stack(crops)
+    assert crops.shape[:2] == (len(crops), len(clf.frame_lags_s)) and len(crops) >= 40
     with torch.no_grad():
         ref = net(torch.from_numpy(standardise(crops))).numpy()
     np.testing.assert_allclose(clf.logits(crops), ref, atol=1e-4)
@@ -160,6 +200,33 @@ def _tiny_dataset(root: Path) -> None:
         w.writerows(rows)
 
 
+def test_mined_expert_boxes_take_the_label_of_the_object_they_cover():
+    from skytrace.models.train_patch import _expert_boxes
+    from skytrace.types import Detections, FusedBox
+
+    objects = [("bird", np.array([100.0, 100.0, 120.0, 120.0]))]
+    raw = Detections(
+        np.array(
+            [
+                [102.0, 101.0, 121.0, 119.0],  # on the bird
+                [102.5, 101.0, 121.0, 119.5],  # a near-copy of it (another expert)
+                [104.0, 104.0, 130.0, 130.0],  # a loose box still on the bird (IoU 0.3)
+                [125.0, 100.0, 135.0, 110.0],  # touching the bird's context: not taught
+                [300.0, 40.0, 310.0, 50.0],  # far from it, but not what fusion kept
+            ],
+            np.float32,
+        ),
+        np.ones(5, np.float32),
+        np.array(["motion"] * 5),
+    )
+    far = FusedBox(0, 0.0, np.array([300.0, 40.0, 310.0, 50.0]), 0.8, 2)
+    taught = _expert_boxes(raw, far, objects)
+    assert [label for _, label in taught] == ["bird", "bird", "clutter"]
+    np.testing.assert_array_equal(taught[-1][0], far.xyxy_px)
+    near = FusedBox(0, 0.0, np.array([102.0, 101.0, 121.0, 119.0]), 0.8, 2)
+    assert [label for _, label in _expert_boxes(raw, near, objects)] == ["bird", "bird"]
+
+
 def test_train_command_on_a_tiny_dataset(tmp_path):
     pytest.importorskip("torch")
     from typer.testing import CliRunner
@@ -193,7 +260,8 @@ def test_train_command_on_a_tiny_dataset(tmp_path):
     assert "Clip-level category accuracy" in card and "Licence" in card
     # The exported model runs through OpenCV and answers for every crop.
     clf = PatchClassifier(str(out))
-    cat_p, _ = clf.predict(np.zeros((3, meta["size"], meta["size"]), np.uint8))
+    k = len(meta["frame_lags_s"])
+    cat_p, _ = clf.predict(np.zeros((3, k, meta["size"], meta["size"]), np.uint8))
     assert cat_p.shape == (3, len(CATEGORIES))
     # Seeded: the same command gives the same weights.
     again = tmp_path / "again"

@@ -460,8 +460,9 @@ def test_model_server_answers_concurrent_callers_in_one_batch(rng):
     from skytrace.run.serving import ModelServer
 
     server = ModelServer("patch", wait_ms=500)  # a wide window: the four calls arrive within it
-    size, _ = server.describe()["crop_spec"]
-    requests = [rng.integers(0, 256, (n, size, size), dtype=np.uint8) for n in (3, 1, 5, 2)]
+    info = server.describe()
+    size, k = info["crop_spec"][0], len(info["frame_lags_s"])
+    requests = [rng.integers(0, 256, (n, k, size, size), dtype=np.uint8) for n in (3, 1, 5, 2)]
     answers: list[object] = [None] * len(requests)
     start = threading.Barrier(len(requests))
 

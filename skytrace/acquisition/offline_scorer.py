@@ -19,7 +19,7 @@ from scipy.special import expit as _expit
 
 from skytrace.geometry.boxes import centers, longest_side
 from skytrace.geometry.camera import DEFAULT_HFOV_DEG
-from skytrace.labelling.classify import CATEGORIES, make_classifier
+from skytrace.labelling.classify import CATEGORIES, FrameHistory, frame_lags, make_classifier
 from skytrace.types import Burst, Detections, FrameScore
 
 
@@ -74,7 +74,16 @@ class OfflineScorer:
 
     config: OfflineScorerConfig = field(default_factory=OfflineScorerConfig)
     name: str = "offline"
-    burst_frames: int = 1
+
+    @property
+    def burst_frames(self) -> int:
+        """One frame per sample, or, for a classifier that looks back ``frame_lags_s``, the
+        frames before it that cover its longest lag at 30 frames/s (fewer seconds at higher
+        frame rates: its oldest crop is then the oldest frame of the burst)."""
+        if not self.config.classifier:
+            return 1
+        lags = frame_lags(make_classifier(self.config.classifier))
+        return 1 + math.ceil(max(lags) * 30 - 1e-9)
 
     def score(self, bursts: Iterable[Burst]) -> Iterator[FrameScore]:
         import cv2
@@ -130,7 +139,10 @@ class OfflineScorer:
             p_drone = _visibility(agreed is not None, agreed[0] if agreed else 0.0, fired)
             crop_p_drone = float("nan")
             if agreed is not None and classifier is not None:
-                cat_p, _ = classifier.predict(classifier.crop(gray, agreed[1])[None])
+                burst_history = FrameHistory(frame_lags(classifier))
+                for f in burst.frames:
+                    burst_history.push(f)
+                cat_p, _ = classifier.predict(burst_history.crop(classifier, agreed[1])[None])
                 crop_p_drone = float(cat_p[0, CATEGORIES.index("drone")])
                 if CATEGORIES[int(np.argmax(cat_p[0]))] != "drone":
                     # Both cues agree on something that does not look like a drone: a bird,

@@ -228,7 +228,7 @@ def run_sequence(
         FusionConfig(),
         record=raw,
         on_fused=every_frame,
-        prefer=drone_preference(classifier),
+        prefer=drone_preference(classifier, every_frame.history),
     )
     detect_s = time.perf_counter() - t0
     preds = every_frame.predictions()

@@ -73,13 +73,20 @@ class CropPrediction:
 
 
 class CropClassifier(Protocol):
-    """Crops in, probabilities out. Crops are (N, S, S) uint8 grey patches (see ``crop``)."""
+    """Crops in, probabilities out. Crops are what ``crop`` cuts: (S, S) uint8 grey patches,
+    or (K, S, S) stacks for a classifier that looks back in time.
+
+    A classifier may set ``frame_lags_s`` (seconds before the current frame, oldest first,
+    the last 0.0): ``crop`` is then given one grey frame per lag (see :class:`FrameHistory`)
+    instead of the current frame alone. Without it, one frame.
+    """
 
     name: str
     drone_types: tuple[str, ...]  # catalog slugs, in the order of ``type_p``
 
-    def crop(self, gray: np.ndarray, xyxy_px: np.ndarray) -> np.ndarray:
-        """The patch this classifier wants around box ``xyxy_px`` (pixels) of a grey frame."""
+    def crop(self, gray: Any, xyxy_px: np.ndarray) -> np.ndarray:
+        """The patch this classifier wants around box ``xyxy_px`` (pixels) of a grey frame
+        (a list of grey frames, one per lag, for a classifier with ``frame_lags_s``)."""
         ...
 
     def predict(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -90,6 +97,57 @@ class CropClassifier(Protocol):
 def make_classifier(name: str, **options: Any) -> CropClassifier:
     classifier: CropClassifier = registry.create("classifiers", name, **options)
     return classifier
+
+
+def frame_lags(classifier: CropClassifier) -> tuple[float, ...]:
+    """The classifier's ``frame_lags_s``, ``(0.0,)`` for one that sees the current frame only."""
+    return tuple(getattr(classifier, "frame_lags_s", (0.0,)))
+
+
+class FrameHistory:
+    """The last grey frames of a stream, enough to cut a classifier's crop stacks.
+
+    :meth:`push` every decoded frame (twice is harmless); :meth:`frames` gives, for each of
+    the lags, the held frame nearest that long before the newest one. Memory: the frames of
+    the longest lag (at 30 frames/s and 0.24 s, 8 grey frames), at most ``max_frames``.
+    """
+
+    def __init__(self, lags_s: Sequence[float], max_frames: int = 64) -> None:
+        self.lags_s = tuple(float(v) for v in lags_s)
+        self.span_s = max(self.lags_s, default=0.0)
+        self.max_frames = max_frames
+        self._frames: list[tuple[int, float, np.ndarray]] = []
+
+    def push(self, frame: Frame) -> None:
+        if self._frames and self._frames[-1][0] == frame.index:
+            return
+        self._frames.append((frame.index, frame.t_s, _gray(frame)))
+        # Keep one frame older than the longest lag, so it has a neighbour on both sides.
+        while len(self._frames) > self.max_frames or (
+            len(self._frames) > 1 and self._frames[1][1] <= frame.t_s - self.span_s
+        ):
+            self._frames.pop(0)
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    @property
+    def latest(self) -> np.ndarray:
+        return self._frames[-1][2]
+
+    def frames(self) -> list[np.ndarray]:
+        """One grey frame per lag (the oldest held where the stream is younger than a lag)."""
+        t_now = self._frames[-1][1]
+        times = np.array([t for _, t, _ in self._frames])
+        return [
+            self._frames[int(np.argmin(np.abs(times - (t_now - lag))))][2] for lag in self.lags_s
+        ]
+
+    def crop(self, classifier: CropClassifier, xyxy_px: np.ndarray) -> np.ndarray:
+        """``classifier``'s crop of box ``xyxy_px`` in the newest frame (and its lags)."""
+        if self.lags_s == (0.0,):
+            return classifier.crop(self.latest, xyxy_px)
+        return classifier.crop(self.frames(), xyxy_px)
 
 
 @dataclass(frozen=True)
@@ -176,14 +234,16 @@ class CropSampler:
         self.period_s = 1.0 / sample_hz
         self.next_t_s = float("-inf")
         self.batch = batch
+        self.history = FrameHistory(frame_lags(classifier))
         self.crops: list[np.ndarray] = []
         self.frames: list[tuple[int, float]] = []
         self._done: list[CropPrediction] = []
 
     def __call__(self, frame: Frame, box: FusedBox) -> None:
+        self.history.push(frame)
         if not box.found or frame.t_s < self.next_t_s - 1e-9:
             return
-        self.crops.append(self.classifier.crop(_gray(frame), box.xyxy_px))
+        self.crops.append(self.history.crop(self.classifier, box.xyxy_px))
         self.frames.append((frame.index, frame.t_s))
         self.next_t_s = frame.t_s + self.period_s
         if len(self.crops) >= self.batch:
@@ -238,13 +298,21 @@ def clip_label(
     )
 
 
-def drone_preference(classifier: CropClassifier) -> Callable[[Frame, np.ndarray], np.ndarray]:
-    """``prefer`` for fusion: p(drone) of each candidate box's crop in ``frame``."""
+def drone_preference(
+    classifier: CropClassifier, history: FrameHistory | None = None
+) -> Callable[[Frame, np.ndarray], np.ndarray]:
+    """``prefer`` for fusion: p(drone) of each candidate box's crop in ``frame``.
+
+    ``history``: the stream's frames, for a classifier that looks back: pass the
+    :class:`CropSampler`'s, which sees every frame. Without it, one that sees only the
+    frames ``prefer`` is called on (fusion calls it on frames with competing clusters).
+    """
     drone = CATEGORIES.index("drone")
+    frames = history if history is not None else FrameHistory(frame_lags(classifier))
 
     def prefer(frame: Frame, boxes: np.ndarray) -> np.ndarray:
-        gray = _gray(frame)
-        cat_p, _ = classifier.predict(np.stack([classifier.crop(gray, b) for b in boxes]))
+        frames.push(frame)
+        cat_p, _ = classifier.predict(np.stack([frames.crop(classifier, b) for b in boxes]))
         return cat_p[:, drone]
 
     return prefer

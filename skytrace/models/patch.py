@@ -3,7 +3,10 @@
 The network sees a grey patch around the box, with context (``context`` times the box's
 longer side, so a bird's wings or a helicopter's rotor fit), resized to ``size`` pixels
 and standardised per patch (zero mean, unit variance), which makes visible and thermal
-footage look alike to it. It runs through OpenCV's dnn module from an ONNX file, so
+footage look alike to it. It sees the same window in the frames ``frame_lags_s`` seconds
+before the current one too (a stack of channels, oldest first): a bird's wings beat and
+an airplane crosses the window in a quarter of a second, a drone's shape holds still,
+and one frame alone could not tell them apart. It runs through OpenCV's dnn module from an ONNX file, so
 labelling needs no torch. The file and its metadata (classes, drone types, patch
 geometry) live in ``skytrace/models/weights/``; ``skytrace train classifier`` rebuilds
 them (:mod:`skytrace.models.train_patch`), and ``MODEL_CARD.md`` beside them says on
@@ -13,6 +16,7 @@ what data and how well.
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -48,12 +52,32 @@ def crop_patch(gray: np.ndarray, xyxy_px: np.ndarray, size: int, context: float)
     return cv2.warpAffine(gray, m, (size, size), flags=interp, borderMode=cv2.BORDER_REPLICATE)
 
 
+def crop_stack(
+    frames: Sequence[np.ndarray], xyxy_px: np.ndarray, size: int, context: float
+) -> np.ndarray:
+    """(K, size, size) uint8: :func:`crop_patch` of the same window in each of ``frames``."""
+    return np.stack([crop_patch(g, xyxy_px, size, context) for g in frames])
+
+
 def standardise(crops: np.ndarray) -> np.ndarray:
-    """(N, 1, S, S) float32 network input: each patch minus its mean, over its std (+2 grey)."""
-    x = np.asarray(crops, np.float32).reshape(len(crops), 1, *np.shape(crops)[1:])
-    mean = x.mean(axis=(2, 3), keepdims=True)
-    std = x.std(axis=(2, 3), keepdims=True)
+    """(N, K, S, S) float32 network input from (N, S, S) or (N, K, S, S) uint8 crops: each
+    stack minus its mean, over its std (+2 grey), one mean and std over all K frames so the
+    change between them is kept."""
+    x = np.asarray(crops, np.float32)
+    if x.ndim == 3:
+        x = x[:, None]
+    mean = x.mean(axis=(1, 2, 3), keepdims=True)
+    std = x.std(axis=(1, 2, 3), keepdims=True)
     return (x - mean) / (std + 2.0)
+
+
+def as_stack(frames: np.ndarray | Sequence[np.ndarray], k: int) -> Sequence[np.ndarray]:
+    """``k`` grey frames: a list of them as given, or a single (H, W) frame repeated."""
+    if isinstance(frames, np.ndarray):
+        return [frames] * k
+    if len(frames) != k:
+        raise ValueError(f"{len(frames)} frames given for a stack of {k}")
+    return frames
 
 
 @dataclass
@@ -103,8 +127,17 @@ class PatchClassifier:
         self._load()
         return int(self._meta["size"]), float(self._meta["context"])
 
-    def crop(self, gray: np.ndarray, xyxy_px: np.ndarray) -> np.ndarray:
-        return crop_patch(gray, xyxy_px, *self.crop_spec)
+    @property
+    def frame_lags_s(self) -> tuple[float, ...]:
+        """Seconds before the current frame of each frame the crop stacks, oldest first
+        (``(0.0,)``: the current frame only, as weights trained before stacks)."""
+        self._load()
+        return tuple(float(v) for v in self._meta.get("frame_lags_s", (0.0,)))
+
+    def crop(self, frames: np.ndarray | Sequence[np.ndarray], xyxy_px: np.ndarray) -> np.ndarray:
+        """(K, S, S) uint8, K = len(frame_lags_s): ``frames`` is one grey frame per lag, or
+        one grey (H, W) frame alone, then taken for every lag (an object that holds still)."""
+        return crop_stack(as_stack(frames, len(self.frame_lags_s)), xyxy_px, *self.crop_spec)
 
     def logits(self, crops: np.ndarray) -> np.ndarray:
         """(N, C + T) raw network outputs: category logits, then drone-type logits."""

@@ -5,7 +5,11 @@ Data: a folder in the Halmstad layout (``clips.csv``, ``labels/<clip>_LABELS.csv
 hand-drawn box (its category from the label; its drone type from ``clips.csv`` when the
 clip holds one type only) and two kinds of "clutter": random patches of object size
 away from every labelled box, and what the sky-contrast expert finds away from them
-(cloud edges and the like: the false boxes the labeller actually meets). Clips, never
+(cloud edges and the like: the false boxes the labeller actually meets). With
+``mine_expert_boxes`` the labeller's experts also run over each clip, and their boxes are
+cropped too: on a labelled object with its class, the fused box away from every object as
+clutter, so the network learns from boxes cut the way it meets them. Each crop is a stack
+of the same window in the frames ``frame_lags_s`` before the current one. Clips, never
 frames, are split into training and validation, stratified by category, so a clip's
 near-identical frames never sit on both sides.
 
@@ -32,8 +36,8 @@ import numpy as np
 
 from skytrace.geometry.boxes import iou_matrix
 from skytrace.labelling.classify import CATEGORIES
-from skytrace.models.patch import META, STATE, WEIGHTS, crop_patch, standardise
-from skytrace.types import SkytraceError
+from skytrace.models.patch import META, STATE, WEIGHTS, crop_stack, standardise
+from skytrace.types import Detections, Frame, FusedBox, SkytraceError
 
 log = logging.getLogger(__name__)
 
@@ -48,8 +52,18 @@ class TrainConfig:
     # boxes are looser than the experts' boxes the classifier sees when labelling, and other
     # detectors draw boxes tighter or looser still.
     context_jitter: float = 1.6
+    # ... and a centre shifted by up to this fraction of the box's side: the experts' boxes sit
+    # off the object's centre by a few pixels, the hand-drawn ones do not.
+    center_jitter: float = 0.1
+    # The frames the network sees, in seconds before the current one, oldest first (a bird
+    # beats its wings a few times a second; a drone's outline holds still).
+    frame_lags_s: tuple[float, ...] = (0.24, 0.12, 0.0)
     stride_frames: int = 3  # every 3rd labelled frame (neighbours are near-duplicates)
     hard_negatives_every: int = 6  # sky-contrast false boxes from every 6th frame
+    # Run the labeller's experts over each clip and crop their boxes too: the classifier then
+    # learns from boxes cut the way it will meet them (off-centre, a part of a helicopter, a
+    # cloud edge that fusion kept), not only from hand-drawn ones.
+    mine_expert_boxes: bool = True
     epochs: int = 14
     batch_size: int = 128
     learning_rate: float = 2e-3
@@ -61,6 +75,7 @@ class TrainConfig:
     # Rendered clips per catalog type (skytrace/eval/synth): drones of every type, at ranges
     # and sizes the real clips lack, over clouds and skylines that make hard clutter.
     renders_per_type: int = 3
+    render_birds: int = 4  # up to this many flapping birds per render (crops of class bird)
     render_types: tuple[str, ...] = (
         "dji-f450",
         "hubsan-h107d",
@@ -74,7 +89,8 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class CropSet:
-    """(N, S, S) uint8 crops with their category index, drone-type index (-1: unknown), clip."""
+    """(N, K, S, S) uint8 crop stacks (K = len(frame_lags_s)) with their category index,
+    drone-type index (-1: unknown) and clip."""
 
     crops: np.ndarray
     category: np.ndarray
@@ -109,6 +125,22 @@ def _labels(path: Path) -> dict[int, list[tuple[str, np.ndarray]]]:
     return out
 
 
+class _Crops:
+    """What a crop builder has collected: one row per crop."""
+
+    def __init__(self) -> None:
+        self.crops: list[np.ndarray] = []
+        self.cats: list[int] = []
+        self.types: list[int] = []
+        self.names: list[str] = []
+
+    def add(self, crop: np.ndarray, label: str, type_index: int, clip: str) -> None:
+        self.crops.append(crop)
+        self.cats.append(CATEGORIES.index(label))
+        self.types.append(type_index if label == "drone" else -1)
+        self.names.append(clip)
+
+
 def build_crops(
     root: Path,
     cfg: TrainConfig,
@@ -117,51 +149,115 @@ def build_crops(
 ) -> CropSet:
     """Crops of every clip in ``root`` (see the module docstring)."""
     from skytrace.eval.halmstad import read_clips, single_type
-    from skytrace.experts.base import NoConsensus
-    from skytrace.experts.sky_contrast import SkyContrastExpert
-    from skytrace.io.video import iter_frames
 
     rng = np.random.default_rng(cfg.seed)
-    sky = SkyContrastExpert()
     clips = read_clips(root)[: cfg.max_clips]
-    crops: list[np.ndarray] = []
-    cats: list[int] = []
-    types: list[int] = []
-    names: list[str] = []
+    out = _Crops()
     for n, meta in enumerate(clips):
         if progress:
             progress(meta["clip"], n, len(clips))
-        labels = _labels(root / "labels" / f"{meta['clip']}_LABELS.csv")
         slug = single_type(meta)
-        t_index = drone_types.index(slug) if slug in drone_types else -1
-        for frame in iter_frames(root / "videos" / f"{meta['clip']}.mp4", "gray"):
-            objects = labels.get(frame.index, [])
-            if frame.index % cfg.stride_frames or not objects:
-                continue
-            boxes = np.array([b for _, b in objects])
-            for label, box in objects:
-                if label not in CATEGORIES:
-                    continue
-                crops.append(crop_patch(frame.image, box, cfg.size, _context(cfg, rng)))
-                cats.append(CATEGORIES.index(label))
-                types.append(t_index if label == "drone" else -1)
-                names.append(meta["clip"])
-            negatives: list[np.ndarray | None] = [_random_box(frame.image.shape, boxes, rng)]
-            if frame.index % cfg.hard_negatives_every == 0:
-                found = next(iter(sky.detect([frame], NoConsensus())))
-                if len(found):
-                    far = iou_matrix(found.xyxy_px, _grown(boxes)).max(axis=1) == 0
-                    negatives += list(found.xyxy_px[far])
-            for negative in negatives:
-                if negative is None:
-                    continue
-                crops.append(crop_patch(frame.image, negative, cfg.size, cfg.context))
-                cats.append(CATEGORIES.index("clutter"))
-                types.append(-1)
-                names.append(meta["clip"])
-    if not crops:
+        _clip_crops(
+            root / "videos" / f"{meta['clip']}.mp4",
+            _labels(root / "labels" / f"{meta['clip']}_LABELS.csv"),
+            drone_types.index(slug) if slug in drone_types else -1,
+            meta["clip"],
+            cfg,
+            rng,
+            out,
+        )
+    if not out.crops:
         raise SkytraceError(f"{root}: no labelled boxes found")
-    return CropSet(np.stack(crops), np.array(cats), np.array(types), np.array(names, dtype=object))
+    return CropSet(
+        np.stack(out.crops),
+        np.array(out.cats),
+        np.array(out.types),
+        np.array(out.names, dtype=object),
+    )
+
+
+def _clip_crops(
+    video: Path,
+    labels: dict[int, list[tuple[str, np.ndarray]]],
+    type_index: int,
+    clip: str,
+    cfg: TrainConfig,
+    rng: np.random.Generator,
+    out: _Crops,
+) -> None:
+    """One clip's crops into ``out``: its labelled objects, clutter, the experts' boxes."""
+    from skytrace.experts import DEFAULT_EXPERTS
+    from skytrace.experts.base import NoConsensus, build_experts
+    from skytrace.experts.sky_contrast import SkyContrastExpert
+    from skytrace.io.video import iter_frames
+    from skytrace.labelling.classify import FrameHistory
+    from skytrace.labelling.fusion import FusionConfig
+    from skytrace.labelling.track2d import detect_and_fuse
+
+    sky = SkyContrastExpert()
+    history = FrameHistory(cfg.frame_lags_s)
+    record: list[Detections] = []
+
+    def take(frame: Frame, fused: FusedBox | None) -> None:
+        history.push(frame)
+        raw = record.pop() if record else None
+        objects = [(lab, b) for lab, b in labels.get(frame.index, []) if lab in CATEGORIES]
+        if frame.index % cfg.stride_frames or not objects:
+            return
+        stack = history.frames()
+        boxes = np.array([b for _, b in objects])
+        for label, box in objects:
+            out.add(_object_crop(stack, box, cfg, rng), label, type_index, clip)
+        negatives: list[np.ndarray | None] = [_random_box(frame.image.shape, boxes, rng)]
+        if frame.index % cfg.hard_negatives_every == 0:
+            found = next(iter(sky.detect([frame], NoConsensus())))
+            if len(found):
+                far = iou_matrix(found.xyxy_px, _grown(boxes)).max(axis=1) == 0
+                negatives += list(found.xyxy_px[far])
+        for negative in negatives:
+            if negative is not None:
+                out.add(crop_stack(stack, negative, cfg.size, cfg.context), "clutter", -1, clip)
+        if fused is not None and raw is not None:
+            for box, label in _expert_boxes(raw, fused, objects):
+                crop = crop_stack(stack, box, cfg.size, cfg.context)
+                out.add(crop, label, type_index, clip)
+
+    if cfg.mine_expert_boxes:
+        experts = build_experts(DEFAULT_EXPERTS, {})
+        detect_and_fuse(
+            iter_frames(video, "gray"), experts, FusionConfig(), record=record, on_fused=take
+        )
+    else:
+        for frame in iter_frames(video, "gray"):
+            take(frame, None)
+
+
+def _expert_boxes(
+    raw: Detections, fused: FusedBox, objects: list[tuple[str, np.ndarray]]
+) -> list[tuple[np.ndarray, str]]:
+    """The labeller's own boxes of one frame with the class they would teach: each expert's
+    box and the fused box on a labelled object (IoU >= 0.2) take its label, near-copies
+    (IoU > 0.9) once; a fused box away from every object is clutter."""
+    boxes = np.array([b for _, b in objects])
+    candidates = list(raw.xyxy_px) + ([fused.xyxy_px] if fused.found else [])
+    out: list[tuple[np.ndarray, str]] = []
+    for k, box in enumerate(candidates):
+        iou = iou_matrix(np.asarray(box, np.float64)[None], boxes)[0]
+        if iou.max() >= 0.2:
+            label = objects[int(np.argmax(iou))][0]
+        elif k == len(candidates) - 1 and fused.found and _far(box, boxes):
+            label = "clutter"
+        else:
+            continue
+        taken = np.array([b for b, _ in out]) if out else np.zeros((0, 4))
+        if len(taken) and iou_matrix(np.asarray(box, np.float64)[None], taken).max() > 0.9:
+            continue
+        out.append((np.asarray(box, np.float64), label))
+    return out
+
+
+def _far(box: np.ndarray, objects: np.ndarray) -> bool:
+    return bool(iou_matrix(np.asarray(box, np.float64)[None], _grown(objects)).max() == 0)
 
 
 def render_crops(
@@ -169,9 +265,11 @@ def render_crops(
 ) -> CropSet:
     """Crops from rendered clips: the drone (truth box, its type) and sky-contrast clutter."""
     from skytrace.eval.synth import SceneConfig, render
+    from skytrace.eval.synth.sky import Distractors
     from skytrace.experts.base import NoConsensus
     from skytrace.experts.sky_contrast import SkyContrastExpert
     from skytrace.io.video import iter_frames
+    from skytrace.labelling.classify import FrameHistory
 
     rng = np.random.default_rng([cfg.seed, 7])
     sky = SkyContrastExpert()
@@ -196,28 +294,45 @@ def render_crops(
             max_range_m=float(rng.uniform(15, 60)),
             clouds=float(rng.uniform(0, 0.9)),
             horizon=bool(rng.random() < 0.5),
+            birds=int(rng.integers(0, cfg.render_birds + 1)),
+            bird_size_px=(2.5, 24.0),
+            insects=int(rng.random() < 0.3),
         )
         truth = render(work / f"{name}.mp4", scene)
+        # The renderer's distractors, rebuilt from the scene's seed: where each bird and
+        # insect is drawn (birds that beat their wings: what the frame stack is for).
+        distractors = Distractors(scene, np.random.default_rng([scene.seed, 2]))
         t_index = drone_types.index(slug) if slug in drone_types else -1
+        history = FrameHistory(cfg.frame_lags_s)
         for frame in iter_frames(work / f"{name}.mp4", "gray"):
+            history.push(frame)
             box = truth.box_xyxy_px[frame.index] if frame.index < len(truth.visible) else None
             if frame.index % cfg.stride_frames or box is None or not np.all(np.isfinite(box)):
                 continue
-            crops.append(crop_patch(frame.image, box, cfg.size, _context(cfg, rng)))
+            stack = history.frames()
+            crops.append(_object_crop(stack, box, cfg, rng))
             cats.append(CATEGORIES.index("drone"))
             types.append(t_index)
             names.append(name)
+            others = distractors.boxes(float(truth.t_s[frame.index]))
+            for label, where in (("bird", others["bird"]), ("clutter", others["insect"])):
+                for other in where:
+                    if _far(other, box[None]):
+                        crops.append(_object_crop(stack, other, cfg, rng))
+                        cats.append(CATEGORIES.index(label))
+                        types.append(-1)
+                        names.append(name)
             if frame.index % cfg.hard_negatives_every == 0:
                 found = next(iter(sky.detect([frame], NoConsensus())))
                 far = iou_matrix(found.xyxy_px, _grown(box[None])).max(axis=1) == 0
                 for negative in found.xyxy_px[far] if len(found) else []:
-                    crops.append(crop_patch(frame.image, negative, cfg.size, cfg.context))
+                    crops.append(crop_stack(stack, negative, cfg.size, cfg.context))
                     cats.append(CATEGORIES.index("clutter"))
                     types.append(-1)
                     names.append(name)
-    size = cfg.size
+    size, k = cfg.size, len(cfg.frame_lags_s)
     return CropSet(
-        np.stack(crops) if crops else np.zeros((0, size, size), np.uint8),
+        np.stack(crops) if crops else np.zeros((0, k, size, size), np.uint8),
         np.array(cats, dtype=np.int64),
         np.array(types, dtype=np.int64),
         np.array(names, dtype=object),
@@ -233,8 +348,14 @@ def concat(parts: list[CropSet]) -> CropSet:
     )
 
 
-def _context(cfg: TrainConfig, rng: np.random.Generator) -> float:
-    return cfg.context * math.exp(rng.uniform(-1.0, 1.0) * math.log(cfg.context_jitter))
+def _object_crop(
+    stack: list[np.ndarray], box: np.ndarray, cfg: TrainConfig, rng: np.random.Generator
+) -> np.ndarray:
+    """An object's training crop stack: random context and a centre shifted at random."""
+    context = cfg.context * math.exp(rng.uniform(-1.0, 1.0) * math.log(cfg.context_jitter))
+    side = float(np.max(box[2:] - box[:2]))
+    shift = rng.uniform(-1.0, 1.0, 2) * cfg.center_jitter * side
+    return crop_stack(stack, box + np.tile(shift, 2), cfg.size, context)
 
 
 def _grown(boxes: np.ndarray) -> np.ndarray:
@@ -277,7 +398,8 @@ def split_by_clip(data: CropSet, val_fraction: float, seed: int) -> np.ndarray:
     return np.array([str(c) in val for c in data.clip])
 
 
-def build_network(n_categories: int, n_types: int) -> Any:
+def build_network(n_categories: int, n_types: int, n_frames: int = 1) -> Any:
+    """The CNN on (N, n_frames, S, S) stacks: category logits, then drone-type logits."""
     import torch.nn as nn
 
     def block(i: int, o: int, pool: bool) -> list[Any]:
@@ -285,7 +407,7 @@ def build_network(n_categories: int, n_types: int) -> Any:
         return layers + ([nn.MaxPool2d(2)] if pool else [])
 
     return nn.Sequential(
-        *block(1, 16, True),
+        *block(n_frames, 16, True),
         *block(16, 32, True),
         *block(32, 64, True),
         *block(64, 96, False),
@@ -327,7 +449,7 @@ def train(
     if not len(va):  # too few clips to hold any out: validate on the training clips
         va = tr
     n_cat, n_type = len(CATEGORIES), len(drone_types)
-    net = build_network(n_cat, n_type)
+    net = build_network(n_cat, n_type, len(cfg.frame_lags_s))
     counts = np.bincount(tr.category, minlength=n_cat).astype(np.float64)
     weight = torch.tensor(counts.sum() / np.maximum(counts, 1) / n_cat, dtype=torch.float32)
     cat_loss = torch.nn.CrossEntropyLoss(weight=weight)
@@ -396,7 +518,7 @@ def export(net: Any, drone_types: tuple[str, ...], cfg: TrainConfig, out: Path) 
     import torch
 
     out.mkdir(parents=True, exist_ok=True)
-    dummy = torch.zeros(2, 1, cfg.size, cfg.size)
+    dummy = torch.zeros(2, len(cfg.frame_lags_s), cfg.size, cfg.size)
     with warnings.catch_warnings():
         # torch warns that the TorchScript exporter is legacy; it is the one whose graphs
         # OpenCV's dnn module reads, and it needs no onnxscript.
@@ -417,7 +539,9 @@ def export(net: Any, drone_types: tuple[str, ...], cfg: TrainConfig, out: Path) 
         "drone_types": list(drone_types),
         "size": cfg.size,
         "context": cfg.context,
-        "input": "grey patch, standardised: (x - mean) / (std + 2)",
+        "frame_lags_s": list(cfg.frame_lags_s),
+        "input": "grey patches of the same window in the frames frame_lags_s before the"
+        " current one, standardised over the stack: (x - mean) / (std + 2)",
         "config": asdict(cfg),
     }
     (out / META).write_text(json.dumps(meta, indent=2))
@@ -430,14 +554,17 @@ def clip_votes(
     from crops of the hand-drawn boxes every ``every`` frames (the classifier alone)."""
     from skytrace.eval.halmstad import read_clips, single_type
     from skytrace.io.video import iter_frames
+    from skytrace.labelling.classify import FrameHistory, frame_lags
 
     out = []
     for meta in read_clips(root):
         labels = _labels(root / "labels" / f"{meta['clip']}_LABELS.csv")
         crops = []
+        history = FrameHistory(frame_lags(classifier))
         for frame in iter_frames(root / "videos" / f"{meta['clip']}.mp4", "gray"):
+            history.push(frame)
             if frame.index % every == 0 and frame.index in labels:
-                crops += [classifier.crop(frame.image, b) for _, b in labels[frame.index]]
+                crops += [history.crop(classifier, b) for _, b in labels[frame.index]]
         cat_p, type_p = classifier.predict(np.stack(crops) if crops else np.zeros((0, 1, 1)))
         cats = [CATEGORIES[int(i)] for i in cat_p.argmax(1)]
         kinds = [classifier.drone_types[int(i)] for i in type_p.argmax(1)] if len(type_p) else []
@@ -511,14 +638,23 @@ def write_model_card(
         "- Task: a grey patch around a box -> category "
         f"({', '.join(meta['categories'])}) and drone type ({', '.join(meta['drone_types'])}).",
         f"- Input: {meta['size']}x{meta['size']} grey, {meta['context']}x the box's longer side"
-        " (+4 px), standardised per patch.",
+        " (+4 px), the same window in the frames"
+        f" {', '.join(f'{v:g}' for v in meta.get('frame_lags_s', [0.0]))} s before the current"
+        " one (oldest first, one channel each), standardised over the stack.",
         "- Network: four 3x3 conv blocks (16/32/64/96 channels, batch norm, ReLU, max-pool),"
         " global average pooling, one linear layer for both heads.",
         f"- Training data: `{data_root.name}` ({report.train_clips} training and"
         f" {report.val_clips} validation clips, split by clip). Crops:"
         f" {', '.join(f'{k} {v}' for k, v in report.crops.items())}. Clutter is random"
         " object-sized sky patches plus the sky-contrast expert's boxes away from every"
-        " labelled object.",
+        " labelled object."
+        + (
+            " Besides the hand-drawn boxes, the labeller's own experts ran over every clip and"
+            " their boxes on a labelled object were cropped with its class, the fused boxes"
+            " away from every object as clutter."
+            if meta["config"].get("mine_expert_boxes")
+            else ""
+        ),
         f"- Training: seed {meta['config']['seed']}, {meta['config']['epochs']} epochs, best"
         f" epoch {report.best_epoch} by validation balanced accuracy"
         f" ({report.val_balanced_accuracy:.3f} per crop), {report.seconds:.0f} s on CPU.",

@@ -221,7 +221,9 @@ def _label(
         info.frame_count,
         record=raw,
         on_fused=sampler,
-        prefer=drone_preference(classifier) if classifier and cc.rank_clusters else None,
+        prefer=drone_preference(sampler.classifier, sampler.history)
+        if sampler and cc.rank_clusters
+        else None,
         threads=config.expert_threads,
     )
     t1 = time.perf_counter()

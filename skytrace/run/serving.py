@@ -44,6 +44,8 @@ class ModelServer:
         threading.Thread(target=self._serve, name="skytrace-model", daemon=True).start()
 
     def describe(self) -> dict[str, Any]:
+        from skytrace.labelling.classify import frame_lags
+
         spec = getattr(self.classifier, "crop_spec", None)
         if spec is None:
             raise SkytraceError(
@@ -54,6 +56,7 @@ class ModelServer:
             "name": self.classifier.name,
             "drone_types": tuple(self.classifier.drone_types),
             "crop_spec": tuple(spec),
+            "frame_lags_s": frame_lags(self.classifier),
         }
 
     def predict(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -99,19 +102,25 @@ class ServedClassifier:
     name: str
     drone_types: tuple[str, ...]
     crop_spec: tuple[int, float]
+    frame_lags_s: tuple[float, ...] = (0.0,)
 
     @classmethod
     def connect(cls, server: Any) -> ServedClassifier:
         import ray
 
         info = ray.get(server.describe.remote())
-        return cls(server, info["name"], info["drone_types"], info["crop_spec"])
+        return cls(
+            server, info["name"], info["drone_types"], info["crop_spec"], info["frame_lags_s"]
+        )
 
-    def crop(self, gray: np.ndarray, xyxy_px: np.ndarray) -> np.ndarray:
-        from skytrace.models.patch import crop_patch
+    def crop(self, gray: Any, xyxy_px: np.ndarray) -> np.ndarray:
+        """The served classifier's crop, cut here: one frame, or one per lag (a stack)."""
+        from skytrace.models.patch import as_stack, crop_patch, crop_stack
 
-        size, context = self.crop_spec
-        return crop_patch(gray, xyxy_px, int(size), float(context))
+        size, context = int(self.crop_spec[0]), float(self.crop_spec[1])
+        if self.frame_lags_s == (0.0,) and isinstance(gray, np.ndarray):
+            return crop_patch(gray, xyxy_px, size, context)
+        return crop_stack(as_stack(gray, len(self.frame_lags_s)), xyxy_px, size, context)
 
     def predict(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         import ray

@@ -44,6 +44,7 @@ class SceneConfig:
     draw_drone: bool = True  # False renders the same scene with no drone (truth: never visible)
     # Distractors and optics (all off by default).
     birds: int = 0  # birds crossing the view: small dark flapping shapes
+    bird_size_px: tuple[float, float] = (2.5, 7.0)  # a bird's half-span range at 1280 px width
     insects: int = 0  # insects close to the lens: large, defocused, fast
     haze: float = 0.0  # 0-1, whitening towards the bottom of the view
     sun_glare: float = 0.0  # 0-1, a bright glow from a sun just outside the view

@@ -158,7 +158,7 @@ class Distractors:
                     y,
                     speed,
                     rng.uniform(-0.05, 0.05) * h,
-                    rng.uniform(2.5, 7.0) * w / 1280,
+                    rng.uniform(*cfg.bird_size_px) * w / 1280,
                     rng.uniform(3.0, 6.0),
                     rng.uniform(0, 2 * math.pi),
                 )
@@ -185,28 +185,65 @@ class Distractors:
             self.haze = (cfg.haze * rows**2)[:, None, None].astype(np.float32)
         self.flicker_phase = rng.uniform(0, 2 * math.pi)
 
-    def apply(self, image: np.ndarray, t_s: float) -> np.ndarray:
-        cfg = self.cfg
-        w, h = cfg.width_px, cfg.height_px
+    def _bird_poses(self, t_s: float) -> list[tuple[float, float, float, float, int]]:
+        """Each bird at ``t_s``: body centre x, y (pixels), wing span and tip rise (pixels),
+        line thickness."""
+        w = self.cfg.width_px
+        poses = []
         for x0, y0, vx, vy, size, flap_hz, phase in self.birds:
             x = (x0 + vx * t_s) % (1.4 * w) - 0.2 * w
             y = y0 + vy * t_s
             lift = math.sin(2 * math.pi * flap_hz * t_s + phase)  # wing beat
             span = size * (0.6 + 0.4 * abs(lift))
+            poses.append((x, y, span, lift * 0.6 * size, max(1, int(round(size / 3)))))
+        return poses
+
+    def _insect_positions(self, t_s: float) -> list[tuple[float, float, float]]:
+        w, h = self.cfg.width_px, self.cfg.height_px
+        return [
+            (
+                (ix + vel[0] * t_s + 0.05 * w * math.sin(5 * t_s + phase)) % w,
+                (iy + vel[1] * t_s + 0.05 * h * math.cos(7 * t_s + phase)) % h,
+                radius,
+            )
+            for ix, iy, vel, radius, phase in self.insects
+        ]
+
+    def boxes(self, t_s: float) -> dict[str, np.ndarray]:
+        """(N, 4) xyxy pixel boxes of the birds and of the insects at ``t_s`` that lie in the
+        frame (the insects' out to 1.5 blur radii): truth for classifier training crops."""
+        w, h = self.cfg.width_px, self.cfg.height_px
+        birds = [
+            (x - span, min(y, y - rise) - t / 2, x + span, max(y, y - rise) + t / 2)
+            for x, y, span, rise, t in self._bird_poses(t_s)
+        ]
+        insects = [
+            (x - 1.5 * r, y - 1.5 * r, x + 1.5 * r, y + 1.5 * r)
+            for x, y, r in self._insect_positions(t_s)
+        ]
+        out = {}
+        for name, found in (("bird", birds), ("insect", insects)):
+            b = np.array(found, np.float64).reshape(-1, 4)
+            inside = (b[:, 0] >= 0) & (b[:, 1] >= 0) & (b[:, 2] <= w) & (b[:, 3] <= h)
+            out[name] = b[inside]
+        return out
+
+    def apply(self, image: np.ndarray, t_s: float) -> np.ndarray:
+        cfg = self.cfg
+        w, h = cfg.width_px, cfg.height_px
+        for x, y, span, rise, thickness in self._bird_poses(t_s):
             for side in (-1, 1):
-                tip = (int(round((x + side * span) * 16)), int(round((y - lift * 0.6 * size) * 16)))
+                tip = (int(round((x + side * span) * 16)), int(round((y - rise) * 16)))
                 cv2.line(
                     image,
                     (int(round(x * 16)), int(round(y * 16))),
                     tip,
                     (45.0, 42.0, 40.0),
-                    max(1, int(round(size / 3))),
+                    thickness,
                     cv2.LINE_AA,
                     shift=4,
                 )
-        for ix, iy, vel, radius, phase in self.insects:
-            x = (ix + vel[0] * t_s + 0.05 * w * math.sin(5 * t_s + phase)) % w
-            y = (iy + vel[1] * t_s + 0.05 * h * math.cos(7 * t_s + phase)) % h
+        for x, y, radius in self._insect_positions(t_s):
             r = int(radius * 2.5)
             x0, y0, x1, y1 = (
                 max(int(x) - r, 0),

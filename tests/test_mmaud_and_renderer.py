@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 
 import numpy as np
@@ -179,3 +180,41 @@ def test_a_seed_reproduces_a_clip_bit_for_bit(tmp_path):
     assert ta == tb
     c = render_small(tmp_path / "c.mp4", seed=10, duration_s=1.0)
     assert hashlib.sha256(c.read_bytes()).hexdigest() != digest[0]
+
+
+def test_distractor_boxes_hold_the_birds_the_renderer_draws(tmp_path):
+    from skytrace.eval.synth import SceneConfig, render
+    from skytrace.eval.synth.sky import Distractors
+
+    scene = SceneConfig(
+        seed=4,
+        duration_s=1.0,
+        width_px=320,
+        height_px=180,
+        clouds=0.0,
+        noise_sigma=0.0,
+        draw_drone=False,
+        birds=3,
+        bird_size_px=(20.0, 30.0),
+    )
+    truth = render(tmp_path / "birds.mp4", scene)
+    render(tmp_path / "sky.mp4", dataclasses.replace(scene, birds=0))  # the same sky alone
+    effects = Distractors(scene, np.random.default_rng([scene.seed, 2]))
+    seen = 0
+    skies = iter_frames(tmp_path / "sky.mp4", "gray")
+    for frame, sky in zip(iter_frames(tmp_path / "birds.mp4", "gray"), skies, strict=True):
+        boxes = effects.boxes(float(truth.t_s[frame.index]))["bird"]
+        dark = sky.image.astype(int) - frame.image > 40  # birds are drawn at grey ~43
+        inside = np.zeros_like(dark)
+        for x0, y0, x1, y1 in boxes:
+            # two pixels of margin: anti-aliased lines, then the video codec, spread a bird
+            inside[max(int(y0) - 2, 0) : int(y1) + 3, max(int(x0) - 2, 0) : int(x1) + 3] = True
+        # Every dark pixel belongs to a bird in the frame, or to one crossing its edge
+        # (those boxes are left out).
+        edge = np.zeros_like(dark)
+        edge[:, :12] = edge[:, -12:] = edge[:12] = edge[-12:] = True  # > a half-span
+        assert not np.any(dark & ~inside & ~edge)
+        seen += len(boxes)
+        for x0, y0, x1, y1 in boxes:  # and each box holds a bird
+            assert dark[int(y0) : int(y1) + 1, int(x0) : int(x1) + 1].any()
+    assert seen >= 10

@@ -38,6 +38,9 @@ class ClassifyConfig:
     window: int = 5  # N, consecutive samples the dominant label must hold
     agreement: float = 0.9  # ρ, its share within such a window
     drop_non_drone: bool = True  # a track voted bird/airplane/helicopter/clutter is dropped
+    # ... and one voted uncertain whose crops are mostly one category that is not drone (the
+    # vote failed, but what the crops say most is still "not a drone")
+    drop_uncertain: bool = True
     rank_clusters: bool = True  # fusion weighs competing clusters by their crops' p(drone)
 
     def __post_init__(self) -> None:
@@ -261,6 +264,26 @@ class CropSampler:
     def predictions(self) -> list[CropPrediction]:
         self._classify_pending()
         return list(self._done)
+
+
+def drop_reason(label: ClipLabel, cfg: ClassifyConfig) -> str | None:
+    """Why a track with this label is no drone track, or None to keep it.
+
+    Voted bird, airplane, helicopter or clutter: dropped (``drop_non_drone``). Voted
+    uncertain: dropped (``drop_uncertain``) when the most common crop category is not drone
+    and drone does not tie with it, so a drone whose vote failed keeps its track.
+    """
+    if not cfg.drop_non_drone:
+        return None
+    if label.category in CATEGORIES and label.category != "drone":
+        return f"crops voted {label.category} ({label.category_confidence:.2f})"
+    if cfg.drop_uncertain and label.category == UNCERTAIN and label.votes:
+        top = max(label.votes.values())
+        leaders = sorted(k for k, n in label.votes.items() if n == top)
+        if "drone" not in leaders:
+            total = sum(label.votes.values())
+            return f"crops voted uncertain, mostly {'/'.join(leaders)} ({top} of {total})"
+    return None
 
 
 def clip_label(

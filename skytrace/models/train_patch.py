@@ -654,6 +654,14 @@ def write_model_card(
             " away from every object as clutter."
             if meta["config"].get("mine_expert_boxes")
             else ""
+        )
+        + (
+            f" Renders: {meta['config']['renders_per_type']} per type of"
+            f" {', '.join(meta['config']['render_types'])} (the drone, its type), with up to"
+            f" {meta['config'].get('render_birds', 0)} flapping birds (bird) and sometimes an"
+            " insect near the lens (clutter)."
+            if meta["config"].get("renders_per_type")
+            else ""
         ),
         f"- Training: seed {meta['config']['seed']}, {meta['config']['epochs']} epochs, best"
         f" epoch {report.best_epoch} by validation balanced accuracy"

@@ -23,12 +23,12 @@ from skytrace.geometry.camera import PinholeSpec, resolve_intrinsics
 from skytrace.io.video import iter_frames, prefetch, probe
 from skytrace.labelling import drones
 from skytrace.labelling.classify import (
-    CATEGORIES,
     ClassifyConfig,
     CropClassifier,
     CropSampler,
     clip_label,
     drone_preference,
+    drop_reason,
     make_classifier,
     verdict,
     with_model_size,
@@ -234,9 +234,9 @@ def _label(
         result = verdict(sampler.predictions(), types, cc)
         label = clip_label(result, types, sampler.classifier.name, config.drone_class)
         label = with_model_size(label, sampler.classifier)
-        if cc.drop_non_drone and label.category in CATEGORIES and label.category != "drone":
+        reason = drop_reason(label, cc)
+        if reason is not None:
             track2d = without_boxes(track2d)
-            reason = f"crops voted {label.category} ({label.category_confidence:.2f})"
             label = replace(label, dropped=reason)
     elif config.drone_class:
         label = ClipLabel(config.drone_class, 1.0, "given")

@@ -135,7 +135,11 @@ def test_sampler_seeks_instead_of_decoding_everything(tmp_path):
     stats = SampleStats()
     bursts = list(sample_bursts(video, 0.25, burst_frames=3, stats=stats))
     assert len(bursts) == 8
-    for b in bursts:
+    # The rate's grid whatever the burst: the first sample, at the video's first frame, holds
+    # only that frame; every later one the two frames before it as well.
+    assert [f.index for f in bursts[0].frames] == [0]
+    assert np.allclose([b.t_s for b in bursts], np.arange(8) * 4.0, atol=1 / 30 + 1e-6)
+    for b in bursts[1:]:
         assert len(b.frames) == 3
         idx = [f.index for f in b.frames]
         assert idx == list(range(idx[0], idx[0] + 3))  # consecutive

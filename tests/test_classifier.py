@@ -448,6 +448,30 @@ def always_m300() -> _Always:
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize(
+    ("category", "votes", "dropped"),
+    [
+        ("bird", {"bird": 9, "drone": 1}, "crops voted bird"),
+        ("drone", {"drone": 9, "bird": 3}, None),
+        ("uncertain", {"clutter": 13, "drone": 7, "airplane": 1}, "mostly clutter (13 of 21)"),
+        ("uncertain", {"drone": 10, "clutter": 6, "bird": 5}, None),  # a drone's failed vote
+        ("uncertain", {"drone": 4, "helicopter": 4}, None),  # drone ties: kept
+        ("uncertain", {"clutter": 2, "bird": 2, "drone": 1}, "mostly bird/clutter (2 of 5)"),
+        ("uncertain", {}, None),  # no crop at all: nothing says it is not a drone
+    ],
+)
+def test_drop_rule_for_voted_and_uncertain_tracks(category, votes, dropped):
+    from skytrace.labelling.classify import drop_reason
+    from skytrace.types import ClipLabel
+
+    label = ClipLabel("generic", 0.0, "prior", votes, category, 0.8)
+    reason = drop_reason(label, ClassifyConfig())
+    assert reason == dropped if dropped is None else dropped in (reason or "")
+    assert drop_reason(label, ClassifyConfig(drop_non_drone=False)) is None
+    if category == "uncertain":
+        assert drop_reason(label, ClassifyConfig(drop_uncertain=False)) is None
+
+
 def test_label_drops_a_track_voted_bird_and_takes_the_voted_type(tmp_path, monkeypatch):
     from conftest import render_small
 

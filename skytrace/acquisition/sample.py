@@ -46,7 +46,8 @@ def sample_bursts(
     end_s: float | None = None,
     stats: SampleStats | None = None,
 ) -> Iterator[Burst]:
-    """Frames at ``rate_hz`` (each with the ``burst_frames - 1`` frames before it), by seeking.
+    """Frames at ``rate_hz`` (each with the ``burst_frames - 1`` frames before it, or as many
+    as the video has before the first ones), by seeking.
 
     A keyframe index is read first (demuxing only, no decoding). When a
     keyframe lies between the current position and the next burst, the reader
@@ -80,7 +81,9 @@ def sample_bursts(
         stop = min(x for x in (end_s, info_end, float("inf")) if x is not None)
         span = (burst_frames - 1) / fps
         step = 1.0 / rate_hz
-        target = max(start_s, span)
+        # Samples keep the rate's grid whatever the burst: one near the start of the video
+        # holds the frames there are (a scorer that looks back gets fewer, not a later time).
+        target = start_s
         rotation: int | None = None
         position = -1.0  # time of the last decoded frame
         decoder = None
@@ -123,7 +126,8 @@ def sample_bursts(
                 image = apply_rotation(frame.to_ndarray(format=pixel_format), rotation)
                 window.append(Frame(index, float(t), image))
                 window = window[-burst_frames:]
-                if t >= target - 0.5 / fps and len(window) == burst_frames:
+                at_start = window[0].t_s <= 0.5 / fps  # the video's first frame is in it
+                if t >= target - 0.5 / fps and (len(window) == burst_frames or at_start):
                     produced = Burst(float(t), tuple(window))
             yield produced
             target += step

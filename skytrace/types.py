@@ -338,7 +338,8 @@ class ClipLabel:
     vote); ``drone_class`` the catalog slug that sets the size prior (``generic`` for a
     drone of unknown type); ``votes`` the tally of categories over the sampled crops and
     ``samples`` every vote as (frame, t_s, category, confidence, drone type).
-    ``dropped`` says why the track was removed (it voted non-drone), else None.
+    ``dropped`` says why the track was removed (it voted non-drone, or uncertain with mostly
+    non-drone crops), else None.
     """
 
     drone_class: str

@@ -112,7 +112,8 @@ class FrameHistory:
 
     :meth:`push` every decoded frame (twice is harmless); :meth:`frames` gives, for each of
     the lags, the held frame nearest that long before the newest one. Memory: the frames of
-    the longest lag (at 30 frames/s and 0.24 s, 8 grey frames), at most ``max_frames``.
+    the longest lag and one more (at 30 frames/s and 0.24 s, 9 grey frames), at most
+    ``max_frames``.
     """
 
     def __init__(self, lags_s: Sequence[float], max_frames: int = 64) -> None:

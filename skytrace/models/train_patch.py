@@ -273,10 +273,7 @@ def render_crops(
 
     rng = np.random.default_rng([cfg.seed, 7])
     sky = SkyContrastExpert()
-    crops: list[np.ndarray] = []
-    cats: list[int] = []
-    types: list[int] = []
-    names: list[str] = []
+    out = _Crops()
     jobs = [(slug, k) for slug in cfg.render_types for k in range(cfg.renders_per_type)]
     for n, (slug, k) in enumerate(jobs):
         name = f"render_{slug}_{k}"
@@ -310,32 +307,27 @@ def render_crops(
             if frame.index % cfg.stride_frames or box is None or not np.all(np.isfinite(box)):
                 continue
             stack = history.frames()
-            crops.append(_object_crop(stack, box, cfg, rng))
-            cats.append(CATEGORIES.index("drone"))
-            types.append(t_index)
-            names.append(name)
+            out.add(_object_crop(stack, box, cfg, rng), "drone", t_index, name)
             others = distractors.boxes(float(truth.t_s[frame.index]))
             for label, where in (("bird", others["bird"]), ("clutter", others["insect"])):
                 for other in where:
                     if _far(other, box[None]):
-                        crops.append(_object_crop(stack, other, cfg, rng))
-                        cats.append(CATEGORIES.index(label))
-                        types.append(-1)
-                        names.append(name)
+                        out.add(_object_crop(stack, other, cfg, rng), label, -1, name)
             if frame.index % cfg.hard_negatives_every == 0:
+                # Sky-contrast boxes away from the drone and from every bird and insect (a
+                # bird's blob cropped as clutter would teach the opposite of its own crop).
+                objects = np.concatenate([box[None], others["bird"], others["insect"]])
                 found = next(iter(sky.detect([frame], NoConsensus())))
-                far = iou_matrix(found.xyxy_px, _grown(box[None])).max(axis=1) == 0
-                for negative in found.xyxy_px[far] if len(found) else []:
-                    crops.append(crop_stack(stack, negative, cfg.size, cfg.context))
-                    cats.append(CATEGORIES.index("clutter"))
-                    types.append(-1)
-                    names.append(name)
+                for negative in found.xyxy_px if len(found) else []:
+                    if _far(negative, objects):
+                        crop = crop_stack(stack, negative, cfg.size, cfg.context)
+                        out.add(crop, "clutter", -1, name)
     size, k = cfg.size, len(cfg.frame_lags_s)
     return CropSet(
-        np.stack(crops) if crops else np.zeros((0, k, size, size), np.uint8),
-        np.array(cats, dtype=np.int64),
-        np.array(types, dtype=np.int64),
-        np.array(names, dtype=object),
+        np.stack(out.crops) if out.crops else np.zeros((0, k, size, size), np.uint8),
+        np.array(out.cats, dtype=np.int64),
+        np.array(out.types, dtype=np.int64),
+        np.array(out.names, dtype=object),
     )
 
 

@@ -30,7 +30,10 @@ VIDEOS = 5
 @pytest.fixture(scope="module")
 def corpus(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """An acquired, not yet labelled dataset of rendered static-camera clips (4 s, 640x360),
-    at most one per source video (acquisition may reject one; the tests use what it cut)."""
+    at most one per source video. Acquisition may reject some (with the shipped classifier
+    it keeps 3 of these 5: two short renders show too few drone crops); the tests use what
+    it cut, and need 3 clips to split between workers and runs. Acquisition accuracy is
+    measured by benchmarks/acquire_filter.py, not here."""
     folder = tmp_path_factory.mktemp("corpus_videos")
     for i in range(VIDEOS):
         render_small(
@@ -42,7 +45,7 @@ def corpus(tmp_path_factory: pytest.TempPathFactory) -> Path:
     proc = run_cli("acquire", "--folder", str(folder), "--out", str(ds), "-q")
     assert proc.returncode == 0, proc.stderr
     with Catalog(ds / "catalog.sqlite") as cat:
-        assert len(cat.clips(state="cut")) >= 4, [c.state for c in cat.clips()]
+        assert len(cat.clips(state="cut")) >= 3, [c.state for c in cat.clips()]
     return ds
 
 

@@ -6,11 +6,11 @@ and standardised per patch (zero mean, unit variance), which makes visible and t
 footage look alike to it. It sees the same window in the frames ``frame_lags_s`` seconds
 before the current one too (a stack of channels, oldest first): a bird's wings beat and
 an airplane crosses the window in a quarter of a second, a drone's shape holds still,
-and one frame alone could not tell them apart. It runs through OpenCV's dnn module from an ONNX file, so
-labelling needs no torch. The file and its metadata (classes, drone types, patch
-geometry) live in ``skytrace/models/weights/``; ``skytrace train classifier`` rebuilds
-them (:mod:`skytrace.models.train_patch`), and ``MODEL_CARD.md`` beside them says on
-what data and how well.
+and one frame alone could not tell them apart. It runs through OpenCV's dnn module from
+an ONNX file, so labelling needs no torch. The file and its metadata (classes, drone
+types, patch geometry) live in ``skytrace/models/weights/``; ``skytrace train
+classifier`` rebuilds them (:mod:`skytrace.models.train_patch`), and ``MODEL_CARD.md``
+beside them says on what data and how well.
 """
 
 from __future__ import annotations

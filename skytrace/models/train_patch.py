@@ -140,6 +140,15 @@ class _Crops:
         self.types.append(type_index if label == "drone" else -1)
         self.names.append(clip)
 
+    def crop_set(self, cfg: TrainConfig) -> CropSet:
+        k, size = len(cfg.frame_lags_s), cfg.size
+        return CropSet(
+            np.stack(self.crops) if self.crops else np.zeros((0, k, size, size), np.uint8),
+            np.array(self.cats, dtype=np.int64),
+            np.array(self.types, dtype=np.int64),
+            np.array(self.names, dtype=object),
+        )
+
 
 def build_crops(
     root: Path,
@@ -168,12 +177,7 @@ def build_crops(
         )
     if not out.crops:
         raise SkytraceError(f"{root}: no labelled boxes found")
-    return CropSet(
-        np.stack(out.crops),
-        np.array(out.cats),
-        np.array(out.types),
-        np.array(out.names, dtype=object),
-    )
+    return out.crop_set(cfg)
 
 
 def _clip_crops(
@@ -211,9 +215,7 @@ def _clip_crops(
         negatives: list[np.ndarray | None] = [_random_box(frame.image.shape, boxes, rng)]
         if frame.index % cfg.hard_negatives_every == 0:
             found = next(iter(sky.detect([frame], NoConsensus())))
-            if len(found):
-                far = iou_matrix(found.xyxy_px, _grown(boxes)).max(axis=1) == 0
-                negatives += list(found.xyxy_px[far])
+            negatives += list(found.xyxy_px[_away(found.xyxy_px, boxes)])
         for negative in negatives:
             if negative is not None:
                 out.add(crop_stack(stack, negative, cfg.size, cfg.context), "clutter", -1, clip)
@@ -239,25 +241,29 @@ def _expert_boxes(
     box and the fused box on a labelled object (IoU >= 0.2) take its label, near-copies
     (IoU > 0.9) once; a fused box away from every object is clutter."""
     boxes = np.array([b for _, b in objects])
-    candidates = list(raw.xyxy_px) + ([fused.xyxy_px] if fused.found else [])
+    parts = [raw.xyxy_px, fused.xyxy_px[None]] if fused.found else [raw.xyxy_px]
+    candidates = np.concatenate(parts).astype(np.float64).reshape(-1, 4)
+    iou = iou_matrix(candidates, boxes)
+    away = _away(candidates, boxes)
     out: list[tuple[np.ndarray, str]] = []
     for k, box in enumerate(candidates):
-        iou = iou_matrix(np.asarray(box, np.float64)[None], boxes)[0]
-        if iou.max() >= 0.2:
-            label = objects[int(np.argmax(iou))][0]
-        elif k == len(candidates) - 1 and fused.found and _far(box, boxes):
+        if iou[k].max() >= 0.2:
+            label = objects[int(np.argmax(iou[k]))][0]
+        elif k == len(candidates) - 1 and fused.found and away[k]:
             label = "clutter"
         else:
             continue
-        taken = np.array([b for b, _ in out]) if out else np.zeros((0, 4))
-        if len(taken) and iou_matrix(np.asarray(box, np.float64)[None], taken).max() > 0.9:
+        taken = np.array([b for b, _ in out]).reshape(-1, 4)
+        if len(taken) and iou_matrix(box[None], taken).max() > 0.9:
             continue
-        out.append((np.asarray(box, np.float64), label))
+        out.append((box, label))
     return out
 
 
-def _far(box: np.ndarray, objects: np.ndarray) -> bool:
-    return bool(iou_matrix(np.asarray(box, np.float64)[None], _grown(objects)).max() == 0)
+def _away(boxes: np.ndarray, objects: np.ndarray) -> np.ndarray:
+    """(N,) bool: which of ``boxes`` (N, 4) touch no object's grown box (its context)."""
+    candidates = np.asarray(boxes, np.float64).reshape(-1, 4)
+    return np.asarray(iou_matrix(candidates, _grown(objects)).max(axis=1) == 0)
 
 
 def render_crops(
@@ -310,25 +316,17 @@ def render_crops(
             out.add(_object_crop(stack, box, cfg, rng), "drone", t_index, name)
             others = distractors.boxes(float(truth.t_s[frame.index]))
             for label, where in (("bird", others["bird"]), ("clutter", others["insect"])):
-                for other in where:
-                    if _far(other, box[None]):
-                        out.add(_object_crop(stack, other, cfg, rng), label, -1, name)
+                for other in where[_away(where, box[None])]:
+                    out.add(_object_crop(stack, other, cfg, rng), label, -1, name)
             if frame.index % cfg.hard_negatives_every == 0:
                 # Sky-contrast boxes away from the drone and from every bird and insect (a
                 # bird's blob cropped as clutter would teach the opposite of its own crop).
                 objects = np.concatenate([box[None], others["bird"], others["insect"]])
                 found = next(iter(sky.detect([frame], NoConsensus())))
-                for negative in found.xyxy_px if len(found) else []:
-                    if _far(negative, objects):
-                        crop = crop_stack(stack, negative, cfg.size, cfg.context)
-                        out.add(crop, "clutter", -1, name)
-    size, k = cfg.size, len(cfg.frame_lags_s)
-    return CropSet(
-        np.stack(out.crops) if out.crops else np.zeros((0, k, size, size), np.uint8),
-        np.array(out.cats, dtype=np.int64),
-        np.array(out.types, dtype=np.int64),
-        np.array(out.names, dtype=object),
-    )
+                for negative in found.xyxy_px[_away(found.xyxy_px, objects)]:
+                    crop = crop_stack(stack, negative, cfg.size, cfg.context)
+                    out.add(crop, "clutter", -1, name)
+    return out.crop_set(cfg)
 
 
 def concat(parts: list[CropSet]) -> CropSet:
@@ -366,7 +364,7 @@ def _random_box(
         side = math.exp(rng.uniform(math.log(6), math.log(60)))
         x, y = rng.uniform(0, w - side), rng.uniform(0, h - side)
         box = np.array([x, y, x + side, y + side])
-        if iou_matrix(box[None], _grown(objects)).max() == 0:
+        if _away(box[None], objects)[0]:
             return box
     return None
 

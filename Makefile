@@ -9,9 +9,14 @@ STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	# CPU torch first: an unpinned torch would pull a multi-GB CUDA build.
-	$(PY) -m pip install -q 'torch==2.13.0'
+	# torch and torchvision first, the pair this machine keeps on disk: an unpinned torch
+	# would download a multi-GB build, and PyPI's torchvision does not load beside the
+	# CPU-only torch 2.13.0 (Ultralytics, for the yolo expert's test, needs torchvision).
+	$(PY) -m pip install -q 'torch==2.14.1' 'torchvision==0.29.1'
 	$(PY) -m pip install -q -e '.[test]'
+	# Ultralytics without its opencv-python requirement, which would shadow the contrib
+	# build's cv2 (the test extra lists what it imports).
+	$(PY) -m pip install -q --no-deps 'ultralytics>=8.3'
 	rm -f $(VENV)/.installed-*
 	touch $(STAMP)
 

@@ -7,7 +7,7 @@ acquisition and the corpus runner (``--config FILE``; flags given on the command
     intrinsics = [1400, 1400, 960, 540]   # or "camera.json"
     [label.fusion]                   # iou_threshold, min_support
     [label.spline]                   # knot_spacing_frames, ...
-    [label.refine]                   # method, observation, camera_pitch_deg, gamma_q_z, ...
+    [label.segment]                   # method, observation, camera_pitch_deg, gamma_q_z, ...
     [label.classify]                 # classifier, sample_hz, window, agreement, ...
     [label.classify.options]         # the classifier's own keywords (model = "...")
     [experts.motion]                 # one table per expert: its config's fields
@@ -140,15 +140,30 @@ def expert_from_options(name: str, options: dict[str, Any], *, dry_run: bool = F
     """The expert ``name`` with ``options`` filled into its ``config`` dataclass (or passed
     as keywords to a plugin that has none). ``dry_run`` checks without building."""
     from skytrace import registry
+    from skytrace.experts.segment import segmented
 
+    options = dict(options)
+    segment = options.pop("segment", None)  # [experts.NAME.segment]: skytrace.experts.segment
     factory = registry.resolve("experts", name)
-    config_type = None
-    if dataclasses.is_dataclass(factory):
-        config_type = _hints(factory).get("config")
-    if isinstance(config_type, type) and dataclasses.is_dataclass(config_type):
+    config_type = config_type_of(factory)
+    if config_type is not None:
         cfg = build(config_type, options, f"experts.{name}")
-        return None if dry_run else factory(config=cfg)
-    return None if dry_run else factory(**options)
+        expert = None if dry_run else factory(config=cfg)
+    else:
+        expert = None if dry_run else factory(**options)
+    if segment is None:
+        return expert
+    return segmented(expert, segment, f"experts.{name}.segment", dry_run=dry_run)
+
+
+def config_type_of(factory: Any) -> type | None:
+    """The dataclass of a part's ``config`` field, or None for a part configured otherwise."""
+    if not (isinstance(factory, type) and dataclasses.is_dataclass(factory)):
+        return None
+    config_type = _hints(factory).get("config")
+    if isinstance(config_type, type) and dataclasses.is_dataclass(config_type):
+        return config_type
+    return None
 
 
 def _hints(cls: type) -> dict[str, Any]:

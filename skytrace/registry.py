@@ -22,6 +22,10 @@ _BUILTIN: dict[str, dict[str, str]] = {
         "tracker": "skytrace.experts.tracker:CorrelationTrackerExpert",
         "owlv2": "skytrace.experts.learned:Owlv2Expert",
         "grounding-dino": "skytrace.experts.learned:GroundingDinoExpert",
+        "yolo": "skytrace.experts.yolo:YoloExpert",
+    },
+    "segmenters": {
+        "sam": "skytrace.experts.sam:SamSegmenter",
     },
     "classifiers": {
         "patch": "skytrace.models.patch:PatchClassifier",

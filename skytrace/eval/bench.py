@@ -208,6 +208,7 @@ def run_sequence(
     from skytrace.experts.base import build_experts
     from skytrace.io.video import iter_frames
     from skytrace.labelling.track2d import detect_and_fuse
+    from skytrace.run.label import wants_rgb
 
     work.mkdir(parents=True, exist_ok=True)
     video = work / f"{seq.name}.mp4"
@@ -223,7 +224,7 @@ def run_sequence(
     every_frame = CropSampler(classifier, sample_hz=1e6)  # a crop of every fused box
     t0 = time.perf_counter()
     fused, _ = detect_and_fuse(
-        iter_frames(video, "gray"),
+        iter_frames(video, "rgb24" if wants_rgb(experts, options) else "gray"),
         build_experts(experts, {n: dict(o) for n, o in options}),
         FusionConfig(),
         record=raw,

@@ -98,6 +98,7 @@ class _TextPromptedDetector:
             raise _missing() from None
         device = pick_device(torch, self.config.device)
         model_id = self._model_id()
+        transformers.utils.logging.disable_progress_bar()  # one bar per clip is noise
         try:
             processor = transformers.AutoProcessor.from_pretrained(model_id, local_files_only=True)
             net = self._model_class(transformers).from_pretrained(model_id, local_files_only=True)

@@ -105,7 +105,9 @@ def label_video(
     """
     t0 = time.perf_counter()
     info = probe(path)
-    frames = iter_frames(path, "rgb24" if wants_rgb(config.experts) else "gray")
+    frames = iter_frames(
+        path, "rgb24" if wants_rgb(config.experts, config.expert_options) else "gray"
+    )
     if config.prefetch_frames > 0:
         frames = prefetch(frames, config.prefetch_frames)
     result = _label(frames, info, config, progress, t0, classifier)
@@ -120,11 +122,19 @@ def label_video(
     return result
 
 
-def wants_rgb(experts: Iterable[str]) -> bool:
-    """Whether any of these experts wants colour frames (the learned ones); grey otherwise."""
+def wants_rgb(
+    experts: Iterable[str], options: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
+) -> bool:
+    """Whether any of these experts wants colour frames (the learned ones, and any whose
+    boxes a segmenter tightens: ``options`` as ``LabelConfig.expert_options``); grey
+    otherwise."""
     from skytrace import registry
 
-    return any(getattr(registry.resolve("experts", e), "wants_rgb", False) for e in experts)
+    segmented = {name for name, opts in options if "segment" in dict(opts)}
+    return any(
+        e in segmented or getattr(registry.resolve("experts", e), "wants_rgb", False)
+        for e in experts
+    )
 
 
 def label_frames(
@@ -158,7 +168,7 @@ def label_frames(
         "frames",
     )
 
-    colour = wants_rgb(config.experts)
+    colour = wants_rgb(config.experts, config.expert_options)
 
     def decoded() -> Iterator[Frame]:
         for i, image in enumerate(itertools.chain([first], it)):

@@ -55,14 +55,36 @@ def _byte_tokenizer(transformers: Any) -> Any:
     return transformers.CLIPTokenizer(vocab={t: i for i, t in enumerate(tokens)}, merges=[])
 
 
+def trained_like(net: Any) -> Any:
+    """Weights of a trained network's scale: every matrix and kernel ~ N(0, 1/fan_in), norms
+    at one. Some default initialisations (SAM's) shrink activations to ~1e-8 within a few
+    layers; arithmetic on such tiny numbers runs into subnormal floats, which CPUs compute
+    10-20x slower, and the timing would be the initialisation's, not the architecture's."""
+    import torch
+
+    with torch.no_grad():
+        for name, p in net.named_parameters():
+            if p.dim() >= 2:
+                p.normal_(0.0, float(p[0].numel()) ** -0.5)
+            elif name.endswith("weight"):  # a norm's scale
+                p.fill_(1.0)
+            else:
+                p.zero_()
+    return net
+
+
 def build_yolo(folder: Path, scale_yaml: str) -> dict[str, Any]:
     import torch
     import ultralytics
 
     torch.manual_seed(0)
     model = ultralytics.YOLO(scale_yaml, task="detect")  # e.g. yolov8n.yaml: 80 classes
+    trained_like(model.model)
+    with torch.no_grad():  # a detector on sky footage: few boxes reach NMS, as in real use
+        for branch in model.model.model[-1].cv3:
+            branch[-1].bias.fill_(-6.0)
     model.save(str(folder / "model.pt"))
-    return {"weights": str(folder / "model.pt"), "threshold": 0.001}
+    return {"weights": str(folder / "model.pt")}
 
 
 def build_owlv2(folder: Path) -> dict[str, Any]:
@@ -77,9 +99,10 @@ def build_owlv2(folder: Path) -> dict[str, Any]:
             "bos_token_id": 0,
             "eos_token_id": 1,
             "pad_token_id": 1,
-        }
-    )  # the vision tower is base/16 at 960 px, as google/owlv2-base-patch16-ensemble
-    transformers.Owlv2ForObjectDetection(config).save_pretrained(folder)
+        },
+        vision_config={"image_size": 960},  # base/16 at 960 px: owlv2-base-patch16-ensemble
+    )
+    trained_like(transformers.Owlv2ForObjectDetection(config)).save_pretrained(folder)
     processor = transformers.Owlv2Processor(
         image_processor=transformers.Owlv2ImageProcessor(), tokenizer=tokenizer
     )
@@ -101,7 +124,7 @@ def build_grounding_dino(folder: Path) -> dict[str, Any]:
         use_pretrained_backbone=False,
         use_timm_backbone=False,
     )
-    transformers.GroundingDinoForObjectDetection(config).save_pretrained(folder)
+    trained_like(transformers.GroundingDinoForObjectDetection(config)).save_pretrained(folder)
     transformers.GroundingDinoProcessor(
         image_processor=transformers.GroundingDinoImageProcessor(), tokenizer=tokenizer
     ).save_pretrained(folder)
@@ -113,7 +136,7 @@ def build_sam(folder: Path) -> dict[str, Any]:
     import transformers
 
     torch.manual_seed(0)
-    transformers.SamModel(transformers.SamConfig()).save_pretrained(folder)  # ViT-B, 1024 px
+    trained_like(transformers.SamModel(transformers.SamConfig())).save_pretrained(folder)  # ViT-B
     transformers.SamProcessor(image_processor=transformers.SamImageProcessor()).save_pretrained(
         folder
     )

@@ -79,9 +79,10 @@ def build_yolo(folder: Path, scale_yaml: str) -> dict[str, Any]:
 
     torch.manual_seed(0)
     model = ultralytics.YOLO(scale_yaml, task="detect")  # e.g. yolov8n.yaml: 80 classes
-    trained_like(model.model)
+    net: Any = model.model
+    trained_like(net)
     with torch.no_grad():  # a detector on sky footage: few boxes reach NMS, as in real use
-        for branch in model.model.model[-1].cv3:
+        for branch in net.model[-1].cv3:
             branch[-1].bias.fill_(-6.0)
     model.save(str(folder / "model.pt"))
     return {"weights": str(folder / "model.pt")}
@@ -119,10 +120,11 @@ def build_grounding_dino(folder: Path) -> dict[str, Any]:
     tokenizer = transformers.BertTokenizer(str(folder / "vocab.txt"))
     torch.manual_seed(0)
     # Swin-T backbone and BERT-base text encoder, as IDEA-Research/grounding-dino-tiny.
+    # Transformers' own Swin, built here (not timm's, nor pretrained weights to fetch).
+    no_timm: dict[str, Any] = {"use_pretrained_backbone": False, "use_timm_backbone": False}
     config = transformers.GroundingDinoConfig(
         text_config={"model_type": "bert", "vocab_size": len(words)},
-        use_pretrained_backbone=False,
-        use_timm_backbone=False,
+        **no_timm,
     )
     trained_like(transformers.GroundingDinoForObjectDetection(config)).save_pretrained(folder)
     transformers.GroundingDinoProcessor(

@@ -41,20 +41,20 @@ def main() -> None:
     )
     scores = [score_clip(args.root, r, config) for r in rows]
     print(
-        f"{'clip':18s} {'class':10s} {'bin':8s} {'in-box':>7s} {'med px':>7s} {'false':>6s} "
+        f"{'clip':18s} {'class':10s} {'bin':8s} {'in-box':>7s} {'med px':>7s} {'h/hand':>6s} {'false':>6s} "
         f"{'boxes':>6s} {'fps':>6s} {'Z med':>6s} {'voted':>10s} {'type':>14s}"
     )
     for s in scores:
         print(
             f"{s.clip:18s} {s.cls:10s} {s.distance_bin:8s} {s.center_in_box:7.3f} {s.median_center_error_px:7.1f} "
-            f"{s.false_box_rate:6.3f} {s.fused_frames / s.frames:6.0%} {s.fps:6.1f} {s.median_depth_m:6.1f} "
+            f"{s.median_height_ratio:6.2f} {s.false_box_rate:6.3f} {s.fused_frames / s.frames:6.0%} {s.fps:6.1f} {s.median_depth_m:6.1f} "
             f"{s.category + (' (dropped)' if s.dropped else ''):>10s} {s.voted_class or '-':>14s}"
         )
     static = [s for s in scores if s.clip in {r["clip"] for r in static_drone_clips(rows)}]
     tot = overall(static)
     print(
         f"static drone clips ({len(static)}): centre in box {tot['center_in_box']:.3f} (goal >= 0.9), "
-        f"median centre error {tot['median_center_error_px']:.1f} px, false boxes {tot['false_box_rate']:.3f} (goal <= 0.02); "
+        f"median centre error {tot['median_center_error_px']:.1f} px, fused/hand box height {tot['median_height_ratio']:.2f}, false boxes {tot['false_box_rate']:.3f} (goal <= 0.02); "
         f"first {HEAD_FRAMES} frames in box {tot['head_in_box']:.3f}"
     )
     for b in DISTANCE_BINS:
@@ -62,7 +62,8 @@ def main() -> None:
         if part:
             r = overall(part)
             print(
-                f"  {b:8s} ({len(part):2d} clips): centre in box {r['center_in_box']:.3f}, false boxes "
+                f"  {b:8s} ({len(part):2d} clips): centre in box {r['center_in_box']:.3f}, height ratio "
+                f"{r['median_height_ratio']:.2f}, false boxes "
                 f"{r['false_box_rate']:.3f}, first {HEAD_FRAMES} frames {r['head_in_box']:.3f}"
             )
     summary = classification_summary(scores, rows)

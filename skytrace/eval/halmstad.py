@@ -36,6 +36,11 @@ class ClipScore:
     head_in_box: float  # the same over the clip's first HEAD_FRAMES frames (no past to learn from)
     head_labelled_frames: int
     median_center_error_px: float  # over frames with both
+    # Fused box height over the hand-drawn one, median over frames whose fused centre lies in
+    # the labelled box. Halmstad's boxes are loose (3-5x a distant drone's extent, seen on
+    # halmstad-train), so this compares runs and shows fragments of large objects; it is no
+    # depth error by itself.
+    median_height_ratio: float
     false_box_rate: float  # fused boxes with no overlap with the label, over fused frames
     fps: float
     median_depth_m: float
@@ -102,6 +107,7 @@ def score_clip(root: Path, meta: dict[str, str], config: LabelConfig) -> ClipSco
         float(inside[head].mean()) if head.any() else float("nan"),
         int(head.sum()),
         float(np.median(err[both])) if both.any() else float("nan"),
+        _median_height_ratio(fb[inside], labels[inside]),
         float(false_box.sum() / fused.sum()) if fused.any() else 0.0,
         result.frames / result.seconds["total"],
         float(np.nanmedian(z)) if np.isfinite(z).any() else float("nan"),
@@ -109,6 +115,14 @@ def score_clip(root: Path, meta: dict[str, str], config: LabelConfig) -> ClipSco
         result.label.voted_class,
         result.label.dropped is not None,
     )
+
+
+def _median_height_ratio(fused_xyxy: np.ndarray, label_xyxy: np.ndarray) -> float:
+    if not len(fused_xyxy):
+        return float("nan")
+    fused_h = fused_xyxy[:, 3] - fused_xyxy[:, 1]
+    label_h = label_xyxy[:, 3] - label_xyxy[:, 1]
+    return float(np.median(fused_h / np.maximum(label_h, 1.0)))
 
 
 def static_drone_clips(rows: list[dict[str, str]]) -> list[dict[str, str]]:
@@ -122,6 +136,7 @@ def overall(scores: list[ClipScore]) -> dict[str, float]:
     return {
         "center_in_box": _frame_weighted(scores, "center_in_box", "labelled_frames"),
         "median_center_error_px": float(np.nanmedian([s.median_center_error_px for s in scores])),
+        "median_height_ratio": float(np.nanmedian([s.median_height_ratio for s in scores])),
         "false_box_rate": _frame_weighted(scores, "false_box_rate", "fused_frames"),
         "head_in_box": _frame_weighted(scores, "head_in_box", "head_labelled_frames"),
         "labelled_frames": sum(s.labelled_frames for s in scores),
@@ -239,12 +254,12 @@ def classification_summary(scores: list[ClipScore], rows: list[dict[str, str]]) 
 
 def format_suite(result: dict[str, Any]) -> str:
     lines = [
-        f"{'clip':18s} {'class':10s} {'bin':8s} {'in-box':>7s} {'med px':>7s} {'false':>6s} {'boxes':>6s} {'Z med':>6s}"
+        f"{'clip':18s} {'class':10s} {'bin':8s} {'in-box':>7s} {'med px':>7s} {'h/hand':>6s} {'false':>6s} {'boxes':>6s} {'Z med':>6s}"
     ]
     for s in result["clips"]:
         lines.append(
             f"{s['clip']:18s} {s['cls']:10s} {s['distance_bin']:8s} {s['center_in_box']:7.3f} "
-            f"{s['median_center_error_px']:7.1f} {s['false_box_rate']:6.3f} "
+            f"{s['median_center_error_px']:7.1f} {s['median_height_ratio']:6.2f} {s['false_box_rate']:6.3f} "
             f"{s['fused_frames'] / max(s['frames'], 1):6.0%} {s['median_depth_m']:6.1f}"
         )
     tot = result["static_drone_overall"]

@@ -238,14 +238,64 @@ def _tiny_sam(folder: Path, mask_bias: float) -> Path:
     return folder
 
 
+def _tiny_sam2(folder: Path, mask_bias: float) -> Path:
+    """SAM 2 with a 4-stage Hiera 8-64 wide on 64 px inputs, its masks made constant as in
+    :func:`_tiny_sam` (SAM 2 also adds high-resolution backbone features, zeroed here)."""
+    torch = pytest.importorskip("torch")
+    transformers = pytest.importorskip("transformers")
+    torch.manual_seed(0)
+    hiera = {
+        "model_type": "sam2_hiera_det_model",
+        "hidden_size": 8,
+        "num_attention_heads": 1,
+        "blocks_per_stage": [1, 1, 2, 1],
+        "embed_dim_per_stage": [8, 16, 32, 64],
+        "num_attention_heads_per_stage": [1, 1, 1, 1],
+        "window_size_per_stage": [4, 4, 4, 4],
+        "global_attention_blocks": [3],
+        "image_size": [64, 64],
+        "window_positional_embedding_background_size": [2, 2],
+    }
+    config = transformers.Sam2Config(
+        vision_config={
+            "backbone_config": hiera,
+            "backbone_channel_list": [64, 32, 16, 8],
+            "backbone_feature_sizes": [[16, 16], [8, 8], [4, 4]],
+            "fpn_hidden_size": 32,
+        },
+        prompt_encoder_config={
+            "hidden_size": 32,
+            "image_size": 64,
+            "patch_size": 16,
+            "mask_input_channels": 4,
+        },
+        mask_decoder_config={
+            "hidden_size": 32,
+            "num_hidden_layers": 2,
+            "num_attention_heads": 2,
+            "mlp_dim": 32,
+            "iou_head_hidden_dim": 16,
+        },
+    )
+    net = transformers.Sam2Model(config)
+    decoder = net.mask_decoder
+    with torch.no_grad():
+        for conv in (decoder.conv_s0, decoder.conv_s1, decoder.upscale_conv2):
+            conv.weight.zero_()
+            conv.bias.zero_()
+        decoder.upscale_conv2.bias.fill_(1.0)
+        for mlp in decoder.output_hypernetworks_mlps:
+            mlp.proj_out.weight.zero_()
+            mlp.proj_out.bias.fill_(mask_bias)
+    net.save_pretrained(folder)
+    image_processor = transformers.Sam2ImageProcessor(size={"height": 64, "width": 64})
+    transformers.Sam2Processor(image_processor=image_processor).save_pretrained(folder)
+    return folder
+
+
 @pytest.fixture(scope="module")
 def sam_full(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return _tiny_sam(tmp_path_factory.mktemp("sam-full"), 1.0)
-
-
-@pytest.fixture(scope="module")
-def sam_empty(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _tiny_sam(tmp_path_factory.mktemp("sam-empty"), -1.0)
 
 
 def _boxes(frames: list[Frame], per_frame: list[list[list[float]]]) -> list[Detections]:
@@ -255,9 +305,20 @@ def _boxes(frames: list[Frame], per_frame: list[list[list[float]]]) -> list[Dete
     ]
 
 
-def test_sam_tightens_each_frame_with_its_own_boxes(sam_full, sam_empty):
+@pytest.fixture(scope="module", params=["sam", "sam2"])
+def sam_pair(request, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A full-mask and an empty-mask model of SAM, then of SAM 2."""
+    make = _tiny_sam if request.param == "sam" else _tiny_sam2
+    return (
+        make(tmp_path_factory.mktemp(f"{request.param}-full"), 1.0),
+        make(tmp_path_factory.mktemp(f"{request.param}-empty"), -1.0),
+    )
+
+
+def test_sam_tightens_each_frame_with_its_own_boxes(sam_pair):
     from skytrace.experts.sam import SamSegmentConfig, SamSegmenter
 
+    sam_full, sam_empty = sam_pair
     frames = _frames(3)
     given = _boxes(frames, [[[100, 50, 140, 70], [300, 170, 318, 178]], [], [[10, 10, 30, 40]]])
     full = SamSegmenter(config=SamSegmentConfig(model=str(sam_full), margin=0.25, batch_size=3))

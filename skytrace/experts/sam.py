@@ -1,7 +1,8 @@
 """Segment Anything as a box segmenter (``[experts.NAME.segment] method = "sam"``).
 
 SAM (Meta, Apache-2.0 weights: ``facebook/sam-vit-base``, ``-large``, ``-huge``, or
-``facebook/slimsam-77-uniform`` for a CPU) through Hugging Face transformers. Each box of a
+``facebook/slimsam-77-uniform`` for a CPU) or SAM 2 (``facebook/sam2.1-hiera-tiny`` and
+larger: the model folder's config says which) through Hugging Face transformers. Each box of a
 frame is a prompt; the frame is encoded once for all its boxes, frames in batches of
 ``batch_size``. The mask SAM returns for a box, at the frame's resolution, replaces the box
 by its extent (:func:`skytrace.experts.segment.tighten_to_mask`), so rotor blur and the
@@ -71,8 +72,15 @@ class SamSegmenter:
             return self._loaded
         transformers.utils.logging.disable_progress_bar()  # one bar per clip is noise
         try:
-            processor = transformers.SamProcessor.from_pretrained(model_id, local_files_only=True)
-            net: Any = transformers.SamModel.from_pretrained(model_id, local_files_only=True)
+            kind = transformers.AutoConfig.from_pretrained(model_id, local_files_only=True)
+            processor_class: Any
+            model_class: Any
+            if kind.model_type == "sam2":
+                processor_class, model_class = transformers.Sam2Processor, transformers.Sam2Model
+            else:
+                processor_class, model_class = transformers.SamProcessor, transformers.SamModel
+            processor = processor_class.from_pretrained(model_id, local_files_only=True)
+            net: Any = model_class.from_pretrained(model_id, local_files_only=True)
         except (OSError, ValueError) as exc:
             first = str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
             if Path(model_id).exists():
@@ -109,11 +117,13 @@ class SamSegmenter:
                 input_boxes=inputs["input_boxes"].to(device=device, dtype=dtype),
                 multimask_output=False,
             )
-        masks = processor.image_processor.post_process_masks(
-            result.pred_masks.float().cpu(),
-            inputs["original_sizes"],
-            inputs["reshaped_input_sizes"],
-        )
+        low_res = result.pred_masks.float().cpu()
+        if "reshaped_input_sizes" in inputs:  # SAM: resized to the longest side, then padded
+            masks = processor.image_processor.post_process_masks(
+                low_res, inputs["original_sizes"], inputs["reshaped_input_sizes"]
+            )
+        else:  # SAM 2: resized to the model's square input
+            masks = processor.post_process_masks(low_res, inputs["original_sizes"])
         for k, i in enumerate(todo):
             d = detections[i]
             frame_masks = masks[k][:, 0].numpy()  # (boxes, H, W) bool, frame pixels

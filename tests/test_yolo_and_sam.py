@@ -345,6 +345,24 @@ def test_sam_without_weights_is_one_line():
     assert "\n" not in str(err.value)
 
 
+def test_sam_without_transformers_names_the_extra(monkeypatch):
+    import builtins
+
+    from skytrace.experts.sam import SamSegmentConfig, SamSegmenter
+
+    real_import = builtins.__import__
+
+    def no_transformers(name, *args, **kwargs):
+        if name == "transformers":
+            raise ImportError("No module named 'transformers'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_transformers)
+    frames = _frames(1)
+    with pytest.raises(SkytraceError, match=r"pip install 'skytrace\[detectors\]'"):
+        SamSegmenter(config=SamSegmentConfig()).tighten(frames, _boxes(frames, [[[1, 1, 9, 9]]]))
+
+
 # --- both, from a config file ------------------------------------------------------------
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 from pathlib import Path
 
 import numpy as np
@@ -20,16 +19,8 @@ from test_video_and_cli import assert_one_line_error, run_cli
 
 from skytrace.types import Detections, Frame, SkytraceError
 
-
-@pytest.fixture(autouse=True)
-def no_network(monkeypatch):
-    """Any connection attempt fails the test: weights never come from the Internet."""
-
-    def refuse(*args, **kwargs):
-        raise AssertionError(f"network access attempted: {args[1:] or kwargs}")
-
-    monkeypatch.setattr(socket.socket, "connect", refuse)
-    monkeypatch.setattr(socket, "create_connection", refuse)
+# Any connection attempt fails these tests: weights never come from the Internet.
+pytestmark = pytest.mark.usefixtures("no_network")
 
 
 def _frames(n: int, h: int = 180, w: int = 320) -> list[Frame]:

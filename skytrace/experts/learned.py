@@ -132,7 +132,7 @@ class _TextPromptedDetector:
         if not frames:
             return []
         torch, net, processor, device, dtype = self._load()
-        images = [_rgb(f.image) for f in frames]
+        images = [rgb(f.image) for f in frames]
         inputs = self._inputs(processor, images)
         inputs = {
             k: (v.to(device=device, dtype=dtype) if v.is_floating_point() else v.to(device))
@@ -153,18 +153,26 @@ class _TextPromptedDetector:
         raise NotImplementedError
 
     def _detections(self, frame: Frame, scores: np.ndarray, xyxy: np.ndarray) -> Detections:
-        h, w = frame.image.shape[:2]
         keep = scores >= self.config.threshold
-        scores, xyxy = scores[keep], xyxy[keep]
-        order = np.argsort(-scores, kind="stable")[: self.config.max_boxes]
-        xyxy = np.clip(xyxy[order], 0.0, [w, h, w, h])
-        ok = (xyxy[:, 2] - xyxy[:, 0] >= 1.0) & (xyxy[:, 3] - xyxy[:, 1] >= 1.0)
-        return Detections.from_boxes(
-            xyxy[ok], scores[order][ok], self.name, frame_index=frame.index, t_s=frame.t_s
-        )
+        return best_boxes(frame, scores[keep], xyxy[keep], self.name, self.config.max_boxes)
 
 
-def _rgb(image: np.ndarray) -> np.ndarray:
+def best_boxes(
+    frame: Frame, scores: np.ndarray, xyxy: np.ndarray, expert: str, max_boxes: int
+) -> Detections:
+    """The ``max_boxes`` best-scored boxes (x0, y0, x1, y1 frame pixels), clipped to the
+    frame; boxes under a pixel wide or tall after clipping are dropped."""
+    h, w = frame.image.shape[:2]
+    order = np.argsort(-scores, kind="stable")[:max_boxes]
+    xyxy = np.clip(xyxy[order], 0.0, [w, h, w, h])
+    ok = (xyxy[:, 2] - xyxy[:, 0] >= 1.0) & (xyxy[:, 3] - xyxy[:, 1] >= 1.0)
+    return Detections.from_boxes(
+        xyxy[ok], scores[order][ok], expert, frame_index=frame.index, t_s=frame.t_s
+    )
+
+
+def rgb(image: np.ndarray) -> np.ndarray:
+    """A colour view of a grey or RGB frame (grey repeated in three channels)."""
     return np.repeat(image[..., None], 3, axis=2) if image.ndim == 2 else image
 
 

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from skytrace.experts.learned import pick_device
+from skytrace.experts.learned import pick_device, rgb
 from skytrace.experts.segment import tighten_to_mask
 from skytrace.types import AT_LEAST_ONE, Detections, Frame, Rule, SkytraceError, check_fields
 
@@ -103,7 +103,7 @@ class SamSegmenter:
         if not todo:
             return out
         torch, net, processor, device, dtype = self._load()
-        images = [_rgb(frames[i].image) for i in todo]
+        images = [rgb(frames[i].image) for i in todo]
         # One prompt tensor for the batch: frames with fewer boxes repeat their first.
         n = max(len(detections[i]) for i in todo)
         prompts = []
@@ -140,7 +140,3 @@ class SamSegmenter:
             )
             out[i] = replace(d, xyxy_px=boxes)
         return out
-
-
-def _rgb(image: np.ndarray) -> np.ndarray:
-    return np.repeat(image[..., None], 3, axis=2) if image.ndim == 2 else image

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from skytrace.experts.base import ConsensusFeed
-from skytrace.experts.learned import pick_device
+from skytrace.experts.learned import best_boxes, pick_device, rgb
 from skytrace.types import AT_LEAST_ONE, Detections, Frame, Rule, SkytraceError, check_fields
 
 _PROBABILITY: Rule = ("in [0, 1]", lambda v: 0.0 <= v <= 1.0)
@@ -155,16 +155,8 @@ class YoloExpert:
     def _detections(self, frame: Frame, boxes: Any) -> Detections:
         xyxy = boxes.xyxy.float().cpu().numpy().reshape(-1, 4)
         scores = boxes.conf.float().cpu().numpy().reshape(-1)
-        order = np.argsort(-scores, kind="stable")[: self.config.max_boxes]
-        h, w = frame.image.shape[:2]
-        xyxy = np.clip(xyxy[order], 0.0, [w, h, w, h])
-        ok = (xyxy[:, 2] - xyxy[:, 0] >= 1.0) & (xyxy[:, 3] - xyxy[:, 1] >= 1.0)
-        return Detections.from_boxes(
-            xyxy[ok], scores[order][ok], self.name, frame_index=frame.index, t_s=frame.t_s
-        )
+        return best_boxes(frame, scores, xyxy, self.name, self.config.max_boxes)
 
 
 def _bgr(image: np.ndarray) -> np.ndarray:
-    if image.ndim == 2:
-        return np.repeat(image[..., None], 3, axis=2)
-    return np.ascontiguousarray(image[..., ::-1])
+    return rgb(image) if image.ndim == 2 else np.ascontiguousarray(image[..., ::-1])

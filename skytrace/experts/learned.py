@@ -60,6 +60,19 @@ def _missing() -> SkytraceError:
     )
 
 
+def weights_error(name: str, model_id: str, exc: Exception, table: str) -> SkytraceError:
+    """The one-line error for a transformers model that would not load: a folder that holds
+    no loadable model, or a hub id whose weights are not on this machine (never fetched)."""
+    first = (str(exc).splitlines() or [type(exc).__name__])[0]
+    if Path(model_id).exists():
+        return SkytraceError(f"{name}: cannot load the model in {model_id} ({first[:200]})")
+    return SkytraceError(
+        f"{name}: no weights for {model_id!r} on this machine ({first[:160]}); skytrace never "
+        f"downloads at run time: fetch them once with 'huggingface-cli download {model_id}' "
+        f'or give {table} model = "/path/to/folder"'
+    )
+
+
 def pick_device(torch: Any, wanted: str) -> str:
     if wanted != "auto":
         return wanted
@@ -103,17 +116,7 @@ class _TextPromptedDetector:
             processor = transformers.AutoProcessor.from_pretrained(model_id, local_files_only=True)
             net = self._model_class(transformers).from_pretrained(model_id, local_files_only=True)
         except (OSError, ValueError) as exc:
-            if Path(model_id).exists():
-                raise SkytraceError(
-                    f"{self.name}: cannot load the model in {model_id} "
-                    f"({str(exc).splitlines()[0][:200]})"
-                ) from None
-            raise SkytraceError(
-                f"{self.name}: no weights for {model_id!r} on this machine "
-                f"({str(exc).splitlines()[0][:160]}); skytrace never downloads at run time: "
-                f"fetch them once with 'huggingface-cli download {model_id}' or give "
-                f'[experts.{self.name}] model = "/path/to/folder"'
-            ) from None
+            raise weights_error(self.name, model_id, exc, f"[experts.{self.name}]") from None
         dtype = torch.float16 if self.config.half and device.startswith("cuda") else torch.float32
         net = net.to(device=device, dtype=dtype).eval()
         self._loaded = (torch, net, processor, device, dtype)

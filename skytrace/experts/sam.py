@@ -14,12 +14,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from skytrace.experts.learned import pick_device, rgb
+from skytrace.experts.learned import pick_device, rgb, weights_error
 from skytrace.experts.segment import tighten_to_mask
 from skytrace.types import AT_LEAST_ONE, Detections, Frame, Rule, SkytraceError, check_fields
 
@@ -82,14 +81,7 @@ class SamSegmenter:
             processor = processor_class.from_pretrained(model_id, local_files_only=True)
             net: Any = model_class.from_pretrained(model_id, local_files_only=True)
         except (OSError, ValueError) as exc:
-            first = str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
-            if Path(model_id).exists():
-                raise SkytraceError(f"sam: cannot load the model in {model_id} ({first})") from None
-            raise SkytraceError(
-                f"sam: no weights for {model_id!r} on this machine ({first}); skytrace never "
-                f"downloads at run time: fetch them once with 'huggingface-cli download "
-                f'{model_id}\' or give model = "/path/to/folder" in the segment table'
-            ) from None
+            raise weights_error("sam", model_id, exc, "[experts.NAME.segment]") from None
         net = net.to(device=device, dtype=dtype).eval()
         self._loaded = _SHARED[key] = (torch, net, processor, device, dtype)
         return self._loaded

@@ -118,6 +118,42 @@ def test_one_expert_following_a_moving_object_starts_the_tracker(rng):
     assert still == []
 
 
+def test_a_large_slow_aircraft_seen_by_one_expert_starts_the_tracker(rng):
+    """A 60x40 px helicopter crossing at 0.75 px a frame moves 5 px in 8 frames, a twelfth of
+    its size: travel in sizes alone calls it a cloud; the pixel floor lets it start."""
+
+    def box(t: int) -> list[float]:
+        x = 20 + 0.75 * t
+        return [x, 40, x + 60, 80]
+
+    frames = []
+    for t in range(40):
+        img = np.clip(rng.normal(170, 2.0, (H, W)), 0, 255).astype(np.uint8)
+        x0, y0, x1, y1 = (int(round(v)) for v in box(t))
+        img[y0:y1, x0:x1] = 60
+        img[y0 + 10 : y1 - 10, x0 + 15 : x1 - 15] = 110  # texture for the correlation
+        frames.append(Frame(t, t / 30.0, img))
+    started = _tracker_boxes(frames, box, TrackerConfig(seed_frames=8))
+    assert started and started[0] == 8
+    sizes_only = _tracker_boxes(frames, box, TrackerConfig(seed_frames=8, seed_travel_px=1e9))
+    assert sizes_only == []
+    parked = _tracker_boxes(frames, lambda t: box(0), TrackerConfig(seed_frames=8))
+    assert parked == []
+    # A box on drifting cloud: it changes shape, so its centre wanders 2-3 px a frame
+    # while the cloud drifts 0.2 px: more than 4 px between two frames, no straight line.
+    wobble = np.random.default_rng(3).uniform(-3, 3, (40, 4))
+
+    def cloud(t: int) -> list[float]:
+        return list(np.array([40 + 0.2 * t, 40, 100 + 0.2 * t, 80]) + wobble[t])
+
+    assert _tracker_boxes(frames, cloud, TrackerConfig(seed_frames=8)) == []
+    # Cloud sliding out of the frame: its clipped box shrinks, so its centre moves steadily.
+    leaving = _tracker_boxes(
+        frames, lambda t: [0, 40, 60 - 1.5 * t, 80], TrackerConfig(seed_frames=8)
+    )
+    assert leaving == []
+
+
 TRAIN = Path(__file__).resolve().parents[2] / "shared" / "data" / "halmstad-train"
 
 
@@ -155,3 +191,22 @@ def test_single_frame_callers_still_work_without_a_head(rng):
     frames = _moving_square(20, rng)
     dets = list(MotionExpert().detect(frames, NoConsensus()))
     assert all(len(d) == 0 for d in dets[:15]) and len(dets[16]) == 1
+
+
+@pytest.mark.parametrize("side", [80, 120, 200])
+def test_coarse_to_fine_template_match_finds_the_full_resolution_peak(rng, side):
+    """Large templates are matched at half size, then within a pixel at full size: the same
+    offset as OpenCV's full-resolution search, on an object with texture at its own scale."""
+    import cv2
+
+    from skytrace.experts.tracker import best_match
+
+    sky = cv2.GaussianBlur(rng.normal(128, 40, (600, 700)).astype(np.float32), (0, 0), 4)
+    sky = np.clip(sky, 0, 255).astype(np.uint8)
+    for x, y in [(37, 51), (250, 100), (301, 219)]:
+        template = sky[y : y + side, x : x + side].copy()
+        full = cv2.matchTemplate(sky, template, cv2.TM_CCOEFF_NORMED)
+        _, want_peak, _, want = cv2.minMaxLoc(full)
+        peak, got = best_match(sky, template, coarse_above_px=64)
+        assert got == want == (x, y)
+        assert abs(peak - want_peak) < 1e-3  # float32 sums in another order

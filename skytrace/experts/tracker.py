@@ -10,10 +10,19 @@ cross-correlation is the confidence.
 
 Where there is no consensus, one expert that reports the same object
 ``seed_frames`` frames running (each box overlapping the one before), moving
-at least ``seed_travel`` of its size over those frames, starts the track too
-(a cloud or a mast one expert keeps reporting stays where it is). A drone in
+at least ``seed_travel`` of its size over those frames, starts the track too (a
+cloud or a mast one expert keeps reporting stays where it is). A drone in
 front of trees moves, so ``motion`` sees it, but ``sky-contrast`` cannot, and
-without this it would never get a box. The
+without this it would never get a box.
+
+Large aircraft need a second way in: a helicopter 120 px wide crossing at about
+1 px a frame (halmstad-train) moves a fifteenth of its size in 8 frames, while the
+motion expert, whose background lags 15 frames at most, sees only its edges; it got
+no box at all. So a chain also starts a track when its centre moved ``seed_travel_px``
+along a straight line, ``seed_steadiness`` times more than it wandered off that line,
+and its box stays clear of the frame's edge. A first version without the line test
+and the edge test started tracks on rendered cloud whose boxes change shape (and on
+cloud sliding out of the frame), and the bench's easy scenes went from 2.3 to 5.4 m. The
 tracker then checks the object's appearance frame to frame, an independent
 cue, and fusion still needs the two to agree.
 
@@ -49,6 +58,9 @@ class TrackerConfig:
     seed_iou: float = 0.3  # ... each overlapping its predecessor at least this much
     seed_min_confidence: float = 0.5
     seed_travel: float = 0.5  # ... and it moved this many of its sizes along the way (not cloud)
+    seed_travel_px: float = 4.0  # ... or this many pixels along a line (a large aircraft is slow)
+    seed_steadiness: float = 4.0  # ... that many times its centre's wander off the line
+    coarse_above_px: int = 64  # templates larger than this are matched at half size first
 
 
 def _padded(box: np.ndarray, min_size: float, shape: tuple[int, int]) -> tuple[int, int, int, int]:
@@ -63,6 +75,35 @@ def _padded(box: np.ndarray, min_size: float, shape: tuple[int, int]) -> tuple[i
 def _patch(gray: np.ndarray, rect: tuple[int, int, int, int]) -> np.ndarray:
     x, y, w, h = rect
     return gray[y : y + h, x : x + w]
+
+
+def best_match(
+    window: np.ndarray, template: np.ndarray, coarse_above_px: int
+) -> tuple[float, tuple[int, int]]:
+    """Peak normalised cross-correlation of ``template`` in ``window`` and its top-left
+    offset (x, y), pixels of ``window``.
+
+    The cost of ``matchTemplate`` grows with the template: 4.6 ms a frame for a 105 px
+    helicopter, 10 ms at 180 px (2 cores). Templates whose longer side exceeds
+    ``coarse_above_px`` are matched at half size, then at full size only within a pixel
+    of the coarse peak: the same peak wherever the correlation surface is smooth at the
+    scale of 2 px, which it is for an object that large.
+    """
+    th, tw = template.shape
+    if max(th, tw) <= coarse_above_px:
+        scores = cv2.matchTemplate(window, template, cv2.TM_CCOEFF_NORMED)
+        _, peak, _, (x, y) = cv2.minMaxLoc(scores)
+        return float(peak), (x, y)
+    half = cv2.resize(
+        window, (window.shape[1] // 2, window.shape[0] // 2), interpolation=cv2.INTER_AREA
+    )
+    small = cv2.resize(template, (tw // 2, th // 2), interpolation=cv2.INTER_AREA)
+    _, _, _, (cx, cy) = cv2.minMaxLoc(cv2.matchTemplate(half, small, cv2.TM_CCOEFF_NORMED))
+    x0 = int(np.clip(2 * cx - 2, 0, window.shape[1] - tw))
+    y0 = int(np.clip(2 * cy - 2, 0, window.shape[0] - th))
+    near = window[y0 : min(y0 + th + 4, window.shape[0]), x0 : min(x0 + tw + 4, window.shape[1])]
+    _, peak, _, (px, py) = cv2.minMaxLoc(cv2.matchTemplate(near, template, cv2.TM_CCOEFF_NORMED))
+    return float(peak), (x0 + px, y0 + py)
 
 
 class _Persistent:
@@ -102,25 +143,59 @@ class _Persistent:
         self.history.append((centers(boxes), back))
         self.boxes, self.runs, self.experts, self.frame = boxes, runs, experts, dets.frame_index
 
-    def seed(self, frame_index: int) -> FusedBox | None:
+    def seed(self, frame_index: int, shape: tuple[int, int]) -> FusedBox | None:
         """The longest chain ending at ``frame_index`` that is ``seed_frames`` long and moved
         ``seed_travel`` of its size over those frames (a drifting cloud, seen for a minute,
-        moves far in all but moves little in any 8 frames)."""
+        moves far in all but moves little in any 8 frames), or else moved steadily by
+        ``seed_travel_px`` (see :func:`_steady_travel`) well inside the frame ``shape``."""
         cfg = self.config
         n = cfg.seed_frames
         if n <= 0 or self.frame != frame_index or not len(self.runs) or self.runs.max() < n:
             return None
         long = np.flatnonzero(self.runs >= n)
-        idx = long.copy()
-        for _, back in list(self.history)[:0:-1]:  # newest to second oldest: step back n-1
-            idx = back[idx]
-        oldest = self.history[0][0][idx]
-        travel = np.linalg.norm(centers(self.boxes[long]) - oldest, axis=1)
-        ok = travel >= cfg.seed_travel * longest_side(self.boxes[long])
+        path = self._path(long)
+        boxes = self.boxes[long]
+        travel = np.linalg.norm(path[-1] - path[0], axis=1)
+        ok = travel >= cfg.seed_travel * longest_side(boxes)
+        steady, wobble = _steady_travel(path)
+        h, w = shape
+        inside = (
+            (boxes[:, 0] > 1) & (boxes[:, 1] > 1) & (boxes[:, 2] < w - 1) & (boxes[:, 3] < h - 1)
+        )
+        ok |= inside & (steady >= cfg.seed_travel_px) & (steady >= cfg.seed_steadiness * wobble)
         if not ok.any():
             return None
         i = long[ok][np.argmax(self.runs[long[ok]])]
         return FusedBox(frame_index, float("nan"), self.boxes[i], 0.0, 1)
+
+    def _path(self, chains: np.ndarray) -> np.ndarray:
+        """(n, k, 2) centres of the ``chains`` (indices into the newest frame's boxes) over
+        the last n frames, oldest first."""
+        idx = chains.copy()
+        steps = list(self.history)
+        path = [steps[-1][0][idx]]
+        for k in range(len(steps) - 1, 0, -1):
+            idx = steps[k][1][idx]
+            path.append(steps[k - 1][0][idx])
+        return np.stack(path[::-1])
+
+
+def _steady_travel(path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance moved along a straight line fitted to each of ``path``'s (n, k, 2) centre
+    tracks, pixels, and the tracks' rms distance from their lines.
+
+    A box on drifting cloud or at the frame's edge changes shape from frame to frame, so
+    its centre wanders a few pixels without going anywhere; an aircraft's centre moves
+    along a line. Travel by a pixel count alone (large, slow aircraft) is only trusted
+    when it is several times that wander.
+    """
+    n = len(path)
+    t = np.arange(n, dtype=np.float64) - (n - 1) / 2
+    mean = path.mean(axis=0)
+    velocity = np.einsum("t,tkc->kc", t, path - mean) / max(float((t**2).sum()), 1e-9)
+    fit = mean[None] + t[:, None, None] * velocity[None]
+    wobble = np.sqrt(((path - fit) ** 2).sum(axis=2).mean(axis=0))
+    return np.linalg.norm(velocity, axis=1) * (n - 1), wobble
 
 
 @dataclass
@@ -146,7 +221,7 @@ class CorrelationTrackerExpert:
             if fused is not None:
                 last_source = max(last_source, fused.frame_index)
             if fused is None or fused.frame_index != frame.index - 1:
-                fused = persistent.seed(frame.index - 1)
+                fused = persistent.seed(frame.index - 1, gray.shape)
                 if fused is not None:
                     last_source = frame.index - 1
             if fused is not None and prev_gray is not None:
@@ -179,8 +254,7 @@ class CorrelationTrackerExpert:
                 template, last_box = None, None
                 yield Detections.empty(frame.index, frame.t_s)
                 continue
-            scores = cv2.matchTemplate(window, template, cv2.TM_CCOEFF_NORMED)
-            _, peak, _, (px, py) = cv2.minMaxLoc(scores)
+            peak, (px, py) = best_match(window, template, cfg.coarse_above_px)
             if not np.isfinite(peak) or peak < cfg.min_ncc:
                 template, last_box = None, None
                 yield Detections.empty(frame.index, frame.t_s)

@@ -133,11 +133,12 @@ def test_a_large_slow_aircraft_seen_by_one_expert_starts_the_tracker(rng):
         img[y0:y1, x0:x1] = 60
         img[y0 + 10 : y1 - 10, x0 + 15 : x1 - 15] = 110  # texture for the correlation
         frames.append(Frame(t, t / 30.0, img))
-    started = _tracker_boxes(frames, box, TrackerConfig(seed_frames=8))
+    floor = TrackerConfig(seed_frames=8, seed_travel_px=4.0)
+    started = _tracker_boxes(frames, box, floor)
     assert started and started[0] == 8
-    sizes_only = _tracker_boxes(frames, box, TrackerConfig(seed_frames=8, seed_travel_px=1e9))
+    sizes_only = _tracker_boxes(frames, box, TrackerConfig(seed_frames=8))  # the default
     assert sizes_only == []
-    parked = _tracker_boxes(frames, lambda t: box(0), TrackerConfig(seed_frames=8))
+    parked = _tracker_boxes(frames, lambda t: box(0), floor)
     assert parked == []
     # A box on drifting cloud: it changes shape, so its centre wanders 2-3 px a frame
     # while the cloud drifts 0.2 px: more than 4 px between two frames, no straight line.
@@ -146,11 +147,9 @@ def test_a_large_slow_aircraft_seen_by_one_expert_starts_the_tracker(rng):
     def cloud(t: int) -> list[float]:
         return list(np.array([40 + 0.2 * t, 40, 100 + 0.2 * t, 80]) + wobble[t])
 
-    assert _tracker_boxes(frames, cloud, TrackerConfig(seed_frames=8)) == []
+    assert _tracker_boxes(frames, cloud, floor) == []
     # Cloud sliding out of the frame: its clipped box shrinks, so its centre moves steadily.
-    leaving = _tracker_boxes(
-        frames, lambda t: [0, 40, 60 - 1.5 * t, 80], TrackerConfig(seed_frames=8)
-    )
+    leaving = _tracker_boxes(frames, lambda t: [0, 40, 60 - 1.5 * t, 80], floor)
     assert leaving == []
 
 

@@ -20,9 +20,10 @@ Large aircraft need a second way in: a helicopter 120 px wide crossing at about
 motion expert, whose background lags 15 frames at most, sees only its edges; it got
 no box at all. So a chain also starts a track when its centre moved ``seed_travel_px``
 along a straight line, ``seed_steadiness`` times more than it wandered off that line,
-and its box stays clear of the frame's edge. A first version without the line test
-and the edge test started tracks on rendered cloud whose boxes change shape (and on
-cloud sliding out of the frame), and the bench's easy scenes went from 2.3 to 5.4 m. The
+and its box stays clear of the frame's edge (``seed_travel_px``, off by default). A
+first version without the line test and the edge test started tracks on rendered cloud
+whose boxes change shape (and on cloud sliding out of the frame), and the bench's easy
+scenes went from 2.3 to 5.4 m; with both, 4.0 m, so it is not the default yet. The
 tracker then checks the object's appearance frame to frame, an independent
 cue, and fusion still needs the two to agree.
 
@@ -58,7 +59,10 @@ class TrackerConfig:
     seed_iou: float = 0.3  # ... each overlapping its predecessor at least this much
     seed_min_confidence: float = 0.5
     seed_travel: float = 0.5  # ... and it moved this many of its sizes along the way (not cloud)
-    seed_travel_px: float = 4.0  # ... or this many pixels along a line (a large aircraft is slow)
+    # ... or this many pixels along a line (a large aircraft is slow); None: off. Off by
+    # default: on halmstad it took category accuracy 0.77 -> 0.82, but on the standard
+    # bench it still started tracks on rendered cloud (easy scenes 2.3 -> 4.0 m).
+    seed_travel_px: float | None = None
     seed_steadiness: float = 4.0  # ... that many times its centre's wander off the line
     coarse_above_px: int = 64  # templates larger than this are matched at half size first
 
@@ -162,7 +166,9 @@ class _Persistent:
         inside = (
             (boxes[:, 0] > 1) & (boxes[:, 1] > 1) & (boxes[:, 2] < w - 1) & (boxes[:, 3] < h - 1)
         )
-        ok |= inside & (steady >= cfg.seed_travel_px) & (steady >= cfg.seed_steadiness * wobble)
+        if cfg.seed_travel_px is not None:
+            far = steady >= cfg.seed_travel_px
+            ok |= inside & far & (steady >= cfg.seed_steadiness * wobble)
         if not ok.any():
             return None
         i = long[ok][np.argmax(self.runs[long[ok]])]

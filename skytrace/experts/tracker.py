@@ -161,12 +161,11 @@ class _Persistent:
         boxes = self.boxes[long]
         travel = np.linalg.norm(path[-1] - path[0], axis=1)
         ok = travel >= cfg.seed_travel * longest_side(boxes)
-        steady, wobble = _steady_travel(path)
-        h, w = shape
-        inside = (
-            (boxes[:, 0] > 1) & (boxes[:, 1] > 1) & (boxes[:, 2] < w - 1) & (boxes[:, 3] < h - 1)
-        )
         if cfg.seed_travel_px is not None:
+            steady, wobble = _steady_travel(path)
+            h, w = shape
+            inside = (boxes[:, 0] > 1) & (boxes[:, 1] > 1)
+            inside &= (boxes[:, 2] < w - 1) & (boxes[:, 3] < h - 1)
             far = steady >= cfg.seed_travel_px
             ok |= inside & far & (steady >= cfg.seed_steadiness * wobble)
         if not ok.any():
@@ -190,10 +189,11 @@ def _steady_travel(path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Distance moved along a straight line fitted to each of ``path``'s (n, k, 2) centre
     tracks, pixels, and the tracks' rms distance from their lines.
 
-    A box on drifting cloud or at the frame's edge changes shape from frame to frame, so
-    its centre wanders a few pixels without going anywhere; an aircraft's centre moves
-    along a line. Travel by a pixel count alone (large, slow aircraft) is only trusted
-    when it is several times that wander.
+    A box on drifting cloud changes shape from frame to frame, so its centre wanders a
+    few pixels without going anywhere; an aircraft's centre moves along a line. Travel by
+    a pixel count alone (large, slow aircraft) is only trusted when it is several times
+    that wander. (A box clipped by the frame's edge moves steadily as it shrinks; the
+    caller keeps those out.)
     """
     n = len(path)
     t = np.arange(n, dtype=np.float64) - (n - 1) / 2

@@ -136,8 +136,9 @@ def test_a_large_slow_aircraft_seen_by_one_expert_starts_the_tracker(rng):
     floor = TrackerConfig(seed_frames=8, seed_travel_px=4.0)
     started = _tracker_boxes(frames, box, floor)
     assert started and started[0] == 8
-    sizes_only = _tracker_boxes(frames, box, TrackerConfig(seed_frames=8))  # the default
+    sizes_only = _tracker_boxes(frames, box, TrackerConfig(seed_frames=8, seed_travel_px=None))
     assert sizes_only == []
+    assert _tracker_boxes(frames, box, TrackerConfig()) == started  # the floor is the default
     parked = _tracker_boxes(frames, lambda t: box(0), floor)
     assert parked == []
     # A box on drifting cloud: it changes shape, so its centre wanders 2-3 px a frame
@@ -151,6 +152,13 @@ def test_a_large_slow_aircraft_seen_by_one_expert_starts_the_tracker(rng):
     # Cloud sliding out of the frame: its clipped box shrinks, so its centre moves steadily.
     leaving = _tracker_boxes(frames, lambda t: [0, 40, 60 - 1.5 * t, 80], floor)
     assert leaving == []
+    # A box on cloud whose one edge creeps outward: its centre moves 0.75 px a frame along
+    # a straight line, 5 px in 8 frames, but its top-left corner stays where it is.
+    creeping = _tracker_boxes(frames, lambda t: [40, 40, 100 + 1.5 * t, 80], floor)
+    assert creeping == []
+    # Both corners moving, but apart (a box growing on both sides, centre drifting).
+    growing = _tracker_boxes(frames, lambda t: [40 - 0.6 * t, 40, 100 + 1.8 * t, 80], floor)
+    assert growing == []
 
 
 TRAIN = Path(__file__).resolve().parents[2] / "shared" / "data" / "halmstad-train"

@@ -18,14 +18,14 @@ without this it would never get a box.
 Large aircraft need a second way in: a helicopter 120 px wide crossing at about
 1 px a frame (halmstad-train) moves a fifteenth of its size in 8 frames, while the
 motion expert, whose background lags 15 frames at most, sees only its edges; it got
-no box at all. So a chain also starts a track when its centre moved ``seed_travel_px``
-along a straight line, ``seed_steadiness`` times more than it wandered off that line,
-and its box stays clear of the frame's edge (``seed_travel_px``, off by default). A
-first version without the line test and the edge test started tracks on rendered cloud
-whose boxes change shape (and on cloud sliding out of the frame), and the bench's easy
-scenes went from 2.3 to 5.4 m; with both, 4.0 m, so it is not the default yet. The
-tracker then checks the object's appearance frame to frame, an independent
-cue, and fusion still needs the two to agree.
+no box at all. So a chain also starts a track when its box moved ``seed_travel_px``
+as a whole: both its top-left and its bottom-right corner along straight lines, the
+same way, ``seed_steadiness`` times more than they wandered off them, with the box
+clear of the frame's edge. A first version that tested the box's centre started tracks
+on rendered cloud, whose boxes change shape: an edge creeps, the centre follows it
+steadily, the opposite corner stays (the bench's easy scenes went from 2.3 to 4.0 m).
+The tracker then checks the object's appearance frame to frame, an independent cue,
+and fusion still needs the two to agree.
 
 OpenCV 5.1's KCF tracker raises on its second ``update`` call and CSRT costs
 about 20 ms a frame on 2 cores, so neither is used; plain NCC is exact,
@@ -59,11 +59,11 @@ class TrackerConfig:
     seed_iou: float = 0.3  # ... each overlapping its predecessor at least this much
     seed_min_confidence: float = 0.5
     seed_travel: float = 0.5  # ... and it moved this many of its sizes along the way (not cloud)
-    # ... or this many pixels along a line (a large aircraft is slow); None: off. Off by
-    # default: on halmstad it took category accuracy 0.77 -> 0.82, but on the standard
-    # bench it still started tracks on rendered cloud (easy scenes 2.3 -> 4.0 m).
-    seed_travel_px: float | None = None
-    seed_steadiness: float = 4.0  # ... that many times its centre's wander off the line
+    # ... or this many pixels, the whole box along a line (a large aircraft is slow); None:
+    # off (sizes only, as before).
+    seed_travel_px: float | None = 4.0
+    seed_steadiness: float = 2.0  # ... each corner that many times its wander off its line
+    seed_corner_agreement: float = 0.8  # ... both corners the same way (cosine of velocities)
     coarse_above_px: int = 64  # templates larger than this are matched at half size first
 
 
@@ -121,8 +121,9 @@ class _Persistent:
         self.runs = np.zeros(0, np.int64)
         self.experts = np.zeros(0, object)
         self.frame = -(10**9)
-        # Per recent frame: box centres (n, 2) and each box's predecessor index (-1: none).
-        self.history: deque[tuple[np.ndarray, np.ndarray]] = deque(
+        # Per recent frame: box centres (n, 2), sizes (n, 2: w, h) and each box's predecessor
+        # index (-1: none).
+        self.history: deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = deque(
             maxlen=max(config.seed_frames, 1)
         )
 
@@ -144,64 +145,86 @@ class _Persistent:
             back[linked] = best[linked]
         else:
             self.history.clear()
-        self.history.append((centers(boxes), back))
+        self.history.append((centers(boxes), boxes[:, 2:] - boxes[:, :2], back))
         self.boxes, self.runs, self.experts, self.frame = boxes, runs, experts, dets.frame_index
 
     def seed(self, frame_index: int, shape: tuple[int, int]) -> FusedBox | None:
         """The longest chain ending at ``frame_index`` that is ``seed_frames`` long and moved
         ``seed_travel`` of its size over those frames (a drifting cloud, seen for a minute,
         moves far in all but moves little in any 8 frames), or else moved steadily by
-        ``seed_travel_px`` (see :func:`_steady_travel`) well inside the frame ``shape``."""
+        ``seed_travel_px`` as a whole (see :func:`_rigid_travel`) well inside the frame
+        ``shape``."""
         cfg = self.config
         n = cfg.seed_frames
         if n <= 0 or self.frame != frame_index or not len(self.runs) or self.runs.max() < n:
             return None
         long = np.flatnonzero(self.runs >= n)
-        path = self._path(long)
+        path, sizes = self._path(long)
         boxes = self.boxes[long]
         travel = np.linalg.norm(path[-1] - path[0], axis=1)
         ok = travel >= cfg.seed_travel * longest_side(boxes)
         if cfg.seed_travel_px is not None:
-            steady, wobble = _steady_travel(path)
             h, w = shape
             inside = (boxes[:, 0] > 1) & (boxes[:, 1] > 1)
             inside &= (boxes[:, 2] < w - 1) & (boxes[:, 3] < h - 1)
-            far = steady >= cfg.seed_travel_px
-            ok |= inside & far & (steady >= cfg.seed_steadiness * wobble)
+            ok |= inside & _rigid_travel(path, sizes, cfg.seed_travel_px, cfg)
         if not ok.any():
             return None
         i = long[ok][np.argmax(self.runs[long[ok]])]
         return FusedBox(frame_index, float("nan"), self.boxes[i], 0.0, 1)
 
-    def _path(self, chains: np.ndarray) -> np.ndarray:
-        """(n, k, 2) centres of the ``chains`` (indices into the newest frame's boxes) over
-        the last n frames, oldest first."""
+    def _path(self, chains: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n, k, 2) centres and (n, k, 2) sizes (w, h) of the ``chains`` (indices into the
+        newest frame's boxes) over the last n frames, oldest first, pixels."""
         idx = chains.copy()
         steps = list(self.history)
-        path = [steps[-1][0][idx]]
+        path, sizes = [steps[-1][0][idx]], [steps[-1][1][idx]]
         for k in range(len(steps) - 1, 0, -1):
-            idx = steps[k][1][idx]
+            idx = steps[k][2][idx]
             path.append(steps[k - 1][0][idx])
-        return np.stack(path[::-1])
+            sizes.append(steps[k - 1][1][idx])
+        return np.stack(path[::-1]), np.stack(sizes[::-1])
 
 
-def _steady_travel(path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distance moved along a straight line fitted to each of ``path``'s (n, k, 2) centre
-    tracks, pixels, and the tracks' rms distance from their lines.
-
-    A box on drifting cloud changes shape from frame to frame, so its centre wanders a
-    few pixels without going anywhere; an aircraft's centre moves along a line. Travel by
-    a pixel count alone (large, slow aircraft) is only trusted when it is several times
-    that wander. (A box clipped by the frame's edge moves steadily as it shrinks; the
-    caller keeps those out.)
-    """
+def _line_fit(path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Velocity (k, 2) of a straight line fitted to each of ``path``'s (n, k, 2) point
+    tracks, pixels a frame, and the tracks' rms distance from their lines, pixels."""
     n = len(path)
     t = np.arange(n, dtype=np.float64) - (n - 1) / 2
     mean = path.mean(axis=0)
     velocity = np.einsum("t,tkc->kc", t, path - mean) / max(float((t**2).sum()), 1e-9)
     fit = mean[None] + t[:, None, None] * velocity[None]
-    wobble = np.sqrt(((path - fit) ** 2).sum(axis=2).mean(axis=0))
-    return np.linalg.norm(velocity, axis=1) * (n - 1), wobble
+    return velocity, np.sqrt(((path - fit) ** 2).sum(axis=2).mean(axis=0))
+
+
+def _rigid_travel(
+    path: np.ndarray, sizes: np.ndarray, travel_px: float, config: TrackerConfig
+) -> np.ndarray:
+    """(k,) bool: which chains of centres ``path`` (n, k, 2) and sizes ``sizes`` (n, k, 2),
+    pixels, moved as a whole: both the top-left and the bottom-right corner travelled
+    ``travel_px`` along a line, ``seed_steadiness`` times their wander off it, the
+    same way (cosine of their velocities at least ``seed_corner_agreement``).
+
+    A box on drifting cloud changes shape from frame to frame. Its centre can travel
+    several pixels along a line while one edge creeps and the opposite one stays: on the
+    bench's rendered cloud the centre moved 5-9 px in 8 frames, the slower corner 0.6-3 px,
+    and the two corners' velocities pointed apart (cosine 0.1-0.7). A helicopter's or an
+    airplane's box moves with both corners together (halmstad-train: cosine 0.9-1.0).
+    (A box clipped by the frame's edge also changes shape as it slides out; the caller
+    keeps those out.)
+    """
+    n = len(path)
+    v0, wobble0 = _line_fit(path - sizes / 2)
+    v1, wobble1 = _line_fit(path + sizes / 2)
+    speed0, speed1 = np.linalg.norm(v0, axis=1), np.linalg.norm(v1, axis=1)
+    travel = np.minimum(speed0, speed1) * (n - 1)
+    wobble = np.maximum(wobble0, wobble1)
+    cosine = (v0 * v1).sum(axis=1) / np.maximum(speed0 * speed1, 1e-12)
+    return (
+        (travel >= travel_px)
+        & (travel >= config.seed_steadiness * wobble)
+        & (cosine >= config.seed_corner_agreement)
+    )
 
 
 @dataclass

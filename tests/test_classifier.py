@@ -211,25 +211,20 @@ def test_mined_expert_boxes_take_the_label_of_the_object_they_cover():
                 [102.0, 101.0, 121.0, 119.0],  # on the bird
                 [102.5, 101.0, 121.0, 119.5],  # a near-copy of it (another expert)
                 [104.0, 104.0, 130.0, 130.0],  # a loose box still on the bird (IoU 0.3)
-                # A tight box on the bird inside its loose hand box (IoU 0.04): the box
-                # an expert puts on a distant bird, taught as bird.
-                [108.0, 108.0, 112.0, 112.0],
-                [118.0, 108.0, 124.0, 112.0],  # a third of it on the bird: not taught
                 [125.0, 100.0, 135.0, 110.0],  # touching the bird's context: not taught
                 [300.0, 40.0, 310.0, 50.0],  # far from it, but not what fusion kept
             ],
             np.float32,
         ),
-        np.ones(7, np.float32),
-        np.array(["motion"] * 7),
+        np.ones(5, np.float32),
+        np.array(["motion"] * 5),
     )
     far = FusedBox(0, 0.0, np.array([300.0, 40.0, 310.0, 50.0]), 0.8, 2)
     taught = _expert_boxes(raw, far, objects)
-    assert [label for _, label in taught] == ["bird", "bird", "bird", "clutter"]
-    np.testing.assert_array_equal(taught[2][0], [108.0, 108.0, 112.0, 112.0])
+    assert [label for _, label in taught] == ["bird", "bird", "clutter"]
     np.testing.assert_array_equal(taught[-1][0], far.xyxy_px)
     near = FusedBox(0, 0.0, np.array([102.0, 101.0, 121.0, 119.0]), 0.8, 2)
-    assert [label for _, label in _expert_boxes(raw, near, objects)] == ["bird"] * 3
+    assert [label for _, label in _expert_boxes(raw, near, objects)] == ["bird", "bird"]
 
 
 def test_train_command_on_a_tiny_dataset(tmp_path):

@@ -238,26 +238,17 @@ def _expert_boxes(
     raw: Detections, fused: FusedBox, objects: list[tuple[str, np.ndarray]]
 ) -> list[tuple[np.ndarray, str]]:
     """The labeller's own boxes of one frame with the class they would teach: each expert's
-    box and the fused box on a labelled object take its label, near-copies (IoU > 0.9)
-    once; a fused box away from every object is clutter.
-
-    On an object means IoU >= 0.2 with its hand-drawn box, or at least half of the box
-    inside it. Halmstad's hand boxes are loose (3-5x a distant drone or bird), so the
-    tight box an expert puts on a distant target has an IoU of a few hundredths with its
-    label; by IoU alone the network never saw the boxes it meets on distant birds, and
-    called them clutter. The fragments experts cut from a large helicopter are taught as
-    helicopter the same way."""
+    box and the fused box on a labelled object (IoU >= 0.2) take its label, near-copies
+    (IoU > 0.9) once; a fused box away from every object is clutter."""
     boxes = np.array([b for _, b in objects])
     parts = [raw.xyxy_px, fused.xyxy_px[None]] if fused.found else [raw.xyxy_px]
     candidates = np.concatenate(parts).astype(np.float64).reshape(-1, 4)
-    iou, inside = iou_matrix(candidates, boxes), _share_inside(candidates, boxes)
-    on = (iou >= 0.2) | (inside >= 0.5)
-    match = np.where(on, np.maximum(iou, inside), -1.0)
+    iou = iou_matrix(candidates, boxes)
     away = _away(candidates, boxes)
     out: list[tuple[np.ndarray, str]] = []
     for k, box in enumerate(candidates):
-        if on[k].any():
-            label = objects[int(np.argmax(match[k]))][0]
+        if iou[k].max() >= 0.2:
+            label = objects[int(np.argmax(iou[k]))][0]
         elif k == len(candidates) - 1 and fused.found and away[k]:
             label = "clutter"
         else:
@@ -267,17 +258,6 @@ def _expert_boxes(
             continue
         out.append((box, label))
     return out
-
-
-def _share_inside(boxes: np.ndarray, objects: np.ndarray) -> np.ndarray:
-    """(N, M) share of each of ``boxes`` (N, 4) that lies inside each of ``objects`` (M, 4)."""
-    a = np.asarray(boxes, np.float64).reshape(-1, 4)[:, None, :]
-    b = np.asarray(objects, np.float64).reshape(-1, 4)[None, :, :]
-    iw = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0, None)
-    ih = np.clip(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0, None)
-    area = np.clip(a[..., 2] - a[..., 0], 0, None) * np.clip(a[..., 3] - a[..., 1], 0, None)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(area > 0, iw * ih / area, 0.0)
 
 
 def _away(boxes: np.ndarray, objects: np.ndarray) -> np.ndarray:

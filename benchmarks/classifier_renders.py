@@ -1,0 +1,119 @@
+"""Check crop-classifier weights on rendered drones: would the labeller keep their tracks?
+
+    skytrace bench --suite standard --work WORK        # once: renders and fused boxes
+    python benchmarks/classifier_renders.py --work WORK [MODEL_DIR ...]
+
+The Halmstad numbers of a retrained classifier say nothing about drones that look unlike
+Halmstad's. This re-classifies the fused boxes a bench run cached in ``WORK`` (every
+rendered sequence is a drone) with each weights folder (default: the shipped weights),
+the way ``skytrace label`` does: crops at the labeller's sample rate, the temporal vote,
+and the drop rule. It prints, per folder, the share of on-target crops called drone by
+box size, and how many sequences the vote would drop. A retrain that teaches small dark
+blobs to be birds shows here first (one did: 9 of the 50 standard sequences dropped with the shipped weights, 22 with it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from skytrace.io.video import iter_frames
+from skytrace.labelling.classify import (
+    ClassifyConfig,
+    CropSampler,
+    clip_label,
+    drop_reason,
+    make_classifier,
+    verdict,
+)
+from skytrace.types import FusedBox
+
+SIZE_BINS_PX = (0, 8, 16, 32, 64, 10**6)
+
+
+def _truth_boxes(path: Path) -> dict[int, np.ndarray]:
+    with path.open() as fh:
+        return {
+            int(r["frame"]): np.array([float(r[k]) for k in ("x_min", "y_min", "x_max", "y_max")])
+            for r in csv.DictReader(fh)
+            if r["visible"] == "1"
+        }
+
+
+@dataclass(frozen=True)
+class RenderScore:
+    sequences: int
+    votes: dict[str, int]  # clip-level category votes
+    dropped: list[str]  # sequences whose track the labeller would drop
+    on_target_drone: float  # share of on-target crops called drone
+    by_size: dict[str, tuple[float, int]]  # the same share and count, per box-size bin
+
+
+def score_folder(work: Path, folder: str | None, cfg: ClassifyConfig) -> RenderScore:
+    """Per-sequence votes and on-target crop categories of one weights ``folder``."""
+    classifier = make_classifier("patch", **({"folder": folder} if folder else {}))
+    votes: Counter[str] = Counter()
+    dropped: list[str] = []
+    sides: list[float] = []
+    called_drone: list[bool] = []
+    caches = sorted(work.glob("std_*.npz"))
+    if not caches:
+        raise SystemExit(f"{work}: no cached bench runs (run skytrace bench --work {work})")
+    for cache in caches:
+        stem = cache.with_suffix("")
+        runs = np.load(cache)
+        boxes, support = runs["ranked_xyxy"], runs["ranked_support"]
+        truth = _truth_boxes(stem.with_suffix(".truth.csv"))
+        sampler = CropSampler(classifier, cfg.sample_hz)
+        for frame in iter_frames(stem.with_suffix(".mp4"), "gray"):
+            i = frame.index
+            if i >= len(boxes):
+                break
+            box = boxes[i]
+            found = bool(np.all(np.isfinite(box)) and support[i] > 0)
+            sampler(frame, FusedBox(i, frame.t_s, box, 1.0, int(support[i]) if found else 0))
+        predictions = sampler.predictions()
+        for p in predictions:
+            t, b = truth.get(p.frame_index), boxes[p.frame_index]
+            c = (b[:2] + b[2:]) / 2
+            if t is not None and t[0] <= c[0] <= t[2] and t[1] <= c[1] <= t[3]:
+                sides.append(float(max(b[2] - b[0], b[3] - b[1])))
+                called_drone.append(p.category == "drone")
+        types = classifier.drone_types
+        label = clip_label(verdict(predictions, types, cfg), types, classifier.name, None)
+        votes[label.category] += 1
+        if drop_reason(label, cfg) is not None:
+            dropped.append(stem.name)
+    side, drone = np.array(sides), np.array(called_drone, bool)
+    by_size = {}
+    for lo, hi in zip(SIZE_BINS_PX[:-1], SIZE_BINS_PX[1:], strict=True):
+        m = (side >= lo) & (side < hi)
+        share = float(drone[m].mean()) if m.any() else float("nan")
+        by_size[f"{lo}-{hi if hi < SIZE_BINS_PX[-1] else ''}px"] = (share, int(m.sum()))
+    on_target = float(drone.mean()) if len(drone) else float("nan")
+    return RenderScore(len(caches), dict(votes), dropped, on_target, by_size)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=Path, required=True, help="a `skytrace bench --work` folder")
+    ap.add_argument("folders", nargs="*", help="weights folders (default: the shipped weights)")
+    args = ap.parse_args()
+    cfg = ClassifyConfig()
+    for folder in args.folders or [None]:
+        r = score_folder(args.work, folder, cfg)
+        sizes = ", ".join(f"{k} {v:.2f} (n {n})" for k, (v, n) in r.by_size.items())
+        print(f"{folder or 'shipped weights'}:")
+        print(f"  on-target crops called drone {r.on_target_drone:.2f}; by box size: {sizes}")
+        print(f"  clip votes {r.votes}; tracks dropped {len(r.dropped)} of {r.sequences}")
+        if r.dropped:
+            print(f"  dropped: {', '.join(r.dropped)}")
+
+
+if __name__ == "__main__":
+    main()

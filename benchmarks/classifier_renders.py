@@ -5,11 +5,12 @@
 
 The Halmstad numbers of a retrained classifier say nothing about drones that look unlike
 Halmstad's. This re-classifies the fused boxes a bench run cached in ``WORK`` (every
-rendered sequence is a drone) with each weights folder (default: the shipped weights),
-the way ``skytrace label`` does: crops at the labeller's sample rate, the temporal vote,
-and the drop rule. It prints, per folder, the share of on-target crops called drone by
-box size, and how many sequences the vote would drop. A retrain that teaches small dark
-blobs to be birds shows here first (one did: 9 of the 50 standard sequences dropped with the shipped weights, 22 with it).
+rendered sequence is a drone; the boxes are those fusion chose with that run's weights)
+with each weights folder (default: the shipped weights), the way ``skytrace label`` does:
+crops at the labeller's sample rate, the temporal vote and the drop rule. It prints, per
+folder, the share of on-target crops called drone by box size, and how many sequences'
+tracks the vote would drop. A retrain that teaches small dark blobs to be birds shows here
+first (one did: 22 of the 50 standard sequences dropped, 9 with the shipped weights).
 """
 
 from __future__ import annotations

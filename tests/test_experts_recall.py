@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from skytrace.config import build
 from skytrace.experts.base import NoConsensus
 from skytrace.experts.motion import MotionConfig, MotionExpert
 from skytrace.experts.sky_contrast import SkyContrastConfig, SkyContrastExpert
@@ -139,6 +140,9 @@ def test_a_large_slow_aircraft_seen_by_one_expert_starts_the_tracker(rng):
     sizes_only = _tracker_boxes(frames, box, TrackerConfig(seed_frames=8, seed_travel_px=None))
     assert sizes_only == []
     assert _tracker_boxes(frames, box, TrackerConfig()) == started  # the floor is the default
+    # A config file turns it off with `seed_travel_px = inf` (TOML has no null).
+    off = build(TrackerConfig, {"seed_travel_px": float("inf")}, "experts.tracker")
+    assert _tracker_boxes(frames, box, off) == []
     parked = _tracker_boxes(frames, lambda t: box(0), floor)
     assert parked == []
     # A box on drifting cloud: it changes shape, so its centre wanders 2-3 px a frame

@@ -59,8 +59,8 @@ class TrackerConfig:
     seed_iou: float = 0.3  # ... each overlapping its predecessor at least this much
     seed_min_confidence: float = 0.5
     seed_travel: float = 0.5  # ... and it moved this many of its sizes along the way (not cloud)
-    # ... or this many pixels, the whole box along a line (a large aircraft is slow); None:
-    # off (sizes only, as before).
+    # ... or this many pixels, the whole box along a line (a large aircraft is slow); None
+    # (or inf in a TOML file): sizes only.
     seed_travel_px: float | None = 4.0
     seed_steadiness: float = 2.0  # ... each corner that many times its wander off its line
     seed_corner_agreement: float = 0.8  # ... both corners the same way (cosine of velocities)

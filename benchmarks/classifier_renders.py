@@ -16,13 +16,15 @@ first (one did: 22 of the 50 standard sequences dropped, 9 with the shipped weig
 from __future__ import annotations
 
 import argparse
-import csv
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from skytrace.eval.metrics import center_in_box
+from skytrace.eval.synth import load_truth
+from skytrace.geometry.boxes import centers, longest_side
 from skytrace.io.video import iter_frames
 from skytrace.labelling.classify import (
     ClassifyConfig,
@@ -35,15 +37,6 @@ from skytrace.labelling.classify import (
 from skytrace.types import FusedBox
 
 SIZE_BINS_PX = (0, 8, 16, 32, 64, 10**6)
-
-
-def _truth_boxes(path: Path) -> dict[int, np.ndarray]:
-    with path.open() as fh:
-        return {
-            int(r["frame"]): np.array([float(r[k]) for k in ("x_min", "y_min", "x_max", "y_max")])
-            for r in csv.DictReader(fh)
-            if r["visible"] == "1"
-        }
 
 
 @dataclass(frozen=True)
@@ -66,12 +59,12 @@ def score_folder(work: Path, folder: str | None, cfg: ClassifyConfig) -> RenderS
     if not caches:
         raise SystemExit(f"{work}: no cached bench runs (run skytrace bench --work {work})")
     for cache in caches:
-        stem = cache.with_suffix("")
+        video = cache.with_suffix(".mp4")
         runs = np.load(cache)
         boxes, support = runs["ranked_xyxy"], runs["ranked_support"]
-        truth = _truth_boxes(stem.with_suffix(".truth.csv"))
+        truth = load_truth(video).box_xyxy_px  # (T, 4), NaN where the drone is not visible
         sampler = CropSampler(classifier, cfg.sample_hz)
-        for frame in iter_frames(stem.with_suffix(".mp4"), "gray"):
+        for frame in iter_frames(video, "gray"):
             i = frame.index
             if i >= len(boxes):
                 break
@@ -79,17 +72,15 @@ def score_folder(work: Path, folder: str | None, cfg: ClassifyConfig) -> RenderS
             found = bool(np.all(np.isfinite(box)) and support[i] > 0)
             sampler(frame, FusedBox(i, frame.t_s, box, 1.0, int(support[i]) if found else 0))
         predictions = sampler.predictions()
-        for p in predictions:
-            t, b = truth.get(p.frame_index), boxes[p.frame_index]
-            c = (b[:2] + b[2:]) / 2
-            if t is not None and t[0] <= c[0] <= t[2] and t[1] <= c[1] <= t[3]:
-                sides.append(float(max(b[2] - b[0], b[3] - b[1])))
-                called_drone.append(p.category == "drone")
+        at = np.array([p.frame_index for p in predictions], np.int64)
+        on = center_in_box(centers(boxes[at]), truth[at])
+        sides += [float(v) for v in longest_side(boxes[at][on])]
+        called_drone += [predictions[k].category == "drone" for k in np.flatnonzero(on)]
         types = classifier.drone_types
         label = clip_label(verdict(predictions, types, cfg), types, classifier.name, None)
         votes[label.category] += 1
         if drop_reason(label, cfg) is not None:
-            dropped.append(stem.name)
+            dropped.append(cache.stem)
     side, drone = np.array(sides), np.array(called_drone, bool)
     by_size = {}
     for lo, hi in zip(SIZE_BINS_PX[:-1], SIZE_BINS_PX[1:], strict=True):

@@ -121,9 +121,8 @@ class _Persistent:
         self.runs = np.zeros(0, np.int64)
         self.experts = np.zeros(0, object)
         self.frame = -(10**9)
-        # Per recent frame: box centres (n, 2), sizes (n, 2: w, h) and each box's predecessor
-        # index (-1: none).
-        self.history: deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = deque(
+        # Per recent frame: its boxes (n, 4) and each box's predecessor index (-1: none).
+        self.history: deque[tuple[np.ndarray, np.ndarray]] = deque(
             maxlen=max(config.seed_frames, 1)
         )
 
@@ -145,7 +144,7 @@ class _Persistent:
             back[linked] = best[linked]
         else:
             self.history.clear()
-        self.history.append((centers(boxes), boxes[:, 2:] - boxes[:, :2], back))
+        self.history.append((boxes, back))
         self.boxes, self.runs, self.experts, self.frame = boxes, runs, experts, dets.frame_index
 
     def seed(self, frame_index: int, shape: tuple[int, int]) -> FusedBox | None:
@@ -159,31 +158,30 @@ class _Persistent:
         if n <= 0 or self.frame != frame_index or not len(self.runs) or self.runs.max() < n:
             return None
         long = np.flatnonzero(self.runs >= n)
-        path, sizes = self._path(long)
-        boxes = self.boxes[long]
-        travel = np.linalg.norm(path[-1] - path[0], axis=1)
+        path = self._path(long)
+        boxes = path[-1]
+        travel = np.linalg.norm(centers(boxes) - centers(path[0]), axis=1)
         ok = travel >= cfg.seed_travel * longest_side(boxes)
         if cfg.seed_travel_px is not None:
             h, w = shape
             inside = (boxes[:, 0] > 1) & (boxes[:, 1] > 1)
             inside &= (boxes[:, 2] < w - 1) & (boxes[:, 3] < h - 1)
-            ok |= inside & _rigid_travel(path, sizes, cfg.seed_travel_px, cfg)
+            ok |= inside & _rigid_travel(path, cfg.seed_travel_px, cfg)
         if not ok.any():
             return None
         i = long[ok][np.argmax(self.runs[long[ok]])]
         return FusedBox(frame_index, float("nan"), self.boxes[i], 0.0, 1)
 
-    def _path(self, chains: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(n, k, 2) centres and (n, k, 2) sizes (w, h) of the ``chains`` (indices into the
-        newest frame's boxes) over the last n frames, oldest first, pixels."""
+    def _path(self, chains: np.ndarray) -> np.ndarray:
+        """(n, k, 4) boxes of the ``chains`` (indices into the newest frame's boxes) over the
+        last n frames, oldest first, pixels."""
         idx = chains.copy()
         steps = list(self.history)
-        path, sizes = [steps[-1][0][idx]], [steps[-1][1][idx]]
+        path = [steps[-1][0][idx]]
         for k in range(len(steps) - 1, 0, -1):
-            idx = steps[k][2][idx]
+            idx = steps[k][1][idx]
             path.append(steps[k - 1][0][idx])
-            sizes.append(steps[k - 1][1][idx])
-        return np.stack(path[::-1]), np.stack(sizes[::-1])
+        return np.stack(path[::-1])
 
 
 def _line_fit(path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -197,25 +195,24 @@ def _line_fit(path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return velocity, np.sqrt(((path - fit) ** 2).sum(axis=2).mean(axis=0))
 
 
-def _rigid_travel(
-    path: np.ndarray, sizes: np.ndarray, travel_px: float, config: TrackerConfig
-) -> np.ndarray:
-    """(k,) bool: which chains of centres ``path`` (n, k, 2) and sizes ``sizes`` (n, k, 2),
-    pixels, moved as a whole: both the top-left and the bottom-right corner travelled
+def _rigid_travel(path: np.ndarray, travel_px: float, config: TrackerConfig) -> np.ndarray:
+    """(k,) bool: which chains of boxes ``path`` (n, k, 4), pixels, moved as a whole: both
+    the top-left and the bottom-right corner travelled
     ``travel_px`` along a line, ``seed_steadiness`` times their wander off it, the
     same way (cosine of their velocities at least ``seed_corner_agreement``).
 
     A box on drifting cloud changes shape from frame to frame. Its centre can travel
     several pixels along a line while one edge creeps and the opposite one stays: on the
-    bench's rendered cloud the centre moved 5-9 px in 8 frames, the slower corner 0.6-3 px,
-    and the two corners' velocities pointed apart (cosine 0.1-0.7). A helicopter's or an
-    airplane's box moves with both corners together (halmstad-train: cosine 0.9-1.0).
+    bench's rendered cloud the centre moved 5-9 px in 8 frames, the slower corner 0.6-3.3
+    px, and the two corners' velocities mostly pointed apart (median cosine per sequence
+    -0.5 to 0.76). A helicopter's or an airplane's box moves with both corners together
+    (halmstad-train: median cosine 0.93-1.0).
     (A box clipped by the frame's edge also changes shape as it slides out; the caller
     keeps those out.)
     """
     n = len(path)
-    v0, wobble0 = _line_fit(path - sizes / 2)
-    v1, wobble1 = _line_fit(path + sizes / 2)
+    v0, wobble0 = _line_fit(path[..., :2])
+    v1, wobble1 = _line_fit(path[..., 2:])
     speed0, speed1 = np.linalg.norm(v0, axis=1), np.linalg.norm(v1, axis=1)
     travel = np.minimum(speed0, speed1) * (n - 1)
     wobble = np.maximum(wobble0, wobble1)

@@ -202,6 +202,44 @@ def test_box_model_size_noise_grows_with_the_box():
     np.testing.assert_array_equal(np.diag(model.noise(near))[:2], cfg.r_center_box_px**2)
 
 
+def test_box_model_predicts_the_box_of_every_silhouette_point(rng):
+    """The model projects its silhouette's hull vertices, many states at once; the box must
+    be the one of all the silhouette's points projected state by state, turned to the
+    heading of the velocity and blended with the heading average as the docstring says."""
+    from skytrace.geometry.camera import image_offsets
+    from skytrace.labelling import drones
+
+    cfg = RefineConfig(camera_pitch_deg=20.0)
+    model = BoxShapeModel(K, "dji-f450", cfg)
+    points = drones.silhouette_points("dji-f450")
+    assert len(model.points_body) < len(points)
+    states = np.column_stack(
+        [rng.uniform([-4, -3, 4], [4, 3, 60], (40, 3)), rng.normal(0, 3, (40, 3))]
+    )
+    states[:5, 3:] = 0.0  # hovering: the heading-averaged box alone
+
+    def box(points_cam):
+        uv = image_offsets(points_cam, K, min_depth_m=1e-3)
+        return uv.max(axis=0) - uv.min(axis=0)
+
+    for x, wh in zip(states, model.sizes(states), strict=True):
+        mean_wh = np.mean(
+            [
+                box((model.level_to_cam @ drones.yaw_rotation(yaw) @ points.T).T + x[:3])
+                for yaw in np.linspace(0.0, np.pi, 12, endpoint=False)
+            ],
+            axis=0,
+        )
+        level = model.level_to_cam.T @ x[3:]
+        speed2 = level[0] ** 2 + level[1] ** 2
+        weight = speed2 / (speed2 + cfg.hover_speed_mps**2)
+        rot = drones.yaw_rotation(np.arctan2(level[1], level[0]))
+        heading_wh = box((model.level_to_cam @ rot @ points.T).T + x[:3])
+        expected = weight * heading_wh + (1 - weight) * mean_wh if weight >= 1e-3 else mean_wh
+        np.testing.assert_allclose(wh, expected, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(model.size(x), wh, rtol=1e-12)
+
+
 @given(st.floats(0.2, 5.0), st.integers(0, 10_000))
 @settings(max_examples=25, deadline=None)
 def test_covariances_stay_symmetric_positive_definite(gamma, seed):

@@ -17,7 +17,7 @@ from skytrace.labelling.drones import DroneSpec
 from skytrace.refine.config import RefineConfig
 from skytrace.refine.filter import (
     Gaussian,
-    mahalanobis2,
+    innovation,
     predict,
     process_noise,
     rts_smooth,
@@ -80,8 +80,9 @@ def refine(
             fs[i] = f
             pred_means[i], pred_covs[i] = g.mean, g.cov
             if valid[i] and g.mean[2] > 0.05:
-                if mahalanobis2(g, zs[i], model) <= gate:
-                    g, _ = update(g, zs[i], model)
+                inn = innovation(g, zs[i], model)
+                if inn.d2 <= gate:
+                    g, _ = update(g, zs[i], model, inn)
                     used[i] = True
                     gated_run = 0
                 else:

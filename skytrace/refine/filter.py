@@ -52,29 +52,43 @@ def predict(g: Gaussian, f: np.ndarray, q: np.ndarray) -> Gaussian:
     return Gaussian(f @ g.mean, f @ g.cov @ f.T + q)
 
 
-def update(g: Gaussian, z: np.ndarray, model: MeasurementModel) -> tuple[Gaussian, float]:
+@dataclass(frozen=True)
+class Innovation:
+    """What one measurement ``z`` says against the prediction ``g``: the model's Jacobian H
+    and noise R at the predicted state, the innovation ν = z − h(x), S⁻¹ and ν·S⁻¹·ν."""
+
+    g: Gaussian
+    hm: np.ndarray
+    r: np.ndarray
+    nu: np.ndarray
+    s_inv: np.ndarray
+    d2: float
+
+
+def innovation(g: Gaussian, z: np.ndarray, model: MeasurementModel) -> Innovation:
+    """The innovation of ``z``; gate on its ``d2``, then :func:`update` with it (the model
+    is evaluated once for both)."""
+    hm = model.jacobian(g.mean)
+    r = model.noise(g.mean)
+    nu = z - model.h(g.mean)
+    s_inv = np.linalg.inv(hm @ g.cov @ hm.T + r)
+    return Innovation(g, hm, r, nu, s_inv, float(nu @ s_inv @ nu))
+
+
+def update(
+    g: Gaussian, z: np.ndarray, model: MeasurementModel, given: Innovation | None = None
+) -> tuple[Gaussian, float]:
     """EKF update; returns the posterior and the innovation's squared Mahalanobis distance.
 
+    ``given``: the innovation of this ``z`` already computed (for the gate).
     Joseph form, (I-KH) P (I-KH)^T + K R K^T, keeps the covariance symmetric
     positive definite under round-off where the short form does not.
     """
-    hm = model.jacobian(g.mean)
-    r = model.noise(g.mean)
-    innovation = z - model.h(g.mean)
-    s = hm @ g.cov @ hm.T + r
-    s_inv = np.linalg.inv(s)
-    k = g.cov @ hm.T @ s_inv
-    i_kh = np.eye(len(g.mean)) - k @ hm
-    cov = i_kh @ g.cov @ i_kh.T + k @ r @ k.T
-    d2 = float(innovation @ s_inv @ innovation)
-    return Gaussian(g.mean + k @ innovation, 0.5 * (cov + cov.T)), d2
-
-
-def mahalanobis2(g: Gaussian, z: np.ndarray, model: MeasurementModel) -> float:
-    hm = model.jacobian(g.mean)
-    s = hm @ g.cov @ hm.T + model.noise(g.mean)
-    nu = z - model.h(g.mean)
-    return float(nu @ np.linalg.solve(s, nu))
+    inn = given if given is not None and given.g is g else innovation(g, z, model)
+    k = g.cov @ inn.hm.T @ inn.s_inv
+    i_kh = np.eye(len(g.mean)) - k @ inn.hm
+    cov = i_kh @ g.cov @ i_kh.T + k @ inn.r @ k.T
+    return Gaussian(g.mean + k @ inn.nu, 0.5 * (cov + cov.T)), inn.d2
 
 
 def rts_smooth(

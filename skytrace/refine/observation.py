@@ -148,7 +148,7 @@ class BoxShapeModel(_Pinhole):
 
     def __init__(self, k: Intrinsics, drone_slug: drones.DroneSpec, config: RefineConfig) -> None:
         super().__init__(k, config)
-        self.points_body = drones.silhouette_points(drone_slug)
+        self.points_body = _hull_vertices(drones.silhouette_points(drone_slug))
         pitch = math.radians(config.camera_pitch_deg)
         # Columns: world-level forward, right, down expressed in the camera frame.
         down = np.array([0.0, math.cos(pitch), -math.sin(pitch)])
@@ -172,16 +172,25 @@ class BoxShapeModel(_Pinhole):
 
     def size(self, x: np.ndarray) -> np.ndarray:
         """Predicted (w, h) in pixels."""
-        pos = x[:3]
-        mean_wh = self._box_size(self._avg_points + pos).mean(axis=0)
-        vel_level = self.level_to_cam.T @ x[3:]
-        speed2 = vel_level[0] ** 2 + vel_level[1] ** 2
+        return self.sizes(np.asarray(x, dtype=np.float64)[None])[0]
+
+    def sizes(self, xs: np.ndarray) -> np.ndarray:
+        """(M, 2) predicted (w, h) in pixels of M states (M, 6), in one pass: the filter
+        needs 13 per update (the state and its central differences)."""
+        pos = xs[:, None, None, :3]
+        mean_wh = self._box_size(self._avg_points[None] + pos).mean(axis=1)
+        vel_level = xs[:, 3:] @ self.level_to_cam
+        speed2 = vel_level[:, 0] ** 2 + vel_level[:, 1] ** 2
         weight = speed2 / (speed2 + self.config.hover_speed_mps**2)
-        if weight < 1e-3:
-            return mean_wh
-        yaw = math.atan2(vel_level[1], vel_level[0])
-        pts = (self.level_to_cam @ drones.yaw_rotation(yaw) @ self.points_body.T).T + pos
-        return weight * self._box_size(pts) + (1.0 - weight) * mean_wh
+        yaw = np.arctan2(vel_level[:, 1], vel_level[:, 0])
+        c, s = np.cos(yaw), np.sin(yaw)
+        zero, one = np.zeros_like(yaw), np.ones_like(yaw)
+        rot = np.stack([c, -s, zero, s, c, zero, zero, zero, one], axis=-1).reshape(-1, 3, 3)
+        pts = np.einsum("ij,mjk,nk->mni", self.level_to_cam, rot, self.points_body)
+        heading_wh = self._box_size(pts + pos[:, 0])
+        blended = weight[:, None] * heading_wh + (1.0 - weight[:, None]) * mean_wh
+        # Below a thousandth the heading is noise: the heading-averaged box alone.
+        return np.where(weight[:, None] < 1e-3, mean_wh, blended)
 
     def h(self, x: np.ndarray) -> np.ndarray:
         return np.concatenate([self._center(x), self.size(x)])
@@ -191,11 +200,10 @@ class BoxShapeModel(_Pinhole):
         j[:2] = self._center_jac(x)
         # The box of projected points has no closed-form derivative (the
         # extreme points switch); central differences are exact enough.
-        for i in range(6):
-            step = 1e-4 * max(1.0, abs(x[i])) if i < 3 else 1e-3
-            dx = np.zeros(6)
-            dx[i] = step
-            j[2:, i] = (self.size(x + dx) - self.size(x - dx)) / (2 * step)
+        steps = np.array([1e-4 * max(1.0, abs(x[i])) if i < 3 else 1e-3 for i in range(6)])
+        dx = np.diag(steps)
+        wh = self.sizes(np.concatenate([x + dx, x - dx]))
+        j[2:] = ((wh[:6] - wh[6:]) / (2 * steps[:, None])).T
         return j
 
     @property
@@ -213,6 +221,19 @@ class BoxShapeModel(_Pinhole):
     def measure(self, track: Track2D) -> np.ndarray:
         """(T, 4) [u, v, w, h] in pixels; NaN rows where the track has no box."""
         return np.column_stack([self._centers(track), boxes.sizes(track.xyxy_px)])
+
+
+def _hull_vertices(points: np.ndarray) -> np.ndarray:
+    """The points (N, 3) on their convex hull. The box of projected points is the box of
+    their projected hull (points in front of the camera map convex sets to convex sets), so
+    these suffice: 24 of a silhouette's 72, a third of the work per predicted box. A flat
+    set (no hull in 3D) is returned whole."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        return points[np.sort(ConvexHull(points).vertices)]
+    except QhullError:
+        return points
 
 
 OBSERVATION_MODELS: dict[str, type[PaperHeightModel] | type[BoxShapeModel]] = {

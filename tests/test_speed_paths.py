@@ -136,3 +136,31 @@ def test_crop_sampler_classifies_in_batches_with_the_same_answers(rng):
     for a, b in zip(whole, batched, strict=True):
         assert (a.frame_index, a.t_s) == (b.frame_index, b.t_s)
         assert np.array_equal(a.category_p, b.category_p) and np.array_equal(a.type_p, b.type_p)
+
+
+def test_frame_sized_buffers_come_from_the_heap_once_freed_memory_is_kept():
+    """After :func:`reuse_freed_memory`, an 8 MB buffer (a 4K float frame) is served from
+    glibc's heap, not a fresh mmap: mallinfo2's count of mmapped blocks does not grow."""
+    import ctypes
+
+    from skytrace.run.heap import reuse_freed_memory
+
+    try:
+        libc = ctypes.CDLL(None)
+        mallinfo2 = libc.mallinfo2
+    except (OSError, AttributeError):
+        pytest.skip("not glibc >= 2.33")
+
+    class MallInfo2(ctypes.Structure):
+        _fields_ = [
+            (name, ctypes.c_size_t)
+            for name in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks")
+            + ("fsmblks", "uordblks", "fordblks", "keepcost")
+        ]
+
+    mallinfo2.restype = MallInfo2
+    assert reuse_freed_memory() is True
+    before = mallinfo2().hblks
+    buffers = [np.ones(8 << 20, np.uint8) for _ in range(3)]
+    assert mallinfo2().hblks <= before
+    del buffers

@@ -100,13 +100,14 @@ class MotionExpert:
             gy = cv2.Sobel(background, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
             clutter = cfg.clutter_shift_px * cv2.magnitude(gx, gy)
             thresh = max(cfg.k_sigma * sigma, cfg.min_abs_diff)
-            diff_f = diff.astype(np.float32)
-            seeds = cv2.morphologyEx(
-                (diff_f > thresh + clutter).astype(np.uint8), cv2.MORPH_CLOSE, kernel
-            )
+            # diff > thresh + clutter in float32, as numpy would, by OpenCV's vector code
+            # (numpy's took 2 ms a 720p frame); the sum of two float32 values is exact.
+            limit = cv2.add(clutter, np.float64(np.float32(thresh)))
+            above = cv2.compare(diff.astype(np.float32), limit, cv2.CMP_GT)
+            seeds = cv2.morphologyEx(above, cv2.MORPH_CLOSE, kernel)
             boxes, score, _ = blobs_from_mask(
                 seeds,
-                diff_f,
+                diff,
                 min_area_px=cfg.min_area_px,
                 max_area_frac=cfg.max_area_frac,
                 max_blobs=cfg.max_blobs,
@@ -114,7 +115,7 @@ class MotionExpert:
             )
             boxes = grow_boxes(
                 boxes,
-                diff_f,
+                diff,
                 clutter,
                 relative=cfg.extent_relative,
                 floor_offset=thresh * cfg.k_sigma_extent / cfg.k_sigma,

@@ -84,12 +84,10 @@ class SkyContrastExpert:
             diff = cv2.max(diff, d)
         sigma = robust_sigma(diff)
         thresh = max(cfg.k_sigma * sigma, cfg.min_abs_diff)
-        seeds = (
-            cv2.morphologyEx(
-                (diff > thresh).astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)
-            )
-            > 0
-        )
+        # diff is whole grey levels, so diff > thresh is diff > floor(thresh): what
+        # OpenCV's 8-bit threshold tests, in one vector pass.
+        _, above = cv2.threshold(diff, thresh, 1, cv2.THRESH_BINARY)
+        seeds = cv2.morphologyEx(above, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) > 0
         pool = 4 * cfg.max_blobs
         boxes, score, area = blobs_from_mask(
             seeds,

@@ -38,6 +38,7 @@ from skytrace.labelling.spline import SplineConfig
 from skytrace.labelling.track2d import Progress, detect_and_fuse, track_from_fused, without_boxes
 from skytrace.refine.config import RefineConfig
 from skytrace.refine.ekf import refine
+from skytrace.run.heap import reuse_freed_memory
 from skytrace.types import (
     ClipLabel,
     Detections,
@@ -206,6 +207,7 @@ def _label(
     given: CropClassifier | None = None,
 ) -> LabelResult:
     seconds: dict[str, float] = {}
+    reuse_freed_memory()
     k = resolve_intrinsics(
         width_px=info.width,
         height_px=info.height,

@@ -63,6 +63,40 @@ def test_sparse_blob_sums_equal_the_whole_frame_ones(rng):
         assert np.array_equal(inside, outside)
 
 
+@settings(max_examples=150, deadline=None)
+@given(
+    arrays(np.bool_, st.tuples(st.integers(1, 90), st.integers(1, 40))),
+    st.lists(st.integers(0, 89), max_size=6),
+)
+def test_band_by_band_components_equal_one_pass_over_the_frame(mask, empty_rows):
+    """Labelling the rows that hold set pixels band by band gives one full-frame pass's
+    components, stats and raster order, and each set pixel its component."""
+    from skytrace.experts.base import _components
+
+    mask = mask.copy()
+    for r in empty_rows:  # runs of empty rows, long and short, split the bands
+        mask[r : r + r % 23] = False
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.view(np.uint8), connectivity=8)
+    on = np.flatnonzero(mask)
+    ours, label_of_on = _components(mask, on)
+    np.testing.assert_array_equal(ours, stats[1:])
+    np.testing.assert_array_equal(label_of_on, labels.reshape(-1)[on])
+
+
+def test_band_by_band_components_equal_one_pass_on_720p_masks(rng):
+    """The same on frame-sized masks, where OpenCV labels stripes in parallel."""
+    from skytrace.experts.base import _components
+
+    for density in (0.0005, 0.01, 0.2):
+        mask = cv2.dilate((rng.random((720, 1280)) < density).view(np.uint8), np.ones((3, 3)))
+        mask[rng.integers(0, 700) :][: rng.integers(0, 300)] = 0
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        on = np.flatnonzero(mask)
+        ours, label_of_on = _components(mask.astype(bool), on)
+        np.testing.assert_array_equal(ours, stats[1:])
+        np.testing.assert_array_equal(label_of_on, labels.reshape(-1)[on])
+
+
 def test_threads_and_decode_ahead_leave_the_boxes_alone(tmp_path):
     clip = render_small(tmp_path / "c.mp4", duration_s=3.0, birds=2, seed=11)
     names = ("motion", "sky-contrast", "tracker")

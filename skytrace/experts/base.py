@@ -117,19 +117,13 @@ def blobs_from_mask(
     on = np.flatnonzero(on_px)  # numpy's fast path for booleans
     if len(on) == 0:
         return np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64)
-    # Writing the label image dominates on sparse masks; 16-bit labels halve it and
-    # cannot overflow while there are fewer foreground pixels than 16-bit labels.
-    ltype = cv2.CV_16U if len(on) < 65535 else cv2.CV_32S
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(
-        on_px.view(np.uint8), connectivity=8, ltype=ltype
-    )
-    if n <= 1:
+    h, w = mask.shape
+    stats, label_of_on = _components(on_px, on)
+    if not len(stats):
         return np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64)
-    stats = stats[1:]
     area = stats[:, cv2.CC_STAT_AREA]
     keep = (area >= min_area_px) & (area <= max_area_frac * mask.size)
     # Slivers along the frame edge are encoder and filter border effects, not targets.
-    h, w = mask.shape
     touches = (
         (stats[:, 0] == 0)
         | (stats[:, 1] == 0)
@@ -144,7 +138,7 @@ def blobs_from_mask(
     weights = score_image.reshape(-1)[on].astype(np.float32, copy=False)
     if score_divisor != 1.0:
         weights = weights / score_divisor  # float32, as the whole-image division was
-    sums = np.bincount(labels.reshape(-1)[on], weights=weights, minlength=n)[1:]
+    sums = np.bincount(label_of_on, weights=weights, minlength=len(stats) + 1)[1:]
     mean_score = (sums / np.maximum(area, 1))[keep]
     s = stats[keep]
     boxes = np.column_stack([s[:, 0], s[:, 1], s[:, 0] + s[:, 2], s[:, 1] + s[:, 3]]).astype(
@@ -152,6 +146,49 @@ def blobs_from_mask(
     )
     order = np.argsort(-mean_score * np.sqrt(area[keep]))[:max_blobs]
     return boxes[order], mean_score[order].astype(np.float32), area[keep][order]
+
+
+_BAND_GAP_ROWS = 16  # empty rows that end a band (fewer are scanned with it)
+
+
+def _components(on_px: np.ndarray, on: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """8-connected components of a sparse (H, W) mask whose set pixels are ``on`` (flat
+    indices, ascending): (K, 5) ``connectedComponentsWithStats`` rows without the
+    background, in its raster order, and each ``on`` pixel's 1-based component.
+
+    A component cannot cross an empty row, so the mask is labelled band by band (rows
+    holding set pixels, split where at least ``_BAND_GAP_ROWS`` rows are empty): the same
+    components in the same order as one pass over the frame, which on a sky with a few
+    blobs labelled and wrote every empty row (1.3 ms of a 720p frame, the labeller's
+    costliest call).
+    """
+    h, w = on_px.shape
+    rows = np.zeros(h + 1, bool)
+    rows[on // w] = True
+    edges = np.flatnonzero(np.diff(rows.astype(np.int8), prepend=0))  # run starts, ends
+    starts, ends = edges[0::2], edges[1::2]
+    split = np.flatnonzero(starts[1:] - ends[:-1] >= _BAND_GAP_ROWS)
+    # OpenCV labels two rows at a time (2x2 blocks), so its label order is the raster order
+    # of row pairs: bands start on an even row to keep it.
+    band_starts = np.concatenate([starts[:1], starts[split + 1]]) // 2 * 2
+    band_ends = np.concatenate([ends[split], ends[-1:]])
+    cuts = np.searchsorted(on, band_starts * w)
+    stats_parts, labels_parts, offset = [], [], 0
+    for k, (r0, r1) in enumerate(zip(band_starts, band_ends, strict=True)):
+        band_on = on[cuts[k] : cuts[k + 1] if k + 1 < len(cuts) else len(on)] - r0 * w
+        # 16-bit labels halve the label image and cannot overflow with fewer set pixels.
+        ltype = cv2.CV_16U if len(band_on) < 65535 else cv2.CV_32S
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(
+            on_px[r0:r1].view(np.uint8), connectivity=8, ltype=ltype
+        )
+        stats = stats[1:].copy()
+        stats[:, cv2.CC_STAT_TOP] += r0
+        stats_parts.append(stats)
+        labels_parts.append(labels.reshape(-1)[band_on].astype(np.int64) + offset)
+        offset += n - 1
+    if not stats_parts:
+        return np.zeros((0, 5), np.int32), np.zeros(0, np.int64)
+    return np.concatenate(stats_parts), np.concatenate(labels_parts)
 
 
 def grow_boxes(

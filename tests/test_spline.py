@@ -54,3 +54,38 @@ def test_smoothing_reduces_jitter_and_leaves_long_gaps_empty(rng):
     err_raw = np.abs(noisy[valid] - truth[valid]).mean()
     err_s = np.abs(out[valid] - truth[valid]).mean()
     assert err_s < 0.7 * err_raw
+
+
+def test_local_basis_is_the_dense_basis_without_its_zeros(rng):
+    from skytrace.labelling.spline import bspline_basis, local_basis
+
+    knots = clamped_knots(3.0, 97.0, 5, 3)
+    x = np.concatenate([[3.0, 97.0], rng.uniform(3, 97, 200), knots[3:-3]])  # ends, knots
+    dense = bspline_basis(x, knots, 3)
+    values, first = local_basis(x, knots, 3)
+    rebuilt = np.zeros_like(dense)
+    rows = np.arange(len(x))[:, None]
+    rebuilt[rows, first[:, None] + np.arange(4)] = values
+    np.testing.assert_allclose(rebuilt, dense, atol=1e-14)
+    np.testing.assert_allclose(values.sum(axis=1), 1.0, atol=1e-14)  # partition of unity
+
+
+def test_banded_fit_equals_the_dense_normal_equations_on_a_long_gappy_track(rng):
+    """The banded solve is the dense least-squares system it replaced, ridge included."""
+    from skytrace.labelling.spline import bspline_basis, evaluate
+
+    x = np.arange(1500.0)
+    keep = rng.random(1500) > 0.3
+    keep[400:412] = False  # a bridged gap: spans with no data lean on the ridge
+    y = np.column_stack([np.sin(x / 40) * 50, x * 0.3]) + rng.normal(0, 1, (1500, 2))
+    knots = clamped_knots(0, 1499, 5, 3)
+    basis = bspline_basis(x[keep], knots, 3)
+    n_coef = basis.shape[1]
+    d2 = np.diff(np.eye(n_coef), n=2, axis=0)
+    lhs = basis.T @ basis + 1e-8 * keep.sum() * (d2.T @ d2)
+    dense = np.linalg.solve(lhs, basis.T @ y[keep])
+    banded = fit_lsq_spline(x[keep], y[keep], knots, 3)
+    np.testing.assert_allclose(banded, dense, atol=1e-8)
+    np.testing.assert_allclose(
+        evaluate(x, knots, 3, banded), bspline_basis(x, knots, 3) @ dense, atol=1e-8
+    )

@@ -1,12 +1,11 @@
 """Least-squares cubic B-spline smoothing of a 2D track (paper Sec. IV-A: θ = 3, η = 5).
 
-The basis is built here (Cox–de Boor) rather than taken from scipy, and the fit is
-cross-checked against ``scipy.interpolate.make_lsq_spline``. Measured reason for not
-using ``scipy.interpolate.BSpline.design_matrix`` (5x faster, 0.25 vs 1.25 ms for 420
-frames): it differs from this basis by up to 3.3e-16, and the refinement amplifies that
-to 1.7 cm of depth on the real clip IR_DRONE_001 (the filter uses the same frames, so no
-gating flip; the difference starts at frame 123). Labels should not move with a
-library's rounding until that sensitivity is understood.
+Each frame touches only θ + 1 basis functions, so the basis is kept as those values and
+their first index (Cox–de Boor's local recursion), the normal equations are banded, and a
+banded solver fits them: time and memory grow linearly with a segment's length. The dense
+basis this replaced took 5.3 s and 0.7 GB for one 300 s segment at 30 frames/s (and four
+times the memory at 600 s). The fit is cross-checked against
+``scipy.interpolate.make_lsq_spline`` and against the dense basis (:func:`bspline_basis`).
 """
 
 from __future__ import annotations
@@ -50,6 +49,31 @@ def bspline_basis(x: np.ndarray, knots: np.ndarray, degree: int) -> np.ndarray:
     return b[:, :n_coef]
 
 
+def local_basis(x: np.ndarray, knots: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
+    """The nonzero basis values at each x: (N, degree+1) values of basis functions
+    ``first[i] .. first[i] + degree``, and ``first`` (N,). Rows of :func:`bspline_basis`
+    without their zeros (right end included in the last span, as there)."""
+    x = np.asarray(x, dtype=np.float64)
+    t = np.asarray(knots, dtype=np.float64)
+    n_coef = len(t) - degree - 1
+    span = np.clip(np.searchsorted(t, x, side="right") - 1, degree, n_coef - 1)
+    values = np.zeros((len(x), degree + 1))
+    values[:, 0] = 1.0
+    left = np.zeros((len(x), degree + 1))
+    right = np.zeros((len(x), degree + 1))
+    for j in range(1, degree + 1):  # The NURBS Book, A2.2, on every x at once
+        left[:, j] = x - t[span + 1 - j]
+        right[:, j] = t[span + j] - x
+        saved = np.zeros(len(x))
+        for r in range(j):
+            den = right[:, r + 1] + left[:, j - r]
+            temp = np.divide(values[:, r], den, out=np.zeros(len(x)), where=den != 0)
+            values[:, r] = saved + right[:, r + 1] * temp
+            saved = left[:, j - r] * temp
+        values[:, j] = saved
+    return values, span - degree
+
+
 def fit_lsq_spline(
     x: np.ndarray, y: np.ndarray, knots: np.ndarray, degree: int, ridge: float = 1e-8
 ) -> np.ndarray:
@@ -57,14 +81,41 @@ def fit_lsq_spline(
 
     A tiny second-difference penalty keeps the system solvable when a knot
     span holds no data (a bridged gap); it changes a well-posed fit by far
-    less than a pixel.
+    less than a pixel. The normal equations are banded (bandwidth ``degree``).
     """
-    basis = bspline_basis(x, knots, degree)
-    n_coef = basis.shape[1]
-    d2 = np.diff(np.eye(n_coef), n=2, axis=0)
-    lhs = basis.T @ basis + ridge * len(x) * (d2.T @ d2)
-    rhs = basis.T @ np.asarray(y, dtype=np.float64).reshape(len(x), -1)
-    return np.linalg.solve(lhs, rhs)
+    from scipy.linalg import solve_banded
+
+    n_coef = len(knots) - degree - 1
+    values, first = local_basis(x, knots, degree)
+    y = np.asarray(y, dtype=np.float64).reshape(len(values), -1)
+    band = max(degree, 2)  # the second-difference penalty reaches two coefficients away
+    # ab[band + i - j, j] = lhs[i, j] (scipy's banded layout), both triangles.
+    ab = np.zeros((2 * band + 1, n_coef))
+    for a in range(degree + 1):
+        for b in range(degree + 1):
+            w = np.bincount(first + b, weights=values[:, a] * values[:, b], minlength=n_coef)
+            ab[band + a - b] += w
+    if n_coef >= 3:
+        diff2 = (1.0, -2.0, 1.0)
+        k = np.arange(n_coef - 2)
+        for a in range(3):
+            for b in range(3):
+                w = np.bincount(
+                    k + b, weights=np.full(len(k), diff2[a] * diff2[b]), minlength=n_coef
+                )
+                ab[band + a - b] += ridge * len(values) * w
+    rhs = np.zeros((n_coef, y.shape[1]))
+    for a in range(degree + 1):
+        for d in range(y.shape[1]):
+            rhs[:, d] += np.bincount(first + a, weights=values[:, a] * y[:, d], minlength=n_coef)
+    return np.asarray(solve_banded((band, band), ab, rhs))
+
+
+def evaluate(x: np.ndarray, knots: np.ndarray, degree: int, coef: np.ndarray) -> np.ndarray:
+    """(len(x), D) values of the spline with coefficients ``coef`` (n_coef, D) at x."""
+    values, first = local_basis(x, knots, degree)
+    idx = first[:, None] + np.arange(degree + 1)
+    return np.einsum("nk,nkd->nd", values, coef[idx])
 
 
 def segments(valid: np.ndarray, max_gap: int) -> list[tuple[int, int]]:
@@ -96,5 +147,5 @@ def smooth_track(
             continue
         knots = clamped_knots(x[0], x[-1], config.knot_spacing_frames, config.degree)
         coef = fit_lsq_spline(x[ok], values[sel][ok], knots, config.degree)
-        out[sel] = bspline_basis(x, knots, config.degree) @ coef
+        out[sel] = evaluate(x, knots, config.degree, coef)
     return out

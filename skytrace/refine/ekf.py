@@ -52,9 +52,11 @@ def refine(
         return unfiltered(track, k, depth_cue, fps)
     model = make_model(config.observation, k, drone_slug, config)
     zs = model.measure(track)
-    from scipy.stats import chi2
+    # chi2.ppf(p, dim), from scipy.special: the same number, without the 35 MB that
+    # importing scipy.stats adds to a labelling process.
+    from scipy.special import chdtri
 
-    gate = chi2.ppf(config.gate_probability, model.dim)
+    gate = float(chdtri(model.dim, 1.0 - config.gate_probability))
     means = np.full((t_len, 6), np.nan)
     covs = np.full((t_len, 6, 6), np.nan)
     pred_means = np.full((t_len, 6), np.nan)

@@ -82,7 +82,10 @@ def _uint8_mad(sample: np.ndarray) -> float:
     """``median(|x - median(x)|)`` of uint8 values from their histogram: the same number as
     sorting (every value involved is a whole or half grey level, exact in float32), in one
     pass over the pixels instead of two partitions."""
-    counts = np.bincount(sample, minlength=256)
+    # OpenCV's histogram: the same counts as np.bincount, in half the time (the sample
+    # is copied to be contiguous; counts stay exact in float32 below 2**24 pixels).
+    hist = cv2.calcHist([np.ascontiguousarray(sample).reshape(1, -1)], [0], None, [256], [0, 256])
+    counts = hist.reshape(-1).astype(np.int64)
     med = _weighted_median(_LEVELS, counts)
     return _weighted_median(np.abs(_LEVELS - med), counts)
 

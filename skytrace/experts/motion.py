@@ -98,7 +98,7 @@ class MotionExpert:
             sigma = robust_sigma(diff)
             gx = cv2.Sobel(background, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
             gy = cv2.Sobel(background, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-            clutter = cfg.clutter_shift_px * cv2.magnitude(gx, gy)
+            clutter = cv2.multiply(cv2.magnitude(gx, gy), float(cfg.clutter_shift_px))
             thresh = max(cfg.k_sigma * sigma, cfg.min_abs_diff)
             # diff > thresh + clutter in float32, as numpy would, by OpenCV's vector code
             # (numpy's took 2 ms a 720p frame); the sum of two float32 values is exact.

@@ -379,8 +379,50 @@ class ExpertBoxes:
         boxes_ = Detections.concat(list(per_frame))
         return cls(frames, boxes_.xyxy_px, boxes_.confidence, boxes_.expert)
 
+    @classmethod
+    def concat(cls, parts: Sequence[ExpertBoxes]) -> ExpertBoxes:
+        if not parts:
+            return cls.from_frames([])
+        return cls(
+            np.concatenate([p.frame_index for p in parts]),
+            np.concatenate([p.xyxy_px for p in parts]),
+            np.concatenate([p.confidence for p in parts]),
+            np.concatenate([p.expert for p in parts]),
+        )
+
     def __len__(self) -> int:
         return len(self.frame_index)
+
+
+class ExpertBoxesRecorder:
+    """Collects every frame's raw detections while frames stream (``append``, as a list's),
+    packed into :class:`ExpertBoxes` columns every ``chunk_frames`` frames.
+
+    A :class:`Detections` object per frame costs about 1.5 kB however few its boxes; kept
+    for a whole clip they grew a 300 s clip's memory by some 12 MB more than a 60 s one's.
+    Packed, a box costs 36 bytes.
+    """
+
+    def __init__(self, chunk_frames: int = 256) -> None:
+        self.chunk_frames = chunk_frames
+        self._packed: list[ExpertBoxes] = []
+        self._pending: list[Detections] = []
+
+    def append(self, detections: Detections) -> None:
+        self._pending.append(detections)
+        if len(self._pending) >= self.chunk_frames:
+            self._pack()
+
+    def _pack(self) -> None:
+        if self._pending:
+            self._packed.append(ExpertBoxes.from_frames(self._pending))
+            self._pending = []
+
+    def boxes(self) -> ExpertBoxes:
+        """Every box appended so far, in order."""
+        self._pack()
+        self._packed = [ExpertBoxes.concat(self._packed)]
+        return self._packed[0]
 
 
 @dataclass(frozen=True)

@@ -198,3 +198,24 @@ def test_frame_sized_buffers_come_from_the_heap_once_freed_memory_is_kept():
     buffers = [np.ones(8 << 20, np.uint8) for _ in range(3)]
     assert mallinfo2().hblks <= before
     del buffers
+
+
+def test_recorder_packs_frames_into_the_columns_a_list_would_give(rng):
+    from skytrace.types import Detections, ExpertBoxes, ExpertBoxesRecorder
+
+    frames = [
+        Detections(
+            rng.uniform(0, 100, (k, 4)), rng.random(k), rng.choice(["motion", "tracker"], k), i
+        )
+        for i, k in enumerate(rng.integers(0, 4, 23))
+    ]
+    whole = ExpertBoxes.from_frames(frames)
+    for chunk in (1, 5, 100):
+        recorder = ExpertBoxesRecorder(chunk)
+        for d in frames:
+            recorder.append(d)
+        packed = recorder.boxes()
+        for name in ("frame_index", "xyxy_px", "confidence", "expert"):
+            assert np.array_equal(getattr(packed, name), getattr(whole, name)), name
+        assert len(recorder.boxes()) == len(whole)  # asking twice changes nothing
+    assert len(ExpertBoxesRecorder().boxes()) == 0

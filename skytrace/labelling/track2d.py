@@ -15,6 +15,7 @@ import itertools
 import os
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from typing import Protocol
 
 import numpy as np
 
@@ -25,6 +26,12 @@ from skytrace.labelling.spline import SplineConfig, smooth_track
 from skytrace.types import Detections, Frame, FusedBox, Track2D
 
 Progress = Callable[[int, int], None]  # (frames done, frames in all)
+
+
+class DetectionsSink(Protocol):
+    """Where every frame's raw detections go: a list, or an ExpertBoxesRecorder."""
+
+    def append(self, detections: Detections, /) -> None: ...
 
 
 class _LatestConsensus:
@@ -62,7 +69,7 @@ def detect_and_fuse(
     fusion: FusionConfig,
     progress: Progress | None = None,
     total: int = 0,
-    record: list[Detections] | None = None,
+    record: DetectionsSink | None = None,
     on_fused: Callable[[Frame, FusedBox], None] | None = None,
     prefer: Callable[[Frame, np.ndarray], np.ndarray] | None = None,
     threads: int | None = 1,

@@ -41,8 +41,7 @@ from skytrace.refine.ekf import refine
 from skytrace.run.heap import reuse_freed_memory
 from skytrace.types import (
     ClipLabel,
-    Detections,
-    ExpertBoxes,
+    ExpertBoxesRecorder,
     Frame,
     Intrinsics,
     LabelResult,
@@ -225,7 +224,7 @@ def _label(
     if classifier is None and cc.classifier:
         classifier = make_classifier(cc.classifier, **dict(cc.classifier_options))
     sampler = CropSampler(classifier, cc.sample_hz) if classifier else None
-    raw: list[Detections] = []
+    raw = ExpertBoxesRecorder()
     fused, counts = detect_and_fuse(
         frames,
         experts,
@@ -261,7 +260,7 @@ def _label(
     seconds.update(
         detect_fuse=t1 - t0, spline=t2 - t1, classify=t3 - t2, refine=t4 - t3, total=t4 - t0
     )
-    per_expert = ExpertBoxes.from_frames(raw)
+    per_expert = raw.boxes()
     return LabelResult(
         info, k, label, track2d, track3d, counts, seconds, config.to_dict(), per_expert
     )

@@ -12,11 +12,11 @@ from __future__ import annotations
 import dataclasses
 import functools
 import itertools
-import os
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Protocol
 
+import cv2
 import numpy as np
 
 from skytrace.experts.base import Expert
@@ -99,10 +99,12 @@ def detect_and_fuse(
     streams = [experts[i].detect(slot.stream(), consensus) for i in streaming]
     fused: list[FusedBox] = []
     counts = {e.name: 0 for e in experts}
-    # With threads > 1 (None: one per expert, at most one per core) the experts run side by
-    # side; OpenCV and numpy release the GIL. Each expert's generator runs on one thread at
-    # a time and all have answered before fusion, so the result is the sequential one.
-    workers = min(len(experts), os.cpu_count() or 1) if threads is None else max(1, threads)
+    # With threads > 1 the experts run side by side; OpenCV and numpy release the GIL. Each
+    # expert's generator runs on one thread at a time and all have answered before fusion,
+    # so the result is the sequential one. None: one per expert, at most as many as
+    # OpenCV's own threads (the cores; 1 in a worker process of a parallel run, where the
+    # workers already fill the cores).
+    workers = min(len(experts), cv2.getNumThreads()) if threads is None else max(1, threads)
     pool = ThreadPoolExecutor(workers, "skytrace-expert") if workers > 1 else None
     step = (lambda: list(pool.map(next, streams))) if pool else (lambda: [next(s) for s in streams])
 

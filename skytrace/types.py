@@ -399,7 +399,7 @@ class ExpertBoxesRecorder:
     packed into :class:`ExpertBoxes` columns every ``chunk_frames`` frames.
 
     A :class:`Detections` object per frame costs about 1.5 kB however few its boxes; kept
-    for a whole clip they grew a 300 s clip's memory by some 12 MB more than a 60 s one's.
+    so, a 300 s clip's resident memory grew 21 MB from 25 s to 200 s in, packed 12 MB.
     Packed, a box costs 36 bytes.
     """
 

@@ -5,7 +5,8 @@ image 3.7 MB). glibc's malloc serves blocks that large with ``mmap`` and returns
 ``free``, or trims them off the heap top, so each new temporary costs fresh zeroed pages
 from the kernel: a median of three 720p frames took 0.86 ms that way and 0.17 ms in
 reused buffers. Raising the mmap and trim thresholds keeps the freed blocks for the next
-frame's temporaries: `label` ran 70.7 frames/s before and 82.0 after on a 10 s 720p render.
+frame's temporaries: `label` ran 75 frames/s before and 82 after on a 10 s 720p render
+(best of 4, alternating runs).
 
 Memory stays flat with clip length (each frame frees what it allocated, and the next
 reuses it; ``benchmarks/label_throughput.py`` reports peak memory for 60 s and 300 s).

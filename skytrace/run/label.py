@@ -67,9 +67,10 @@ class LabelConfig:
     hfov_deg: float | None = None  # forces the FOV prior when set
     classify: ClassifyConfig = field(default_factory=ClassifyConfig)
     # Threads running the experts side by side (None: one per expert, at most OpenCV's
-    # thread count: the cores, or 1 in a worker of a parallel run). Results do not depend on it. On 2 cores at 720p, 2 threads ran 118 frames/s
-    # against 94 with 1 and 101 with 3 (once freed frame buffers were kept, skytrace.run.heap:
-    # before, threads fought over the kernel's page faults and 1 was fastest).
+    # thread count: the cores, or 1 in a worker of a parallel run). Results do not depend
+    # on it. On 2 cores at 720p, 2 threads ran 118 frames/s against 94 with 1 and 101 with
+    # 3 (once freed frame buffers were kept, skytrace.run.heap; before, threads fought over
+    # the kernel's page faults and 1 was fastest).
     expert_threads: int | None = None
     prefetch_frames: int = 4  # decoded ahead by a background thread (0: decode in turn)
 

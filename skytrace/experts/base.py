@@ -13,6 +13,10 @@ Labelling is offline, so an expert may also look ahead: one that sets
 :func:`head_frames` before its first detection (the motion expert builds the
 background of a clip's first frames from later ones). The driver decodes them
 once and holds no more than that many.
+
+An expert whose detections depend on the frames alone, never on the consensus, may set
+``runs_ahead = True``: the driver may then run it in a thread of its own, a few frames
+ahead of fusion, instead of in lock-step (same detections, less waiting).
 """
 
 from __future__ import annotations

@@ -21,6 +21,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -71,6 +72,7 @@ def median3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
 class MotionExpert:
     config: MotionConfig = field(default_factory=MotionConfig)
     name: str = "motion"
+    runs_ahead: ClassVar[bool] = True  # never reads the consensus (see Expert)
 
     @property
     def lookahead_frames(self) -> int:

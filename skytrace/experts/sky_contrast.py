@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -73,6 +74,7 @@ def _contrast(
 class SkyContrastExpert:
     config: SkyContrastConfig = field(default_factory=SkyContrastConfig)
     name: str = "sky-contrast"
+    runs_ahead: ClassVar[bool] = True  # never reads the consensus (see Expert)
 
     def detect_frame(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Boxes (N, 4) xyxy pixels and confidences (N,) in one grey frame."""

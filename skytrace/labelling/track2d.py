@@ -9,9 +9,12 @@ sizes (:mod:`skytrace.labelling.spline`).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import itertools
+import queue
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Protocol
@@ -23,7 +26,7 @@ from skytrace.experts.base import Expert
 from skytrace.geometry import boxes
 from skytrace.labelling.fusion import FusionConfig, fuse_frame
 from skytrace.labelling.spline import SplineConfig, smooth_track
-from skytrace.types import Detections, Frame, FusedBox, Track2D
+from skytrace.types import Detections, Frame, FusedBox, SkytraceError, Track2D
 
 Progress = Callable[[int, int], None]  # (frames done, frames in all)
 
@@ -90,43 +93,69 @@ def detect_and_fuse(
     head = list(itertools.islice(frames, lookahead))
     consensus = _LatestConsensus(head)
     frames = itertools.chain(head, frames)
+    # None: one thread per expert, at most as many as OpenCV's own threads (the cores; 1 in
+    # a worker process of a parallel run, where the workers already fill the cores).
+    workers = min(len(experts), cv2.getNumThreads()) if threads is None else max(1, threads)
     # Experts with ``detect_batch`` (learned detectors: no state across frames) see frames
     # in chunks of their ``batch_size``, run before the frame-by-frame experts step through
     # the chunk; those keep their lock-step and their per-frame consensus.
     batched = [i for i, e in enumerate(experts) if callable(getattr(e, "detect_batch", None))]
     chunk = max((int(getattr(experts[i], "batch_size", 1)) for i in batched), default=1)
-    streaming = [i for i in range(len(experts)) if i not in batched]
+    # Experts that never read the consensus (``runs_ahead``) need not wait for fusion: with
+    # threads to spare each runs in its own thread, up to RUN_AHEAD_FRAMES ahead, so a slow
+    # one no longer holds every frame's fusion and the other experts back.
+    ahead_ix = (
+        [i for i, e in enumerate(experts) if i not in batched and getattr(e, "runs_ahead", False)]
+        if workers > 1
+        else []
+    )
+    ahead = {i: _RunAhead(experts[i], consensus) for i in ahead_ix}
+    streaming = [i for i in range(len(experts)) if i not in batched and i not in ahead]
     streams = [experts[i].detect(slot.stream(), consensus) for i in streaming]
     fused: list[FusedBox] = []
     counts = {e.name: 0 for e in experts}
-    # With threads > 1 the experts run side by side; OpenCV and numpy release the GIL. Each
-    # expert's generator runs on one thread at a time and all have answered before fusion,
-    # so the result is the sequential one. None: one per expert, at most as many as
-    # OpenCV's own threads (the cores; 1 in a worker process of a parallel run, where the
-    # workers already fill the cores).
-    workers = min(len(experts), cv2.getNumThreads()) if threads is None else max(1, threads)
-    pool = ThreadPoolExecutor(workers, "skytrace-expert") if workers > 1 else None
+    # The lock-step experts run side by side (OpenCV and numpy release the GIL). Each
+    # expert's generator runs on one thread at a time and every expert has answered a
+    # frame before it is fused, so the result is the sequential one.
+    pool = (
+        ThreadPoolExecutor(min(workers, len(streams)), "skytrace-expert")
+        if workers > 1 and len(streams) > 1
+        else None
+    )
     step = (lambda: list(pool.map(next, streams))) if pool else (lambda: [next(s) for s in streams])
+
+    def fed(frames: Iterator[Frame]) -> Iterator[Frame]:
+        """The frames, each handed to the run-ahead experts that many frames earlier."""
+        window: collections.deque[Frame] = collections.deque()
+        for frame in frames:
+            for a in ahead.values():
+                a.feed(frame)
+            window.append(frame)
+            if len(window) > RUN_AHEAD_FRAMES:
+                yield window.popleft()
+        yield from window
 
     def in_order() -> Iterator[tuple[Frame, list[Detections]]]:
         """Each frame with every expert's detections, in the experts' order."""
-        if not batched:
-            for frame in frames:
-                slot.frame = frame
-                yield frame, step()
-            return
-        it = iter(frames)
+        it = fed(frames) if ahead else iter(frames)
         while True:
             block = list(itertools.islice(it, chunk))
             if not block:
                 return
-            ahead = {i: list(experts[i].detect_batch(block)) for i in batched}  # type: ignore[attr-defined]
+            by_batch = {i: list(experts[i].detect_batch(block)) for i in batched}  # type: ignore[attr-defined]
             for j, frame in enumerate(block):
                 slot.frame = frame
                 mine = iter(step())
                 yield (
                     frame,
-                    [ahead[i][j] if i in ahead else next(mine) for i in range(len(experts))],
+                    [
+                        by_batch[i][j]
+                        if i in by_batch
+                        else ahead[i].result()
+                        if i in ahead
+                        else next(mine)
+                        for i in range(len(experts))
+                    ],
                 )
 
     try:
@@ -150,6 +179,8 @@ def detect_and_fuse(
             if progress is not None:
                 progress(n, total)
     finally:
+        for a in ahead.values():
+            a.close()
         if pool is not None:
             pool.shutdown()
         slot.frame = None
@@ -158,6 +189,55 @@ def detect_and_fuse(
             if close is not None:
                 close()
     return fused, counts
+
+
+#: How many frames a run-ahead expert may be given before the frame being fused: enough
+#: to ride out one slow frame, few enough to hold little (a 720p frame is 0.9 MB grey).
+RUN_AHEAD_FRAMES = 4
+
+
+class _RunAhead:
+    """An expert that never reads the consensus, in a thread of its own: frames go in as
+    they are decoded, detections come out in order. The caller keeps at most
+    ``RUN_AHEAD_FRAMES`` frames in flight, so neither queue needs a bound, and the expert
+    never blocks the caller except when the caller needs a frame it has not finished."""
+
+    _END = object()
+
+    def __init__(self, expert: Expert, consensus: _LatestConsensus) -> None:
+        self._frames: queue.SimpleQueue[object] = queue.SimpleQueue()
+        self._found: queue.SimpleQueue[Detections | BaseException] = queue.SimpleQueue()
+        self._thread = threading.Thread(
+            target=self._run, args=(expert, consensus), name=f"skytrace-{expert.name}", daemon=True
+        )
+        self._thread.start()
+
+    def _run(self, expert: Expert, consensus: _LatestConsensus) -> None:
+        def frames() -> Iterator[Frame]:
+            while (frame := self._frames.get()) is not self._END:
+                yield frame  # type: ignore[misc]
+
+        try:
+            for found in expert.detect(frames(), consensus):
+                self._found.put(found)
+            # Raised only if a frame is still wanted: an expert that stopped short.
+            self._found.put(SkytraceError(f"expert {expert.name!r} stopped before the clip ended"))
+        except BaseException as error:  # handed to the caller, raised where it waits
+            self._found.put(error)
+
+    def feed(self, frame: Frame) -> None:
+        self._frames.put(frame)
+
+    def result(self) -> Detections:
+        """The next frame's detections (waits for them); the expert's error, if it failed."""
+        found = self._found.get()
+        if isinstance(found, BaseException):
+            raise found
+        return found
+
+    def close(self) -> None:
+        self._frames.put(self._END)
+        self._thread.join()
 
 
 def without_boxes(track: Track2D) -> Track2D:

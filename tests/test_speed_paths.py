@@ -17,6 +17,7 @@ from skytrace.experts.base import blobs_from_mask, build_experts, robust_sigma
 from skytrace.io.video import iter_frames, prefetch
 from skytrace.labelling.fusion import FusionConfig
 from skytrace.labelling.track2d import detect_and_fuse
+from skytrace.types import Detections, Frame, SkytraceError
 
 
 @settings(max_examples=200, deadline=None)
@@ -115,6 +116,43 @@ def test_threads_and_decode_ahead_leave_the_boxes_alone(tmp_path):
         assert np.array_equal(serial[0], other[0], equal_nan=True)
         assert np.array_equal(serial[1], other[1]) and serial[2] == other[2]
     assert np.isfinite(serial[0]).any()
+
+
+class _Quiet:
+    """An expert that never reports anything; ``runs_ahead`` like motion and sky-contrast.
+    It fails at ``fail_at``, or stops after ``stop_after`` frames."""
+
+    runs_ahead = True
+
+    def __init__(self, name: str, fail_at: int = -1, stop_after: int = -1) -> None:
+        self.name, self.fail_at, self.stop_after = name, fail_at, stop_after
+        self.seen: list[int] = []
+
+    def detect(self, frames, consensus):
+        for f in frames:
+            if f.index == self.fail_at:
+                raise ValueError(f"frame {f.index} is broken")
+            if f.index == self.stop_after:
+                return
+            self.seen.append(f.index)
+            yield Detections.empty(f.index, f.t_s)
+
+
+def test_a_run_ahead_expert_that_fails_or_stops_short_fails_the_clip_in_the_caller():
+    frames = [Frame(i, i / 30, np.zeros((8, 8), np.uint8)) for i in range(40)]
+    with pytest.raises(ValueError, match="frame 5 is broken"):
+        detect_and_fuse(
+            iter(frames), [_Quiet("a", fail_at=5), _Quiet("b")], FusionConfig(), threads=2
+        )
+    with pytest.raises(SkytraceError, match="'a' stopped before the clip ended"):
+        detect_and_fuse(
+            iter(frames), [_Quiet("a", stop_after=7), _Quiet("b")], FusionConfig(), threads=2
+        )
+    # Every frame reaches both, in order, and the threads are gone afterwards.
+    a, b = _Quiet("a"), _Quiet("b")
+    fused, _ = detect_and_fuse(iter(frames), [a, b], FusionConfig(), threads=2)
+    assert len(fused) == 40 and a.seen == b.seen == list(range(40))
+    assert not [t for t in threading.enumerate() if t.name.startswith("skytrace-")]
 
 
 def test_prefetch_keeps_order_raises_where_the_producer_failed_and_stops_early():

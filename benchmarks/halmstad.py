@@ -1,15 +1,16 @@
 """Score `label` on real ground-to-sky clips (Halmstad layout) against hand-drawn boxes.
 
-python benchmarks/halmstad.py [--root ../shared/data/halmstad] [--json out.json]
+python benchmarks/halmstad.py [--root ../shared/data/halmstad] [--json out.json] [--config skytrace.toml]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
+from skytrace.config import load as load_config
 from skytrace.eval.halmstad import (
     DISTANCE_BINS,
     HEAD_FRAMES,
@@ -32,13 +33,14 @@ def main() -> None:
     ap.add_argument(
         "--no-classifier", action="store_true", help="label without the crop classifier (before)"
     )
+    ap.add_argument(
+        "--config", type=Path, help="a skytrace TOML file whose [label] settings to label with"
+    )
     args = ap.parse_args()
     rows = read_clips(args.root)
-    config = (
-        LabelConfig(classify=ClassifyConfig(classifier=None))
-        if args.no_classifier
-        else LabelConfig()
-    )
+    config = (load_config(args.config).label if args.config else None) or LabelConfig()
+    if args.no_classifier:
+        config = replace(config, classify=ClassifyConfig(classifier=None))
     scores = [score_clip(args.root, r, config) for r in rows]
     print(
         f"{'clip':18s} {'class':10s} {'bin':8s} {'in-box':>7s} {'med px':>7s} {'h/hand':>6s} {'false':>6s} "

@@ -118,3 +118,35 @@ def test_fusion_never_invents_a_box_two_experts_do_not_support(b, experts, conf)
             lo, hi = d.xyxy_px[idx].min(axis=0), d.xyxy_px[idx].max(axis=0)
             ok |= bool(np.all(f.xyxy_px >= lo - 1e-3) and np.all(f.xyxy_px <= hi + 1e-3))
     assert ok and f.support >= 2
+
+
+def test_a_speck_two_experts_see_a_pixel_apart_fuses_and_specks_apart_do_not():
+    # Two 4 px boxes of one distant drone, 1 px apart in x and y: IoU 9/23 = 0.39.
+    same = dets([(100, 50, 104, 54, 0.9, "a"), (101, 51, 105, 55, 0.8, "b")])
+    assert iou_matrix(same.xyxy_px[:1], same.xyxy_px[1:])[0, 0] < 0.5
+    assert not fuse_frame(same).found  # the paper's IoU alone (the default)
+    f = fuse_frame(same, FusionConfig(min_match_px=8))
+    assert f.found and f.support == 2
+    np.testing.assert_allclose(f.xyxy_px, [100.5, 50.5, 104.5, 54.5])  # the boxes as they are
+    # Two specks 8 px apart are two objects at any size floor this small.
+    apart = dets([(100, 50, 104, 54, 0.9, "a"), (108, 50, 112, 54, 0.8, "b")])
+    assert not fuse_frame(apart, FusionConfig(min_match_px=8)).found
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.floats(0, 500), st.floats(0, 500), st.floats(0.5, 60), st.floats(0.5, 60)),
+        min_size=1,
+        max_size=8,
+    ),
+    st.floats(0, 20),
+)
+def test_grown_boxes_keep_their_centre_and_only_grow_to_the_floor(rows, side):
+    from skytrace.labelling.fusion import at_least
+
+    xyxy = np.array([[x, y, x + w, y + h] for x, y, w, h in rows])
+    grown = at_least(xyxy, side)
+    np.testing.assert_allclose((grown[:, :2] + grown[:, 2:]) / 2, (xyxy[:, :2] + xyxy[:, 2:]) / 2)
+    size, before = grown[:, 2:] - grown[:, :2], xyxy[:, 2:] - xyxy[:, :2]
+    np.testing.assert_allclose(size, np.maximum(before, side), atol=1e-9)

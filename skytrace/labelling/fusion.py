@@ -21,6 +21,13 @@ from skytrace.types import Detections, FusedBox
 class FusionConfig:
     iou_threshold: float = 0.5  # τ' (paper Sec. IV-A)
     min_support: int = 2  # |C| ≥ 2 distinct experts
+    # Boxes compared as if at least this many pixels a side, around their centres (0: as
+    # they are, the paper's). Two 4 px boxes of one speck, a pixel apart in x and in y,
+    # have an IoU of 0.39; at 8 px a side ±1.5 px in both axes passes τ' = 0.5, and specks
+    # 8 px apart still do not touch. Measured at 8: halmstad-train distant drones 0.80 ->
+    # 0.83 of frames in the box, but the standard bench's medium scenes 9.1 -> 11.0 m
+    # (fragments and wrong objects fuse as readily), so it is off by default.
+    min_match_px: float = 0.0
 
 
 def cluster_labels(xyxy_px: np.ndarray, iou_threshold: float) -> np.ndarray:
@@ -41,6 +48,16 @@ def cluster_labels(xyxy_px: np.ndarray, iou_threshold: float) -> np.ndarray:
     return dense
 
 
+def at_least(xyxy_px: np.ndarray, side_px: float) -> np.ndarray:
+    """(N, 4) the boxes grown about their centres to at least ``side_px`` wide and high."""
+    if side_px <= 0 or not len(xyxy_px):
+        return xyxy_px
+    boxes = np.asarray(xyxy_px, np.float64)
+    centre = (boxes[:, :2] + boxes[:, 2:]) / 2
+    half = np.maximum(boxes[:, 2:] - boxes[:, :2], side_px) / 2
+    return np.concatenate([centre - half, centre + half], axis=1)
+
+
 def fuse_frame(
     dets: Detections,
     config: FusionConfig = FusionConfig(),
@@ -58,7 +75,7 @@ def fuse_frame(
     none = FusedBox(dets.frame_index, dets.t_s, np.full(4, np.nan), 0.0, 0)
     if len(dets) < config.min_support:
         return none
-    labels = cluster_labels(dets.xyxy_px, config.iou_threshold)
+    labels = cluster_labels(at_least(dets.xyxy_px, config.min_match_px), config.iou_threshold)
     candidates: list[tuple[np.ndarray, float, int, int]] = []
     for c in range(labels.max() + 1):
         idx = np.flatnonzero(labels == c)

@@ -284,3 +284,34 @@ def test_rts_never_links_across_a_restart():
         np.array([True, True, False]),
     )
     assert sm[0, 2] == 0.0  # frame 1 restarted the filter, so frame 0 is not smoothed with it
+
+
+def test_a_filter_without_measurements_for_a_while_starts_afresh(rng):
+    """A drone flies away for 1.3 s, is lost for 2 s, and comes back much closer: the
+    constant-velocity guess across the gap would gate its first boxes out."""
+    fps, n = 30.0, 140
+    t = np.arange(n) / fps
+    away = np.column_stack([-2 + 3 * t, -1 + 0.5 * t, 12 + 8 * t])
+    back = np.column_stack([1 - 2 * (t - t[100]), 0.5 + 0 * t, 10 - 1 * (t - t[100])])
+    pos = np.where((np.arange(n) < 100)[:, None], away, back)
+    uv = project(pos, K) + rng.normal(0, 0.5, (n, 2))
+    h = 0.2 * K.fy / pos[:, 2] + rng.normal(0, 0.3, n)
+    seen = (np.arange(n) < 40) | (np.arange(n) >= 100)
+    xyxy = np.column_stack([uv[:, 0] - h, uv[:, 1] - h / 2, uv[:, 0] + h, uv[:, 1] + h / 2])
+    xyxy[~seen] = np.nan
+    track = Track2D(
+        np.arange(n),
+        t,
+        xyxy,
+        np.ones(n),
+        np.where(seen, 2, 0),
+        np.where(seen[:, None], uv, np.nan),
+        xyxy[:, 2:] - xyxy[:, :2],
+    )
+    cfg = RefineConfig(observation="paper")
+    fresh = refine(track, K, "generic", fps, cfg)
+    stale = refine(track, K, "generic", fps, dataclasses.replace(cfg, restart_after_s=np.inf))
+    assert fresh.measured[100:].all()  # every box after the gap is used, from the first
+    assert not stale.measured[100:105].any()  # ... which the stale guess gated out
+    err = np.abs(fresh.state[100:110, 2] - pos[100:110, 2])
+    assert np.median(err) < 0.2 * np.median(pos[100:110, 2])

@@ -55,6 +55,10 @@ class RefineConfig:
     center_bias_v_px: float = 2.5
     gate_probability: float = 0.999  # innovations beyond this χ² quantile are rejected
     max_gated_run: int = 8  # after this many rejections in a row the track re-initialises
+    # A filter that has used no measurement for this long stops; the next frames with a box
+    # start it afresh. A constant-velocity guess over seconds is no prior for a drone that
+    # turns, and a confident wrong one gates the drone out when it is seen again.
+    restart_after_s: float = 1.0
     # A filter starts only where this many frames in a row have a box: one stray box (a
     # bird's wing, a speck) would otherwise start it far off and gate the real ones out.
     init_min_run: int = 3
@@ -96,4 +100,5 @@ _SCALES = (
     "init_velocity_sigma_mps",
     "hover_speed_mps",
     "report_horizon_s",
+    "restart_after_s",
 )

@@ -68,7 +68,10 @@ def refine(
     can_start = runs_ahead(valid) >= config.init_min_run
     g: Gaussian | None = None
     gated_run = 0
+    last_used_s = -np.inf
     for i in range(t_len):
+        if g is not None and track.t_s[i] - last_used_s > config.restart_after_s:
+            g = None  # a long guess gates the target out when it is seen again
         if g is None:
             if not can_start[i]:
                 continue
@@ -96,6 +99,8 @@ def refine(
             if g.mean[2] <= 0.05:  # the filter diverged behind the camera: start over
                 g = None
                 continue
+        if used[i]:
+            last_used_s = float(track.t_s[i])
         means[i], covs[i] = g.mean, g.cov
     if config.method == "rts":
         means, covs = rts_smooth(means, covs, pred_means, pred_covs, fs, starts)

@@ -77,6 +77,16 @@ def test_quick_bench_json_has_every_table_i_column(quick):
         and default["fps_trajectory"] > default["fps_end_to_end"] > 0
     )
     assert 0.0 <= default["sigma_coverage"] <= 1.0  # the filter's sigmas against the truth
+    # ... and over the frames whose box is on the drone, from those sequences' own counts
+    seqs = doc["methods"]["skytrace (box model + RTS)"]["per_sequence"].values()
+    n_on = sum(q["sigma_scored_on_target"] for q in seqs)
+    assert 0 < n_on <= sum(q["sigma_scored"] for q in seqs)
+    pooled = sum(
+        q["sigma_coverage_on_target"] * q["sigma_scored_on_target"]
+        for q in seqs
+        if q["sigma_scored_on_target"]
+    )
+    assert np.isclose(default["sigma_coverage_on_target"], pooled / n_on)
 
 
 def test_studies_write_tables_json_and_figures(quick, tmp_path):

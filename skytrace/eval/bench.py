@@ -193,7 +193,7 @@ def _cache_key(seq: BenchSequence, experts: Sequence[str], options: ExpertOption
             "experts": list(experts),
             "expert_options": [[n, [list(kv) for kv in o]] for n, o in options],
             "classifier": classifier,
-            "v": 5,  # bumped whenever the experts change what they find
+            "v": 9,  # bumped whenever the experts change what they find
         },
         default=str,
         sort_keys=True,
@@ -208,7 +208,7 @@ def run_sequence(
     from skytrace.experts.base import build_experts
     from skytrace.io.video import iter_frames
     from skytrace.labelling.track2d import detect_and_fuse
-    from skytrace.run.label import wants_rgb
+    from skytrace.run.label import LabelConfig, wants_rgb
 
     work.mkdir(parents=True, exist_ok=True)
     video = work / f"{seq.name}.mp4"
@@ -230,6 +230,7 @@ def run_sequence(
         record=raw,
         on_fused=every_frame,
         prefer=drone_preference(classifier, every_frame.history),
+        backfill_frames=LabelConfig().backfill_frames,
     )
     detect_s = time.perf_counter() - t0
     preds = every_frame.predictions()
@@ -429,6 +430,10 @@ def score_method(run: SequenceRun, method: Method) -> dict[str, Any]:
     vis = run.truth.visible
     n = len(track)
     on = _on_target(track, run.truth.box_xyxy_px)
+    # The same over frames whose box is on the drone: a box on a bird carries the bird's σ.
+    covered_on, scored_on = sigma_coverage(
+        t3.position_m[on], t3.sigma_m[on], run.truth.position_cam_m[on]
+    )
     hits = chunk_hits(run)
     return {
         **err.as_dict(),
@@ -445,6 +450,8 @@ def score_method(run: SequenceRun, method: Method) -> dict[str, Any]:
         "chunks_correct": int(sum(hits)),
         "sigma_coverage": covered,
         "sigma_scored": scored,
+        "sigma_coverage_on_target": covered_on,
+        "sigma_scored_on_target": scored_on,
     }
 
 
@@ -511,6 +518,7 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "box_rate": float(np.mean([r.get("box_rate", 0.0) for r in rows])) if rows else 0.0,
             "on_target_rate": 0.0,
             "sigma_coverage": nan,
+            "sigma_coverage_on_target": nan,
         }
     out: dict[str, Any] = {}
     frames_w = np.array([r["frames"] for r in rows], float)
@@ -532,12 +540,16 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
         ok = np.isfinite(v) & (wk > 0)
         out[k] = float((v[ok] * wk[ok]).sum() / wk[ok].sum()) if ok.any() else float("nan")
     out["e3d_rmse_m"] = float(np.sqrt(out["e3d_paper_m2"]))  # RMSE² is the mean squared norm
-    cov = np.array([r.get("sigma_coverage", np.nan) for r in rows], float)
-    n_cov = np.array([r.get("sigma_scored", 0) for r in rows], float)
-    ok = np.isfinite(cov) & (n_cov > 0)
-    out["sigma_coverage"] = (
-        float((cov[ok] * n_cov[ok]).sum() / n_cov[ok].sum()) if ok.any() else float("nan")
-    )
+    for share, scored in (
+        ("sigma_coverage", "sigma_scored"),
+        ("sigma_coverage_on_target", "sigma_scored_on_target"),
+    ):
+        cov = np.array([r.get(share, np.nan) for r in rows], float)
+        n_cov = np.array([r.get(scored, 0) for r in rows], float)
+        ok = np.isfinite(cov) & (n_cov > 0)
+        out[share] = (
+            float((cov[ok] * n_cov[ok]).sum() / n_cov[ok].sum()) if ok.any() else float("nan")
+        )
     frames = sum(r["frames"] for r in rows)
     traj = sum(r["frames"] / r["fps_trajectory"] for r in rows)
     e2e = sum(r["frames"] / r["fps_end_to_end"] for r in rows)
@@ -588,7 +600,7 @@ PAPER_OURS = {
 
 
 def format_table(result: dict[str, Any], title: str) -> str:
-    head = f"{'method':38s} {'D_x':>6s} {'D_y':>6s} {'D_z':>6s} {'e3D':>6s} {'RMSE':>6s} {'MSE':>7s} {'Acc':>5s} {'1σ cov':>6s} {'FPS traj':>9s} {'FPS e2e':>8s}"
+    head = f"{'method':38s} {'D_x':>6s} {'D_y':>6s} {'D_z':>6s} {'e3D':>6s} {'RMSE':>6s} {'MSE':>7s} {'Acc':>5s} {'1σ cov':>6s} {'on-tgt':>6s} {'FPS traj':>9s} {'FPS e2e':>8s}"
     lines = [title, head, "-" * len(head)]
 
     def row(name: str, r: dict[str, Any]) -> str:
@@ -597,7 +609,8 @@ def format_table(result: dict[str, Any], title: str) -> str:
         return (
             f"{name:38s} {r['D_x_m']:6.2f} {r['D_y_m']:6.2f} {r['D_z_m']:6.2f} {r['e3d_mean_m']:6.2f} "
             f"{r['e3d_rmse_m']:6.2f} {r['e3d_paper_m2']:7.2f} {acc_text} "
-            f"{r.get('sigma_coverage', float('nan')):6.2f} {r['fps_trajectory']:9.0f} "
+            f"{r.get('sigma_coverage', float('nan')):6.2f} "
+            f"{r.get('sigma_coverage_on_target', float('nan')):6.2f} {r['fps_trajectory']:9.0f} "
             f"{r['fps_end_to_end']:8.1f}"
         )
 
@@ -606,7 +619,7 @@ def format_table(result: dict[str, Any], title: str) -> str:
     p = PAPER_OURS
     lines.append(
         f"{'paper Table I, Ours (MMAUD)':38s} {p['D_x_m']:6.2f} {p['D_y_m']:6.2f} {p['D_z_m']:6.2f} "
-        f"{p['e3d']:6.2f} {'':>6s} {'':>7s} {p['accuracy']:5.2f} {'':>6s} {p['fps']:9.1f}"
+        f"{p['e3d']:6.2f} {'':>6s} {'':>7s} {p['accuracy']:5.2f} {'':>6s} {'':>6s} {p['fps']:9.1f}"
     )
     for name, entry in list(result.items())[:1] + list(result.items())[-1:]:
         lines.append("")
@@ -620,6 +633,7 @@ def format_table(result: dict[str, Any], title: str) -> str:
         "errors in metres (MSE: the paper's e_3D formula, mean squared norm, m²); Acc: share of "
         "30-frame pieces whose crop vote names the true type (the crop classifier, every row); "
         "1σ cov: share of per-axis errors within the reported sigma_X/Y/Z (0.68 if calibrated); "
+        "on-tgt: the same over frames whose fused box is on the drone (not on a bird or cloud); "
         "FPS traj: spline + refinement only; e2e: with the experts and the classifier"
     )
     return "\n".join(lines)

@@ -221,3 +221,87 @@ def test_coarse_to_fine_template_match_finds_the_full_resolution_peak(rng, side)
         peak, got = best_match(sky, template, coarse_above_px=64)
         assert got == want == (x, y)
         assert abs(peak - want_peak) < 1e-3  # float32 sums in another order
+
+
+class _Scripted:
+    """An expert that reports the moving square's true box from frame ``first`` on."""
+
+    def __init__(self, name: str, first: int) -> None:
+        self.name, self.first = name, first
+
+    def detect(self, frames, consensus):
+        for f in frames:
+            if f.index < self.first:
+                yield Detections.empty(f.index, f.t_s)
+            else:
+                x = 20 + 3 * f.index
+                yield Detections.from_boxes([[x, 40, x + 8, 48]], [0.9], self.name, f.index, f.t_s)
+
+
+def _fused_with_backfill(frames: list[Frame], backfill_frames: int):
+    experts = [
+        _Scripted("seer", 0),  # motion, seeing the drone from the first frame
+        _Scripted("late", 30),  # sky-contrast, finding it only later
+        CorrelationTrackerExpert(TrackerConfig(seed_frames=0)),
+    ]
+    record: list[Detections] = []
+    fused, counts = detect_and_fuse(
+        iter(frames), experts, FusionConfig(), record=record, backfill_frames=backfill_frames
+    )
+    return fused, counts, record
+
+
+def test_the_tracker_follows_a_late_consensus_back_through_the_kept_frames(rng):
+    frames = _moving_square(60, rng)
+    off, _, record_off = _fused_with_backfill(frames, 0)
+    on, counts, record_on = _fused_with_backfill(frames, 40)
+    found_off = [b.frame_index for b in off if b.found]
+    found_on = [b.frame_index for b in on if b.found]
+    assert found_off[0] == 30  # one expert alone never makes a box
+    assert found_on == list(range(60))  # followed back to the clip's first frame
+    for b in on[:30]:  # ... on the square: the centre within a pixel
+        cx = 20 + 3 * b.frame_index + 4
+        assert abs((b.xyxy_px[0] + b.xyxy_px[2]) / 2 - cx) <= 1.0
+    for a, b in zip(off[30:], on[30:], strict=True):  # nothing after the gap changes
+        assert np.array_equal(a.xyxy_px, b.xyxy_px) and a.support == b.support
+    # The backward boxes are recorded with the rest, every frame once and in order.
+    assert [d.frame_index for d in record_on] == list(range(60))
+    backward = [d.frame_index for d in record_on[:30] if "tracker" in set(d.expert)]
+    assert backward == list(range(30))
+    assert counts["tracker"] == sum(int((d.expert == "tracker").sum()) for d in record_on)
+    assert not any("tracker" in set(d.expert) for d in record_off[:30])
+    # The window bounds how far back it reaches (and how many frames are held).
+    short, _, _ = _fused_with_backfill(frames, 10)
+    assert [b.frame_index for b in short if b.found] == list(range(20, 60))
+
+
+class _TwoWayTracker:
+    """A tracker stand-in: forward, a wrong box of its own (no other expert agrees); back
+    in time, the moving square's true box."""
+
+    name = "tracker"
+
+    def detect(self, frames, consensus):
+        for f in frames:
+            yield Detections.from_boxes([[150, 80, 158, 88]], [0.95], self.name, f.index, f.t_s)
+
+    def track_back(self, start, start_image, earlier):
+        for f in earlier:
+            x = 20 + 3 * f.index
+            yield Detections.from_boxes([[x, 40, x + 8, 48]], [0.9], self.name, f.index, f.t_s)
+
+
+def test_in_a_followed_back_frame_the_backward_box_replaces_the_experts_forward_one(rng):
+    frames = _moving_square(40, rng)
+    record: list[Detections] = []
+    experts = [_Scripted("seer", 0), _Scripted("late", 30), _TwoWayTracker()]
+    fused, counts = detect_and_fuse(
+        iter(frames), experts, FusionConfig(), record=record, backfill_frames=40
+    )
+    assert all(b.found for b in fused)
+    for d in record[:30]:  # one tracker box per frame there: the backward one
+        mine = d.xyxy_px[d.expert == "tracker"]
+        assert len(mine) == 1 and mine[0][0] == 20 + 3 * d.frame_index
+    for d in record[30:]:  # after the gap, its forward boxes as they were
+        assert d.xyxy_px[d.expert == "tracker"].tolist() == [[150, 80, 158, 88]]
+    assert counts["tracker"] == sum(int((d.expert == "tracker").sum()) for d in record) == 40

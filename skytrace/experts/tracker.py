@@ -35,7 +35,7 @@ fast and gives a score KCF does not.
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Generator, Iterable, Iterator
 from dataclasses import dataclass, field
 
 import cv2
@@ -257,11 +257,7 @@ class CorrelationTrackerExpert:
                     or iou_matrix(last_box[None], fused.xyxy_px[None])[0, 0] < cfg.reinit_iou
                 )
                 if template is None or stale or disagree:
-                    rect = _padded(fused.xyxy_px, cfg.min_template_px, gray.shape)
-                    template = _patch(prev_gray, rect).copy()
-                    top_left = np.array(rect[:2], float)
-                    box_wh = fused.xyxy_px[2:] - fused.xyxy_px[:2]
-                    offset = (fused.xyxy_px[:2] + fused.xyxy_px[2:]) / 2 - top_left
+                    template, top_left, box_wh, offset = _template(prev_gray, fused.xyxy_px, cfg)
                     init_frame = frame.index - 1
             elif template is not None and frame.index - last_source > cfg.max_coast_frames:
                 template, last_box = None, None
@@ -269,23 +265,88 @@ class CorrelationTrackerExpert:
             if template is None or template.std() < 1e-3:
                 yield Detections.empty(frame.index, frame.t_s)
                 continue
-            th, tw = template.shape
-            mx = int(cfg.search_factor * tw) + cfg.search_margin_px
-            my = int(cfg.search_factor * th) + cfg.search_margin_px
-            x0, y0 = int(max(top_left[0] - mx, 0)), int(max(top_left[1] - my, 0))
-            x1 = int(min(top_left[0] + tw + mx, gray.shape[1]))
-            y1 = int(min(top_left[1] + th + my, gray.shape[0]))
-            window = gray[y0:y1, x0:x1]
-            if window.shape[0] < th or window.shape[1] < tw:
+            found = _follow(gray, template, top_left, cfg)
+            if found is None:
                 template, last_box = None, None
                 yield Detections.empty(frame.index, frame.t_s)
                 continue
-            peak, (px, py) = best_match(window, template, cfg.coarse_above_px)
-            if not np.isfinite(peak) or peak < cfg.min_ncc:
-                template, last_box = None, None
-                yield Detections.empty(frame.index, frame.t_s)
-                continue
-            top_left = np.array([x0 + px, y0 + py], float)
+            top_left, peak = found
             c = top_left + offset
             last_box = np.concatenate([c - box_wh / 2, c + box_wh / 2])
             yield Detections.from_boxes(last_box, [float(peak)], self.name, frame.index, frame.t_s)
+
+    def track_back(
+        self, start: FusedBox, start_image: np.ndarray, earlier: Iterable[Frame]
+    ) -> Generator[Detections, FusedBox | None, None]:
+        """Follow the fused box ``start`` of the frame ``start_image`` back in time, through
+        the ``earlier`` frames, newest first: one ``Detections`` per frame, until the match
+        fails or no fused box was sent back for ``max_coast_frames``.
+
+        Labelling is offline, so the frames before a track's first consensus are not lost:
+        there one expert often saw the drone alone (motion, from the clip's first frame,
+        while sky-contrast found it only later). The caller fuses each frame's boxes with
+        these and sends the fused box back (or None); the template re-initialises from it
+        as it does going forward.
+        """
+        cfg = self.config
+        template, top_left, box_wh, offset = _template(as_gray(start_image), start.xyxy_px, cfg)
+        since_init, since_fused = 0, 0
+        for frame in earlier:
+            gray = as_gray(frame.image)
+            if template.std() < 1e-3:
+                return
+            found = _follow(gray, template, top_left, cfg)
+            if found is None:
+                return
+            top_left, peak = found
+            c = top_left + offset
+            last_box = np.concatenate([c - box_wh / 2, c + box_wh / 2])
+            fused = yield Detections.from_boxes(
+                last_box, [float(peak)], self.name, frame.index, frame.t_s
+            )
+            since_init += 1
+            since_fused = 0 if fused is not None and fused.found else since_fused + 1
+            if since_fused > cfg.max_coast_frames:
+                return
+            if fused is not None and fused.found:
+                stale = since_init >= cfg.reinit_every_frames
+                disagree = iou_matrix(last_box[None], fused.xyxy_px[None])[0, 0] < cfg.reinit_iou
+                if stale or disagree:
+                    template, top_left, box_wh, offset = _template(gray, fused.xyxy_px, cfg)
+                    since_init = 0
+
+
+def _template(
+    gray: np.ndarray, box: np.ndarray, cfg: TrackerConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The template cut around ``box`` (xyxy pixels) in ``gray``, its top-left (x, y), the
+    box's (w, h) and the box centre's offset from that top-left, pixels."""
+    box = np.asarray(box, float)
+    rect = _padded(box, cfg.min_template_px, gray.shape)
+    top_left = np.array(rect[:2], float)
+    return (
+        _patch(gray, rect).copy(),
+        top_left,
+        box[2:] - box[:2],
+        (box[:2] + box[2:]) / 2 - top_left,
+    )
+
+
+def _follow(
+    gray: np.ndarray, template: np.ndarray, top_left: np.ndarray, cfg: TrackerConfig
+) -> tuple[np.ndarray, float] | None:
+    """The template's new top-left (x, y), pixels, and its NCC peak, searched in a window
+    around ``top_left``; None where the window is cut by the frame or the match is weak."""
+    th, tw = template.shape
+    mx = int(cfg.search_factor * tw) + cfg.search_margin_px
+    my = int(cfg.search_factor * th) + cfg.search_margin_px
+    x0, y0 = int(max(top_left[0] - mx, 0)), int(max(top_left[1] - my, 0))
+    x1 = int(min(top_left[0] + tw + mx, gray.shape[1]))
+    y1 = int(min(top_left[1] + th + my, gray.shape[0]))
+    window = gray[y0:y1, x0:x1]
+    if window.shape[0] < th or window.shape[1] < tw:
+        return None
+    peak, (px, py) = best_match(window, template, cfg.coarse_above_px)
+    if not np.isfinite(peak) or peak < cfg.min_ncc:
+        return None
+    return np.array([x0 + px, y0 + py], float), peak

@@ -76,6 +76,7 @@ def detect_and_fuse(
     on_fused: Callable[[Frame, FusedBox], None] | None = None,
     prefer: Callable[[Frame, np.ndarray], np.ndarray] | None = None,
     threads: int | None = 1,
+    backfill_frames: int = 0,
 ) -> tuple[list[FusedBox], dict[str, int]]:
     """Run the experts in lock-step over ``frames`` and fuse each frame's boxes.
 
@@ -84,6 +85,12 @@ def detect_and_fuse(
     sees every frame with its fused box while the frame is still decoded (crops for the
     classifier are cut there, so no frame has to be kept). ``prefer(frame, boxes)`` weighs
     competing clusters (see :func:`skytrace.labelling.fusion.fuse_frame`).
+
+    With ``backfill_frames``, the last that many frames are kept, and where a box is fused
+    after frames without one, experts with ``track_back`` follow it back through them
+    (:class:`_Backfill`); those frames are fused again with the boxes they add. Their raw
+    detections reach ``record`` once they leave that window, ``on_fused`` sees only the
+    forward pass, and no frame after the gap changes.
     """
     slot = _Slot()
     # Experts that look ahead get the clip's first frames before the lock-step starts; the
@@ -158,6 +165,12 @@ def detect_and_fuse(
                     ],
                 )
 
+    backward = [e for e in experts if callable(getattr(e, "track_back", None))]
+    backfill = (
+        _Backfill(backward, fused, counts, fusion, prefer, record, backfill_frames)
+        if backward and backfill_frames > 0
+        else None
+    )
     try:
         for n, (frame, parts) in enumerate(in_order(), start=1):
             for e, d in zip(experts, parts, strict=True):
@@ -166,18 +179,22 @@ def detect_and_fuse(
                 Detections.concat(parts), frame_index=frame.index, t_s=frame.t_s
             )
             consensus.raw = raw
-            if record is not None:
-                record.append(raw)
             rank = None if prefer is None else functools.partial(prefer, frame)
             box = fuse_frame(raw, fusion, rank)
             box = FusedBox(frame.index, frame.t_s, box.xyxy_px, box.confidence, box.support)
             if box.found:
                 consensus.box = box
             fused.append(box)
+            if backfill is not None:
+                backfill.add(frame, raw)
+            elif record is not None:
+                record.append(raw)
             if on_fused is not None:
                 on_fused(frame, box)
             if progress is not None:
                 progress(n, total)
+        if backfill is not None:
+            backfill.flush()
     finally:
         for a in ahead.values():
             a.close()
@@ -238,6 +255,96 @@ class _RunAhead:
     def close(self) -> None:
         self._frames.put(self._END)
         self._thread.join()
+
+
+@dataclasses.dataclass
+class _Kept:
+    """One frame of the backfill window: its place in ``fused``, its raw detections, and
+    the frame itself while it has no fused box (only those are ever followed back into)."""
+
+    place: int
+    raw: Detections
+    frame: Frame | None
+
+
+class _Backfill:
+    """The last frames of a clip's forward pass, so a track can be followed back into them.
+
+    When a frame is fused after frames without a box, every expert with ``track_back``
+    follows that box back through the kept frames, newest first, until it reaches a frame
+    that has a box; each of those frames is fused again with the boxes it adds (in place
+    of its forward ones there), and the new fused box is sent back to the expert. Raw detections go to ``record`` as entries
+    leave the window, with what the backward pass added. Only frames without a box keep
+    their image, so a clip whose drone is tracked throughout holds almost none.
+    """
+
+    def __init__(
+        self,
+        experts: Sequence[Expert],
+        fused: list[FusedBox],
+        counts: dict[str, int],
+        fusion: FusionConfig,
+        prefer: Callable[[Frame, np.ndarray], np.ndarray] | None,
+        record: DetectionsSink | None,
+        frames: int,
+    ) -> None:
+        self.experts, self.fused, self.counts = experts, fused, counts
+        self.fusion, self.prefer, self.record, self.frames = fusion, prefer, record, frames
+        self.kept: collections.deque[_Kept] = collections.deque()
+
+    def add(self, frame: Frame, raw: Detections) -> None:
+        """The frame just fused (the last of ``fused``) and its raw detections."""
+        place = len(self.fused) - 1
+        found = self.fused[place].found
+        if found and self.kept and self.kept[-1].frame is not None:
+            for expert in self.experts:
+                self._follow_back(expert, frame)
+        self.kept.append(_Kept(place, raw, None if found else frame))
+        if len(self.kept) > self.frames:
+            self._release()
+
+    def flush(self) -> None:
+        while self.kept:
+            self._release()
+
+    def _release(self) -> None:
+        raw = self.kept.popleft().raw
+        if self.record is not None:
+            self.record.append(raw)
+
+    def _follow_back(self, expert: Expert, start_frame: Frame) -> None:
+        gap: dict[int, tuple[_Kept, Frame]] = {}  # frame index: entry, newest first
+        for entry in reversed(self.kept):  # up to the last frame with a box
+            if entry.frame is None:
+                break
+            gap[entry.frame.index] = (entry, entry.frame)
+        steps = expert.track_back(  # type: ignore[attr-defined]
+            self.fused[-1], start_frame.image, (frame for _, frame in gap.values())
+        )
+        try:
+            found = next(steps)
+            while True:
+                entry, frame = gap[found.frame_index]
+                # The expert's own forward boxes in the gap give way to its backward ones: no
+                # consensus anchored them (it coasted, or followed one expert's chain), and
+                # with both in one cluster its more confident forward box (a lock on a
+                # fragment of the drone, say) would stand in for the backward one.
+                own = entry.raw.expert == expert.name
+                entry.raw = dataclasses.replace(
+                    Detections.concat([entry.raw[~own], found]),
+                    frame_index=frame.index,
+                    t_s=frame.t_s,
+                )
+                self.counts[expert.name] += len(found) - int(own.sum())
+                rank = None if self.prefer is None else functools.partial(self.prefer, frame)
+                box = fuse_frame(entry.raw, self.fusion, rank)
+                box = FusedBox(frame.index, frame.t_s, box.xyxy_px, box.confidence, box.support)
+                if box.found:
+                    self.fused[entry.place] = box
+                    entry.frame = None  # it has a box now: not followed back into again
+                found = steps.send(box if box.found else None)
+        except StopIteration:
+            return
 
 
 def without_boxes(track: Track2D) -> Track2D:

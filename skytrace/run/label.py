@@ -73,6 +73,10 @@ class LabelConfig:
     # the kernel's page faults and 1 was fastest).
     expert_threads: int | None = None
     prefetch_frames: int = 4  # decoded ahead by a background thread (0: decode in turn)
+    # Where a box is first fused after frames without one, the tracker follows it back
+    # through up to this many earlier frames (0: off). Frames without a box are kept for it:
+    # at most this many, 0.9 MB each at 720p grey (a 300 s clip's peak 285 -> 331 MB).
+    backfill_frames: int = 90
 
     def __post_init__(self) -> None:
         named = tuple(dict.fromkeys(e for e in self.experts if e))
@@ -238,6 +242,7 @@ def _label(
         if sampler and cc.rank_clusters
         else None,
         threads=config.expert_threads,
+        backfill_frames=config.backfill_frames,
     )
     t1 = time.perf_counter()
     track2d = track_from_fused(fused, config.spline)

@@ -159,7 +159,12 @@ def test_3d_state_only_near_a_measurement():
     track = Track2D(np.arange(n), t, xyxy, np.ones(n), support, center, xyxy[:, 2:] - xyxy[:, :2])
     # The paper's model: it observes h alone, which these boxes (a 2:1 oblong, not the
     # generic silhouette) state consistently, so no measurement is gated after the gap.
-    paper = {"observation": "paper"}
+    # One filter run over the whole clip (no restart after the 2 s gap), to see the horizon.
+    paper = {"observation": "paper", "restart_after_s": np.inf}
+    measured_t = t[support > 0]
+    since = np.array(
+        [np.min(t[i] - measured_t[measured_t <= t[i]], initial=np.inf) for i in range(n)]
+    )
     for horizon in (0.5, 0.2):
         out = refine(track, k, "generic", fps, RefineConfig(report_horizon_s=horizon, **paper))
         reported = np.isfinite(out.state[:, 2])
@@ -169,12 +174,12 @@ def test_3d_state_only_near_a_measurement():
         assert not reported[:30].any() and reported[30:90].all() and reported[150:].all()
         assert np.array_equal(out.measured, support > 0)
         assert np.array_equal(near_measurement(t, support > 0, horizon), gap <= horizon + 1e-9)
+        # By default the filter stops 1 s into the gap and starts afresh at frame 150, so
+        # the smoother carries nothing back from there: only the time since counts.
+        fresh = refine(track, k, "generic", fps, RefineConfig(report_horizon_s=horizon))
+        assert np.array_equal(np.isfinite(fresh.state[:, 2]), since <= horizon + 1e-9)
     # The forward filter alone: only the time since the last measurement counts.
     out = refine(track, k, "generic", fps, RefineConfig(method="ekf", **paper))
-    measured_t = t[support > 0]
-    since = np.array(
-        [np.min(t[i] - measured_t[measured_t <= t[i]], initial=np.inf) for i in range(n)]
-    )
     assert np.array_equal(np.isfinite(out.state[:, 2]), since <= 0.5 + 1e-9)
 
 

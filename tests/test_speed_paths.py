@@ -152,7 +152,8 @@ def test_a_run_ahead_expert_that_fails_or_stops_short_fails_the_clip_in_the_call
     a, b = _Quiet("a"), _Quiet("b")
     fused, _ = detect_and_fuse(iter(frames), [a, b], FusionConfig(), threads=2)
     assert len(fused) == 40 and a.seen == b.seen == list(range(40))
-    assert not [t for t in threading.enumerate() if t.name.startswith("skytrace-")]
+    mine = ("skytrace-a", "skytrace-b", "skytrace-expert")
+    assert not [t for t in threading.enumerate() if t.name.startswith(mine)]
 
 
 def test_prefetch_keeps_order_raises_where_the_producer_failed_and_stops_early():

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from skytrace.geometry.boxes import iou_matrix
-from skytrace.types import Detections, FusedBox
+from skytrace.types import AT_LEAST_ONE, NON_NEGATIVE, SHARE, Detections, FusedBox, check_fields
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -28,6 +28,9 @@ class FusionConfig:
     # 0.83 of frames in the box, but the standard bench's medium scenes 9.1 -> 11.0 m
     # (fragments and wrong objects fuse as readily), so it is off by default.
     min_match_px: float = 0.0
+
+    def __post_init__(self) -> None:
+        check_fields(self, iou_threshold=SHARE, min_support=AT_LEAST_ONE, min_match_px=NON_NEGATIVE)
 
 
 def cluster_labels(xyxy_px: np.ndarray, iou_threshold: float) -> np.ndarray:

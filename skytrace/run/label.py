@@ -40,6 +40,7 @@ from skytrace.refine.config import RefineConfig
 from skytrace.refine.ekf import refine
 from skytrace.run.heap import reuse_freed_memory
 from skytrace.types import (
+    NON_NEGATIVE,
     ClipLabel,
     ExpertBoxesRecorder,
     Frame,
@@ -47,6 +48,7 @@ from skytrace.types import (
     LabelResult,
     SkytraceError,
     VideoInfo,
+    check_fields,
 )
 
 log = logging.getLogger(__name__)
@@ -79,6 +81,7 @@ class LabelConfig:
     backfill_frames: int = 90
 
     def __post_init__(self) -> None:
+        check_fields(self, backfill_frames=NON_NEGATIVE, prefetch_frames=NON_NEGATIVE)
         named = tuple(dict.fromkeys(e for e in self.experts if e))
         if not named:
             raise SkytraceError(

@@ -271,8 +271,7 @@ class CorrelationTrackerExpert:
                 yield Detections.empty(frame.index, frame.t_s)
                 continue
             top_left, peak = found
-            c = top_left + offset
-            last_box = np.concatenate([c - box_wh / 2, c + box_wh / 2])
+            last_box = _box(top_left, offset, box_wh)
             yield Detections.from_boxes(last_box, [float(peak)], self.name, frame.index, frame.t_s)
 
     def track_back(
@@ -299,8 +298,7 @@ class CorrelationTrackerExpert:
             if found is None:
                 return
             top_left, peak = found
-            c = top_left + offset
-            last_box = np.concatenate([c - box_wh / 2, c + box_wh / 2])
+            last_box = _box(top_left, offset, box_wh)
             fused = yield Detections.from_boxes(
                 last_box, [float(peak)], self.name, frame.index, frame.t_s
             )
@@ -330,6 +328,12 @@ def _template(
         box[2:] - box[:2],
         (box[:2] + box[2:]) / 2 - top_left,
     )
+
+
+def _box(top_left: np.ndarray, offset: np.ndarray, box_wh: np.ndarray) -> np.ndarray:
+    """(4,) xyxy pixels: a (w, h) box centred ``offset`` from a template's top-left."""
+    c = top_left + offset
+    return np.concatenate([c - box_wh / 2, c + box_wh / 2])
 
 
 def _follow(

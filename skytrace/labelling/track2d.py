@@ -179,9 +179,7 @@ def detect_and_fuse(
                 Detections.concat(parts), frame_index=frame.index, t_s=frame.t_s
             )
             consensus.raw = raw
-            rank = None if prefer is None else functools.partial(prefer, frame)
-            box = fuse_frame(raw, fusion, rank)
-            box = FusedBox(frame.index, frame.t_s, box.xyxy_px, box.confidence, box.support)
+            box = _fused(frame, raw, fusion, prefer)
             if box.found:
                 consensus.box = box
             fused.append(box)
@@ -206,6 +204,19 @@ def detect_and_fuse(
             if close is not None:
                 close()
     return fused, counts
+
+
+def _fused(
+    frame: Frame,
+    raw: Detections,
+    fusion: FusionConfig,
+    prefer: Callable[[Frame, np.ndarray], np.ndarray] | None,
+) -> FusedBox:
+    """The fused box of ``frame`` from its raw detections, stamped with the frame's index
+    and time; ``prefer`` weighs competing clusters (see :func:`detect_and_fuse`)."""
+    rank = None if prefer is None else functools.partial(prefer, frame)
+    box = fuse_frame(raw, fusion, rank)
+    return FusedBox(frame.index, frame.t_s, box.xyxy_px, box.confidence, box.support)
 
 
 #: How many frames a run-ahead expert may be given before the frame being fused: enough
@@ -273,9 +284,10 @@ class _Backfill:
     When a frame is fused after frames without a box, every expert with ``track_back``
     follows that box back through the kept frames, newest first, until it reaches a frame
     that has a box; each of those frames is fused again with the boxes it adds (in place
-    of its forward ones there), and the new fused box is sent back to the expert. Raw detections go to ``record`` as entries
-    leave the window, with what the backward pass added. Only frames without a box keep
-    their image, so a clip whose drone is tracked throughout holds almost none.
+    of its forward ones there), and the new fused box is sent back to the expert. Raw
+    detections go to ``record`` as entries leave the window, with what the backward pass
+    added. Only frames without a box keep their image, so a clip whose drone is tracked
+    throughout holds almost none.
     """
 
     def __init__(
@@ -336,9 +348,7 @@ class _Backfill:
                     t_s=frame.t_s,
                 )
                 self.counts[expert.name] += len(found) - int(own.sum())
-                rank = None if self.prefer is None else functools.partial(self.prefer, frame)
-                box = fuse_frame(entry.raw, self.fusion, rank)
-                box = FusedBox(frame.index, frame.t_s, box.xyxy_px, box.confidence, box.support)
+                box = _fused(frame, entry.raw, self.fusion, self.prefer)
                 if box.found:
                     self.fused[entry.place] = box
                     entry.frame = None  # it has a box now: not followed back into again

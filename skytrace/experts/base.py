@@ -257,6 +257,8 @@ def merge_overlapping(boxes: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray
     while changed:
         changed = False
         for i in np.flatnonzero(alive):
+            if not alive[i]:  # absorbed earlier in this pass: its union lives on elsewhere
+                continue
             b = boxes[i]
             hit = (
                 alive
@@ -278,6 +280,31 @@ def merge_overlapping(boxes: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray
                 alive[group] = False
                 changed = True
     return boxes[alive], scores[alive]
+
+
+def add_coarse(
+    boxes: np.ndarray,
+    conf: np.ndarray,
+    coarse: np.ndarray,
+    coarse_conf: np.ndarray,
+    factor: int,
+    min_side_px: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A fine pass's boxes with a coarse pass's (found on frames shrunk by ``factor``, so in
+    their pixels) appended, scaled to full-resolution pixels. Coarse boxes smaller than
+    ``min_side_px`` on their longer side, or matching a fine box (IoU >= 0.5), are dropped:
+    the fine pass measures those better. They are not merged with the fine boxes: a drone in
+    front of a cloud the coarse pass sees whole must keep its own box."""
+    from skytrace.geometry.boxes import iou_matrix
+
+    big = coarse.astype(np.float32) * np.float32(factor)
+    keep = np.maximum(big[:, 2] - big[:, 0], big[:, 3] - big[:, 1]) >= min_side_px
+    if len(boxes) and keep.any():
+        keep &= iou_matrix(big, boxes).max(axis=1, initial=0.0) < 0.5
+    return (
+        np.concatenate([boxes, big[keep]]).astype(np.float32),
+        np.concatenate([conf, coarse_conf[keep]]).astype(np.float32),
+    )
 
 
 def logistic(x: np.ndarray, midpoint: float, scale: float) -> np.ndarray:

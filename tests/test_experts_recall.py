@@ -7,9 +7,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from skytrace.config import build
-from skytrace.experts.base import NoConsensus
+from skytrace.experts.base import NoConsensus, merge_overlapping
 from skytrace.experts.motion import MotionConfig, MotionExpert
 from skytrace.experts.sky_contrast import SkyContrastConfig, SkyContrastExpert
 from skytrace.experts.tracker import CorrelationTrackerExpert, TrackerConfig
@@ -195,7 +197,9 @@ def test_a_drone_above_trees_is_not_crowded_out_by_their_texture():
                     )
                 )
         hits[rank_all] = n
-    assert hits[True] >= 2 * hits[False] + 5, hits
+    # Before boxes that overlap were merged right (merge_overlapping lost such groups), the
+    # ranking doubled the hits; now the drone's fragments survive either way: 37 and 44.
+    assert hits[True] >= hits[False] + 5, hits
 
 
 def test_single_frame_callers_still_work_without_a_head(rng):
@@ -305,3 +309,43 @@ def test_in_a_followed_back_frame_the_backward_box_replaces_the_experts_forward_
     for d in record[30:]:  # after the gap, its forward boxes as they were
         assert d.xyxy_px[d.expert == "tracker"].tolist() == [[150, 80, 158, 88]]
     assert counts["tracker"] == sum(int((d.expert == "tracker").sum()) for d in record) == 40
+
+
+def _merged_by_pairs(boxes: np.ndarray, scores: np.ndarray) -> list[tuple[float, ...]]:
+    """Reference: join any two intersecting boxes into their union (best score) until no two
+    intersect; the order of joins does not change the result."""
+    items = [(list(map(float, b)), float(c)) for b, c in zip(boxes, scores, strict=True)]
+    joined = True
+    while joined:
+        joined = False
+        for i in range(len(items)):
+            for j in range(i + 1, len(items)):
+                a, b = items[i][0], items[j][0]
+                if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
+                    union = [min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])]
+                    items[i] = (union, max(items[i][1], items[j][1]))
+                    del items[j]
+                    joined = True
+                    break
+            if joined:
+                break
+    return sorted((*b, c) for b, c in items)
+
+
+@settings(deadline=None, derandomize=True, database=None, max_examples=300)
+@given(
+    st.lists(
+        st.tuples(st.integers(0, 60), st.integers(0, 60), st.integers(1, 25), st.integers(1, 25)),
+        max_size=12,
+    ),
+    st.randoms(use_true_random=False),
+)
+def test_merging_overlapping_boxes_keeps_every_group_as_its_union(corners, random):
+    """Every box ends up inside one returned box, none of which intersect. (Until this test,
+    a box absorbed early in a pass was visited later in it and took its absorber with it:
+    two overlapping fragments of one drone came back as nothing.)"""
+    boxes = np.array([[x, y, x + w, y + h] for x, y, w, h in corners], np.float32).reshape(-1, 4)
+    scores = np.array([random.random() for _ in corners], np.float32)
+    merged, best = merge_overlapping(boxes, scores)
+    got = sorted((*map(float, b), float(c)) for b, c in zip(merged, best, strict=True))
+    assert got == _merged_by_pairs(boxes, scores)

@@ -193,7 +193,7 @@ def _cache_key(seq: BenchSequence, experts: Sequence[str], options: ExpertOption
             "experts": list(experts),
             "expert_options": [[n, [list(kv) for kv in o]] for n, o in options],
             "classifier": classifier,
-            "v": 9,  # bumped whenever the experts change what they find
+            "v": 10,  # bumped whenever the experts change what they find
         },
         default=str,
         sort_keys=True,

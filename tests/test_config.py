@@ -93,6 +93,8 @@ def test_every_section_is_read_into_its_config(tmp_path):
         ("[experts.nope]\nx = 1\n", "experts.nope: not among label.experts"),
         ("[experts.motion]\nk_sigmaa = 1.0\n", "unknown key experts.motion.k_sigmaa"),
         ("[experts.motion]\nlags_frames = [4, 8]\n", "lags_frames must be 3 whole frame counts"),
+        ("[experts.motion]\ncoarse_factor = 1\n", "coarse_factor must be 0 (off) or a whole"),
+        ("[experts.sky-contrast]\ncoarse_factor = -8\n", "shrink factor >= 2, got -8"),
         ("[label]\nbackfill_frames = -1\n", "backfill_frames must be >= 0, got -1"),
         ("[label.fusion]\nmin_match_px = -2\n", "min_match_px must be >= 0, got -2"),
         ("[label.fusion]\niou_threshold = 0\n", "iou_threshold must be in (0, 1]"),

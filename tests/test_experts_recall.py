@@ -311,6 +311,59 @@ def test_in_a_followed_back_frame_the_backward_box_replaces_the_experts_forward_
     assert counts["tracker"] == sum(int((d.expert == "tracker").sum()) for d in record) == 40
 
 
+def _large_drone(n: int, rng: np.random.Generator) -> tuple[list[Frame], list[np.ndarray]]:
+    """A dark 120x90 px ellipse (a close M300's body) crossing a 640x360 noisy sky at 6 px a
+    frame (at 2-4 px the median background still holds most of it, and no pass sees it
+    whole), and its true boxes."""
+    import cv2
+
+    frames, boxes = [], []
+    for t in range(n):
+        img = np.clip(rng.normal(170, 2.0, (360, 640)), 0, 255).astype(np.uint8)
+        x, y = 20 + 6 * t, 120
+        cv2.ellipse(img, (x + 60, y + 45), (60, 45), 0, 0, 360, 60, -1)
+        frames.append(Frame(t, t / 30.0, img))
+        boxes.append(np.array([x, y, x + 120, y + 90], np.float32))
+    return frames, boxes
+
+
+def _best_iou(found: np.ndarray, box: np.ndarray) -> float:
+    if not len(found):
+        return 0.0
+    ix = np.clip(np.minimum(found[:, 2], box[2]) - np.maximum(found[:, 0], box[0]), 0, None)
+    iy = np.clip(np.minimum(found[:, 3], box[3]) - np.maximum(found[:, 1], box[1]), 0, None)
+    inter = ix * iy
+    area = (found[:, 2] - found[:, 0]) * (found[:, 3] - found[:, 1])
+    return float(np.max(inter / (area + (box[2] - box[0]) * (box[3] - box[1]) - inter)))
+
+
+def test_coarse_passes_see_a_large_drone_whole(rng):
+    """At full resolution a 120 px drone is too large for either expert: motion sees only
+    its moving edges, as fragments, and sky-contrast's 15 px element at 1/4 covers 60 px.
+    The 1/8 passes see it whole, in boxes that fuse (IoU >= 0.5 with the truth)."""
+    frames, boxes = _large_drone(30, rng)
+    late = range(16, 30)  # past the motion expert's history
+
+    def motion_ious(cfg: MotionConfig) -> list[float]:
+        dets = list(MotionExpert(cfg).detect(iter(frames), NoConsensus()))
+        return [_best_iou(dets[t].xyxy_px, boxes[t]) for t in late]
+
+    def share(ious: list[float]) -> float:
+        return float(np.mean(np.array(ious) >= 0.5))
+
+    assert share(motion_ious(MotionConfig(coarse_factor=0))) == 0.0
+    assert share(motion_ious(MotionConfig(coarse_factor=8))) == 1.0
+
+    def sky_ious(cfg: SkyContrastConfig) -> list[float]:
+        return [
+            _best_iou(SkyContrastExpert(cfg).detect_frame(frames[t].image)[0], boxes[t])
+            for t in late
+        ]
+
+    assert share(sky_ious(SkyContrastConfig(coarse_factor=0))) == 0.0
+    assert share(sky_ious(SkyContrastConfig(coarse_factor=8))) == 1.0
+
+
 def _merged_by_pairs(boxes: np.ndarray, scores: np.ndarray) -> list[tuple[float, ...]]:
     """Reference: join any two intersecting boxes into their union (best score) until no two
     intersect; the order of joins does not change the result."""

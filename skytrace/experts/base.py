@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from skytrace import registry
-from skytrace.types import Detections, Frame, FusedBox
+from skytrace.types import Detections, Frame, FusedBox, SkytraceError
 
 
 class ConsensusFeed(Protocol):
@@ -280,6 +280,14 @@ def merge_overlapping(boxes: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray
                 alive[group] = False
                 changed = True
     return boxes[alive], scores[alive]
+
+
+def check_coarse_factor(owner: str, factor: int) -> None:
+    """A coarse pass shrinks frames by a whole factor of at least 2, or is off (0)."""
+    if not isinstance(factor, int) or factor == 1 or factor < 0:
+        raise SkytraceError(
+            f"{owner}: coarse_factor must be 0 (off) or a whole shrink factor >= 2, got {factor!r}"
+        )
 
 
 def add_coarse(

@@ -28,8 +28,10 @@ import numpy as np
 
 from skytrace.experts.base import (
     ConsensusFeed,
+    add_coarse,
     as_gray,
     blobs_from_mask,
+    check_coarse_factor,
     grow_boxes,
     head_frames,
     logistic,
@@ -50,11 +52,20 @@ class MotionConfig:
     min_area_px: int = 3
     max_area_frac: float = 0.01
     max_blobs: int = 6
+    # A second pass on frames shrunk by this factor (0: off) finds objects too large for the
+    # full-resolution pass, which sees only their moving edges and rotor tips as fragments
+    # (and drops changes over max_area_frac): at 1/8 a 160 px drone is 20 px, the size the
+    # thresholds here are made for. Its boxes are added to the fine ones (base.add_coarse).
+    coarse_factor: int = 0
+    coarse_min_side_px: float = 48.0  # coarse boxes smaller than this (full-res px) are dropped
+    coarse_max_blobs: int = 3
+    coarse_max_area_frac: float = 0.0625  # up to a quarter of the frame's width and height
     look_ahead: bool = True  # the first frames take their background from later ones
     confidence_mid_snr: float = 8.0  # SNR at which confidence is 0.5
     confidence_scale_snr: float = 2.0
 
     def __post_init__(self) -> None:
+        check_coarse_factor("MotionConfig", self.coarse_factor)
         lags = self.lags_frames
         if len(lags) != 3 or any(not isinstance(lag, int) or lag < 1 for lag in lags):
             raise SkytraceError(
@@ -84,7 +95,6 @@ class MotionExpert:
         lags = cfg.lags_frames
         history: deque[np.ndarray] = deque(maxlen=max(lags) + 1)
         head = [as_gray(f.image) for f in head_frames(consensus)] if cfg.look_ahead else []
-        kernel = np.ones((3, 3), np.uint8)
         for t, frame in enumerate(frames):
             gray = as_gray(frame.image)
             history.append(gray)
@@ -96,32 +106,60 @@ class MotionExpert:
             else:
                 yield Detections.empty(frame.index, frame.t_s)
                 continue
-            diff = cv2.absdiff(gray, background)
-            sigma = robust_sigma(diff)
-            gx = cv2.Sobel(background, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-            gy = cv2.Sobel(background, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-            clutter = cv2.multiply(cv2.magnitude(gx, gy), float(cfg.clutter_shift_px))
-            thresh = max(cfg.k_sigma * sigma, cfg.min_abs_diff)
-            # diff > thresh + clutter in float32, as numpy would, by OpenCV's vector code
-            # (numpy's took 2 ms a 720p frame); the sum of two float32 values is exact.
-            limit = cv2.add(clutter, np.float64(np.float32(thresh)))
-            above = cv2.compare(diff.astype(np.float32), limit, cv2.CMP_GT)
-            seeds = cv2.morphologyEx(above, cv2.MORPH_CLOSE, kernel)
-            boxes, score, _ = blobs_from_mask(
-                seeds,
-                diff,
-                min_area_px=cfg.min_area_px,
-                max_area_frac=cfg.max_area_frac,
-                max_blobs=cfg.max_blobs,
-                score_divisor=sigma,
-            )
-            boxes = grow_boxes(
-                boxes,
-                diff,
-                clutter,
-                relative=cfg.extent_relative,
-                floor_offset=thresh * cfg.k_sigma_extent / cfg.k_sigma,
-            )
+            boxes, score = _changed(gray, background, cfg, cfg.max_blobs, cfg.max_area_frac)
             boxes, score = merge_overlapping(boxes, score)
             conf = logistic(score, cfg.confidence_mid_snr, cfg.confidence_scale_snr)
+            if cfg.coarse_factor > 1:
+                f = cfg.coarse_factor
+                h, w = gray.shape
+                size = (max(w // f, 1), max(h // f, 1))
+                big, big_score = merge_overlapping(
+                    *_changed(
+                        cv2.resize(gray, size, interpolation=cv2.INTER_AREA),
+                        cv2.resize(background, size, interpolation=cv2.INTER_AREA),
+                        cfg,
+                        cfg.coarse_max_blobs,
+                        cfg.coarse_max_area_frac,
+                    )
+                )
+                big_conf = logistic(big_score, cfg.confidence_mid_snr, cfg.confidence_scale_snr)
+                boxes, conf = add_coarse(boxes, conf, big, big_conf, f, cfg.coarse_min_side_px)
             yield Detections.from_boxes(boxes, conf, self.name, frame.index, frame.t_s)
+
+
+def _changed(
+    gray: np.ndarray,
+    background: np.ndarray,
+    cfg: MotionConfig,
+    max_blobs: int,
+    max_area_frac: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes (N, 4) xyxy in ``gray``'s pixels and SNR scores of what differs from
+    ``background`` by more than noise and texture shift explain."""
+    diff = cv2.absdiff(gray, background)
+    sigma = robust_sigma(diff)
+    gx = cv2.Sobel(background, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(background, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    clutter = cv2.multiply(cv2.magnitude(gx, gy), float(cfg.clutter_shift_px))
+    thresh = max(cfg.k_sigma * sigma, cfg.min_abs_diff)
+    # diff > thresh + clutter in float32, as numpy would, by OpenCV's vector code
+    # (numpy's took 2 ms a 720p frame); the sum of two float32 values is exact.
+    limit = cv2.add(clutter, np.float64(np.float32(thresh)))
+    above = cv2.compare(diff.astype(np.float32), limit, cv2.CMP_GT)
+    seeds = cv2.morphologyEx(above, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    boxes, score, _ = blobs_from_mask(
+        seeds,
+        diff,
+        min_area_px=cfg.min_area_px,
+        max_area_frac=max_area_frac,
+        max_blobs=max_blobs,
+        score_divisor=sigma,
+    )
+    boxes = grow_boxes(
+        boxes,
+        diff,
+        clutter,
+        relative=cfg.extent_relative,
+        floor_offset=thresh * cfg.k_sigma_extent / cfg.k_sigma,
+    )
+    return boxes, score

@@ -21,8 +21,10 @@ import numpy as np
 
 from skytrace.experts.base import (
     ConsensusFeed,
+    add_coarse,
     as_gray,
     blobs_from_mask,
+    check_coarse_factor,
     grow_boxes,
     logistic,
     merge_overlapping,
@@ -51,6 +53,17 @@ class SkyContrastConfig:
     clutter_window: float = 3.0  # neighbourhood, in box sizes, checked for texture
     confidence_mid_snr: float = 7.0
     confidence_scale_snr: float = 2.0
+    # A second pass on the frame shrunk by this factor (0: off): the same element then covers
+    # objects up to kernel_px * factor at full resolution (120 px at 8, 240 at 16), a close
+    # M300 or a helicopter, which the fine pass sees as fragments or not at all. Its boxes
+    # are added to the fine ones (base.add_coarse).
+    coarse_factor: int = 0
+    coarse_min_side_px: float = 48.0  # coarse boxes smaller than this (full-res px) are dropped
+    coarse_max_blobs: int = 3
+    coarse_max_area_frac: float = 0.0625  # up to a quarter of the frame's width and height
+
+    def __post_init__(self) -> None:
+        check_coarse_factor("SkyContrastConfig", self.coarse_factor)
 
 
 def _contrast(
@@ -79,8 +92,23 @@ class SkyContrastExpert:
     def detect_frame(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Boxes (N, 4) xyxy pixels and confidences (N,) in one grey frame."""
         cfg = self.config
+        boxes, conf = self._detect(gray, cfg.scales, cfg.max_area_frac, cfg.max_blobs)
+        if cfg.coarse_factor > 1:
+            f = cfg.coarse_factor
+            h, w = gray.shape
+            small = cv2.resize(gray, (max(w // f, 1), max(h // f, 1)), interpolation=cv2.INTER_AREA)
+            big, big_conf = self._detect(
+                small, (1,), cfg.coarse_max_area_frac, cfg.coarse_max_blobs
+            )
+            boxes, conf = add_coarse(boxes, conf, big, big_conf, f, cfg.coarse_min_side_px)
+        return boxes, conf
+
+    def _detect(
+        self, gray: np.ndarray, scales: tuple[int, ...], max_area_frac: float, max_blobs: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        cfg = self.config
         kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (cfg.kernel_px, cfg.kernel_px))
-        diffs = [_contrast(gray, f, kernel, cfg.bright_weight) for f in cfg.scales]
+        diffs = [_contrast(gray, f, kernel, cfg.bright_weight) for f in scales]
         diff = diffs[0]
         for d in diffs[1:]:
             diff = cv2.max(diff, d)
@@ -90,13 +118,13 @@ class SkyContrastExpert:
         # OpenCV's 8-bit threshold tests, in one vector pass.
         _, above = cv2.threshold(diff, thresh, 1, cv2.THRESH_BINARY)
         seeds = cv2.morphologyEx(above, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) > 0
-        pool = 4 * cfg.max_blobs
+        pool = 4 * max_blobs
         boxes, score, area = blobs_from_mask(
             seeds,
             diff,
             score_divisor=sigma,
             min_area_px=cfg.min_area_px,
-            max_area_frac=cfg.max_area_frac,
+            max_area_frac=max_area_frac,
             max_blobs=seeds.size if cfg.rank_all else pool,  # every blob, or the strongest
         )
         if len(boxes) == 0:
@@ -116,7 +144,7 @@ class SkyContrastExpert:
         clutter = self._clutter(seeds, boxes, area)
         conf = logistic(score, cfg.confidence_mid_snr, cfg.confidence_scale_snr) * (1.0 - clutter)
         boxes, conf = merge_overlapping(boxes, conf)
-        order = np.argsort(-conf)[: cfg.max_blobs]
+        order = np.argsort(-conf)[:max_blobs]
         return boxes[order], conf[order].astype(np.float32)
 
     def _clutter(self, mask: np.ndarray, boxes: np.ndarray, area: np.ndarray) -> np.ndarray:

@@ -24,15 +24,17 @@ from skytrace.io import tables
 from skytrace.io.export import ExportConfig, export_dataset, selected_boxes
 from skytrace.run.corpus import RunConfig, run_corpus
 
-VIDEOS = 5
+VIDEOS = 7
 
 
 @pytest.fixture(scope="module")
 def corpus(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """An acquired, not yet labelled dataset of rendered static-camera clips (4 s, 640x360),
     at most one per source video. Acquisition may reject some (with the shipped classifier
-    it keeps 3 of these 5: two short renders show too few drone crops); the tests use what
-    it cut, and need 3 clips to split between workers and runs. Acquisition accuracy is
+    it keeps 3 of these 7: short renders show too few drone crops, and since overlapping
+    expert boxes are merged right, not dropped, the crops of the first 5 differ and 2 of
+    them pass); the tests use what it cut, and need 3 clips to split between workers and
+    runs. Acquisition accuracy is
     measured by benchmarks/acquire_filter.py, not here."""
     folder = tmp_path_factory.mktemp("corpus_videos")
     for i in range(VIDEOS):

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from skytrace import registry
-from skytrace.types import Detections, Frame, FusedBox, SkytraceError
+from skytrace.types import Detections, Frame, FusedBox, Rule
 
 
 class ConsensusFeed(Protocol):
@@ -282,12 +282,19 @@ def merge_overlapping(boxes: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray
     return boxes[alive], scores[alive]
 
 
-def check_coarse_factor(owner: str, factor: int) -> None:
-    """A coarse pass shrinks frames by a whole factor of at least 2, or is off (0)."""
-    if not isinstance(factor, int) or factor == 1 or factor < 0:
-        raise SkytraceError(
-            f"{owner}: coarse_factor must be 0 (off) or a whole shrink factor >= 2, got {factor!r}"
-        )
+#: check_fields rule for a coarse pass: off (0), or frames shrunk by a whole factor >= 2.
+COARSE_FACTOR: Rule = (
+    "0 (off) or a whole shrink factor >= 2",
+    lambda v: isinstance(v, int) and (v == 0 or v >= 2),
+)
+
+
+def shrink(gray: np.ndarray, factor: int) -> np.ndarray:
+    """``gray`` shrunk by a whole ``factor`` (area averaging), at least 1x1 pixel."""
+    h, w = gray.shape
+    return cv2.resize(
+        gray, (max(w // factor, 1), max(h // factor, 1)), interpolation=cv2.INTER_AREA
+    )
 
 
 def add_coarse(

@@ -27,18 +27,19 @@ import cv2
 import numpy as np
 
 from skytrace.experts.base import (
+    COARSE_FACTOR,
     ConsensusFeed,
     add_coarse,
     as_gray,
     blobs_from_mask,
-    check_coarse_factor,
     grow_boxes,
     head_frames,
     logistic,
     merge_overlapping,
     robust_sigma,
+    shrink,
 )
-from skytrace.types import Detections, Frame, SkytraceError
+from skytrace.types import Detections, Frame, SkytraceError, check_fields
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -65,7 +66,7 @@ class MotionConfig:
     confidence_scale_snr: float = 2.0
 
     def __post_init__(self) -> None:
-        check_coarse_factor("MotionConfig", self.coarse_factor)
+        check_fields(self, coarse_factor=COARSE_FACTOR)
         lags = self.lags_frames
         if len(lags) != 3 or any(not isinstance(lag, int) or lag < 1 for lag in lags):
             raise SkytraceError(
@@ -111,12 +112,10 @@ class MotionExpert:
             conf = logistic(score, cfg.confidence_mid_snr, cfg.confidence_scale_snr)
             if cfg.coarse_factor > 1:
                 f = cfg.coarse_factor
-                h, w = gray.shape
-                size = (max(w // f, 1), max(h // f, 1))
                 big, big_score = merge_overlapping(
                     *_changed(
-                        cv2.resize(gray, size, interpolation=cv2.INTER_AREA),
-                        cv2.resize(background, size, interpolation=cv2.INTER_AREA),
+                        shrink(gray, f),
+                        shrink(background, f),
                         cfg,
                         cfg.coarse_max_blobs,
                         cfg.coarse_max_area_frac,

@@ -20,18 +20,19 @@ import cv2
 import numpy as np
 
 from skytrace.experts.base import (
+    COARSE_FACTOR,
     ConsensusFeed,
     add_coarse,
     as_gray,
     blobs_from_mask,
-    check_coarse_factor,
     grow_boxes,
     logistic,
     merge_overlapping,
     robust_sigma,
+    shrink,
 )
 from skytrace.geometry.boxes import centers, longest_side
-from skytrace.types import Detections, Frame
+from skytrace.types import Detections, Frame, check_fields
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -63,20 +64,14 @@ class SkyContrastConfig:
     coarse_max_area_frac: float = 0.0625  # up to a quarter of the frame's width and height
 
     def __post_init__(self) -> None:
-        check_coarse_factor("SkyContrastConfig", self.coarse_factor)
+        check_fields(self, coarse_factor=COARSE_FACTOR)
 
 
 def _contrast(
     gray: np.ndarray, factor: int, kernel: np.ndarray, bright_weight: float
 ) -> np.ndarray:
     h, w = gray.shape
-    img = (
-        gray
-        if factor == 1
-        else cv2.resize(
-            gray, (max(w // factor, 1), max(h // factor, 1)), interpolation=cv2.INTER_AREA
-        )
-    )
+    img = gray if factor == 1 else shrink(gray, factor)
     dark = cv2.morphologyEx(img, cv2.MORPH_BLACKHAT, kernel)
     bright = cv2.morphologyEx(img, cv2.MORPH_TOPHAT, kernel)
     resp = cv2.max(dark, cv2.convertScaleAbs(bright, alpha=bright_weight))
@@ -95,10 +90,8 @@ class SkyContrastExpert:
         boxes, conf = self._detect(gray, cfg.scales, cfg.max_area_frac, cfg.max_blobs)
         if cfg.coarse_factor > 1:
             f = cfg.coarse_factor
-            h, w = gray.shape
-            small = cv2.resize(gray, (max(w // f, 1), max(h // f, 1)), interpolation=cv2.INTER_AREA)
             big, big_conf = self._detect(
-                small, (1,), cfg.coarse_max_area_frac, cfg.coarse_max_blobs
+                shrink(gray, f), (1,), cfg.coarse_max_area_frac, cfg.coarse_max_blobs
             )
             boxes, conf = add_coarse(boxes, conf, big, big_conf, f, cfg.coarse_min_side_px)
         return boxes, conf

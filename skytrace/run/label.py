@@ -77,7 +77,8 @@ class LabelConfig:
     prefetch_frames: int = 4  # decoded ahead by a background thread (0: decode in turn)
     # Where a box is first fused after frames without one, the tracker follows it back
     # through up to this many earlier frames (0: off). Frames without a box are kept for it:
-    # at most this many, 0.9 MB each at 720p grey (a 300 s clip's peak 285 -> 331 MB).
+    # at most this many, 0.9 MB each at 720p grey. The label_throughput clips peak the same
+    # with 90 as with 0 (60 s: 248 and 247 MB; 300 s: 269 and 274 MB): their gaps are short.
     backfill_frames: int = 90
 
     def __post_init__(self) -> None:

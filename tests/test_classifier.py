@@ -227,6 +227,28 @@ def test_mined_expert_boxes_take_the_label_of_the_object_they_cover():
     assert [label for _, label in _expert_boxes(raw, near, objects)] == ["bird", "bird"]
 
 
+def test_lower_resolution_augmentation_blurs_chosen_patches_only():
+    torch = pytest.importorskip("torch")
+    from skytrace.models.train_patch import _lower_resolution
+
+    rng = np.random.default_rng(0)
+    # Half the batch a checkerboard (all high frequency), half a constant patch.
+    board = torch.from_numpy(((np.indices((40, 40)).sum(0) % 2) * 2.0 - 1.0).astype(np.float32))
+    xb = torch.cat([board.expand(8, 3, 40, 40), torch.full((8, 3, 40, 40), 0.7)])
+    state = rng.bit_generator.state
+    assert _lower_resolution(xb, rng, 0.0) is xb
+    assert rng.bit_generator.state == state  # p = 0 draws nothing: same run as before
+    out = _lower_resolution(xb, rng, 1.0)
+    assert out.shape == xb.shape
+    # A checkerboard shrunk by 1.5x or more and enlarged back has lost its contrast...
+    assert float(out[:8].abs().max()) < 0.8
+    # ... and a constant patch stays what it was: the resampling keeps the mean level.
+    torch.testing.assert_close(out[8:], xb[8:])
+    some = _lower_resolution(xb, np.random.default_rng(1), 0.5)
+    changed = (some != xb).flatten(1).any(1)[:8]
+    assert 0 < int(changed.sum()) < 8
+
+
 def test_train_command_on_a_tiny_dataset(tmp_path):
     pytest.importorskip("torch")
     from typer.testing import CliRunner

@@ -69,6 +69,9 @@ class TrainConfig:
     learning_rate: float = 2e-3
     type_loss_weight: float = 0.5
     invert_probability: float = 0.3  # grey-level inversion, for thermal footage
+    # Patches shrunk by 1.5-3x and enlarged back: footage with fewer pixels on the target
+    # than the training clips (thermal cameras at 320x256, wide lenses, distant drones).
+    lowres_probability: float = 0.3
     val_fraction: float = 0.2  # of the clips of each category
     seed: int = 0
     max_clips: int | None = None  # for quick runs and tests
@@ -463,6 +466,7 @@ def train(
             # a bright one: inverting some patches teaches the shape, not the polarity.
             invert = torch.from_numpy(rng.random(len(idx)) < cfg.invert_probability)
             xb = torch.where(invert[:, None, None, None], -xb, xb)
+            xb = _lower_resolution(xb, rng, cfg.lowres_probability)
             xb = xb + 0.05 * torch.randn_like(xb)
             logits = net(xb)
             loss = cat_loss(logits[:, :n_cat], y_tr[idx])
@@ -501,6 +505,21 @@ def train(
     meta["training"] = asdict(report)
     (out / META).write_text(json.dumps(meta, indent=2))
     return report
+
+
+def _lower_resolution(xb: Any, rng: np.random.Generator, probability: float) -> Any:
+    """Some patches of a (N, C, S, S) batch resampled to 1/1.5-1/3 of S and back: the
+    same object seen with fewer pixels (one factor per batch, drawn in that range)."""
+    import torch
+    import torch.nn.functional as F
+
+    if probability <= 0:
+        return xb  # no draw either: training with 0 repeats the run without this step
+    chosen = torch.from_numpy(rng.random(len(xb)) < probability)
+    side = xb.shape[-1]
+    small = max(4, round(side / rng.uniform(1.5, 3.0)))
+    low = F.interpolate(F.interpolate(xb, size=small, mode="area"), size=side, mode="bilinear")
+    return torch.where(chosen[:, None, None, None], low, xb)
 
 
 def export(net: Any, drone_types: tuple[str, ...], cfg: TrainConfig, out: Path) -> None:
@@ -655,7 +674,11 @@ def write_model_card(
         ),
         f"- Training: seed {meta['config']['seed']}, {meta['config']['epochs']} epochs, best"
         f" epoch {report.best_epoch} by validation balanced accuracy"
-        f" ({report.val_balanced_accuracy:.3f} per crop), {report.seconds:.0f} s on CPU.",
+        f" ({report.val_balanced_accuracy:.3f} per crop), {report.seconds:.0f} s on CPU."
+        " Augmented: mirrored (half the patches), grey levels inverted"
+        f" ({meta['config'].get('invert_probability', 0):g}), shrunk 1.5-3x and enlarged back"
+        f" ({meta['config'].get('lowres_probability', 0):g}), noise; the clips are all"
+        " visible-light, so inversion and shrinking stand in for thermal cameras.",
         "- Rebuild: `skytrace train classifier --data ../shared/data/halmstad-train"
         " --out skytrace/models/weights --report-on ../shared/data/halmstad`.",
         "- Licence: the weights are derived from the Halmstad drone-detection dataset"

@@ -7,17 +7,27 @@ Choosing between trained models must not look at the held-out evaluation clips
 held out for validation (the same split: clips, seed and renders as in the training
 config each model folder records) with the full labeller, and prints the clip-level
 category accuracy, negative clips still given a drone track, and type accuracy.
+
+The training clips are all visible-light video at 640x512. With ``--shifted DIR`` the
+same validation clips are also scored as thermal-like footage: half the resolution,
+grey levels inverted, slightly blurred (written once into DIR, boxes halved): a check,
+still on clips no weights were trained on, of how they do on a camera unlike the
+training clips' (the held-out set has thermal clips; the training set has none).
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from skytrace.eval.halmstad import classification_summary, read_clips, score_clip
+from skytrace.io.files import VideoWriter
+from skytrace.io.video import iter_frames, probe
 from skytrace.labelling.classify import CATEGORIES, ClassifyConfig
 from skytrace.models.train_patch import CropSet, TrainConfig, split_by_clip
 from skytrace.run.label import LabelConfig
@@ -40,9 +50,42 @@ def validation_clips(root: Path, cfg: TrainConfig) -> list[dict[str, str]]:
     return [r for r in rows if r["clip"] in val]
 
 
+def write_shifted(root: Path, rows: list[dict[str, str]], out: Path) -> None:
+    """Thermal-like copies of ``rows``' clips in the Halmstad layout under ``out``."""
+    (out / "videos").mkdir(parents=True, exist_ok=True)
+    (out / "labels").mkdir(exist_ok=True)
+    for r in rows:
+        clip = r["clip"]
+        target = out / "videos" / f"{clip}.mp4"
+        if not target.exists():
+            info = probe(root / "videos" / f"{clip}.mp4")
+            w, h = info.width // 2, info.height // 2
+            video = VideoWriter(target, w, h, info.fps)
+            for frame in iter_frames(root / "videos" / f"{clip}.mp4", "gray"):
+                g = cv2.resize(frame.image, (w, h), interpolation=cv2.INTER_AREA)
+                g = cv2.GaussianBlur(255 - g, (0, 0), 0.7)
+                video.write(np.repeat(g[..., None], 3, axis=2))
+            video.close()
+        with (root / "labels" / f"{clip}_LABELS.csv").open() as fh:
+            labels = list(csv.DictReader(fh))
+        for row in labels:
+            for key in ("x", "y", "width", "height"):
+                if row.get(key):
+                    row[key] = f"{float(row[key]) / 2:.2f}"
+        with (out / "labels" / f"{clip}_LABELS.csv").open("w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(labels[0]) if labels else ["frame"])
+            writer.writeheader()
+            writer.writerows(labels)
+    with (out / "clips.csv").open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--shifted", type=Path, help="also score thermal-like copies, kept here")
     ap.add_argument("models", type=Path, nargs="+")
     args = ap.parse_args()
     for folder in args.models:
@@ -53,16 +96,23 @@ def main() -> None:
         )
         rows = validation_clips(args.data, cfg)
         label = LabelConfig(classify=ClassifyConfig(classifier_options=(("folder", str(folder)),)))
-        scores = [score_clip(args.data, r, label) for r in rows]
-        s = classification_summary(scores, rows)
-        recall = np.mean([x.center_in_box for x in scores if x.cls == "DRONE"])
-        print(
-            f"{folder}: {len(rows)} validation clips; category accuracy "
-            f"{s['category_accuracy']:.3f}; negatives with a drone track "
-            f"{s['negatives_with_drone_track']}/{s['negatives']}; type accuracy "
-            f"{s['type_accuracy']:.3f}; drone-clip recall {recall:.3f}",
-            flush=True,
-        )
+        report(f"{folder}", args.data, rows, label)
+        if args.shifted:
+            write_shifted(args.data, rows, args.shifted)
+            report(f"{folder} (thermal-like)", args.shifted, rows, label)
+
+
+def report(name: str, root: Path, rows: list[dict[str, str]], label: LabelConfig) -> None:
+    scores = [score_clip(root, r, label) for r in rows]
+    s = classification_summary(scores, rows)
+    recall = np.mean([x.center_in_box for x in scores if x.cls == "DRONE"])
+    print(
+        f"{name}: {len(rows)} validation clips; category accuracy "
+        f"{s['category_accuracy']:.3f}; negatives with a drone track "
+        f"{s['negatives_with_drone_track']}/{s['negatives']}; type accuracy "
+        f"{s['type_accuracy']:.3f}; drone-clip recall {recall:.3f}",
+        flush=True,
+    )
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from skytrace.eval.halmstad import classification_summary, read_clips, score_clip
+from skytrace.experts.base import shrink
 from skytrace.io.files import VideoWriter
 from skytrace.io.video import iter_frames, probe
 from skytrace.labelling.classify import CATEGORIES, ClassifyConfig
@@ -56,14 +57,12 @@ def write_shifted(root: Path, rows: list[dict[str, str]], out: Path) -> None:
     (out / "labels").mkdir(exist_ok=True)
     for r in rows:
         clip = r["clip"]
-        target = out / "videos" / f"{clip}.mp4"
+        source, target = root / "videos" / f"{clip}.mp4", out / "videos" / f"{clip}.mp4"
         if not target.exists():
-            info = probe(root / "videos" / f"{clip}.mp4")
-            w, h = info.width // 2, info.height // 2
-            video = VideoWriter(target, w, h, info.fps)
-            for frame in iter_frames(root / "videos" / f"{clip}.mp4", "gray"):
-                g = cv2.resize(frame.image, (w, h), interpolation=cv2.INTER_AREA)
-                g = cv2.GaussianBlur(255 - g, (0, 0), 0.7)
+            info = probe(source)
+            video = VideoWriter(target, max(info.width // 2, 1), max(info.height // 2, 1), info.fps)
+            for frame in iter_frames(source, "gray"):
+                g = cv2.GaussianBlur(255 - shrink(frame.image, 2), (0, 0), 0.7)
                 video.write(np.repeat(g[..., None], 3, axis=2))
             video.close()
         with (root / "labels" / f"{clip}_LABELS.csv").open() as fh:

@@ -258,3 +258,76 @@ def test_recorder_packs_frames_into_the_columns_a_list_would_give(rng):
             assert np.array_equal(getattr(packed, name), getattr(whole, name)), name
         assert len(recorder.boxes()) == len(whole)  # asking twice changes nothing
     assert len(ExpertBoxesRecorder().boxes()) == 0
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    arrays(np.uint8, st.tuples(st.integers(2, 40), st.integers(2, 60))),
+    st.floats(0.0, 8.0),
+    st.integers(0, 2**31 - 1),
+)
+def test_clutter_at_pixels_and_in_windows_equals_the_whole_frame_map(background, shift, seed):
+    """The motion expert's |∇B|·shift, computed at chosen pixels (edges and corners
+    included) or in a window, is the whole-frame map's float32 number there, bit for bit."""
+    from skytrace.experts.motion import clutter_at, clutter_map, clutter_window
+
+    whole = clutter_map(background, shift)
+    h, w = background.shape
+    rng = np.random.default_rng(seed)
+    ys = np.concatenate([[0, h - 1, 0, h - 1], rng.integers(0, h, 20)]).astype(np.int32)
+    xs = np.concatenate([[0, 0, w - 1, w - 1], rng.integers(0, w, 20)]).astype(np.int32)
+    np.testing.assert_array_equal(clutter_at(background, xs, ys, shift), whole[ys, xs])
+    y0, x0 = int(rng.integers(0, h)), int(rng.integers(0, w))
+    y1, x1 = int(rng.integers(y0 + 1, h + 1)), int(rng.integers(x0 + 1, w + 1))
+    np.testing.assert_array_equal(
+        clutter_window(background, shift, y0, y1, x0, x1), whole[y0:y1, x0:x1]
+    )
+
+
+def test_motion_boxes_are_the_same_with_the_clutter_map_computed_whole_or_sparse(rng, monkeypatch):
+    """Frames with a few moving specks over textured and flat background: the motion
+    expert's boxes and scores with the clutter term computed at the changed pixels only
+    (the default below SPARSE_CLUTTER_FRACTION) equal those with the whole-frame map."""
+    from skytrace.experts import motion
+
+    background = cv2.GaussianBlur(rng.integers(0, 255, (180, 320)).astype(np.uint8), (0, 0), 3)
+    background[:, :160] = 120  # half flat sky, half texture
+    cases = []
+    for k in range(12):
+        frame = cv2.add(background, rng.normal(0, 2, background.shape).astype(np.int8), dtype=0)
+        for _ in range(4):
+            y, x = rng.integers(2, 170), rng.integers(2, 310)
+            frame[y : y + 5, x : x + 6] = rng.integers(0, 60)
+        frame[0, k * 20 : k * 20 + 8] = 0  # a speck on the frame's edge
+        cases.append(frame)
+    cfg = motion.MotionConfig()
+
+    def boxes(fraction):
+        monkeypatch.setattr(motion, "SPARSE_CLUTTER_FRACTION", fraction)
+        return [
+            motion._changed(f, background, cfg, cfg.max_blobs, cfg.max_area_frac) for f in cases
+        ]
+
+    sparse, dense = boxes(1.0), boxes(-1.0)
+    assert sum(len(b) for b, _ in dense) >= len(cases)  # the specks are found
+    for (bs, ss), (bd, sd) in zip(sparse, dense, strict=True):
+        np.testing.assert_array_equal(bs, bd)
+        np.testing.assert_array_equal(ss, sd)
+
+
+def test_box_model_linearize_equals_its_prediction_jacobian_and_noise(rng):
+    """One pass for the filter's h, H and R gives what the three separate calls give."""
+    from skytrace.labelling import drones
+    from skytrace.refine.config import RefineConfig
+    from skytrace.refine.observation import BoxShapeModel
+    from skytrace.types import Intrinsics
+
+    model = BoxShapeModel(
+        Intrinsics(1000.0, 1000.0, 640.0, 360.0, 1280, 720), drones.get("dji-mavic-3"), RefineConfig()
+    )
+    for _ in range(20):
+        x = np.concatenate([rng.normal(0, 5, 2), rng.uniform(5, 80, 1), rng.normal(0, 4, 3)])
+        zhat, jac, noise = model.linearize(x)
+        np.testing.assert_allclose(zhat, model.h(x), rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(jac, model.jacobian(x), rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(noise, model.noise(x), rtol=1e-12, atol=1e-9)

@@ -21,7 +21,7 @@ ahead of fusion, instead of in lock-step (same detections, less waiting).
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any, Protocol
 
 import cv2
@@ -201,7 +201,7 @@ def _components(on_px: np.ndarray, on: np.ndarray) -> tuple[np.ndarray, np.ndarr
 def grow_boxes(
     boxes: np.ndarray,
     strength: np.ndarray,
-    floor: float | np.ndarray,
+    floor: float | np.ndarray | Callable[[int, int, int, int], np.ndarray],
     relative: float = 0.3,
     margin: float = 0.5,
     floor_offset: float = 0.0,
@@ -209,8 +209,10 @@ def grow_boxes(
     """Grow each box over the strong-enough pixels connected to it, within a bounded window.
 
     A pixel is part of the object when its ``strength`` (a contrast image)
-    exceeds both ``floor_offset + floor`` (a noise threshold, scalar or per-pixel; the
-    sum is formed inside the windows only) and
+    exceeds both ``floor_offset + floor`` (a noise threshold: a scalar, a per-pixel
+    image, or ``floor(y0, y1, x0, x1)`` giving that image's window, for a per-pixel
+    floor too costly to compute over the whole frame; the sum is formed inside the
+    windows only) and
     ``relative`` times the peak strength inside the box. The relative test
     makes the extent independent of contrast: blur and compression halos
     around a high-contrast target do not widen its box.
@@ -230,7 +232,13 @@ def grow_boxes(
         iy0, iy1 = int(y0) - wy0, int(np.ceil(y1)) - wy0
         ix0, ix1 = int(x0) - wx0, int(np.ceil(x1)) - wx0
         peak = float(sub[iy0:iy1, ix0:ix1].max()) if iy1 > iy0 and ix1 > ix0 else 0.0
-        fl = floor_offset + (floor[wy0:wy1, wx0:wx1] if isinstance(floor, np.ndarray) else floor)
+        fl: float | np.ndarray
+        if isinstance(floor, np.ndarray):
+            fl = floor_offset + floor[wy0:wy1, wx0:wx1]
+        elif callable(floor):
+            fl = floor_offset + floor(wy0, wy1, wx0, wx1)
+        else:
+            fl = floor_offset + floor
         window = ((sub > fl) & (sub > relative * peak)).astype(np.uint8)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(window, connectivity=8)
         if n <= 1:

@@ -18,8 +18,9 @@ history.
 
 from __future__ import annotations
 
+import functools
 from collections import deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -137,14 +138,29 @@ def _changed(
     ``background`` by more than noise and texture shift explain."""
     diff = cv2.absdiff(gray, background)
     sigma = robust_sigma(diff)
-    gx = cv2.Sobel(background, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-    gy = cv2.Sobel(background, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-    clutter = cv2.multiply(cv2.magnitude(gx, gy), float(cfg.clutter_shift_px))
     thresh = max(cfg.k_sigma * sigma, cfg.min_abs_diff)
-    # diff > thresh + clutter in float32, as numpy would, by OpenCV's vector code
-    # (numpy's took 2 ms a 720p frame); the sum of two float32 values is exact.
-    limit = cv2.add(clutter, np.float64(np.float32(thresh)))
-    above = cv2.compare(diff.astype(np.float32), limit, cv2.CMP_GT)
+    shift = float(cfg.clutter_shift_px)
+    # A pixel passes where diff > thresh + clutter, and clutter >= 0: only pixels over the
+    # noise threshold alone can. Over open sky they are a few hundred, so the clutter term
+    # (two Sobel passes and a magnitude over the frame: two thirds of this expert's time)
+    # is computed at them and in the boxes' growth windows only; the same numbers.
+    _, over = cv2.threshold(diff, thresh, 255, cv2.THRESH_BINARY)  # diff is whole levels
+    floor: np.ndarray | Callable[[int, int, int, int], np.ndarray]
+    if cv2.countNonZero(over) > SPARSE_CLUTTER_FRACTION * diff.size:
+        floor = clutter_map(background, shift)
+        # diff > thresh + clutter in float32, as numpy would, by OpenCV's vector code
+        # (numpy's took 2 ms a 720p frame); the sum of two float32 values is exact.
+        limit = cv2.add(floor, np.float64(np.float32(thresh)))
+        above = cv2.compare(diff.astype(np.float32), limit, cv2.CMP_GT)
+    else:
+        above = np.zeros_like(over)
+        points = cv2.findNonZero(over)
+        if points is not None:
+            xs, ys = points.reshape(-1, 2).T
+            limit_at = clutter_at(background, xs, ys, shift) + np.float32(thresh)
+            passed = diff[ys, xs].astype(np.float32) > limit_at
+            above[ys[passed], xs[passed]] = 255
+        floor = functools.partial(clutter_window, background, shift)
     seeds = cv2.morphologyEx(above, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     boxes, score, _ = blobs_from_mask(
         seeds,
@@ -157,8 +173,72 @@ def _changed(
     boxes = grow_boxes(
         boxes,
         diff,
-        clutter,
+        floor,
         relative=cfg.extent_relative,
         floor_offset=thresh * cfg.k_sigma_extent / cfg.k_sigma,
     )
     return boxes, score
+
+
+#: Where more than this share of a frame's pixels exceed the noise threshold (swaying
+#: trees, a cut in the video), the clutter term is computed over the whole frame at once;
+#: below it, pixel by pixel where needed. Both give the same numbers; this is speed only.
+SPARSE_CLUTTER_FRACTION = 0.01
+
+
+def clutter_map(background: np.ndarray, shift_px: float) -> np.ndarray:
+    """(H, W) float32 grey levels: |∇B|·shift, the change a shift of ``shift_px`` pixels of
+    the background's texture could explain (3x3 Sobel / 8 per pixel, reflected border).
+
+    In float32 with every step correctly rounded (OpenCV's vector ``magnitude`` is not:
+    it is an ulp off at a fifth of the pixels), so :func:`clutter_at` and
+    :func:`clutter_window` give the same numbers from a few pixels; the integer Sobel
+    sums make it faster than the float one too."""
+    sx = cv2.Sobel(background, cv2.CV_16S, 1, 0, ksize=3)
+    sy = cv2.Sobel(background, cv2.CV_16S, 0, 1, ksize=3)
+    return _scaled_norm(sx, sy, shift_px)
+
+
+def _scaled_norm(sx: np.ndarray, sy: np.ndarray, shift_px: float) -> np.ndarray:
+    """sqrt(sx² + sy²)·shift/8 in float32 from whole Sobel sums (|s| <= 1020, so the sum of
+    squares is exact in float32; the /8 is exact too)."""
+    q = sx.astype(np.float32)
+    q *= q
+    t = sy.astype(np.float32)
+    t *= t
+    q += t
+    np.sqrt(q, out=q)
+    q *= np.float32(shift_px) / np.float32(8)
+    return q
+
+
+def clutter_window(
+    background: np.ndarray, shift_px: float, y0: int, y1: int, x0: int, x1: int
+) -> np.ndarray:
+    """``clutter_map(background, shift_px)[y0:y1, x0:x1]``, computed on that window and a
+    pixel around it only (at the frame's edge the window's edge is the frame's, so the
+    reflected border is the same)."""
+    h, w = background.shape
+    py0, py1, px0, px1 = max(y0 - 1, 0), min(y1 + 1, h), max(x0 - 1, 0), min(x1 + 1, w)
+    whole = clutter_map(background[py0:py1, px0:px1], shift_px)
+    return whole[y0 - py0 : y1 - py0, x0 - px0 : x1 - px0]
+
+
+def clutter_at(
+    background: np.ndarray, xs: np.ndarray, ys: np.ndarray, shift_px: float
+) -> np.ndarray:
+    """``clutter_map(background, shift_px)[ys, xs]``, computed at those pixels only: the
+    same float32 numbers (the same whole Sobel sums, then the same rounded steps)."""
+    h, w = background.shape
+    # OpenCV's default border reflects about the edge pixel: -1 -> 1, w -> w - 2.
+    xm = np.where(xs == 0, min(1, w - 1), xs - 1)
+    xp = np.where(xs == w - 1, max(w - 2, 0), xs + 1)
+    ym = np.where(ys == 0, min(1, h - 1), ys - 1)
+    yp = np.where(ys == h - 1, max(h - 2, 0), ys + 1)
+
+    def at(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+        return background[y, x].astype(np.int32)
+
+    left, right = at(ym, xm) + 2 * at(ys, xm) + at(yp, xm), at(ym, xp) + 2 * at(ys, xp) + at(yp, xp)
+    top, bottom = at(ym, xm) + 2 * at(ym, xs) + at(ym, xp), at(yp, xm) + 2 * at(yp, xs) + at(yp, xp)
+    return _scaled_norm(right - left, bottom - top, shift_px)

@@ -78,6 +78,11 @@ def _contrast(
     return resp if factor == 1 else cv2.resize(resp, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
+#: Up to this many blobs, the mask pixels around each are counted window by window; more
+#: (``rank_all`` on textured ground) take one integral image. The same counts either way.
+CLUTTER_WINDOWS_COUNTED = 64
+
+
 @dataclass
 class SkyContrastExpert:
     config: SkyContrastConfig = field(default_factory=SkyContrastConfig)
@@ -142,7 +147,6 @@ class SkyContrastExpert:
 
     def _clutter(self, mask: np.ndarray, boxes: np.ndarray, area: np.ndarray) -> np.ndarray:
         """Fraction of above-threshold pixels around each blob that are not the blob itself."""
-        integral = cv2.integral(mask.astype(np.uint8))
         h, w = mask.shape
         cx, cy = centers(boxes).T
         half = longest_side(boxes) * self.config.clutter_window / 2 + 4
@@ -150,7 +154,14 @@ class SkyContrastExpert:
         x1 = np.clip(cx + half, 0, w).astype(int)
         y0 = np.clip(cy - half, 0, h).astype(int)
         y1 = np.clip(cy + half, 0, h).astype(int)
-        count = integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0]
+        if len(boxes) > CLUTTER_WINDOWS_COUNTED:
+            integral = cv2.integral(mask.astype(np.uint8))
+            count = integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0]
+        else:  # a few windows: counted in place (an integral image costs 0.5 ms at 720p)
+            count = np.array(
+                [np.count_nonzero(mask[a:b, c:d]) for a, b, c, d in zip(y0, y1, x0, x1)],
+                dtype=np.int64,
+            )
         window = np.maximum((x1 - x0) * (y1 - y0), 1)
         others = np.clip(count - area, 0, None)
         return np.clip(4.0 * others / window, 0.0, 1.0).astype(np.float32)

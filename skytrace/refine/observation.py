@@ -168,7 +168,10 @@ class BoxShapeModel(_Pinhole):
         # The principal point cancels in a box's extent, so offsets suffice; a point
         # behind the camera is clamped to 1 mm depth rather than flipped.
         uv = image_offsets(pts_cam, self.k, min_depth_m=1e-3)
-        return np.ptp(uv, axis=-2)
+        # Extent over the points with them on the last axis: numpy reduces a middle axis
+        # of (..., N, 2) seven times slower (it was a third of the refinement's time).
+        by_axis = np.ascontiguousarray(np.swapaxes(uv, -1, -2))
+        return by_axis.max(axis=-1) - by_axis.min(axis=-1)
 
     def size(self, x: np.ndarray) -> np.ndarray:
         """Predicted (w, h) in pixels."""
@@ -196,15 +199,22 @@ class BoxShapeModel(_Pinhole):
         return np.concatenate([self._center(x), self.size(x)])
 
     def jacobian(self, x: np.ndarray) -> np.ndarray:
-        j = np.zeros((4, 6))
-        j[:2] = self._center_jac(x)
+        return self.linearize(x)[1]
+
+    def linearize(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``h(x)``, ``jacobian(x)`` and ``noise(x)`` from one :meth:`sizes` pass over x and
+        its 12 central differences (the filter needs all three at every update; three
+        passes were half the refinement's time)."""
+        x = np.asarray(x, dtype=np.float64)
         # The box of projected points has no closed-form derivative (the
         # extreme points switch); central differences are exact enough.
         steps = np.array([1e-4 * max(1.0, abs(x[i])) if i < 3 else 1e-3 for i in range(6)])
         dx = np.diag(steps)
-        wh = self.sizes(np.concatenate([x + dx, x - dx]))
-        j[2:] = ((wh[:6] - wh[6:]) / (2 * steps[:, None])).T
-        return j
+        wh = self.sizes(np.concatenate([x + dx, x - dx, x[None]]))
+        j = np.zeros((4, 6))
+        j[:2] = self._center_jac(x)
+        j[2:] = ((wh[:6] - wh[6:12]) / (2 * steps[:, None])).T
+        return np.concatenate([self._center(x), wh[12]]), j, self._noise_of(wh[12])
 
     @property
     def R(self) -> np.ndarray:  # noqa: N802
@@ -214,8 +224,11 @@ class BoxShapeModel(_Pinhole):
 
     def noise(self, x: np.ndarray) -> np.ndarray:
         """R at state x: the size rows grow with the predicted box (see RefineConfig)."""
+        return self._noise_of(self.size(x))
+
+    def _noise_of(self, wh: np.ndarray) -> np.ndarray:
         c = self.config
-        size_var = c.gamma_r_h**2 * (c.r_size_floor_px**2 + (c.r_size_rel * self.size(x)) ** 2)
+        size_var = c.gamma_r_h**2 * (c.r_size_floor_px**2 + (c.r_size_rel * wh) ** 2)
         return np.diag([c.r_center_box_px**2, c.r_center_box_px**2, *size_var])
 
     def measure(self, track: Track2D) -> np.ndarray:

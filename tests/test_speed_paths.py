@@ -323,7 +323,9 @@ def test_box_model_linearize_equals_its_prediction_jacobian_and_noise(rng):
     from skytrace.types import Intrinsics
 
     model = BoxShapeModel(
-        Intrinsics(1000.0, 1000.0, 640.0, 360.0, 1280, 720), drones.get("dji-mavic-3"), RefineConfig()
+        Intrinsics(1000.0, 1000.0, 640.0, 360.0, 1280, 720),
+        drones.get("dji-mavic-3"),
+        RefineConfig(),
     )
     for _ in range(20):
         x = np.concatenate([rng.normal(0, 5, 2), rng.uniform(5, 80, 1), rng.normal(0, 4, 3)])

@@ -137,3 +137,47 @@ def test_drones_lists_the_mmaud_types():
     assert proc.returncode == 0
     for slug in ("dji-mavic-2", "dji-mavic-3", "dji-phantom-4", "dji-avata", "dji-m300", "generic"):
         assert slug in proc.stdout
+
+
+@pytest.mark.parametrize(
+    ("codec", "pix_fmt", "size"),
+    [
+        ("libx264", "yuv420p", (96, 64)),  # limited range, the common case
+        ("libx264", "yuvj420p", (96, 64)),  # full range (phones, JPEG-style)
+        ("libx264", "yuv444p", (50, 34)),  # 4:4:4, a width the encoder pads
+        ("mpeg4", "yuv420p", (64, 48)),
+        ("png", "rgb24", (40, 30)),  # not planar YUV: the scaler converts it
+    ],
+)
+def test_grey_frames_are_what_the_scaler_gives_whatever_the_encoding(
+    tmp_path, codec, pix_fmt, size
+):
+    """Grey frames come from the luma plane through a table where the stream allows it;
+    they must be what PyAV's own conversion gives, pixel for pixel."""
+    import av
+
+    w, h = size
+    rng = np.random.default_rng(5)
+    path = tmp_path / f"clip_{pix_fmt}.{'mov' if codec == 'png' else 'mp4'}"
+    with av.open(str(path), "w") as out:
+        stream = out.add_stream(codec, rate=10)
+        stream.width, stream.height, stream.pix_fmt = w, h, pix_fmt
+        for _ in range(6):
+            rgb = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+            rgb[:, : w // 2] = np.linspace(0, 255, h, dtype=np.uint8)[:, None, None]  # every level
+            for packet in stream.encode(av.VideoFrame.from_ndarray(rgb, format="rgb24")):
+                out.mux(packet)
+        for packet in stream.encode():
+            out.mux(packet)
+    from skytrace.io.video import _LumaTable
+
+    with av.open(str(path)) as clip:
+        decoded = list(clip.decode(video=0))
+        expected = [f.to_ndarray(format="gray") for f in decoded]
+        # The table is used for planar YUV (else this test would pass on the scaler alone).
+        assert (_LumaTable()._build(decoded[0]) is not None) == pix_fmt.startswith("yuv")
+    ours = [f.image for f in iter_frames(path, "gray")]
+    assert len(ours) == len(expected) == 6
+    for a, b in zip(ours, expected, strict=True):
+        assert a.shape == (h, w) and a.flags["C_CONTIGUOUS"]
+        np.testing.assert_array_equal(a, b)

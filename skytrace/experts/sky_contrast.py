@@ -159,7 +159,10 @@ class SkyContrastExpert:
             count = integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0]
         else:  # a few windows: counted in place (an integral image costs 0.5 ms at 720p)
             count = np.array(
-                [np.count_nonzero(mask[a:b, c:d]) for a, b, c, d in zip(y0, y1, x0, x1)],
+                [
+                    np.count_nonzero(mask[a:b, c:d])
+                    for a, b, c, d in zip(y0, y1, x0, x1, strict=True)
+                ],
                 dtype=np.int64,
             )
         window = np.maximum((x1 - x0) * (y1 - y0), 1)

@@ -162,6 +162,7 @@ def iter_frames(
         rotation: int | None = None
         index = -1
         decoder = container.decode(stream)
+        grey = _LumaTable() if pixel_format == "gray" else None
         while True:
             try:
                 frame = next(decoder)
@@ -183,12 +184,74 @@ def iter_frames(
                 continue
             if end_s is not None and t_s >= end_s:
                 break
-            image = frame.to_ndarray(format=pixel_format)
+            image = grey.convert(frame) if grey is not None else frame.to_ndarray(pixel_format)
             yield Frame(index, float(t_s), apply_rotation(image, rotation or 0))
         if index < 0:
             raise VideoError(f"{path}: no decodable video frame")
     finally:
         container.close()
+
+
+#: 8-bit planar YUV: the first plane is luma, one byte a pixel.
+_PLANAR_YUV8 = frozenset(
+    {"yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p", "yuv440p", "yuvj440p"}
+)
+
+
+class _LumaTable:
+    """Grey frames from the luma plane through a 256-entry table: what FFmpeg's scaler
+    gives for ``to_ndarray("gray")`` (limited-range luma stretched to 0-255, full range
+    as it is), at a fifth of its cost (0.6 -> 0.1 ms a 720p frame).
+
+    The table is read off the scaler itself, from a frame of the stream's format, range
+    and size holding every luma value, and checked against the scaler on the stream's
+    first frame; any other format, or a mismatch, keeps the scaler for the stream.
+    """
+
+    def __init__(self) -> None:
+        self._key: tuple[object, ...] | None = None
+        self._table: np.ndarray | None = None
+
+    def convert(self, frame: Any) -> np.ndarray:
+        key = (frame.format.name, frame.color_range, frame.width, frame.height)
+        if key != self._key:
+            self._key, self._table = key, self._build(frame)
+        if self._table is None:  # rows padded to the scaler's alignment are made whole
+            return np.ascontiguousarray(frame.to_ndarray(format="gray"))
+        return self._apply(frame, self._table)
+
+    @staticmethod
+    def _apply(frame: Any, table: np.ndarray) -> np.ndarray:
+        import cv2
+
+        plane = frame.planes[0]
+        luma = np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)
+        return cv2.LUT(luma[:, : frame.width], table)
+
+    def _build(self, frame: Any) -> np.ndarray | None:
+        import av
+
+        name, w, h = frame.format.name, frame.width, frame.height
+        if name not in _PLANAR_YUV8 or w < 16 or h < 16:
+            return None
+        try:
+            ramp = av.VideoFrame(w, h, name)
+            ramp.color_range = frame.color_range
+            plane = ramp.planes[0]
+            luma = (np.arange(h * w) % 256).astype(np.uint8).reshape(h, w)  # w*h >= 256
+            rows = np.zeros((h, plane.line_size), np.uint8)
+            rows[:, :w] = luma
+            plane.update(rows.tobytes())
+            grey = ramp.to_ndarray(format="gray")
+            table = np.zeros(256, np.uint8)
+            table[luma.reshape(-1)] = grey.reshape(-1)
+            if not np.array_equal(table[luma], grey):  # not one grey value per luma value
+                return None
+            if not np.array_equal(self._apply(frame, table), frame.to_ndarray(format="gray")):
+                return None
+        except (ValueError, TypeError, av.error.FFmpegError):
+            return None
+        return table
 
 
 def keyframe_times(path: str | os.PathLike[str]) -> np.ndarray:

@@ -80,7 +80,9 @@ def fuse_frame(
         return none
     labels = cluster_labels(at_least(dets.xyxy_px, config.min_match_px), config.iou_threshold)
     candidates: list[tuple[np.ndarray, float, int, int]] = []
-    for c in range(labels.max() + 1):
+    # Clusters of fewer boxes than min_support cannot have that many experts: most of a
+    # frame's clusters are single boxes, and their checks were most of fusion's time.
+    for c in np.flatnonzero(np.bincount(labels) >= config.min_support):
         idx = np.flatnonzero(labels == c)
         experts = dets.expert[idx]
         unique = np.unique(experts)

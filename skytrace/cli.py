@@ -899,7 +899,10 @@ def bench(
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
-    """Score skytrace on a rendered suite with exact truth, shaped like the paper's Table I."""
+    """Score skytrace on a rendered suite with exact truth, shaped like the paper's Table I.
+
+    With --config, its [label] experts and [experts.*] options run, and its [label.classify]
+    crop classifier (e.g. [label.classify.options] folder = "DIR" for other weights)."""
     import json
     import time
 
@@ -932,6 +935,7 @@ def bench(
                 workers,
                 progress=(lambda d, n, name: bar(d, n, name)) if bar else None,
                 expert_options=options,
+                classify=_bench_classify(config),
             )
         result = b.table(runs, b.TABLE_I_METHODS)
         typer.echo(
@@ -1076,6 +1080,7 @@ def study(
             workers,
             progress=(lambda d, n, s: bar(d, n, s)) if bar else None,
             expert_options=options,
+            classify=_bench_classify(config),
         )
     for n in names:
         typer.echo(studies.run(n, runs, out / suite_name))
@@ -1089,6 +1094,15 @@ def _bench_experts(config: Path | None) -> tuple[tuple[str, ...], Any]:
 
     label = _file_config(config).label
     return (label.experts, label.expert_options) if label else (DEFAULT_EXPERTS, ())
+
+
+def _bench_classify(config: Path | None) -> Any:
+    """The crop classifier a bench suite runs (``[label.classify]`` of the config file, e.g.
+    ``[label.classify.options] folder = "my-weights"``), else the shipped one."""
+    from skytrace.labelling.classify import ClassifyConfig
+
+    label = _file_config(config).label
+    return label.classify if label else ClassifyConfig()
 
 
 def _writable_file(path: Path) -> None:

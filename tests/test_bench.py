@@ -14,6 +14,7 @@ from conftest import HALMSTAD
 
 from skytrace.eval import bench
 from skytrace.eval.metrics import trajectory_errors
+from skytrace.types import SkytraceError
 
 TABLE_I_COLUMNS = (
     "D_x_m",
@@ -245,3 +246,30 @@ def test_expert_options_reach_the_bench_and_its_cache_key(quick, tmp_path):
     mine, default = (np.load(d / f"{seq.name}.npz") for d in (tmp_path, work / "cache"))
     motion = list(mine["experts"]).index("motion")
     assert (mine["expert"] == motion).sum() == 0 < (default["expert"] == motion).sum()
+
+
+def test_the_configured_crop_classifier_reaches_the_bench_and_its_cache_key(tmp_path):
+    """--config's [label.classify] picks the bench's classifier: other weights change the
+    cache key (so a rebuilt model re-runs the suite), and a folder without weights fails
+    with the classifier's own one-line error, before any rendering."""
+    import shutil
+
+    from skytrace.labelling.classify import ClassifyConfig
+    from skytrace.models.patch import WEIGHTS, weights_dir
+
+    seq = bench.suite("quick", 0)[0]
+    experts = ("motion", "sky-contrast", "tracker")
+    mine = tmp_path / "weights"
+    shutil.copytree(weights_dir(), mine)
+    in_folder = ClassifyConfig(classifier_options=(("folder", str(mine)),))
+    shipped = bench._cache_key(seq, experts)
+    assert (
+        json.loads(bench._cache_key(seq, experts, (), in_folder))["classifier"]["weights"]
+        == (json.loads(shipped)["classifier"]["weights"])
+    )
+    (mine / WEIGHTS).write_bytes((mine / WEIGHTS).read_bytes() + b"\0")
+    assert bench._cache_key(seq, experts, (), in_folder) != shipped
+    empty = ClassifyConfig(classifier_options=(("folder", str(tmp_path / "none")),))
+    with pytest.raises(SkytraceError, match="no patch classifier in"):
+        bench.run_sequence(seq, tmp_path / "work", experts, (), empty)
+    assert not (tmp_path / "work" / f"{seq.name}.mp4").exists()

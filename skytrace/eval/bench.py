@@ -182,17 +182,18 @@ class SequenceRun:
 ExpertOptions = tuple[tuple[str, tuple[tuple[str, Any], ...]], ...]
 
 
-def _cache_key(seq: BenchSequence, experts: Sequence[str], options: ExpertOptions = ()) -> str:
-    from skytrace.models.patch import WEIGHTS, weights_dir
-
-    onnx = weights_dir() / WEIGHTS
-    classifier = hashlib.sha256(onnx.read_bytes()).hexdigest()[:16] if onnx.exists() else None
+def _cache_key(
+    seq: BenchSequence,
+    experts: Sequence[str],
+    options: ExpertOptions = (),
+    classify: ClassifyConfig | None = None,
+) -> str:
     return json.dumps(
         {
             "scene": asdict(seq.scene),
             "experts": list(experts),
             "expert_options": [[n, [list(kv) for kv in o]] for n, o in options],
-            "classifier": classifier,
+            "classifier": classifier_fingerprint(classify or ClassifyConfig()),
             "v": 10,  # bumped whenever the experts change what they find
         },
         default=str,
@@ -200,11 +201,38 @@ def _cache_key(seq: BenchSequence, experts: Sequence[str], options: ExpertOption
     )
 
 
+def bench_classifier_name(classify: ClassifyConfig) -> str:
+    """The crop classifier a bench run uses: the config's, or ``patch`` where it is off
+    (the accuracy and classifier-prior rows need one)."""
+    return classify.classifier or "patch"
+
+
+def classifier_fingerprint(classify: ClassifyConfig) -> dict[str, Any]:
+    """What identifies the bench's crop classifier in its cache key: name, options and, for
+    ``patch``, a hash of the weights it loads (rebuilt weights re-run the suite)."""
+    from skytrace.models.patch import WEIGHTS, weights_dir
+
+    name = bench_classifier_name(classify)
+    opts = dict(classify.classifier_options)
+    found: dict[str, Any] = {"name": name, "options": sorted((k, str(v)) for k, v in opts.items())}
+    if name == "patch":
+        onnx = (Path(opts["folder"]) if opts.get("folder") else weights_dir()) / WEIGHTS
+        found["weights"] = (
+            hashlib.sha256(onnx.read_bytes()).hexdigest()[:16] if onnx.exists() else None
+        )
+    return found
+
+
 def run_sequence(
-    seq: BenchSequence, work: Path, experts: Sequence[str], options: ExpertOptions = ()
+    seq: BenchSequence,
+    work: Path,
+    experts: Sequence[str],
+    options: ExpertOptions = (),
+    classify: ClassifyConfig | None = None,
 ) -> Path:
     """Render (if needed) and run the experts over ``seq`` (``options``: per expert, fields of
-    its config, as ``LabelConfig.expert_options``); write ``<work>/<name>.npz``."""
+    its config, as ``LabelConfig.expert_options``; ``classify``: the crop classifier, as
+    ``LabelConfig.classify``, default the shipped ``patch``); write ``<work>/<name>.npz``."""
     from skytrace.experts.base import build_experts
     from skytrace.io.video import iter_frames
     from skytrace.labelling.track2d import detect_and_fuse
@@ -213,14 +241,18 @@ def run_sequence(
     work.mkdir(parents=True, exist_ok=True)
     video = work / f"{seq.name}.mp4"
     cache = work / f"{seq.name}.npz"
-    key = _cache_key(seq, experts, options)
+    classify = classify or ClassifyConfig()
+    key = _cache_key(seq, experts, options, classify)
     stamp = work / f"{seq.name}.key.json"
     if cache.exists() and stamp.exists() and stamp.read_text() == key:
         return cache
+    classifier = make_classifier(
+        bench_classifier_name(classify), **dict(classify.classifier_options)
+    )
+    n_types = len(classifier.drone_types)  # loads it: a missing model fails before the render
     truth = render(video, seq.scene)
     save_mmaud(truth, work / f"{seq.name}.mmaud")
     raw: list[Detections] = []
-    classifier = make_classifier("patch")
     every_frame = CropSampler(classifier, sample_hz=1e6)  # a crop of every fused box
     t0 = time.perf_counter()
     fused, _ = detect_and_fuse(
@@ -234,7 +266,6 @@ def run_sequence(
     )
     detect_s = time.perf_counter() - t0
     preds = every_frame.predictions()
-    n_types = len(classifier.drone_types)
     names = sorted(set(experts))
     frame = np.repeat(np.arange(len(raw)), [len(d) for d in raw]).astype(np.int32)
     np.savez_compressed(
@@ -318,12 +349,15 @@ def run_suite(
     workers: int = 2,
     progress: Callable[[int, int, str], None] | None = None,
     expert_options: ExpertOptions = (),
+    classify: ClassifyConfig | None = None,
 ) -> list[SequenceRun]:
-    """Every sequence rendered and detected (in ``workers`` processes), then loaded from the cache."""
+    """Every sequence rendered and detected (in ``workers`` processes), then loaded from the
+    cache. ``classify`` chooses the crop classifier (see :func:`run_sequence`)."""
     if workers > 1 and len(seqs) > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:
             futures = [
-                pool.submit(run_sequence, s, work, tuple(experts), expert_options) for s in seqs
+                pool.submit(run_sequence, s, work, tuple(experts), expert_options, classify)
+                for s in seqs
             ]
             for i, (f, s) in enumerate(zip(futures, seqs, strict=True), 1):
                 f.result()
@@ -331,7 +365,7 @@ def run_suite(
                     progress(i, len(seqs), s.name)
     else:
         for i, s in enumerate(seqs, 1):
-            run_sequence(s, work, experts, expert_options)
+            run_sequence(s, work, experts, expert_options, classify)
             if progress:
                 progress(i, len(seqs), s.name)
     return [load_run(s, work) for s in seqs]

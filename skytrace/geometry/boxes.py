@@ -45,13 +45,16 @@ def iou_matrix(a_xyxy: np.ndarray, b_xyxy: np.ndarray) -> np.ndarray:
 
     Degenerate (zero-area) pairs give 0, not NaN.
     """
-    a = np.asarray(a_xyxy, dtype=np.float64)[:, None, :]
-    b = np.asarray(b_xyxy, dtype=np.float64)[None, :, :]
-    iw = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0, None)
-    ih = np.clip(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0, None)
-    inter = iw * ih
-    area_a = np.prod(np.clip(sizes(a), 0, None), axis=-1)
-    area_b = np.prod(np.clip(sizes(b), 0, None), axis=-1)
-    union = area_a + area_b - inter
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(union > 0, inter / union, 0.0)
+    a = np.asarray(a_xyxy, dtype=np.float64)
+    b = np.asarray(b_xyxy, dtype=np.float64)
+    # Few numpy calls, no np.clip or np.prod (their Python wrappers cost more than the
+    # arithmetic): fusion and the tracker call this on a handful of boxes every frame, with
+    # the interpreter lock held while experts' threads wait for it.
+    lo = np.maximum(a[:, None, :2], b[None, :, :2])
+    wh = np.minimum(a[:, None, 2:], b[None, :, 2:]) - lo
+    np.maximum(wh, 0.0, out=wh)
+    inter = wh[..., 0] * wh[..., 1]
+    sa = np.maximum(a[:, 2:] - a[:, :2], 0.0)
+    sb = np.maximum(b[:, 2:] - b[:, :2], 0.0)
+    union = (sa[:, 0] * sa[:, 1])[:, None] + (sb[:, 0] * sb[:, 1])[None, :] - inter
+    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)

@@ -21,6 +21,7 @@ ahead of fusion, instead of in lock-step (same detections, less waiting).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any, Protocol
 
@@ -224,13 +225,15 @@ def grow_boxes(
     """
     out = boxes.copy()
     h, w = strength.shape
-    for i, (x0, y0, x1, y1) in enumerate(boxes):
+    # Python floats, math.ceil and a bincount instead of np.unique: this loop runs on every
+    # box of every frame in each expert's thread, with the interpreter lock held.
+    for i, (x0, y0, x1, y1) in enumerate(boxes.tolist()):
         mx, my = (x1 - x0) * margin + 2, (y1 - y0) * margin + 2
         wx0, wy0 = int(max(x0 - mx, 0)), int(max(y0 - my, 0))
         wx1, wy1 = int(min(x1 + mx, w)), int(min(y1 + my, h))
         sub = strength[wy0:wy1, wx0:wx1]
-        iy0, iy1 = int(y0) - wy0, int(np.ceil(y1)) - wy0
-        ix0, ix1 = int(x0) - wx0, int(np.ceil(x1)) - wx0
+        iy0, iy1 = int(y0) - wy0, math.ceil(y1) - wy0
+        ix0, ix1 = int(x0) - wx0, math.ceil(x1) - wx0
         peak = float(sub[iy0:iy1, ix0:ix1].max()) if iy1 > iy0 and ix1 > ix0 else 0.0
         fl: float | np.ndarray
         if isinstance(floor, np.ndarray):
@@ -239,15 +242,14 @@ def grow_boxes(
             fl = floor_offset + floor(wy0, wy1, wx0, wx1)
         else:
             fl = floor_offset + floor
-        window = ((sub > fl) & (sub > relative * peak)).astype(np.uint8)
+        window = ((sub > fl) & (sub > relative * peak)).view(np.uint8)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(window, connectivity=8)
         if n <= 1:
             continue
-        inner = labels[iy0:iy1, ix0:ix1]
-        touching = np.unique(inner[inner > 0])
-        if len(touching) == 0:
+        touching = np.bincount(labels[iy0:iy1, ix0:ix1].ravel(), minlength=n)[1:] > 0
+        if not touching.any():
             continue
-        st = stats[touching]
+        st = stats[1:][touching]
         out[i] = [
             st[:, 0].min() + wx0,
             st[:, 1].min() + wy0,

@@ -218,3 +218,22 @@ def test_distractor_boxes_hold_the_birds_the_renderer_draws(tmp_path):
         for x0, y0, x1, y1 in boxes:  # and each box holds a bird
             assert dark[int(y0) : int(y1) + 1, int(x0) : int(x1) + 1].any()
     assert seen >= 10
+
+
+@pytest.mark.parametrize(
+    "slug", ["dji-mavic-3", "dji-phantom-4", "dji-m300", "dji-avata", "dji-f450", "hubsan-h107d"]
+)
+def test_the_rendered_drone_has_the_outline_the_box_model_predicts(slug):
+    """From any view, the mesh the renderer draws spans exactly what the box model's
+    silhouette points span (the model predicts boxes from them), and its height is the
+    catalog's: nothing of the mesh stands above the rotor discs or below the feet."""
+    from skytrace.eval.synth import drone_mesh
+    from skytrace.labelling import drones
+
+    mesh = np.concatenate([p for p, _, _ in drone_mesh(slug)])
+    outline = drones.silhouette_points(slug)
+    assert np.ptp(mesh[:, 2]) == pytest.approx(drones.get(slug).height_m, rel=1e-9)
+    for rot in Rotation.random(50, random_state=7).as_matrix():
+        seen, predicted = mesh @ rot.T, outline @ rot.T
+        np.testing.assert_allclose(seen.min(axis=0), predicted.min(axis=0), atol=1e-9)
+        np.testing.assert_allclose(seen.max(axis=0), predicted.max(axis=0), atol=1e-9)

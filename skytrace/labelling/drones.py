@@ -289,8 +289,12 @@ def get(slug: DroneSpec) -> DroneType:
     )
 
 
+#: Points on each rotor disc's rim, in the silhouette and in the renderer's mesh alike.
+ROTOR_RIM_POINTS = 16
+
+
 @cache
-def silhouette_points(slug: DroneSpec, n_rim: int = 16) -> np.ndarray:
+def silhouette_points(slug: DroneSpec, n_rim: int = ROTOR_RIM_POINTS) -> np.ndarray:
     """(N, 3) points in the body frame whose projection bounds the drone's image.
 
     Rotor-disc rims (spinning propellers read as discs), the body box and,

@@ -70,9 +70,9 @@ class LabelConfig:
     classify: ClassifyConfig = field(default_factory=ClassifyConfig)
     # Threads running the experts side by side (None: one per expert, at most OpenCV's
     # thread count: the cores, or 1 in a worker of a parallel run). Results do not depend
-    # on it. On 2 cores at 720p, 2 threads ran 118 frames/s against 94 with 1 and 101 with
-    # 3 (once freed frame buffers were kept, skytrace.run.heap; before, threads fought over
-    # the kernel's page faults and 1 was fastest).
+    # on it. On 2 cores at 720p, 2 threads ran 74-85 frames/s against 62 with 1 (the 60 s
+    # label_throughput clip; freed frame buffers are kept, skytrace.run.heap, or threads
+    # fight over the kernel's page faults and 1 is fastest).
     expert_threads: int | None = None
     prefetch_frames: int = 4  # decoded ahead by a background thread (0: decode in turn)
     # Where a box is first fused after frames without one, the tracker follows it back

@@ -32,6 +32,10 @@ def drone_mesh(slug: str) -> list[tuple[np.ndarray, float, float]]:
         polys.append((q, albedo, 1.0))
     arm_t = max(0.012, 0.06 * d.diagonal_m)
     motor = max(0.015, 0.12 * d.prop_m)
+    # The propellers spin on the motors' tops, level with the body's top: nothing stands
+    # above the discs, so the drone is the catalog's height and its outline is that of
+    # drones.silhouette_points, which the box model predicts (motors centred on the rotor
+    # plane stood 6 % of a propeller above it: boxes 10-16 % taller than predicted).
     rotor_z = -body_h / 2
     for mx, my in d.motor_xy_m:
         n = math.hypot(mx, my)
@@ -41,14 +45,15 @@ def drone_mesh(slug: str) -> list[tuple[np.ndarray, float, float]]:
         rot = drones.yaw_rotation(ang)
         for q in _box_parts(np.zeros(3), np.array([n, arm_t, arm_t])):
             polys.append(((rot @ q.T).T + mid, albedo * 0.8, 1.0))
-        for q in _box_parts(np.array([mx, my, rotor_z]), np.array([motor, motor, motor])):
+        motor_centre = np.array([mx, my, rotor_z + motor / 2])
+        for q in _box_parts(motor_centre, np.array([motor, motor, motor])):
             polys.append((q, 0.15, 1.0))
-        theta = np.linspace(0, 2 * np.pi, 20, endpoint=False)
+        theta = np.linspace(0, 2 * np.pi, drones.ROTOR_RIM_POINTS, endpoint=False)
         disc = np.column_stack(
             [
                 mx + d.prop_m / 2 * np.cos(theta),
                 my + d.prop_m / 2 * np.sin(theta),
-                np.full(20, rotor_z - 0.005),
+                np.full(len(theta), rotor_z),
             ]
         )
         polys.append((disc, 0.3, 0.45))

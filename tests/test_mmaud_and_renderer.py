@@ -237,3 +237,17 @@ def test_the_rendered_drone_has_the_outline_the_box_model_predicts(slug):
         seen, predicted = mesh @ rot.T, outline @ rot.T
         np.testing.assert_allclose(seen.min(axis=0), predicted.min(axis=0), atol=1e-9)
         np.testing.assert_allclose(seen.max(axis=0), predicted.max(axis=0), atol=1e-9)
+
+
+def test_a_rendered_drone_pitches_its_nose_down_with_speed():
+    """Flying forward tilts the nose down (world z is up) by 2° per m/s up to 25°; hovering
+    is level. (The first renderer pitched the nose up.)"""
+    from skytrace.eval.synth.scene import attitude
+
+    nose = np.array([1.0, 0.0, 0.0])  # FRD body forward
+    for speed, tilt in ((0.0, 0.0), (5.0, 10.0), (20.0, 25.0)):
+        for yaw in (0.0, 1.0, -2.5):
+            heading = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+            world = attitude(yaw, speed * heading) @ nose
+            assert np.degrees(np.arcsin(-world[2])) == pytest.approx(tilt, abs=1e-9)
+            assert world[:2] @ heading[:2] > 0  # still pointing where it flies

@@ -171,6 +171,11 @@ def attitude(yaw: float, velocity_world: np.ndarray, tilt_per_mps_deg: float = 2
             [0.0, 0.0, -1.0],
         ]
     )
-    c, s = math.cos(tilt), math.sin(tilt)
-    pitch_down = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # nose down about body y
-    return frd_to_enu @ pitch_down
+    return frd_to_enu @ pitch_down(tilt)
+
+
+def pitch_down(tilt_rad: float) -> np.ndarray:
+    """Rotation of FRD body points that pitches the nose down by ``tilt_rad`` about the
+    body's right axis: forward (1, 0, 0) goes to (cos, 0, sin), towards down (+z)."""
+    c, s = math.cos(tilt_rad), math.sin(tilt_rad)
+    return np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])

@@ -66,6 +66,12 @@ class RefineConfig:
     init_velocity_sigma_mps: float = 3.0
     camera_pitch_deg: float = 0.0  # camera tilt above the horizon, for the box model
     hover_speed_mps: float = 1.0  # below this, the box model averages over headings
+    # The box model's drone pitches nose down into its heading by this much per m/s of
+    # horizontal speed, up to max_tilt_deg (0: level). A tilted rotor plane spans more of
+    # the image's height; a level model reads that as a closer drone. 2°/(m/s) is the
+    # renderer's law; small DJI drones reach 25-35° at full speed.
+    tilt_per_mps_deg: float = 2.0
+    max_tilt_deg: float = 25.0
     # A 3D state is reported only within this many seconds of a measurement (ARCHITECTURE:
     # skytrace never reports a position that no measurement supports).
     report_horizon_s: float = 0.5
@@ -99,6 +105,8 @@ _SCALES = (
     "init_depth_rel_sigma",
     "init_velocity_sigma_mps",
     "hover_speed_mps",
+    "tilt_per_mps_deg",
+    "max_tilt_deg",
     "report_horizon_s",
     "restart_after_s",
 )

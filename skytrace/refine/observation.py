@@ -133,7 +133,8 @@ class BoxShapeModel(_Pinhole):
     """z = [u, v, w, h] with w and h predicted from the drone's 3D shape.
 
     The catalog type's silhouette points are placed at the state's position,
-    turned to the heading implied by the horizontal velocity and projected
+    turned to the heading implied by the horizontal velocity, pitched nose down
+    by ``tilt_per_mps_deg`` per m/s of that speed (up to ``max_tilt_deg``), and projected
     through the full perspective model; the box of the projected points is
     the prediction. The world vertical in the camera frame comes from
     ``camera_pitch_deg`` (0: level camera). When the drone is slower than
@@ -189,7 +190,14 @@ class BoxShapeModel(_Pinhole):
         c, s = np.cos(yaw), np.sin(yaw)
         zero, one = np.zeros_like(yaw), np.ones_like(yaw)
         rot = np.stack([c, -s, zero, s, c, zero, zero, zero, one], axis=-1).reshape(-1, 3, 3)
-        pts = np.einsum("ij,mjk,nk->mni", self.level_to_cam, rot, self.points_body)
+        # A multirotor flies pitched into its heading, nose down, more the faster it goes.
+        cfg = self.config
+        tilt = np.radians(np.minimum(cfg.tilt_per_mps_deg * np.sqrt(speed2), cfg.max_tilt_deg))
+        ct, st = np.cos(tilt), np.sin(tilt)
+        nose_down = np.stack([ct, zero, -st, zero, one, zero, st, zero, ct], axis=-1).reshape(
+            -1, 3, 3
+        )
+        pts = np.einsum("ij,mjk,mkl,nl->mni", self.level_to_cam, rot, nose_down, self.points_body)
         heading_wh = self._box_size(pts + pos[:, 0])
         blended = weight[:, None] * heading_wh + (1.0 - weight[:, None]) * mean_wh
         # Below a thousandth the heading is noise: the heading-averaged box alone.

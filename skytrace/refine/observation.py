@@ -197,7 +197,7 @@ class BoxShapeModel(_Pinhole):
         nose_down = np.stack([ct, zero, -st, zero, one, zero, st, zero, ct], axis=-1).reshape(
             -1, 3, 3
         )
-        pts = np.einsum("ij,mjk,mkl,nl->mni", self.level_to_cam, rot, nose_down, self.points_body)
+        pts = np.einsum("ij,mjk,nk->mni", self.level_to_cam, rot @ nose_down, self.points_body)
         heading_wh = self._box_size(pts + pos[:, 0])
         blended = weight[:, None] * heading_wh + (1.0 - weight[:, None]) * mean_wh
         # Below a thousandth the heading is noise: the heading-averaged box alone.

@@ -181,7 +181,9 @@ def test_one_stray_box_does_not_start_the_filter(rng):
         xyxy[:, 2:] - xyxy[:, :2],
     )
     for runs, started in ((3, False), (1, True)):
-        est = refine(stray, K, "generic", 30.0, RefineConfig(init_min_run=runs))
+        # The simulated boxes keep one shape whatever the speed: a level model's drone.
+        cfg = RefineConfig(init_min_run=runs, tilt_per_mps_deg=0.0)
+        est = refine(stray, K, "generic", 30.0, cfg)
         assert bool(est.measured[0]) is started
         # Either way the track from frame 12 on is found and near the truth.
         err = np.abs(est.state[60:, 2] - pos[60:, 2])

@@ -181,3 +181,8 @@ def test_grey_frames_are_what_the_scaler_gives_whatever_the_encoding(
     for a, b in zip(ours, expected, strict=True):
         assert a.shape == (h, w) and a.flags["C_CONTIGUOUS"]
         np.testing.assert_array_equal(a, b)
+    with av.open(str(path)) as clip:  # colour frames still come from the scaler
+        rgb = [f.to_ndarray(format="rgb24") for f in clip.decode(video=0)]
+    for a, b in zip((f.image for f in iter_frames(path, "rgb24")), rgb, strict=True):
+        assert a.shape == (h, w, 3)
+        np.testing.assert_array_equal(a, b)

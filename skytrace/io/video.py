@@ -184,7 +184,9 @@ def iter_frames(
                 continue
             if end_s is not None and t_s >= end_s:
                 break
-            image = grey.convert(frame) if grey is not None else frame.to_ndarray(pixel_format)
+            image = (
+                grey.convert(frame) if grey is not None else frame.to_ndarray(format=pixel_format)
+            )
             yield Frame(index, float(t_s), apply_rotation(image, rotation or 0))
         if index < 0:
             raise VideoError(f"{path}: no decodable video frame")

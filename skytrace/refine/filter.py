@@ -68,11 +68,7 @@ class Innovation:
 def innovation(g: Gaussian, z: np.ndarray, model: MeasurementModel) -> Innovation:
     """The innovation of ``z``; gate on its ``d2``, then :func:`update` with it (the model
     is evaluated once for both)."""
-    linearize = getattr(model, "linearize", None)  # all three at once, where cheaper
-    if linearize is not None:
-        zhat, hm, r = linearize(g.mean)
-    else:
-        zhat, hm, r = model.h(g.mean), model.jacobian(g.mean), model.noise(g.mean)
+    zhat, hm, r = model.linearize(g.mean)
     nu = z - zhat
     s_inv = np.linalg.inv(hm @ g.cov @ hm.T + r)
     return Innovation(g, hm, r, nu, s_inv, float(nu @ s_inv @ nu))

@@ -45,6 +45,10 @@ class MeasurementModel(Protocol):
 
     def noise(self, x: np.ndarray) -> np.ndarray: ...
 
+    def linearize(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``h(x)``, ``jacobian(x)`` and ``noise(x)`` at once (what an EKF update needs)."""
+        ...
+
     def measure(self, track: Track2D) -> np.ndarray: ...
 
 
@@ -59,6 +63,11 @@ class _Pinhole:
 
     def _center(self, x: np.ndarray) -> np.ndarray:
         return project(x[:3], self.k)
+
+    def linearize(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``h(x)``, ``jacobian(x)`` and ``noise(x)``; a model that can share work between
+        them overrides this."""
+        return self.h(x), self.jacobian(x), self.noise(x)  # type: ignore[attr-defined]
 
     def _center_jac(self, x: np.ndarray) -> np.ndarray:
         j = np.zeros((2, 6))

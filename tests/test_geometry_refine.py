@@ -209,7 +209,6 @@ def test_box_model_predicts_the_box_of_every_silhouette_point(rng):
     be the one of all the silhouette's points projected state by state, turned to the
     heading of the velocity, pitched nose down with speed as the renderer pitches its
     drones, and blended with the heading average as the docstring says."""
-    from skytrace.eval.synth.scene import pitch_down
     from skytrace.geometry.camera import image_offsets
     from skytrace.labelling import drones
 
@@ -239,7 +238,7 @@ def test_box_model_predicts_the_box_of_every_silhouette_point(rng):
         weight = speed2 / (speed2 + cfg.hover_speed_mps**2)
         rot = drones.yaw_rotation(np.arctan2(level[1], level[0]))
         tilt = min(cfg.tilt_per_mps_deg * np.sqrt(speed2), cfg.max_tilt_deg)
-        rot = rot @ pitch_down(np.radians(tilt))  # the renderer's own attitude law
+        rot = rot @ drones.pitch_down(np.radians(tilt))  # the renderer's attitude law
         heading_wh = box((model.level_to_cam @ rot @ points.T).T + x[:3])
         expected = weight * heading_wh + (1 - weight) * mean_wh if weight >= 1e-3 else mean_wh
         np.testing.assert_allclose(wh, expected, rtol=1e-9, atol=1e-9)

@@ -341,6 +341,13 @@ def yaw_rotation(yaw_rad: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def pitch_down(tilt_rad: float) -> np.ndarray:
+    """Rotation of FRD body points that pitches the nose down by ``tilt_rad`` about the
+    body's right axis: forward (1, 0, 0) goes to (cos, 0, sin), towards down (+z)."""
+    c, s = math.cos(tilt_rad), math.sin(tilt_rad)
+    return np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
+
+
 def apparent_size_m(
     slug: DroneSpec, elevation_deg: float = NOMINAL_ELEVATION_DEG
 ) -> tuple[float, float]:

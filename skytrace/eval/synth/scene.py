@@ -11,6 +11,7 @@ import numpy as np
 
 from skytrace.geometry.camera import pixel_rays
 from skytrace.io.frame_size import check_frame_size
+from skytrace.labelling import drones
 from skytrace.types import Intrinsics, SkytraceError
 
 
@@ -171,11 +172,4 @@ def attitude(yaw: float, velocity_world: np.ndarray, tilt_per_mps_deg: float = 2
             [0.0, 0.0, -1.0],
         ]
     )
-    return frd_to_enu @ pitch_down(tilt)
-
-
-def pitch_down(tilt_rad: float) -> np.ndarray:
-    """Rotation of FRD body points that pitches the nose down by ``tilt_rad`` about the
-    body's right axis: forward (1, 0, 0) goes to (cos, 0, sin), towards down (+z)."""
-    c, s = math.cos(tilt_rad), math.sin(tilt_rad)
-    return np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
+    return frd_to_enu @ drones.pitch_down(tilt)

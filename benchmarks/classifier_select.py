@@ -5,8 +5,9 @@
 Choosing between trained models must not look at the held-out evaluation clips
 (``../shared/data/halmstad``). This labels the clips that ``skytrace train classifier``
 held out for validation (the same split: clips, seed and renders as in the training
-config each model folder records) with the full labeller, and prints the clip-level
-category accuracy, negative clips still given a drone track, and type accuracy.
+config each model folder records) with the full labeller (with the ``[label]`` settings
+of ``--config``, if given), and prints the clip-level category accuracy, negative clips
+still given a drone track, and type accuracy.
 
 The training clips are all visible-light video at 640x512. With ``--shifted DIR`` the
 same validation clips are also scored as thermal-like footage: half the resolution,
@@ -20,16 +21,18 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from skytrace.config import load as load_config
 from skytrace.eval.halmstad import classification_summary, read_clips, score_clip
 from skytrace.experts.base import shrink
 from skytrace.io.files import VideoWriter
 from skytrace.io.video import iter_frames, probe
-from skytrace.labelling.classify import CATEGORIES, ClassifyConfig
+from skytrace.labelling.classify import CATEGORIES
 from skytrace.models.train_patch import CropSet, TrainConfig, split_by_clip
 from skytrace.run.label import LabelConfig
 
@@ -85,8 +88,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--data", type=Path, required=True)
     ap.add_argument("--shifted", type=Path, help="also score thermal-like copies, kept here")
+    ap.add_argument(
+        "--config", type=Path, help="a skytrace TOML file whose [label] settings to label with"
+    )
     ap.add_argument("models", type=Path, nargs="+")
     args = ap.parse_args()
+    base = (load_config(args.config).label if args.config else None) or LabelConfig()
     for folder in args.models:
         meta = json.loads((folder / "patch_classifier.json").read_text())
         known = TrainConfig.__dataclass_fields__
@@ -94,7 +101,10 @@ def main() -> None:
             **{k: v for k, v in meta["config"].items() if k in known and k != "render_types"}
         )
         rows = validation_clips(args.data, cfg)
-        label = LabelConfig(classify=ClassifyConfig(classifier_options=(("folder", str(folder)),)))
+        label = replace(
+            base,
+            classify=replace(base.classify, classifier_options=(("folder", str(folder)),)),
+        )
         report(f"{folder}", args.data, rows, label)
         if args.shifted:
             write_shifted(args.data, rows, args.shifted)
@@ -105,6 +115,12 @@ def report(name: str, root: Path, rows: list[dict[str, str]], label: LabelConfig
     scores = [score_clip(root, r, label) for r in rows]
     s = classification_summary(scores, rows)
     recall = np.mean([x.center_in_box for x in scores if x.cls == "DRONE"])
+    wrong = [
+        f"{x.clip} {x.cls.lower()} -> {x.category}{' (dropped)' if x.dropped else ''}"
+        for x in scores
+        if x.category != x.cls.lower()
+    ]
+    print(f"{name}: wrong: {'; '.join(wrong) or 'none'}")
     print(
         f"{name}: {len(rows)} validation clips; category accuracy "
         f"{s['category_accuracy']:.3f}; negatives with a drone track "

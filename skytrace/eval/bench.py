@@ -214,7 +214,11 @@ def classifier_fingerprint(classify: ClassifyConfig) -> dict[str, Any]:
 
     name = bench_classifier_name(classify)
     opts = dict(classify.classifier_options)
-    found: dict[str, Any] = {"name": name, "options": sorted((k, str(v)) for k, v in opts.items())}
+    found: dict[str, Any] = {
+        "name": name,
+        "options": sorted((k, str(v)) for k, v in opts.items()),
+        "other_flying_weight": classify.other_flying_weight,  # changes the ranked clusters
+    }
     if name == "patch":
         onnx = (Path(opts["folder"]) if opts.get("folder") else weights_dir()) / WEIGHTS
         found["weights"] = (
@@ -261,7 +265,7 @@ def run_sequence(
         FusionConfig(),
         record=raw,
         on_fused=every_frame,
-        prefer=drone_preference(classifier, every_frame.history),
+        prefer=drone_preference(classifier, every_frame.history, classify.other_flying_weight),
         backfill_frames=LabelConfig().backfill_frames,
     )
     detect_s = time.perf_counter() - t0

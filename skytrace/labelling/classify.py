@@ -42,9 +42,22 @@ class ClassifyConfig:
     # vote failed, but what the crops say most is still "not a drone")
     drop_uncertain: bool = True
     rank_clusters: bool = True  # fusion weighs competing clusters by their crops' p(drone)
+    # ... plus this share of p(bird, airplane or helicopter): among clusters that are no
+    # drone, the flying object beats the clutter (a pole, a cloud's edge), so the track of a
+    # clip without a drone follows what flies and its crops say what that is (0: p(drone)).
+    other_flying_weight: float = 0.25
+    # Clutter crops are the fused box on the background, no evidence of what the tracked
+    # object is: the category is voted over the other crops while clutter is at most half.
+    vote_over_objects: bool = True
 
     def __post_init__(self) -> None:
-        check_fields(self, sample_hz=POSITIVE, window=AT_LEAST_ONE, agreement=SHARE)
+        check_fields(
+            self,
+            sample_hz=POSITIVE,
+            window=AT_LEAST_ONE,
+            agreement=SHARE,
+            other_flying_weight=SHARE,
+        )
 
 
 @dataclass(frozen=True)
@@ -203,13 +216,21 @@ class ClipVerdict:
 def verdict(
     predictions: Sequence[CropPrediction], drone_types: Sequence[str], cfg: ClassifyConfig
 ) -> ClipVerdict:
-    """Vote the category over all crops, then the drone type over the crops voted drone."""
+    """Vote the category over the crops, then the drone type over the crops voted drone.
+
+    With ``cfg.vote_over_objects``, crops voted clutter are left out of the category vote
+    while they are at most half of all crops (so a track mostly on clutter is still voted
+    clutter); ``counts`` always tallies every crop.
+    """
+    voters = list(predictions)
+    if cfg.vote_over_objects:
+        objects = [p for p in voters if p.category != "clutter"]
+        if 2 * len(objects) >= len(voters):
+            voters = objects
     category = temporal_vote(
-        [p.category for p in predictions],
-        [p.confidence for p in predictions],
-        cfg.window,
-        cfg.agreement,
+        [p.category for p in voters], [p.confidence for p in voters], cfg.window, cfg.agreement
     )
+    category = replace(category, counts=dict(Counter(p.category for p in predictions)))
     drone = [p for p in predictions if p.category == "drone" and len(p.type_p)]
     kind = Vote("generic", 0.0, {})
     if category.label == "drone" and drone:
@@ -323,21 +344,23 @@ def clip_label(
 
 
 def drone_preference(
-    classifier: CropClassifier, history: FrameHistory | None = None
+    classifier: CropClassifier, history: FrameHistory | None = None, other_flying: float = 0.0
 ) -> Callable[[Frame, np.ndarray], np.ndarray]:
-    """``prefer`` for fusion: p(drone) of each candidate box's crop in ``frame``.
+    """``prefer`` for fusion: p(drone) + ``other_flying`` x p(bird, airplane or helicopter)
+    of each candidate box's crop in ``frame``, in [0, 1].
 
     ``history``: the stream's frames, for a classifier that looks back: pass the
     :class:`CropSampler`'s, which sees every frame. Without it, one that sees only the
     frames ``prefer`` is called on (fusion calls it on frames with competing clusters).
     """
     drone = CATEGORIES.index("drone")
+    others = [CATEGORIES.index(c) for c in ("bird", "airplane", "helicopter")]
     frames = history if history is not None else FrameHistory(frame_lags(classifier))
 
     def prefer(frame: Frame, boxes: np.ndarray) -> np.ndarray:
         frames.push(frame)
         cat_p, _ = classifier.predict(np.stack([frames.crop(classifier, b) for b in boxes]))
-        return cat_p[:, drone]
+        return cat_p[:, drone] + other_flying * cat_p[:, others].sum(axis=1)
 
     return prefer
 

@@ -242,7 +242,7 @@ def _label(
         info.frame_count,
         record=raw,
         on_fused=sampler,
-        prefer=drone_preference(sampler.classifier, sampler.history)
+        prefer=drone_preference(sampler.classifier, sampler.history, cc.other_flying_weight)
         if sampler and cc.rank_clusters
         else None,
         threads=config.expert_threads,

@@ -66,6 +66,60 @@ def test_verdict_votes_the_type_over_drone_crops_only():
     assert verdict([_pred("bird", 1)] * 6, types, ClassifyConfig()).drone_type.label == "generic"
 
 
+def test_clutter_crops_do_not_break_the_vote_on_the_object_until_they_are_most():
+    """Crops voted clutter are the fused box on the background: the category is voted over
+    the other crops while clutter is at most half of them; every crop is still counted."""
+    types = ("dji-f450",)
+    seq = ["airplane"] * 3 + ["clutter"] * 2 + ["airplane"] * 3 + ["clutter"]
+    preds = [_pred(c, 0, 1) for c in seq]
+    v = verdict(preds, types, ClassifyConfig())
+    assert v.category.label == "airplane"
+    assert v.category.counts == {"airplane": 6, "clutter": 3}
+    # The paper's vote over all crops: no five consecutive agree.
+    assert verdict(preds, types, ClassifyConfig(vote_over_objects=False)).category.label == (
+        UNCERTAIN
+    )
+    # Mostly clutter: voted over every crop, so a track on the background stays clutter.
+    mostly = [_pred(c, 0, 1) for c in ["clutter"] * 6 + ["bird"] * 5]
+    assert verdict(mostly, types, ClassifyConfig()).category.label == "clutter"
+    # Exactly half clutter: the objects vote.
+    half = [_pred(c, 0, 1) for c in ["clutter", "bird"] * 5]
+    assert verdict(half, types, ClassifyConfig()).category.label == "bird"
+
+
+def test_drone_preference_ranks_a_flying_object_above_clutter_and_a_drone_above_both():
+    from skytrace.labelling.classify import drone_preference
+    from skytrace.types import Frame
+
+    rows = {
+        "drone": [0.7, 0.2, 0.0, 0.0, 0.1],
+        "bird": [0.05, 0.9, 0.0, 0.0, 0.05],
+        "helicopter": [0.05, 0.0, 0.0, 0.6, 0.35],
+        "clutter": [0.1, 0.0, 0.0, 0.0, 0.9],
+    }
+
+    class Fixed:
+        name = "fixed"
+        drone_types = ()
+
+        def crop(self, gray, xyxy_px):
+            return np.full((1, 1), int(xyxy_px[0]), np.uint8)
+
+        def predict(self, crops):
+            p = np.array([list(rows.values())[int(c[0, 0])] for c in crops])
+            return p, np.zeros((len(crops), 0))
+
+    boxes = np.array([[k, 0.0, k + 1.0, 1.0] for k in range(4)])
+    frame = Frame(0, 0.0, np.zeros((4, 4), np.uint8))
+    plain = drone_preference(Fixed())(frame, boxes)
+    np.testing.assert_allclose(plain, [0.7, 0.05, 0.05, 0.1])  # p(drone) alone
+    w = ClassifyConfig().other_flying_weight
+    ranked = drone_preference(Fixed(), other_flying=w)(frame, boxes)
+    np.testing.assert_allclose(ranked, [0.7 + 0.2 * w, 0.05 + 0.9 * w, 0.05 + 0.6 * w, 0.1])
+    assert ranked.argmax() == 0 and ranked[2] > ranked[3] and ranked[1] > ranked[3]
+    assert np.all((ranked >= 0) & (ranked <= 1))
+
+
 # -- the patch geometry --------------------------------------------------------------------
 
 
@@ -225,6 +279,34 @@ def test_mined_expert_boxes_take_the_label_of_the_object_they_cover():
     np.testing.assert_array_equal(taught[-1][0], far.xyxy_px)
     near = FusedBox(0, 0.0, np.array([102.0, 101.0, 121.0, 119.0]), 0.8, 2)
     assert [label for _, label in _expert_boxes(raw, near, objects)] == ["bird", "bird"]
+
+
+def test_a_mined_box_on_a_part_of_an_object_takes_its_label():
+    """The experts often box a bird's body or a drone's rotor only (IoU with the hand-drawn
+    box ~0.05); such crops are what the labeller classifies, so they must be taught too."""
+    from skytrace.models.train_patch import _expert_boxes
+    from skytrace.types import Detections, FusedBox
+
+    objects = [
+        ("bird", np.array([100.0, 100.0, 130.0, 130.0])),
+        ("airplane", np.array([400.0, 100.0, 440.0, 130.0])),
+    ]
+    raw = Detections(
+        np.array(
+            [
+                [110.0, 112.0, 116.0, 117.0],  # the bird's body: IoU 0.03, centre inside
+                [80.0, 80.0, 160.0, 160.0],  # centre inside, but larger than the bird (IoU 0.14)
+                [380.0, 60.0, 460.0, 170.0],  # a loose box around the airplane (IoU 0.14)
+            ],
+            np.float32,
+        ),
+        np.ones(3, np.float32),
+        np.array(["motion"] * 3),
+    )
+    none = FusedBox(0, 0.0, np.full(4, np.nan), 0.0, 0)
+    taught = _expert_boxes(raw, none, objects)
+    assert [label for _, label in taught] == ["bird"]
+    np.testing.assert_array_equal(taught[0][0], raw.xyxy_px[0])
 
 
 def test_lower_resolution_augmentation_blurs_chosen_patches_only():

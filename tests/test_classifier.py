@@ -281,34 +281,6 @@ def test_mined_expert_boxes_take_the_label_of_the_object_they_cover():
     assert [label for _, label in _expert_boxes(raw, near, objects)] == ["bird", "bird"]
 
 
-def test_a_mined_box_on_a_part_of_an_object_takes_its_label():
-    """The experts often box a bird's body or a drone's rotor only (IoU with the hand-drawn
-    box ~0.05); such crops are what the labeller classifies, so they must be taught too."""
-    from skytrace.models.train_patch import _expert_boxes
-    from skytrace.types import Detections, FusedBox
-
-    objects = [
-        ("bird", np.array([100.0, 100.0, 130.0, 130.0])),
-        ("airplane", np.array([400.0, 100.0, 440.0, 130.0])),
-    ]
-    raw = Detections(
-        np.array(
-            [
-                [110.0, 112.0, 116.0, 117.0],  # the bird's body: IoU 0.03, centre inside
-                [80.0, 80.0, 160.0, 160.0],  # centre inside, but larger than the bird (IoU 0.14)
-                [380.0, 60.0, 460.0, 170.0],  # a loose box around the airplane (IoU 0.14)
-            ],
-            np.float32,
-        ),
-        np.ones(3, np.float32),
-        np.array(["motion"] * 3),
-    )
-    none = FusedBox(0, 0.0, np.full(4, np.nan), 0.0, 0)
-    taught = _expert_boxes(raw, none, objects)
-    assert [label for _, label in taught] == ["bird"]
-    np.testing.assert_array_equal(taught[0][0], raw.xyxy_px[0])
-
-
 def test_lower_resolution_augmentation_blurs_chosen_patches_only():
     torch = pytest.importorskip("torch")
     from skytrace.models.train_patch import _lower_resolution

@@ -241,27 +241,17 @@ def _expert_boxes(
     raw: Detections, fused: FusedBox, objects: list[tuple[str, np.ndarray]]
 ) -> list[tuple[np.ndarray, str]]:
     """The labeller's own boxes of one frame with the class they would teach: each expert's
-    box and the fused box on a labelled object take its label, near-copies (IoU > 0.9)
-    once; a fused box away from every object is clutter.
-
-    On an object means IoU >= 0.2, or a box no larger than the object with its centre
-    inside it: the experts often find only a part of a bird or a drone (a body, a wing, a
-    rotor: boxes a fifth of the hand-drawn one), and the labeller classifies those crops.
-    """
+    box and the fused box on a labelled object (IoU >= 0.2) take its label, near-copies
+    (IoU > 0.9) once; a fused box away from every object is clutter."""
     boxes = np.array([b for _, b in objects])
     parts = [raw.xyxy_px, fused.xyxy_px[None]] if fused.found else [raw.xyxy_px]
     candidates = np.concatenate(parts).astype(np.float64).reshape(-1, 4)
     iou = iou_matrix(candidates, boxes)
-    centre = (candidates[:, None, :2] + candidates[:, None, 2:]) / 2
-    inside = np.all((centre >= boxes[None, :, :2]) & (centre <= boxes[None, :, 2:]), axis=2)
-    side = (candidates[:, 2:] - candidates[:, :2]).max(axis=1)
-    part = inside & (side[:, None] <= (boxes[:, 2:] - boxes[:, :2]).max(axis=1)[None, :])
-    on = np.where(iou >= 0.2, 1.0 + iou, part.astype(np.float64))
     away = _away(candidates, boxes)
     out: list[tuple[np.ndarray, str]] = []
     for k, box in enumerate(candidates):
-        if on[k].max() > 0:
-            label = objects[int(np.argmax(on[k]))][0]
+        if iou[k].max() >= 0.2:
+            label = objects[int(np.argmax(iou[k]))][0]
         elif k == len(candidates) - 1 and fused.found and away[k]:
             label = "clutter"
         else:
@@ -702,9 +692,7 @@ def write_model_card(
             f"## Held-out clips: `{dev_root.name}` (never trained on)",
             "",
             "The classifier alone, on crops of the hand-drawn boxes every 15 frames, with the"
-            " labeller's temporal vote (N = 5, rho = 0.9). The labeller classifies its own"
-            " fused boxes instead (often a part of the object, or the background for a"
-            " moment): `make halmstad` scores that.",
+            " labeller's temporal vote (N = 5, rho = 0.9):",
             "",
             f"- Clip-level category accuracy: {dev['category_accuracy']:.3f}"
             f" ({len(dev['clips'])} clips).",

@@ -9,6 +9,9 @@ config each model folder records) with the full labeller (with the ``[label]`` s
 of ``--config``, if given), and prints the clip-level category accuracy, negative clips
 still given a drone track, and type accuracy.
 
+With ``--unseen DIR`` it also labels a render of each catalog type that neither the
+renders nor the clips taught (a retrained model once called a dji-air-3 a bird).
+
 The training clips are all visible-light video at 640x512. With ``--shifted DIR`` the
 same validation clips are also scored as thermal-like footage: half the resolution,
 grey levels inverted, slightly blurred (written once into DIR, boxes halved): a check,
@@ -91,6 +94,11 @@ def main() -> None:
     ap.add_argument(
         "--config", type=Path, help="a skytrace TOML file whose [label] settings to label with"
     )
+    ap.add_argument(
+        "--unseen",
+        type=Path,
+        help="also label renders of catalog types the model never saw (one each, kept here)",
+    )
     ap.add_argument("models", type=Path, nargs="+")
     args = ap.parse_args()
     base = (load_config(args.config).label if args.config else None) or LabelConfig()
@@ -106,6 +114,8 @@ def main() -> None:
             classify=replace(base.classify, classifier_options=(("folder", str(folder)),)),
         )
         report(f"{folder}", args.data, rows, label)
+        if args.unseen:
+            report_unseen(f"{folder}", args.unseen, cfg, label)
         if args.shifted:
             write_shifted(args.data, rows, args.shifted)
             report(f"{folder} (thermal-like)", args.shifted, rows, label)
@@ -126,6 +136,46 @@ def report(name: str, root: Path, rows: list[dict[str, str]], label: LabelConfig
         f"{s['category_accuracy']:.3f}; negatives with a drone track "
         f"{s['negatives_with_drone_track']}/{s['negatives']}; type accuracy "
         f"{s['type_accuracy']:.3f}; drone-clip recall {recall:.3f}",
+        flush=True,
+    )
+
+
+def report_unseen(name: str, work: Path, cfg: TrainConfig, label: LabelConfig) -> None:
+    """Label one 640x360 render of each catalog type neither the renders nor the Halmstad
+    clips taught: a drone of an unknown type must stay a drone (and keep its track)."""
+    from skytrace.eval.synth import SceneConfig, render
+    from skytrace.labelling import drones
+    from skytrace.models.train_patch import halmstad_types
+    from skytrace.run.label import label_video
+
+    taught = {*cfg.render_types, *halmstad_types().values(), "generic"}
+    unseen = [d.slug for d in drones.catalog() if d.slug not in taught]
+    work.mkdir(parents=True, exist_ok=True)
+    outcomes = []
+    for k, slug in enumerate(unseen):
+        video = work / f"{slug}.mp4"
+        if not video.exists():
+            scene = SceneConfig(
+                drone=slug,
+                width_px=640,
+                height_px=360,
+                duration_s=6.0,
+                min_range_m=10.0,
+                max_range_m=30.0,
+                pitch_deg=8.0,
+                seed=100 + k,
+            )
+            render(video, scene)
+        result = label_video(video, label).label
+        outcomes.append(
+            (slug, result.category if result else "none", bool(result and result.dropped))
+        )
+    drone = sum(c == "drone" for _, c, _ in outcomes)
+    kept = sum(not d for _, _, d in outcomes)
+    wrong = [f"{s} -> {c}{' (dropped)' if d else ''}" for s, c, d in outcomes if c != "drone"]
+    print(
+        f"{name} (unseen types): voted drone {drone}/{len(outcomes)}, track kept "
+        f"{kept}/{len(outcomes)}; wrong: {'; '.join(wrong) or 'none'}",
         flush=True,
     )
 

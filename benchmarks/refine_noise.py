@@ -37,9 +37,11 @@ from skytrace.eval.bench import (
     suite,
 )
 from skytrace.experts import DEFAULT_EXPERTS
+from skytrace.geometry.boxes import sizes
 from skytrace.geometry.camera import project
 from skytrace.labelling.depth import raw_depth
 from skytrace.refine.config import RefineConfig
+from skytrace.refine.observation import BoxShapeModel
 
 
 def before(config: RefineConfig) -> RefineConfig:
@@ -105,6 +107,43 @@ def nees(method: Method, runs: list) -> tuple[float, float, float, float]:
     )
 
 
+def print_box_offsets(runs: list) -> None:
+    """Median (box - box model's hull at the true state) in pixels, width and height, by
+    hull height: constant across sizes is an offset in pixels (RefineConfig.box_offset_*),
+    growing with size a relative bias."""
+    hull_model = replace(RefineConfig(), box_offset_w_px=0.0, box_offset_h_px=0.0)
+    rows = []
+    for run in runs:
+        track = _track2d(run, Method(name="boxes"))
+        on = _on_target(track, run.truth.box_xyxy_px) & run.truth.visible
+        if not on.any():
+            continue
+        model = BoxShapeModel(
+            run.truth.intrinsics,
+            run.seq.drone,
+            replace(hull_model, camera_pitch_deg=run.truth.camera_pitch_deg),
+        )
+        hull = model.sizes(np.column_stack([run.truth.position_cam_m, run.truth.velocity_cam_mps]))
+        rows.append(np.column_stack([sizes(track.xyxy_px)[on], hull[on]]))
+    if not rows:
+        return
+    box_w, box_h, hull_w, hull_h = np.concatenate(rows).T
+    print(
+        "box minus the box model's hull at the true state (median px; RefineConfig.box_offset_*):"
+    )
+    for lo, hi in ((0, 10), (10, 20), (20, 40), (40, np.inf)):
+        s = (hull_h >= lo) & (hull_h < hi)
+        if s.sum() >= 20:
+            print(
+                f"    hull height {lo:3.0f}-{hi:<4.0f} px, {s.sum():5d} frames: "
+                f"width {np.median(box_w[s] - hull_w[s]):+.2f}, height {np.median(box_h[s] - hull_h[s]):+.2f}"
+            )
+    print(
+        f"    all sizes, {len(box_w)} frames: width {np.median(box_w - hull_w):+.2f}, "
+        f"height {np.median(box_h - hull_h):+.2f}"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--suite", default="standard")
@@ -143,6 +182,7 @@ def main() -> None:
         uv_true = project(run.truth.position_cam_m, run.truth.intrinsics)
         centre_resid.append(np.where(on[:, None], track.observed_center_px - uv_true, np.nan))
 
+    print_box_offsets(runs)
     rel = np.concatenate(rel_resid)
     px = np.concatenate(px_resid)
     print(

@@ -190,18 +190,21 @@ def test_one_stray_box_does_not_start_the_filter(rng):
         assert np.nanmedian(err) < 0.2 * np.median(pos[60:, 2])
 
 
-def test_box_model_size_noise_grows_with_the_box():
-    from skytrace.refine.observation import BoxShapeModel
-
+def test_box_model_size_noise_is_relative_with_a_pixel_floor():
+    """The size rows are log w and log h: their σ is the relative noise, plus the pixel
+    floor over the box, so in pixels the noise grows with the box and a small box is
+    trusted less for its size."""
     cfg = RefineConfig()
     model = BoxShapeModel(K, "dji-mavic-3", cfg)
     near, far = np.array([0, 0, 10.0, 0, 0, 0]), np.array([0, 0, 40.0, 0, 0, 0])
     var_near, var_far = np.diag(model.noise(near))[2:], np.diag(model.noise(far))[2:]
     size_near, size_far = model.size(near), model.size(far)
-    expected = cfg.r_size_floor_px**2 + (cfg.r_size_rel * size_near) ** 2
-    np.testing.assert_allclose(var_near, expected)
-    assert np.all(var_far < var_near) and np.all(size_far < size_near)
+    np.testing.assert_allclose(var_near, (cfg.r_size_floor_px / size_near) ** 2 + cfg.r_size_rel**2)
+    assert np.all(size_far < size_near) and np.all(var_far > var_near)
+    assert np.all(np.sqrt(var_far) * size_far < np.sqrt(var_near) * size_near)  # in pixels
     np.testing.assert_array_equal(np.diag(model.noise(near))[:2], cfg.r_center_box_px**2)
+    zhat = model.h(near)
+    np.testing.assert_allclose(np.exp(zhat[2:]), size_near, rtol=1e-12)
 
 
 def test_box_model_predicts_the_box_of_every_silhouette_point(rng):
@@ -212,7 +215,7 @@ def test_box_model_predicts_the_box_of_every_silhouette_point(rng):
     from skytrace.geometry.camera import image_offsets
     from skytrace.labelling import drones
 
-    cfg = RefineConfig(camera_pitch_deg=20.0)
+    cfg = RefineConfig(camera_pitch_deg=20.0, box_offset_w_px=0.0, box_offset_h_px=0.0)
     model = BoxShapeModel(K, "dji-f450", cfg)
     points = drones.silhouette_points("dji-f450")
     assert len(model.points_body) < len(points)
@@ -243,6 +246,42 @@ def test_box_model_predicts_the_box_of_every_silhouette_point(rng):
         expected = weight * heading_wh + (1 - weight) * mean_wh if weight >= 1e-3 else mean_wh
         np.testing.assert_allclose(wh, expected, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(model.size(x), wh, rtol=1e-12)
+
+
+def test_box_offsets_are_what_keeps_the_depth_of_small_boxes_unbiased(rng):
+    """The experts' box is the hull plus what its edges add or lose; a model that expects
+    the offsets recovers the depth, one that predicts the bare hull puts a 15 px drone
+    closer than it is (a box a pixel taller reads as a nearer drone)."""
+    from skytrace.refine.observation import MIN_BOX_PX
+
+    offsets = np.array([4.0, 1.0])  # ~ a tenth of the 48 x 11 px hull: its shape kept
+    bare = RefineConfig(box_offset_w_px=0.0, box_offset_h_px=0.0)
+    cfg = RefineConfig(box_offset_w_px=offsets[0], box_offset_h_px=offsets[1])
+    hull, model = BoxShapeModel(K, "dji-mavic-3", bare), BoxShapeModel(K, "dji-mavic-3", cfg)
+    states = np.column_stack(
+        [rng.uniform([-4, -3, 4], [4, 3, 60], (30, 3)), rng.normal(0, 3, (30, 3))]
+    )
+    np.testing.assert_allclose(model.sizes(states), hull.sizes(states) + offsets, rtol=1e-12)
+    far = np.array([0.0, 0.0, 5000.0, 0.0, 0.0, 0.0])  # a hull of a few hundredths of a pixel
+    shrunk = RefineConfig(box_offset_w_px=-2.0, box_offset_h_px=-2.0)
+    np.testing.assert_array_equal(BoxShapeModel(K, "dji-mavic-3", shrunk).size(far), MIN_BOX_PX)
+
+    n, fps = 240, 30.0
+    t = np.arange(n) / fps
+    pos = np.column_stack([-2 + 1.0 * t, 0.5 + 0 * t, 14 - 0.25 * t])
+    vel = np.tile([1.0, 0.0, -0.25], (n, 1))
+    wh = hull.sizes(np.column_stack([pos, vel])) + offsets + rng.normal(0, 0.3, (n, 2))
+    assert 10 < np.median(wh[:, 1]) < 20
+    uv = project(pos, K) + rng.normal(0, 0.3, (n, 2))
+    xyxy = np.column_stack([uv - wh / 2, uv + wh / 2])
+    track = Track2D(np.arange(n), t, xyxy, np.ones(n), np.full(n, 2), uv, wh)
+
+    def depth_bias(config: RefineConfig) -> float:
+        z = refine(track, K, "dji-mavic-3", fps, config).state[30:, 2]
+        return float(np.median(np.log(z / pos[30:, 2])))
+
+    assert abs(depth_bias(cfg)) < 0.02
+    assert depth_bias(bare) < -0.05
 
 
 @given(st.floats(0.2, 5.0), st.integers(0, 10_000))

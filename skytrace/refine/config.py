@@ -5,8 +5,9 @@ Q = diag(0.01², 0.01², γ_Q,z²·0.05², 0.10², 0.10², γ_Q,z²·0.50²) per
 R = diag(0.5², 0.5², γ_R,h²·5.0²) in pixels (the size row(s) share γ_R,h).
 
 That fixed R is kept for ``observation="paper"`` (and ``"width"``). The default box model
-uses a size noise that grows with the box, σ = γ_R,h·√(r_size_floor_px² + (r_size_rel·s)²)
-for a predicted side s in pixels, and ``r_center_box_px`` for the centre: a box's extent is off by a share of its size (blur,
+observes log w and log h, with σ = γ_R,h·√((r_size_floor_px/s)² + r_size_rel²) for a
+predicted side s in pixels (the same as a pixel noise √(floor² + (rel·s)²)), and
+``r_center_box_px`` for the centre: a box's extent is off by a share of its size (blur,
 compression halos, rotors seen or not), not by a fixed number of pixels.
 
 ``size_scale_sigma`` is the uncertainty no filter can remove: a monocular depth is the size
@@ -45,8 +46,16 @@ class RefineConfig:
     r_center_box_px: float = 3.0  # box model: u and v, pixels
     r_size_rel: float = 0.18  # box model: size noise as a share of the predicted side
     r_size_floor_px: float = 0.7  # box model: ... and this floor (edge quantisation), pixels
+    # The box model predicts what the experts measure: the box of a silhouette whose
+    # projected hull spans s pixels is s + offset. Pixels the edge only partly covers add
+    # about a pixel to the height; the tips of the faint spinning rotor discs fall under the
+    # experts' thresholds and take more than that off the width. Without the offsets a
+    # 15 px drone reads ~9 % too tall, ~9 % too close (benchmarks/refine_noise.py: median
+    # box minus prediction at the true state, by box size; constant in pixels, not relative).
+    box_offset_w_px: float = -1.6
+    box_offset_h_px: float = 1.2
     # Relative spread of a whole clip's depth scale, added to the reported σ; None: the
-    # observation model's own (0.15 for box, 0.30 for paper and width: the RMS over sequences
+    # observation model's own (0.17 for box, 0.30 for paper and width: the RMS over sequences
     # of a clip's median log(Ẑ/Z), also measured).
     size_scale_sigma: float | None = None
     # A clip's box centre sits off the projected 3D centre by a steady few pixels (landing

@@ -5,8 +5,11 @@ Every model predicts the box centre (u, v) through the pinhole projection of
 
 - ``paper``: the paper's z = [u, v, h] with h = H_real·f_y/Z (eq. cross3);
 - ``width``: the same with the box width, w = W_real·f_x/Z;
-- ``box`` (the default): z = [u, v, w, h], both sizes predicted from the drone type's
-  3D silhouette at the state's position and heading.
+- ``box`` (the default): z = [u, v, log w, log h], both sizes predicted from the drone
+  type's 3D silhouette at the state's position and heading. Sizes are observed as their
+  logarithms because their errors are relative and skewed (a box merged with a neighbour
+  is far too large, one that misses a part only somewhat too small): averaged in pixels,
+  that tail makes the drone look larger on average, so closer than it is.
 
 A model owns its prediction ``h(x)``, its Jacobian, its noise ``R``, what it reads off a
 2D track (:meth:`measure`) and which box side its raw depth cue comes from
@@ -138,8 +141,13 @@ class PaperWidthModel(PaperHeightModel):
         return np.column_stack([self._centers(track), boxes.sizes(track.xyxy_px)[:, 0]])
 
 
+#: The smallest box side (pixels) the box model predicts, offsets included: a drone an
+#: expert boxes covers at least about a pixel.
+MIN_BOX_PX = 0.5
+
+
 class BoxShapeModel(_Pinhole):
-    """z = [u, v, w, h] with w and h predicted from the drone's 3D shape.
+    """z = [u, v, log w, log h] (pixels) with w and h predicted from the drone's 3D shape.
 
     The catalog type's silhouette points are placed at the state's position,
     turned to the heading implied by the horizontal velocity, pitched nose down
@@ -148,12 +156,17 @@ class BoxShapeModel(_Pinhole):
     the prediction. The world vertical in the camera frame comes from
     ``camera_pitch_deg`` (0: level camera). When the drone is slower than
     ``hover_speed_mps`` the heading is unknown and the box is averaged over
-    headings, blended smoothly with the heading-aligned one. Its raw depth cue
-    is the paper's (box height).
+    headings, blended smoothly with the heading-aligned one. What the experts add
+    or miss at the hull's edges (``box_offset_w_px``, ``box_offset_h_px``) is added
+    to its sides. Its raw depth cue is the paper's (box height).
     """
 
     dim = 4
-    scale_sigma: ClassVar[float] = 0.15  # the silhouette follows heading and view: smaller
+    # The silhouette follows heading and view, so a clip's scale is known better than with a
+    # fixed H; 0.17 is what makes the RTS track's 1σ cover 0.68 of the errors on the drone
+    # (benchmarks/refine_noise.py, standard suite seed 1; the RMS of a clip's median
+    # log(Ẑ/Z) there is 0.11, but the errors are heavier-tailed than a Gaussian's).
+    scale_sigma: ClassVar[float] = 0.17
     _yaws = np.linspace(0.0, np.pi, 12, endpoint=False)
 
     def __init__(self, k: Intrinsics, drone_slug: drones.DroneSpec, config: RefineConfig) -> None:
@@ -210,10 +223,14 @@ class BoxShapeModel(_Pinhole):
         heading_wh = self._box_size(pts + pos[:, 0])
         blended = weight[:, None] * heading_wh + (1.0 - weight[:, None]) * mean_wh
         # Below a thousandth the heading is noise: the heading-averaged box alone.
-        return np.where(weight[:, None] < 1e-3, mean_wh, blended)
+        hull_wh = np.where(weight[:, None] < 1e-3, mean_wh, blended)
+        # What the experts measure of that hull (RefineConfig.box_offset_*); a box is never
+        # predicted under MIN_BOX_PX, however far the drone.
+        offset = np.array([cfg.box_offset_w_px, cfg.box_offset_h_px])
+        return np.maximum(hull_wh + offset, MIN_BOX_PX)
 
     def h(self, x: np.ndarray) -> np.ndarray:
-        return np.concatenate([self._center(x), self.size(x)])
+        return np.concatenate([self._center(x), np.log(self.size(x))])
 
     def jacobian(self, x: np.ndarray) -> np.ndarray:
         return self.linearize(x)[1]
@@ -228,29 +245,34 @@ class BoxShapeModel(_Pinhole):
         steps = np.array([1e-4 * max(1.0, abs(x[i])) if i < 3 else 1e-3 for i in range(6)])
         dx = np.diag(steps)
         wh = self.sizes(np.concatenate([x + dx, x - dx, x[None]]))
+        log_wh = np.log(wh)
         j = np.zeros((4, 6))
         j[:2] = self._center_jac(x)
-        j[2:] = ((wh[:6] - wh[6:12]) / (2 * steps[:, None])).T
-        return np.concatenate([self._center(x), wh[12]]), j, self._noise_of(wh[12])
+        j[2:] = ((log_wh[:6] - log_wh[6:12]) / (2 * steps[:, None])).T
+        return np.concatenate([self._center(x), log_wh[12]]), j, self._noise_of(wh[12])
 
     @property
     def R(self) -> np.ndarray:  # noqa: N802
+        """The paper's σ_u, σ_v (pixels) and its σ_h = 5 px as a share of a 50 px box (the
+        size rows are logarithms); the filter uses :meth:`noise`, which follows the box."""
         c = self.config
-        s = (c.gamma_r_h * c.r_size_px) ** 2
+        s = (c.gamma_r_h * c.r_size_px / 50.0) ** 2
         return np.diag([c.r_center_px**2, c.r_center_px**2, s, s])
 
     def noise(self, x: np.ndarray) -> np.ndarray:
-        """R at state x: the size rows grow with the predicted box (see RefineConfig)."""
+        """R at state x: σ of log w and log h, the relative size noise (see RefineConfig)
+        plus its pixel floor over the predicted box, so a small box is trusted less."""
         return self._noise_of(self.size(x))
 
     def _noise_of(self, wh: np.ndarray) -> np.ndarray:
         c = self.config
-        size_var = c.gamma_r_h**2 * (c.r_size_floor_px**2 + (c.r_size_rel * wh) ** 2)
+        size_var = c.gamma_r_h**2 * (c.r_size_floor_px**2 / wh**2 + c.r_size_rel**2)
         return np.diag([c.r_center_box_px**2, c.r_center_box_px**2, *size_var])
 
     def measure(self, track: Track2D) -> np.ndarray:
-        """(T, 4) [u, v, w, h] in pixels; NaN rows where the track has no box."""
-        return np.column_stack([self._centers(track), boxes.sizes(track.xyxy_px)])
+        """(T, 4) [u, v, log w, log h], pixels; NaN rows where the track has no box."""
+        wh = np.maximum(boxes.sizes(track.xyxy_px), MIN_BOX_PX)  # NaN stays NaN
+        return np.column_stack([self._centers(track), np.log(wh)])
 
 
 def _hull_vertices(points: np.ndarray) -> np.ndarray:

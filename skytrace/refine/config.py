@@ -46,14 +46,15 @@ class RefineConfig:
     r_center_box_px: float = 3.0  # box model: u and v, pixels
     r_size_rel: float = 0.18  # box model: size noise as a share of the predicted side
     r_size_floor_px: float = 0.7  # box model: ... and this floor (edge quantisation), pixels
-    # The box model predicts what the experts measure: the box of a silhouette whose
-    # projected hull spans s pixels is s + offset. Pixels the edge only partly covers add
-    # about a pixel to the height; the tips of the faint spinning rotor discs fall under the
-    # experts' thresholds and take more than that off the width. Without the offsets a
-    # 15 px drone reads ~9 % too tall, ~9 % too close (benchmarks/refine_noise.py: median
-    # box minus prediction at the true state, by box size; constant in pixels, not relative).
-    box_offset_w_px: float = -1.6
-    box_offset_h_px: float = 1.2
+    # What the experts add to (or miss of) a silhouette's projected hull, in pixels: the box
+    # model predicts hull + offset. On renders (benchmarks/refine_noise.py prints the median
+    # box minus hull at the true state) the height gains 1.2 px (edge pixels partly
+    # covered) and the width loses 1.6 px (the faint rotor tips), the same for 5-40 px
+    # boxes. Off by default: with them the standard suite's e_3D moved 7.77 -> 7.71 m on
+    # seed 1 and 10.09 -> 10.18 m on seed 0, and the width term is the renderer's way of
+    # drawing rotor discs, which real footage need not share.
+    box_offset_w_px: float = 0.0
+    box_offset_h_px: float = 0.0
     # Relative spread of a whole clip's depth scale, added to the reported σ; None: the
     # observation model's own (0.17 for box, 0.30 for paper and width: the RMS over sequences
     # of a clip's median log(Ẑ/Z), also measured).

@@ -50,9 +50,9 @@ class RefineConfig:
     # model predicts hull + offset. On renders (benchmarks/refine_noise.py prints the median
     # box minus hull at the true state) the height gains 1.2 px (edge pixels partly
     # covered) and the width loses 1.6 px (the faint rotor tips), the same for 5-40 px
-    # boxes. Off by default: with them the standard suite's e_3D moved 7.77 -> 7.71 m on
-    # seed 1 and 10.09 -> 10.18 m on seed 0, and the width term is the renderer's way of
-    # drawing rotor discs, which real footage need not share.
+    # boxes. Off by default: with them the standard suite's e_3D (mean over sequences) moved
+    # 7.77 -> 7.71 m on seed 1 and 10.09 -> 10.18 m on seed 0, and the width term is how the
+    # renderer draws rotor discs, which real footage need not share.
     box_offset_w_px: float = 0.0
     box_offset_h_px: float = 0.0
     # Relative spread of a whole clip's depth scale, added to the reported σ; None: the

@@ -8,6 +8,9 @@ the true depth. It prints:
 
 - the per-sequence bias of log(h_box / h_true) and of log(ẑ / Z): its spread over
   sequences is the size-scale uncertainty no filter can remove (``size_scale_sigma``);
+- the median box minus the box model's silhouette hull at the true state, in pixels, by
+  box size: what the experts add to or miss of a drone's extent (``box_offset_w_px``,
+  ``box_offset_h_px``);
 - the per-frame scatter around that bias, relative to h (``r_size_rel``) and in pixels;
 - the autocorrelation of that scatter at lags of 1, 5 and 15 frames: an EKF assumes white
   measurement noise, so a correlated error is averaged down as if independent and the

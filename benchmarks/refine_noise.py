@@ -32,6 +32,7 @@ import numpy as np
 from skytrace.eval.bench import (
     TABLE_I_METHODS,
     Method,
+    SequenceRun,
     _on_target,
     _track2d,
     refine_run,
@@ -45,6 +46,7 @@ from skytrace.geometry.camera import project
 from skytrace.labelling.depth import raw_depth
 from skytrace.refine.config import RefineConfig
 from skytrace.refine.observation import BoxShapeModel
+from skytrace.types import Track2D
 
 
 def before(config: RefineConfig) -> RefineConfig:
@@ -110,24 +112,24 @@ def nees(method: Method, runs: list) -> tuple[float, float, float, float]:
     )
 
 
-def print_box_offsets(runs: list) -> None:
+def box_and_hull(run: SequenceRun, track: Track2D, on: np.ndarray) -> np.ndarray:
+    """(N, 4) box w, h and the box model's bare hull w, h at the true state (pixels) on the
+    frames ``on``: what the experts add to or miss of the drone's extent."""
+    hull_model = replace(
+        RefineConfig(),
+        box_offset_w_px=0.0,
+        box_offset_h_px=0.0,
+        camera_pitch_deg=run.truth.camera_pitch_deg,
+    )
+    model = BoxShapeModel(run.truth.intrinsics, run.seq.drone, hull_model)
+    hull = model.sizes(np.column_stack([run.truth.position_cam_m, run.truth.velocity_cam_mps]))
+    return np.column_stack([sizes(track.xyxy_px)[on], hull[on]])
+
+
+def print_box_offsets(rows: list[np.ndarray]) -> None:
     """Median (box - box model's hull at the true state) in pixels, width and height, by
     hull height: constant across sizes is an offset in pixels (RefineConfig.box_offset_*),
-    growing with size a relative bias."""
-    hull_model = replace(RefineConfig(), box_offset_w_px=0.0, box_offset_h_px=0.0)
-    rows = []
-    for run in runs:
-        track = _track2d(run, Method(name="boxes"))
-        on = _on_target(track, run.truth.box_xyxy_px) & run.truth.visible
-        if not on.any():
-            continue
-        model = BoxShapeModel(
-            run.truth.intrinsics,
-            run.seq.drone,
-            replace(hull_model, camera_pitch_deg=run.truth.camera_pitch_deg),
-        )
-        hull = model.sizes(np.column_stack([run.truth.position_cam_m, run.truth.velocity_cam_mps]))
-        rows.append(np.column_stack([sizes(track.xyxy_px)[on], hull[on]]))
+    growing with size a relative bias. ``rows``: :func:`box_and_hull` of each sequence."""
     if not rows:
         return
     box_w, box_h, hull_w, hull_h = np.concatenate(rows).T
@@ -166,10 +168,13 @@ def main() -> None:
     runs = run_suite(seqs, work, DEFAULT_EXPERTS, workers=args.workers)
 
     box_bias, cue_bias, rel_resid, px_resid, centre_resid = [], [], [], [], []
+    offset_rows = []
     for run in runs:
         track = _track2d(run, Method(name="boxes"))
         truth_box = run.truth.box_xyxy_px
         on = _on_target(track, truth_box) & run.truth.visible
+        if on.any():
+            offset_rows.append(box_and_hull(run, track, on))
         if on.sum() < 10:
             continue
         h_box = track.xyxy_px[:, 3] - track.xyxy_px[:, 1]
@@ -185,7 +190,7 @@ def main() -> None:
         uv_true = project(run.truth.position_cam_m, run.truth.intrinsics)
         centre_resid.append(np.where(on[:, None], track.observed_center_px - uv_true, np.nan))
 
-    print_box_offsets(runs)
+    print_box_offsets(offset_rows)
     rel = np.concatenate(rel_resid)
     px = np.concatenate(px_resid)
     print(

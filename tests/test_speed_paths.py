@@ -4,6 +4,7 @@ decode-ahead (issue 9's speed work must not move a single box)."""
 from __future__ import annotations
 
 import threading
+from unittest import mock
 
 import cv2
 import numpy as np
@@ -69,33 +70,43 @@ def test_sparse_blob_sums_equal_the_whole_frame_ones(rng):
     arrays(np.bool_, st.tuples(st.integers(1, 90), st.integers(1, 40))),
     st.lists(st.integers(0, 89), max_size=6),
 )
-def test_band_by_band_components_equal_one_pass_over_the_frame(mask, empty_rows):
-    """Labelling the rows that hold set pixels band by band gives one full-frame pass's
-    components, stats and raster order, and each set pixel its component."""
-    from skytrace.experts.base import _components
+def test_band_by_band_and_pixel_graph_components_equal_one_pass_over_the_frame(mask, empty_rows):
+    """Labelling the rows that hold set pixels band by band, or joining the set pixels to
+    their neighbours, gives one full-frame pass's components, stats and raster order, and
+    each set pixel its component."""
+    from skytrace.experts import base
 
     mask = mask.copy()
     for r in empty_rows:  # runs of empty rows, long and short, split the bands
         mask[r : r + r % 23] = False
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.view(np.uint8), connectivity=8)
     on = np.flatnonzero(mask)
-    ours, label_of_on = _components(mask, on)
-    np.testing.assert_array_equal(ours, stats[1:])
-    np.testing.assert_array_equal(label_of_on, labels.reshape(-1)[on])
+    for most_sparse_pixels in (-1, mask.size):  # bands only; pixel graph only
+        with mock.patch.object(base, "SPARSE_COMPONENT_PIXELS", most_sparse_pixels):
+            ours, label_of_on = base._components(mask, on)
+        np.testing.assert_array_equal(ours, stats[1:])
+        np.testing.assert_array_equal(label_of_on, labels.reshape(-1)[on])
 
 
-def test_band_by_band_components_equal_one_pass_on_720p_masks(rng):
-    """The same on frame-sized masks, where OpenCV labels stripes in parallel."""
-    from skytrace.experts.base import _components
+@pytest.mark.parametrize("most_sparse_pixels", [-1, 10**7])
+def test_band_by_band_and_pixel_graph_components_equal_one_pass_on_720p_masks(
+    rng, monkeypatch, most_sparse_pixels
+):
+    """The same on frame-sized masks, where OpenCV labels stripes in parallel, and with
+    the 8-bit mask's pixels found by OpenCV's scan (blobs_from_mask's way)."""
+    from skytrace.experts import base
 
+    monkeypatch.setattr(base, "SPARSE_COMPONENT_PIXELS", most_sparse_pixels)
     for density in (0.0005, 0.01, 0.2):
         mask = cv2.dilate((rng.random((720, 1280)) < density).view(np.uint8), np.ones((3, 3)))
         mask[rng.integers(0, 700) :][: rng.integers(0, 300)] = 0
         n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        on = np.flatnonzero(mask)
-        ours, label_of_on = _components(mask.astype(bool), on)
-        np.testing.assert_array_equal(ours, stats[1:])
-        np.testing.assert_array_equal(label_of_on, labels.reshape(-1)[on])
+        on = base._set_pixels(mask)
+        np.testing.assert_array_equal(on, np.flatnonzero(mask))
+        for as_given in (mask.astype(bool), mask):
+            ours, label_of_on = base._components(as_given, on)
+            np.testing.assert_array_equal(ours, stats[1:])
+            np.testing.assert_array_equal(label_of_on, labels.reshape(-1)[on])
 
 
 def test_threads_and_decode_ahead_leave_the_boxes_alone(tmp_path):
@@ -282,6 +293,36 @@ def test_clutter_at_pixels_and_in_windows_equals_the_whole_frame_map(background,
     np.testing.assert_array_equal(
         clutter_window(background, shift, y0, y1, x0, x1), whole[y0:y1, x0:x1]
     )
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    arrays(np.uint8, st.tuples(st.integers(2, 40), st.integers(2, 60))),
+    st.integers(0, 2**31 - 1),
+    st.floats(0.0, 40.0),
+    st.floats(0.0, 8.0),
+)
+def test_clutter_candidates_hold_every_pixel_that_passes_the_exact_test(
+    background, seed, thresh, shift
+):
+    """The 8-bit bound of the dense path never drops a pixel with diff > thresh + |∇B|·shift
+    (the whole-frame float32 map), and the exact test on its candidates gives that mask."""
+    from skytrace.experts.motion import clutter_at, clutter_candidates, clutter_map
+
+    rng = np.random.default_rng(seed)
+    diff = rng.integers(0, 256, background.shape).astype(np.uint8)
+    diff[rng.random(diff.shape) < 0.5] = np.uint8(min(int(thresh) + 1, 255))  # near the edge
+    exact = diff.astype(np.float32) > clutter_map(background, shift) + np.float32(thresh)
+    _, over = cv2.threshold(diff, thresh, 255, cv2.THRESH_BINARY)
+    candidates = clutter_candidates(diff, background, over, thresh, shift) > 0
+    assert not (exact & ~candidates).any()
+    ys, xs = np.nonzero(candidates)
+    passed = diff[ys, xs].astype(np.float32) > clutter_at(background, xs, ys, shift) + np.float32(
+        thresh
+    )
+    tested = np.zeros_like(exact)
+    tested[ys[passed], xs[passed]] = True
+    np.testing.assert_array_equal(tested, exact)
 
 
 def test_motion_boxes_are_the_same_with_the_clutter_map_computed_whole_or_sparse(rng, monkeypatch):

@@ -121,12 +121,11 @@ def blobs_from_mask(
     covering more than ``max_area_frac`` of the frame are dropped; at most
     ``max_blobs`` of the strongest come back.
     """
-    on_px = mask if mask.dtype == np.bool_ else mask != 0
-    on = np.flatnonzero(on_px)  # numpy's fast path for booleans
+    h, w = mask.shape
+    on = _set_pixels(mask)
     if len(on) == 0:
         return np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64)
-    h, w = mask.shape
-    stats, label_of_on = _components(on_px, on)
+    stats, label_of_on = _components(mask, on)
     if not len(stats):
         return np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64)
     area = stats[:, cv2.CC_STAT_AREA]
@@ -156,20 +155,38 @@ def blobs_from_mask(
     return boxes[order], mean_score[order].astype(np.float32), area[keep][order]
 
 
+def _set_pixels(mask: np.ndarray) -> np.ndarray:
+    """Flat indices (ascending, int64) of a mask's set pixels: OpenCV's scan for an 8-bit
+    mask (a third of numpy's time on a sparse 720p frame), numpy's for others."""
+    if mask.dtype == np.uint8 and mask.ndim == 2 and mask.size:
+        points = cv2.findNonZero(mask)
+        if points is None:
+            return np.zeros(0, np.int64)
+        xy = points.reshape(-1, 2).astype(np.int64)
+        return xy[:, 1] * mask.shape[1] + xy[:, 0]
+    return np.flatnonzero(mask)
+
+
 _BAND_GAP_ROWS = 16  # empty rows that end a band (fewer are scanned with it)
+#: Masks with at most this many set pixels are labelled from the pixels' own coordinates
+#: (:func:`_sparse_components`); more go band by band through OpenCV.
+SPARSE_COMPONENT_PIXELS = 4096
 
 
-def _components(on_px: np.ndarray, on: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _components(mask: np.ndarray, on: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """8-connected components of a sparse (H, W) mask whose set pixels are ``on`` (flat
     indices, ascending): (K, 5) ``connectedComponentsWithStats`` rows without the
     background, in its raster order, and each ``on`` pixel's 1-based component.
 
-    A component cannot cross an empty row, so the mask is labelled band by band (rows
-    holding set pixels, split where at least ``_BAND_GAP_ROWS`` rows are empty): the same
-    components in the same order as one pass over the frame, which on a sky with a few
-    blobs labelled and wrote every empty row (1.3 ms of a 720p frame, the labeller's
-    costliest call).
+    A few hundred pixels (a sky with a few blobs) are joined to their neighbours directly
+    (:func:`_sparse_components`). Otherwise, since a component cannot cross an empty row,
+    the mask is labelled band by band (rows holding set pixels, split where at least
+    ``_BAND_GAP_ROWS`` rows are empty). Both give the components and order of one pass over
+    the frame, which labelled and wrote every empty row (2.6 ms of a 720p frame).
     """
+    if len(on) <= SPARSE_COMPONENT_PIXELS:
+        return _sparse_components(on, *mask.shape)
+    on_px = mask if mask.dtype == np.bool_ else mask != 0
     h, w = on_px.shape
     rows = np.zeros(h + 1, bool)
     rows[on // w] = True
@@ -197,6 +214,69 @@ def _components(on_px: np.ndarray, on: np.ndarray) -> tuple[np.ndarray, np.ndarr
     if not stats_parts:
         return np.zeros((0, 5), np.int32), np.zeros(0, np.int64)
     return np.concatenate(stats_parts), np.concatenate(labels_parts)
+
+
+def _sparse_components(on: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_components` from the set pixels' flat indices ``on`` (ascending) alone, in
+    time linear in their number rather than the frame's (0.1 against 1.1 ms for 300 pixels
+    on a 720p frame, band by band).
+
+    Each pixel is joined to its set neighbours to the right and in the row below (the other
+    four 8-neighbours see it from theirs); the graph's components are the mask's. OpenCV
+    labels 2x2 blocks in raster order of block rows, and two components never share a block
+    (any two pixels of one touch), so ordering components by their first block in that
+    scan gives its labels."""
+    n = len(on)
+    if n == 0:
+        return np.zeros((0, 5), np.int32), np.zeros(0, np.int64)
+    ys, xs = np.divmod(on, w)
+    # The neighbours right, below-left, below and below-right, where the frame has them.
+    target = on[:, None] + np.array([1, w - 1, w, w + 1])
+    inside = np.column_stack([xs < w - 1, (xs > 0) & (ys < h - 1), ys < h - 1, ys < h - 1])
+    inside[:, 3] &= xs < w - 1
+    at = np.minimum(np.searchsorted(on, target), n - 1)
+    edge = inside & (on[at] == target)
+    root = _joined(n, np.nonzero(edge)[0], at[edge])
+    roots, comp = np.unique(root, return_inverse=True)
+    k = len(roots)
+    block = (ys // 2) * ((w + 1) // 2) + xs // 2
+    first_block = np.full(k, np.iinfo(np.int64).max, np.int64)
+    np.minimum.at(first_block, comp, block)
+    rank = np.empty(k, np.int64)
+    rank[np.argsort(first_block, kind="stable")] = np.arange(k)
+    label = rank[comp]
+    stats = np.empty((k, 5), np.int32)
+    left, top = np.full(k, w, np.int64), np.full(k, h, np.int64)
+    right, bottom = np.full(k, -1, np.int64), np.full(k, -1, np.int64)
+    np.minimum.at(left, label, xs)
+    np.minimum.at(top, label, ys)
+    np.maximum.at(right, label, xs)
+    np.maximum.at(bottom, label, ys)
+    stats[:, cv2.CC_STAT_LEFT], stats[:, cv2.CC_STAT_TOP] = left, top
+    stats[:, cv2.CC_STAT_WIDTH], stats[:, cv2.CC_STAT_HEIGHT] = right - left + 1, bottom - top + 1
+    stats[:, cv2.CC_STAT_AREA] = np.bincount(label, minlength=k)
+    return stats, label + 1
+
+
+def _joined(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Each of ``n`` nodes' smallest connected node, given edges ``a[i]``-``b[i]``: roots
+    hooked to the smaller root across every edge, then pointers jumped until flat; a few
+    rounds for blob-shaped graphs (a scipy.sparse graph costs 0.4 ms before any work)."""
+    parent = np.arange(n)
+    while True:
+        ra, rb = parent[a], parent[b]
+        low = np.minimum(ra, rb)
+        hooked = parent.copy()
+        np.minimum.at(hooked, ra, low)
+        np.minimum.at(hooked, rb, low)
+        while True:
+            flat = hooked[hooked]
+            if np.array_equal(flat, hooked):
+                break
+            hooked = flat
+        if np.array_equal(hooked, parent):
+            return parent
+        parent = hooked
 
 
 def grow_boxes(

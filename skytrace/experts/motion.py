@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import functools
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -142,25 +142,21 @@ def _changed(
     shift = float(cfg.clutter_shift_px)
     # A pixel passes where diff > thresh + clutter, and clutter >= 0: only pixels over the
     # noise threshold alone can. Over open sky they are a few hundred, so the clutter term
-    # (two Sobel passes and a magnitude over the frame: two thirds of this expert's time)
-    # is computed at them and in the boxes' growth windows only; the same numbers.
+    # (two Sobel passes and a magnitude over the frame) is computed at them and in the
+    # boxes' growth windows only; the same numbers. Where drifting cloud puts many pixels
+    # over it (6 % of a rendered 720p frame), a cheap bound first keeps the few hundred that
+    # may pass (clutter_candidates), and those are tested the same way.
     _, over = cv2.threshold(diff, thresh, 255, cv2.THRESH_BINARY)  # diff is whole levels
-    floor: np.ndarray | Callable[[int, int, int, int], np.ndarray]
     if cv2.countNonZero(over) > SPARSE_CLUTTER_FRACTION * diff.size:
-        floor = clutter_map(background, shift)
-        # diff > thresh + clutter in float32, as numpy would, by OpenCV's vector code
-        # (numpy's took 2 ms a 720p frame); the sum of two float32 values is exact.
-        limit = cv2.add(floor, np.float64(np.float32(thresh)))
-        above = cv2.compare(diff.astype(np.float32), limit, cv2.CMP_GT)
-    else:
-        above = np.zeros_like(over)
-        points = cv2.findNonZero(over)
-        if points is not None:
-            xs, ys = points.reshape(-1, 2).T
-            limit_at = clutter_at(background, xs, ys, shift) + np.float32(thresh)
-            passed = diff[ys, xs].astype(np.float32) > limit_at
-            above[ys[passed], xs[passed]] = 255
-        floor = functools.partial(clutter_window, background, shift)
+        over = clutter_candidates(diff, background, over, thresh, shift)
+    above = np.zeros_like(over)
+    points = cv2.findNonZero(over)
+    if points is not None:
+        xs, ys = points.reshape(-1, 2).T
+        limit_at = clutter_at(background, xs, ys, shift) + np.float32(thresh)
+        passed = diff[ys, xs].astype(np.float32) > limit_at
+        above[ys[passed], xs[passed]] = 255
+    floor = functools.partial(clutter_window, background, shift)
     seeds = cv2.morphologyEx(above, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     boxes, score, _ = blobs_from_mask(
         seeds,
@@ -180,10 +176,35 @@ def _changed(
     return boxes, score
 
 
-#: Where more than this share of a frame's pixels exceed the noise threshold (swaying
-#: trees, a cut in the video), the clutter term is computed over the whole frame at once;
-#: below it, pixel by pixel where needed. Both give the same numbers; this is speed only.
+#: Where more than this share of a frame's pixels exceed the noise threshold (drifting
+#: cloud, swaying trees, a cut in the video), candidates are first thinned by the bound of
+#: :func:`clutter_candidates`; below it, every such pixel is tested. Both give the same
+#: numbers; this is speed only.
 SPARSE_CLUTTER_FRACTION = 0.01
+
+
+def clutter_candidates(
+    diff: np.ndarray, background: np.ndarray, over: np.ndarray, thresh: float, shift_px: float
+) -> np.ndarray:
+    """(H, W) uint8 mask, 255 at every pixel of ``over`` that may pass ``diff > thresh +
+    clutter_map(background, shift_px)``, and at few others: all in 8-bit passes.
+
+    ``max(|sx|, |sy|) <= sqrt(sx² + sy²)`` bounds the clutter term from below (saturated
+    at 255, still a bound), and float32 rounding keeps the order, so no pixel that passes
+    the exact test is missed. The bound's test at grey level d is ``m <= most[d]``, the
+    largest m whose limit is below d: one table lookup a pixel instead of five float
+    passes (0.8 against 4.7 ms a 720p frame)."""
+    k = np.float32(shift_px) / np.float32(8)
+    limit = np.arange(256, dtype=np.float32) * k + np.float32(thresh)  # nondecreasing
+    most = np.searchsorted(limit, np.arange(256, dtype=np.float32), side="left") - 1
+    # most = -1 (no m passes) is taken as 0: over, or the exact test, drops those pixels.
+    table = np.clip(most, 0, 255).astype(np.uint8)
+    bound = cv2.max(
+        cv2.convertScaleAbs(cv2.Sobel(background, cv2.CV_16S, 1, 0, ksize=3)),
+        cv2.convertScaleAbs(cv2.Sobel(background, cv2.CV_16S, 0, 1, ksize=3)),
+    )
+    may_pass = cv2.compare(bound, cv2.LUT(diff, table), cv2.CMP_LE)
+    return cv2.bitwise_and(may_pass, over)
 
 
 def clutter_map(background: np.ndarray, shift_px: float) -> np.ndarray:

@@ -115,7 +115,8 @@ class SkyContrastExpert:
         # diff is whole grey levels, so diff > thresh is diff > floor(thresh): what
         # OpenCV's 8-bit threshold tests, in one vector pass.
         _, above = cv2.threshold(diff, thresh, 1, cv2.THRESH_BINARY)
-        seeds = cv2.morphologyEx(above, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) > 0
+        # 0/1 in 8 bits, as blobs_from_mask scans fastest (OpenCV's, not numpy's, scan).
+        seeds = cv2.morphologyEx(above, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
         pool = 4 * max_blobs
         boxes, score, area = blobs_from_mask(
             seeds,
@@ -155,7 +156,7 @@ class SkyContrastExpert:
         y0 = np.clip(cy - half, 0, h).astype(int)
         y1 = np.clip(cy + half, 0, h).astype(int)
         if len(boxes) > CLUTTER_WINDOWS_COUNTED:
-            integral = cv2.integral(mask.astype(np.uint8))
+            integral = cv2.integral(mask.astype(np.uint8, copy=False))
             count = integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0]
         else:  # a few windows: counted in place (an integral image costs 0.5 ms at 720p)
             count = np.array(

@@ -6,7 +6,10 @@ Renders 1280x720 Mavic 3 clips of the given lengths (cached in the work
 folder), then for each runs, in a fresh process, (a) decode-only and (b)
 the full `label` pipeline with and without the crop classifier, and (c) the same without
 decoding ahead in a thread, and reports frames/s, their ratio and the peak
-resident memory (VmHWM) of each process.
+resident memory (VmHWM) of each process. With ``--stages`` it also says where the time
+goes: milliseconds a frame on one thread (OpenCV's too) for decoding, for each expert
+that runs on its own (needing no consensus), and for the rest of a one-thread `label`
+(tracker, fusion, crops, refinement).
 """
 
 from __future__ import annotations
@@ -21,10 +24,35 @@ from pathlib import Path
 CHILD = r"""
 import json, sys, time
 mode, path = sys.argv[1], sys.argv[2]
+from skytrace.io.video import iter_frames
 t = time.perf_counter()
 if mode == "decode":
-    from skytrace.io.video import iter_frames
     n = sum(1 for _ in iter_frames(path, "gray"))
+elif mode == "stages":
+    import cv2
+    from skytrace.experts import DEFAULT_EXPERTS
+    from skytrace.experts.base import NoConsensus, build_experts
+    from skytrace.run.heap import reuse_freed_memory
+    from skytrace.run.label import LabelConfig, label_video
+    cv2.setNumThreads(1)
+    reuse_freed_memory()  # as label_video does, so temporaries cost what they cost there
+    t = time.perf_counter()
+    n = sum(1 for _ in iter_frames(path, "gray"))
+    ms = {"decode": (time.perf_counter() - t) / n * 1e3}
+    for expert in build_experts(DEFAULT_EXPERTS):
+        if getattr(expert, "runs_ahead", False):  # needs no consensus: timed on its own
+            t = time.perf_counter()
+            for _ in expert.detect(iter_frames(path, "gray"), NoConsensus()):
+                pass
+            ms[expert.name] = (time.perf_counter() - t) / n * 1e3 - ms["decode"]
+    cfg = LabelConfig(drone_class="dji-mavic-3", prefetch_frames=0, expert_threads=1)
+    t = time.perf_counter()
+    label_video(path, cfg)
+    whole = (time.perf_counter() - t) / n * 1e3
+    ms["the rest"] = whole - sum(ms.values())
+    ms["label on one thread"] = whole
+    print(json.dumps(ms))
+    sys.exit()
 else:
     from skytrace.labelling.classify import ClassifyConfig
     from skytrace.run.label import LabelConfig, label_video
@@ -52,6 +80,9 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, nargs="+", default=[60.0, 300.0])
     ap.add_argument("--workdir", type=Path, default=Path(tempfile.gettempdir()) / "skytrace-bench")
     ap.add_argument("--json", type=Path)
+    ap.add_argument(
+        "--stages", action="store_true", help="also time decoding and each expert on one thread"
+    )
     args = ap.parse_args()
     from skytrace.eval.synth import SceneConfig, render
 
@@ -65,9 +96,11 @@ def main() -> None:
         dec, lab = measure("decode", clip), measure("label", clip)
         bare = measure("label-no-classifier", clip)
         serial = measure("label-serial", clip)
+        stages = measure("stages", clip) if args.stages else None
         rows.append(
             {
                 "clip_s": seconds,
+                "stages_ms_per_frame": stages,
                 "decode": dec,
                 "label": lab,
                 "label_no_classifier": bare,
@@ -82,6 +115,12 @@ def main() -> None:
             f"{serial['fps']:6.1f} fps  label/decode {lab['fps'] / dec['fps']:.3f}",
             flush=True,
         )
+        if stages:
+            print(
+                "         one thread, ms a frame: "
+                + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()),
+                flush=True,
+            )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))
 

@@ -169,7 +169,9 @@ def _set_pixels(mask: np.ndarray) -> np.ndarray:
 
 _BAND_GAP_ROWS = 16  # empty rows that end a band (fewer are scanned with it)
 #: Masks with at most this many set pixels are labelled from the pixels' own coordinates
-#: (:func:`_sparse_components`); more go band by band through OpenCV.
+#: (:func:`_sparse_components`); more go band by band through OpenCV. On a 720p frame of
+#: scattered specks the pixel graph took 0.2 ms for 300 pixels (bands 1.0) and 1.7 for
+#: 6000 (bands 2.5); it holds the interpreter lock where OpenCV does not, hence the margin.
 SPARSE_COMPONENT_PIXELS = 4096
 
 

@@ -220,8 +220,7 @@ def _components(mask: np.ndarray, on: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 def _sparse_components(on: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
     """:func:`_components` from the set pixels' flat indices ``on`` (ascending) alone, in
-    time linear in their number rather than the frame's (0.1 against 1.1 ms for 300 pixels
-    on a 720p frame, band by band).
+    time linear in their number rather than the frame's (see SPARSE_COMPONENT_PIXELS).
 
     Each pixel is joined to its set neighbours to the right and in the row below (the other
     four 8-neighbours see it from theirs); the graph's components are the mask's. OpenCV

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ from skytrace.labelling.classify import (
     UNCERTAIN,
     ClassifyConfig,
     CropPrediction,
+    smoothed,
     temporal_vote,
     verdict,
 )
@@ -54,16 +56,19 @@ def _pred(category: str, kind: int, n_types: int = 3) -> CropPrediction:
     )
 
 
+PAPER = ClassifyConfig(smooth_s=0.0)  # the paper's vote: every crop answers alone
+
+
 def test_verdict_votes_the_type_over_drone_crops_only():
     types = ("dji-f450", "hubsan-h107d", "dji-phantom-4")
     preds = [_pred("drone", 2)] * 6 + [_pred("bird", 0)]
-    v = verdict(preds, types, ClassifyConfig())
+    v = verdict(preds, types, PAPER)
     assert v.category.label == "drone" and v.drone_type.label == "dji-phantom-4"
     # Types that never agree leave the size prior generic.
     preds = [_pred("drone", k % 3) for k in range(6)]
-    assert verdict(preds, types, ClassifyConfig()).drone_type.label == "generic"
+    assert verdict(preds, types, PAPER).drone_type.label == "generic"
     # A clip voted bird gets no drone type at all.
-    assert verdict([_pred("bird", 1)] * 6, types, ClassifyConfig()).drone_type.label == "generic"
+    assert verdict([_pred("bird", 1)] * 6, types, PAPER).drone_type.label == "generic"
 
 
 def test_clutter_crops_do_not_break_the_vote_on_the_object_until_they_are_most():
@@ -72,19 +77,70 @@ def test_clutter_crops_do_not_break_the_vote_on_the_object_until_they_are_most()
     types = ("dji-f450",)
     seq = ["airplane"] * 3 + ["clutter"] * 2 + ["airplane"] * 3 + ["clutter"]
     preds = [_pred(c, 0, 1) for c in seq]
-    v = verdict(preds, types, ClassifyConfig())
+    v = verdict(preds, types, PAPER)
     assert v.category.label == "airplane"
     assert v.category.counts == {"airplane": 6, "clutter": 3}
     # The paper's vote over all crops: no five consecutive agree.
-    assert verdict(preds, types, ClassifyConfig(vote_over_objects=False)).category.label == (
+    assert verdict(preds, types, replace(PAPER, vote_over_objects=False)).category.label == (
         UNCERTAIN
     )
     # Mostly clutter: voted over every crop, so a track on the background stays clutter.
     mostly = [_pred(c, 0, 1) for c in ["clutter"] * 6 + ["bird"] * 5]
-    assert verdict(mostly, types, ClassifyConfig()).category.label == "clutter"
+    assert verdict(mostly, types, PAPER).category.label == "clutter"
     # Exactly half clutter: the objects vote.
     half = [_pred(c, 0, 1) for c in ["clutter", "bird"] * 5]
-    assert verdict(half, types, ClassifyConfig()).category.label == "bird"
+    assert verdict(half, types, PAPER).category.label == "bird"
+
+
+def _timed(
+    category_p: list[float], t_s: float, type_p: tuple[float, ...] = (1.0,)
+) -> CropPrediction:
+    return CropPrediction(int(t_s * 30), t_s, np.array(category_p), np.array(type_p))
+
+
+def test_smoothing_averages_the_crops_within_the_span_as_a_direct_sum_does():
+    rng = np.random.default_rng(3)
+    for n, span in [(1, 2.5), (7, 0.9), (40, 2.5), (40, 7.0)]:
+        t = np.sort(rng.uniform(0, 20, n))  # irregular: frames without a box are skipped
+        cat = rng.dirichlet(np.ones(len(CATEGORIES)), n)
+        kinds = rng.dirichlet(np.ones(3), n)
+        preds = [CropPrediction(k, t[k], cat[k], kinds[k]) for k in range(n)]
+        out = smoothed(preds, span)
+        for k in range(n):
+            near = np.abs(t - t[k]) <= span / 2
+            w = cat[near, 0]  # p(drone) weighs the type answers
+            np.testing.assert_allclose(out[k].category_p, cat[near].mean(axis=0), atol=1e-12)
+            np.testing.assert_allclose(out[k].type_p, w @ kinds[near] / w.sum(), atol=1e-12)
+            assert (out[k].frame_index, out[k].t_s) == (preds[k].frame_index, preds[k].t_s)
+    assert smoothed(preds, 0.0) == preds
+    with pytest.raises(ValueError, match="time order"):
+        smoothed(preds[::-1], 2.5)
+
+
+def test_smoothed_vote_holds_through_a_flickering_crop_the_paper_vote_does_not():
+    """A bird whose every third crop looks a little more like a drone: no five crops in a
+    row agree, so the paper's vote is uncertain; 2.5 s of crops averaged say bird."""
+    bird, drone = [0.3, 0.6, 0.05, 0.0, 0.05], [0.55, 0.35, 0.05, 0.0, 0.05]
+    preds = [_timed(drone if k % 3 == 2 else bird, 0.5 * k) for k in range(20)]
+    assert verdict(preds, ("dji-f450",), PAPER).category.label == UNCERTAIN
+    v = verdict(preds, ("dji-f450",), ClassifyConfig(smooth_s=2.5))
+    assert v.category.label == "bird" and v.category.counts == {"bird": 20}
+    # A real change of mind is kept: ten drone crops, then ten clearly bird.
+    two = [_timed(drone if k < 10 else [0.02, 0.9, 0.03, 0.0, 0.05], 0.5 * k) for k in range(20)]
+    labels = [p.category for p in smoothed(two, 2.5)]
+    assert labels[:8] == ["drone"] * 8 and labels[11:] == ["bird"] * 9
+
+
+def test_smoothed_type_follows_the_drone_crops_not_the_others():
+    types = ("dji-f450", "hubsan-h107d")
+    drone, bird = [0.9, 0.05, 0.0, 0.0, 0.05], [0.05, 0.9, 0.0, 0.0, 0.05]
+    # The type head answers hubsan on the bird crops, f450 on the drone ones.
+    preds = [
+        _timed(drone, 0.5 * k, (0.8, 0.2)) if k % 4 else _timed(bird, 0.5 * k, (0.0, 1.0))
+        for k in range(20)
+    ]
+    v = verdict(preds, types, ClassifyConfig(smooth_s=2.5))
+    assert v.category.label == "drone" and v.drone_type.label == "dji-f450"
 
 
 def test_drone_preference_ranks_a_flying_object_above_clutter_and_a_drone_above_both():

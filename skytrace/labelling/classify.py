@@ -22,7 +22,16 @@ import numpy as np
 
 from skytrace import registry
 from skytrace.labelling import drones
-from skytrace.types import AT_LEAST_ONE, POSITIVE, SHARE, ClipLabel, Frame, FusedBox, check_fields
+from skytrace.types import (
+    AT_LEAST_ONE,
+    NON_NEGATIVE,
+    POSITIVE,
+    SHARE,
+    ClipLabel,
+    Frame,
+    FusedBox,
+    check_fields,
+)
 
 #: What a box can hold. "clutter" is anything that is not a flying object (cloud edges,
 #: glare, insects on the lens, branches).
@@ -49,12 +58,18 @@ class ClassifyConfig:
     # Clutter crops are the fused box on the background, no evidence of what the tracked
     # object is: the category is voted over the other crops while clutter is at most half.
     vote_over_objects: bool = True
+    # Each sample votes the mean probabilities of the samples within ± half this many
+    # seconds of it (0: its own crop alone, as the paper). One crop's answer flickers between
+    # drone and bird as a small target turns or its box slips; a few seconds' crops agree
+    # more often on what it is (2.5 s: 5 samples at 2 Hz, the window N at that rate).
+    smooth_s: float = 2.5
 
     def __post_init__(self) -> None:
         check_fields(
             self,
             sample_hz=POSITIVE,
             window=AT_LEAST_ONE,
+            smooth_s=NON_NEGATIVE,
             agreement=SHARE,
             other_flying_weight=SHARE,
         )
@@ -222,6 +237,7 @@ def verdict(
     while they are at most half of all crops (so a track mostly on clutter is still voted
     clutter); ``counts`` always tallies every crop.
     """
+    predictions = smoothed(predictions, cfg.smooth_s)
     voters = list(predictions)
     if cfg.vote_over_objects:
         objects = [p for p in voters if p.category != "clutter"]
@@ -242,6 +258,32 @@ def verdict(
         )
         kind = typed if typed.label != UNCERTAIN else Vote("generic", 0.0, typed.counts)
     return ClipVerdict(category, kind, tuple(predictions))
+
+
+def smoothed(predictions: Sequence[CropPrediction], span_s: float) -> list[CropPrediction]:
+    """Each prediction with the mean category probabilities of the predictions whose times
+    lie within ± ``span_s`` / 2 seconds of its own (fewer at a track's ends), and their type
+    probabilities averaged with weights p(drone)."""
+    if span_s <= 0 or len(predictions) < 2:
+        return list(predictions)
+    t = np.array([p.t_s for p in predictions])
+    if np.any(np.diff(t) < 0):
+        raise ValueError("predictions must be in time order")
+    # Window sums from cumulative sums: a long video's thousands of samples stay linear.
+    lo = np.searchsorted(t, t - span_s / 2 - 1e-9, side="left")
+    hi = np.searchsorted(t, t + span_s / 2 + 1e-9, side="right")
+
+    def window_sum(values: np.ndarray) -> np.ndarray:
+        total = np.concatenate([np.zeros((1, values.shape[1])), np.cumsum(values, axis=0)])
+        return total[hi] - total[lo]
+
+    cat_p = np.stack([p.category_p for p in predictions]).astype(np.float64)
+    cat = window_sum(cat_p) / (hi - lo)[:, None]
+    # The type is what the drone crops say: each crop's type answer weighs by its p(drone).
+    p_drone = cat_p[:, CATEGORIES.index("drone"), None]
+    kinds = window_sum(p_drone * np.stack([p.type_p for p in predictions]))
+    kinds /= np.maximum(window_sum(p_drone), 1e-12)
+    return [replace(p, category_p=cat[k], type_p=kinds[k]) for k, p in enumerate(predictions)]
 
 
 class CropSampler:

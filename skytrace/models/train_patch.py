@@ -558,26 +558,27 @@ def export(net: Any, drone_types: tuple[str, ...], cfg: TrainConfig, out: Path) 
 
 def clip_votes(
     root: Path, classifier: Any, every: int = 15
-) -> list[tuple[str, str, str | None, list[str], list[str]]]:
-    """Per clip of ``root``: (clip, true category, true type, crop categories, crop types)
-    from crops of the hand-drawn boxes every ``every`` frames (the classifier alone)."""
+) -> list[tuple[str, str, str | None, list[Any]]]:
+    """Per clip of ``root``: (clip, true category, true type, crop predictions) from crops
+    of the hand-drawn boxes every ``every`` frames (the classifier alone), in time order."""
     from skytrace.eval.halmstad import read_clips, single_type
     from skytrace.io.video import iter_frames
-    from skytrace.labelling.classify import FrameHistory, frame_lags
+    from skytrace.labelling.classify import CropPrediction, FrameHistory, frame_lags
 
     out = []
     for meta in read_clips(root):
         labels = _labels(root / "labels" / f"{meta['clip']}_LABELS.csv")
-        crops = []
+        crops, times = [], []
         history = FrameHistory(frame_lags(classifier))
         for frame in iter_frames(root / "videos" / f"{meta['clip']}.mp4", "gray"):
             history.push(frame)
             if frame.index % every == 0 and frame.index in labels:
-                crops += [history.crop(classifier, b) for _, b in labels[frame.index]]
+                for _, box in labels[frame.index]:
+                    crops.append(history.crop(classifier, box))
+                    times.append((frame.index, frame.t_s))
         cat_p, type_p = classifier.predict(np.stack(crops) if crops else np.zeros((0, 1, 1)))
-        cats = [CATEGORIES[int(i)] for i in cat_p.argmax(1)]
-        kinds = [classifier.drone_types[int(i)] for i in type_p.argmax(1)] if len(type_p) else []
-        out.append((meta["clip"], meta["class"].lower(), single_type(meta), cats, kinds))
+        preds = [CropPrediction(i, t, cat_p[k], type_p[k]) for k, (i, t) in enumerate(times)]
+        out.append((meta["clip"], meta["class"].lower(), single_type(meta), preds))
     return out
 
 
@@ -590,20 +591,17 @@ def evaluate_clips(root: Path, classifier: Any, cfg: Any) -> dict[str, Any]:
 
     The vote is the labeller's (:func:`skytrace.labelling.classify.verdict` with ``cfg``).
     """
-    from skytrace.labelling.classify import UNCERTAIN, CropPrediction, verdict
+    from skytrace.labelling.classify import UNCERTAIN, verdict
 
     names = (*CATEGORIES, UNCERTAIN)
     confusion = {t: dict.fromkeys(names, 0) for t in CATEGORIES}
     rows = []
     type_hits = type_total = 0
-    for clip, truth, kind, cats, kinds in clip_votes(root, classifier):
-        preds = [
-            CropPrediction(i, float(i), np.eye(len(CATEGORIES))[CATEGORIES.index(c)], np.zeros(0))
-            for i, c in enumerate(cats)
-        ]
+    for clip, truth, kind, preds in clip_votes(root, classifier):
         v = verdict(preds, classifier.drone_types, cfg)
         confusion[truth][v.category.label] += 1
-        drone_votes = [k for c, k in zip(cats, kinds, strict=True) if c == "drone"]
+        cats = [p.category for p in preds]  # each crop alone, for the card's table
+        drone_votes = [p.drone_type(classifier.drone_types) for p in preds if p.category == "drone"]
         voted_type = Counter(drone_votes).most_common(1)[0][0] if drone_votes else None
         if truth == "drone" and kind is not None and kind in classifier.drone_types:
             type_total += 1
@@ -692,7 +690,8 @@ def write_model_card(
             f"## Held-out clips: `{dev_root.name}` (never trained on)",
             "",
             "The classifier alone, on crops of the hand-drawn boxes every 15 frames, with the"
-            " labeller's temporal vote (N = 5, rho = 0.9):",
+            " labeller's temporal vote (N = 5, rho = 0.9, each sample the mean of the crops"
+            " within 1.25 s):",
             "",
             f"- Clip-level category accuracy: {dev['category_accuracy']:.3f}"
             f" ({len(dev['clips'])} clips).",

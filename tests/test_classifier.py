@@ -113,8 +113,11 @@ def test_smoothing_averages_the_crops_within_the_span_as_a_direct_sum_does():
             np.testing.assert_allclose(out[k].type_p, w @ kinds[near] / w.sum(), atol=1e-12)
             assert (out[k].frame_index, out[k].t_s) == (preds[k].frame_index, preds[k].t_s)
     assert smoothed(preds, 0.0) == preds
-    with pytest.raises(ValueError, match="time order"):
-        smoothed(preds[::-1], 2.5)
+    # Given out of time order, each still averages its own neighbours in time.
+    backwards = smoothed(preds[::-1], 2.5)
+    for a, b in zip(backwards[::-1], smoothed(preds, 2.5), strict=True):
+        np.testing.assert_allclose(a.category_p, b.category_p, atol=1e-12)
+        assert a.t_s == b.t_s
 
 
 def test_smoothed_vote_holds_through_a_flickering_crop_the_paper_vote_does_not():

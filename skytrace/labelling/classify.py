@@ -266,9 +266,9 @@ def smoothed(predictions: Sequence[CropPrediction], span_s: float) -> list[CropP
     probabilities averaged with weights p(drone)."""
     if span_s <= 0 or len(predictions) < 2:
         return list(predictions)
+    order = np.argsort([p.t_s for p in predictions], kind="stable")
+    predictions = [predictions[k] for k in order]
     t = np.array([p.t_s for p in predictions])
-    if np.any(np.diff(t) < 0):
-        raise ValueError("predictions must be in time order")
     # Window sums from cumulative sums: a long video's thousands of samples stay linear.
     lo = np.searchsorted(t, t - span_s / 2 - 1e-9, side="left")
     hi = np.searchsorted(t, t + span_s / 2 + 1e-9, side="right")
@@ -283,7 +283,8 @@ def smoothed(predictions: Sequence[CropPrediction], span_s: float) -> list[CropP
     p_drone = cat_p[:, CATEGORIES.index("drone"), None]
     kinds = window_sum(p_drone * np.stack([p.type_p for p in predictions]))
     kinds /= np.maximum(window_sum(p_drone), 1e-12)
-    return [replace(p, category_p=cat[k], type_p=kinds[k]) for k, p in enumerate(predictions)]
+    out = [replace(p, category_p=cat[k], type_p=kinds[k]) for k, p in enumerate(predictions)]
+    return [out[k] for k in np.argsort(order)]  # in the order given
 
 
 class CropSampler:

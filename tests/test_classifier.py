@@ -113,6 +113,15 @@ def test_smoothing_averages_the_crops_within_the_span_as_a_direct_sum_does():
             np.testing.assert_allclose(out[k].type_p, w @ kinds[near] / w.sum(), atol=1e-12)
             assert (out[k].frame_index, out[k].t_s) == (preds[k].frame_index, preds[k].t_s)
     assert smoothed(preds, 0.0) == preds
+    # A crop without an answer (all zeros) takes its answered neighbours' mean and does not
+    # dilute theirs; alone, it stays unanswered.
+    none = np.zeros(len(CATEGORIES))
+    gap = [_timed(list(cat[0]), 0.0), _timed(list(none), 0.5), _timed(list(cat[1]), 1.0)]
+    gap.append(_timed(list(none), 9.0))
+    out = smoothed(gap, 2.5)
+    for k in range(3):
+        np.testing.assert_allclose(out[k].category_p, (cat[0] + cat[1]) / 2, atol=1e-12)
+    assert out[3].category == UNCERTAIN
     # Given out of time order, each still averages its own neighbours in time.
     backwards = smoothed(preds[::-1], 2.5)
     for a, b in zip(backwards[::-1], smoothed(preds, 2.5), strict=True):

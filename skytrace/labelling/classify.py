@@ -261,9 +261,9 @@ def verdict(
 
 
 def smoothed(predictions: Sequence[CropPrediction], span_s: float) -> list[CropPrediction]:
-    """Each prediction with the mean category probabilities of the predictions whose times
-    lie within ± ``span_s`` / 2 seconds of its own (fewer at a track's ends), and their type
-    probabilities averaged with weights p(drone)."""
+    """Each prediction with the mean category probabilities of the answered predictions
+    whose times lie within ± ``span_s`` / 2 seconds of its own (fewer at a track's ends),
+    and their type probabilities averaged with weights p(drone)."""
     if span_s <= 0 or len(predictions) < 2:
         return list(predictions)
     order = np.argsort([p.t_s for p in predictions], kind="stable")
@@ -278,7 +278,10 @@ def smoothed(predictions: Sequence[CropPrediction], span_s: float) -> list[CropP
         return total[hi] - total[lo]
 
     cat_p = np.stack([p.category_p for p in predictions]).astype(np.float64)
-    cat = window_sum(cat_p) / (hi - lo)[:, None]
+    # A crop the classifier gave no answer for (all zeros: a chat model that failed) is left
+    # out of its neighbours' means; one with no answered neighbour stays unanswered.
+    answered = np.any(cat_p > 0, axis=1, keepdims=True).astype(np.float64)
+    cat = window_sum(cat_p) / np.maximum(window_sum(answered), 1.0)
     # The type is what the drone crops say: each crop's type answer weighs by its p(drone).
     p_drone = cat_p[:, CATEGORIES.index("drone"), None]
     kinds = window_sum(p_drone * np.stack([p.type_p for p in predictions]))

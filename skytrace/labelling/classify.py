@@ -266,9 +266,9 @@ def smoothed(predictions: Sequence[CropPrediction], span_s: float) -> list[CropP
     and their type probabilities averaged with weights p(drone)."""
     if span_s <= 0 or len(predictions) < 2:
         return list(predictions)
-    order = np.argsort([p.t_s for p in predictions], kind="stable")
-    predictions = [predictions[k] for k in order]
     t = np.array([p.t_s for p in predictions])
+    order = np.argsort(t, kind="stable")
+    t, predictions = t[order], [predictions[k] for k in order]
     # Window sums from cumulative sums: a long video's thousands of samples stay linear.
     lo = np.searchsorted(t, t - span_s / 2 - 1e-9, side="left")
     hi = np.searchsorted(t, t + span_s / 2 + 1e-9, side="right")

@@ -55,6 +55,11 @@ class _LatestConsensus:
     def head(self) -> Sequence[Frame]:
         return self._head
 
+    def forget_head(self) -> None:
+        """Experts take the head when they start; past it, it is only memory (60 frames at
+        4K are 500 MB of grey)."""
+        self._head = ()
+
 
 class _Slot:
     """One-frame hand-over so every expert sees the same decoded frame in lock-step."""
@@ -100,6 +105,7 @@ def detect_and_fuse(
     head = list(itertools.islice(frames, lookahead))
     consensus = _LatestConsensus(head)
     frames = itertools.chain(head, frames)
+    del head  # the chain and the consensus hold it while they need it
     # None: one thread per expert, at most as many as OpenCV's own threads (the cores; 1 in
     # a worker process of a parallel run, where the workers already fill the cores).
     workers = min(len(experts), cv2.getNumThreads()) if threads is None else max(1, threads)
@@ -173,6 +179,8 @@ def detect_and_fuse(
     )
     try:
         for n, (frame, parts) in enumerate(in_order(), start=1):
+            if n == lookahead + 1:
+                consensus.forget_head()
             for e, d in zip(experts, parts, strict=True):
                 counts[e.name] += len(d)
             raw = dataclasses.replace(

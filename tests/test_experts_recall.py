@@ -58,6 +58,44 @@ def test_motion_sees_the_first_frames_through_the_clips_head(rng):
         assert _centre_hits(record, range(15, 40)) == list(range(15, 40))
 
 
+def _slow_bar(n: int, rng: np.random.Generator, speed_px: float) -> tuple[list[Frame], list]:
+    """A bright 24 x 6 px bar (a thermal drone's hot body) moving along its length."""
+    frames, boxes = [], []
+    for t in range(n):
+        img = np.clip(rng.normal(60, 2.0, (H, 2 * W)), 0, 255).astype(np.uint8)
+        x = int(round(20 + speed_px * t))
+        img[50:56, x : x + 24] = 200
+        frames.append(Frame(t, t / 30.0, img))
+        boxes.append((x, x + 24))
+    return frames, boxes
+
+
+def test_motion_sees_a_slow_elongated_target_whole(rng):
+    """A target that moves less than its own length between the background's frames is in
+    two of them over part of its body: that part shows no change, and the expert sees the
+    two ends as separate fragments (a thermal drone's hot motors, each boxed as a bird-sized
+    speck). Grown over an older background (30 frames back), on pixels of the box's own
+    polarity, its box spans a 24 px bar at 1.5 px a frame, and no ghost."""
+    frames, bars = _slow_bar(100, rng, 1.5)
+
+    def covered(cfg: MotionConfig) -> np.ndarray:
+        dets = list(MotionExpert(cfg).detect(iter(frames), NoConsensus()))
+        share, length = [], []
+        for t in range(40, 100):
+            x0, x1 = bars[t]
+            d = dets[t].xyxy_px
+            overlap = np.clip(np.minimum(d[:, 2], x1) - np.maximum(d[:, 0], x0), 0, None)
+            k = int(np.argmax(overlap)) if len(d) else -1
+            share.append(overlap[k] / (x1 - x0) if len(d) else 0.0)
+            length.append((d[k, 2] - d[k, 0]) / (x1 - x0) if len(d) else 0.0)
+        return np.array(share), np.array(length)
+
+    share, length = covered(MotionConfig())
+    assert share.min() >= 0.9 and length.max() <= 1.05  # the bar, not its ghost too
+    share, _ = covered(MotionConfig(extent_lags_frames=()))
+    assert share.max() < 0.7  # the short lags alone: about half of it
+
+
 def test_the_head_holds_only_what_the_experts_ask_for(rng):
     frames = _moving_square(40, rng)
     seen: list[int] = []
@@ -72,7 +110,7 @@ def test_the_head_holds_only_what_the_experts_ask_for(rng):
                 yield Detections.empty(f.index, f.t_s)
 
     fused, _ = detect_and_fuse(iter(frames), [Peek(), MotionExpert()], FusionConfig())
-    assert seen == [30] and len(fused) == 40  # motion's 2 × 15 frames, every frame once
+    assert seen == [40] and len(fused) == 40  # motion's 2 × 30 frames: the whole clip, once
 
 
 class _Feed:

@@ -3,7 +3,17 @@
 The background at frame t is the per-pixel median of three earlier frames
 (t-5, t-10, t-15 by default). A drone that moves more than its own size in
 five frames is in at most one of them, so the median is clean sky: no ghost
-trail, no slow absorption, and memory fixed at a 16-frame ring buffer. A
+trail, no slow absorption, and memory fixed at a ring buffer of frames.
+
+A target that moves less than its own length in that time is in two of those
+frames over part of its body, which then shows no change: the expert sees its
+ends as separate specks (a thermal drone crossing at 1 px a frame is two hot
+motors, each boxed alone and cropped as a bird). So each box is grown again
+over what differs from an older background (t-10, t-20, t-30: ``extent_lags_frames``),
+on pixels of the box's own polarity only: a bright target is brighter than that
+background, while its ghost, where the background still holds it, is darker.
+Seeds stay with the short lags, whose background drifts least under moving
+cloud. A
 pixel counts as changed when it differs from the background by more than
 ``k_sigma`` noise levels plus what a shift of ``clutter_shift_px`` of the
 background's own texture could explain (|∇B|·shift): drifting clouds and
@@ -19,6 +29,7 @@ history.
 from __future__ import annotations
 
 import functools
+import math
 from collections import deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -62,18 +73,24 @@ class MotionConfig:
     coarse_min_side_px: float = 48.0  # coarse boxes smaller than this (full-res px) are dropped
     coarse_max_blobs: int = 3
     coarse_max_area_frac: float = 0.0625  # up to a quarter of the frame's width and height
+    # The older background that boxes also grow over (see the module docstring); () off.
+    extent_lags_frames: tuple[int, ...] = (10, 20, 30)
     look_ahead: bool = True  # the first frames take their background from later ones
     confidence_mid_snr: float = 8.0  # SNR at which confidence is 0.5
     confidence_scale_snr: float = 2.0
 
     def __post_init__(self) -> None:
         check_fields(self, coarse_factor=COARSE_FACTOR)
-        lags = self.lags_frames
-        if len(lags) != 3 or any(not isinstance(lag, int) or lag < 1 for lag in lags):
-            raise SkytraceError(
-                f"MotionConfig: lags_frames must be 3 whole frame counts >= 1 (the background "
-                f"is the median of those 3 past frames), got {list(lags)}"
-            )
+        for name, allow_none in (("lags_frames", False), ("extent_lags_frames", True)):
+            lags = getattr(self, name)
+            if allow_none and len(lags) == 0:
+                continue
+            if len(lags) != 3 or any(not isinstance(lag, int) or lag < 1 for lag in lags):
+                off = " or none (off)" if allow_none else ""
+                raise SkytraceError(
+                    f"MotionConfig: {name} must be 3 whole frame counts >= 1{off} (the "
+                    f"background is the median of those 3 past frames), got {list(lags)}"
+                )
 
 
 def median3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -90,25 +107,46 @@ class MotionExpert:
     @property
     def lookahead_frames(self) -> int:
         """Frames of the clip's head it needs: t + lag for every t that has no past yet."""
-        return 2 * max(self.config.lags_frames) if self.config.look_ahead else 0
+        return 2 * self._longest_lag if self.config.look_ahead else 0
+
+    @property
+    def _longest_lag(self) -> int:
+        return max((*self.config.lags_frames, *self.config.extent_lags_frames))
 
     def detect(self, frames: Iterable[Frame], consensus: ConsensusFeed) -> Iterator[Detections]:
         cfg = self.config
-        lags = cfg.lags_frames
-        history: deque[np.ndarray] = deque(maxlen=max(lags) + 1)
+        history: deque[np.ndarray] = deque(maxlen=self._longest_lag + 1)
         head = [as_gray(f.image) for f in head_frames(consensus)] if cfg.look_ahead else []
+
+        def frames_at(t: int, lags: tuple[int, ...]) -> tuple[np.ndarray, ...] | None:
+            """The frames ``lags`` before t, or after it within the clip's head where t has
+            no such past; None where neither has them."""
+            if not lags:
+                return None
+            if len(history) > max(lags):
+                return tuple(history[-1 - lag] for lag in lags)
+            if t + max(lags) < len(head):
+                return tuple(head[t + lag] for lag in lags)
+            return None
+
         for t, frame in enumerate(frames):
             gray = as_gray(frame.image)
             history.append(gray)
-            if len(history) > max(lags):
+            if len(history) > self._longest_lag:
                 head = []  # the past suffices from here on
-                background = median3(*(history[-1 - lag] for lag in lags))
-            elif t + max(lags) < len(head):
-                background = median3(*(head[t + lag] for lag in lags))
-            else:
+            recent = frames_at(t, cfg.lags_frames)
+            if recent is None:
                 yield Detections.empty(frame.index, frame.t_s)
                 continue
-            boxes, score = _changed(gray, background, cfg, cfg.max_blobs, cfg.max_area_frac)
+            background = median3(*recent)
+            boxes, score = _changed(
+                gray,
+                background,
+                cfg,
+                cfg.max_blobs,
+                cfg.max_area_frac,
+                older=frames_at(t, cfg.extent_lags_frames),
+            )
             boxes, score = merge_overlapping(boxes, score)
             conf = logistic(score, cfg.confidence_mid_snr, cfg.confidence_scale_snr)
             if cfg.coarse_factor > 1:
@@ -133,9 +171,12 @@ def _changed(
     cfg: MotionConfig,
     max_blobs: int,
     max_area_frac: float,
+    older: tuple[np.ndarray, ...] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Boxes (N, 4) xyxy in ``gray``'s pixels and SNR scores of what differs from
-    ``background`` by more than noise and texture shift explain."""
+    ``background`` by more than noise and texture shift explain; with ``older`` (three
+    older frames, whose median is an older background), each box also spans what of its
+    own polarity differs from that one."""
     diff = cv2.absdiff(gray, background)
     sigma = robust_sigma(diff)
     thresh = max(cfg.k_sigma * sigma, cfg.min_abs_diff)
@@ -166,14 +207,55 @@ def _changed(
         max_blobs=max_blobs,
         score_divisor=sigma,
     )
-    boxes = grow_boxes(
-        boxes,
-        diff,
-        floor,
-        relative=cfg.extent_relative,
-        floor_offset=thresh * cfg.k_sigma_extent / cfg.k_sigma,
-    )
-    return boxes, score
+    extent_floor = thresh * cfg.k_sigma_extent / cfg.k_sigma
+    grown = grow_boxes(boxes, diff, floor, relative=cfg.extent_relative, floor_offset=extent_floor)
+    if older is not None and len(boxes):
+        grown = _union(grown, _grown_by_polarity(gray, older, boxes, cfg, extent_floor))
+    return grown, score
+
+
+def _grown_by_polarity(
+    gray: np.ndarray,
+    older: tuple[np.ndarray, ...],
+    boxes: np.ndarray,
+    cfg: MotionConfig,
+    floor: float,
+    margin: float = 0.5,
+) -> np.ndarray:
+    """``boxes`` grown over the pixels brighter than the median of the ``older`` frames (the
+    box's own pixels are, on the whole) or darker than it (else): the body of a slow target,
+    without its ghost. Computed in each box's growth window only (``grow_boxes``' window:
+    ``margin`` of the box's size and 2 px around it): a whole-frame median and difference
+    cost 2-4 ms a 720p frame."""
+    h, w = gray.shape
+    out = boxes.copy()
+    for i, (x0, y0, x1, y1) in enumerate(boxes.tolist()):
+        mx, my = (x1 - x0) * margin + 2, (y1 - y0) * margin + 2
+        wx0, wy0 = int(max(x0 - mx, 0)), int(max(y0 - my, 0))
+        wx1, wy1 = int(min(x1 + mx, w)), int(min(y1 + my, h))
+        window = np.s_[wy0:wy1, wx0:wx1]
+        before = median3(*(f[window] for f in older))
+        here = gray[window]
+        brighter = cv2.subtract(here, before)  # saturating: 0 where darker
+        darker = cv2.subtract(before, here)
+        inside = np.s_[int(y0) - wy0 : math.ceil(y1) - wy0, int(x0) - wx0 : math.ceil(x1) - wx0]
+        strength = brighter if int(brighter[inside].sum()) >= int(darker[inside].sum()) else darker
+        local = np.array([[x0 - wx0, y0 - wy0, x1 - wx0, y1 - wy0]], np.float32)
+        grown = grow_boxes(
+            local,
+            strength,
+            functools.partial(clutter_window, before, float(cfg.clutter_shift_px)),
+            relative=cfg.extent_relative,
+            margin=margin,
+            floor_offset=floor,
+        )[0]
+        out[i] = grown + np.array([wx0, wy0, wx0, wy0], np.float32)
+    return out
+
+
+def _union(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row by row, the box spanning both."""
+    return np.column_stack([np.minimum(a[:, :2], b[:, :2]), np.maximum(a[:, 2:], b[:, 2:])])
 
 
 #: Where more than this share of a frame's pixels exceed the noise threshold (drifting

@@ -113,6 +113,24 @@ def test_the_head_holds_only_what_the_experts_ask_for(rng):
     assert seen == [40] and len(fused) == 40  # motion's 2 × 30 frames: the whole clip, once
 
 
+def test_the_head_is_let_go_once_the_experts_have_started(rng):
+    frames = _moving_square(80, rng)
+    held: list[int] = []
+
+    class Watch:
+        name = "watch"
+        lookahead_frames = 7
+
+        def detect(self, stream, consensus):
+            for f in stream:
+                held.append(len(consensus.head()))
+                yield Detections.empty(f.index, f.t_s)
+
+    detect_and_fuse(iter(frames), [Watch(), MotionExpert()], FusionConfig())
+    assert held[0] == 60 and held[-1] == 0  # motion asks for 2 × 30 frames
+    assert held.index(0) == 61  # kept through the head, and one frame past it
+
+
 class _Feed:
     """A consensus feed with no consensus at all, only one expert's raw boxes."""
 

@@ -210,8 +210,21 @@ def _changed(
     extent_floor = thresh * cfg.k_sigma_extent / cfg.k_sigma
     grown = grow_boxes(boxes, diff, floor, relative=cfg.extent_relative, floor_offset=extent_floor)
     if older is not None and len(boxes):
-        grown = _union(grown, _grown_by_polarity(gray, older, boxes, cfg, extent_floor))
+        # Over the older background at the seed threshold, not the extent one: drifting cloud
+        # and haze differ from a second ago by more than from half of it, a target's body
+        # by its full contrast.
+        grown = _union(grown, _grown_by_polarity(gray, older, boxes, cfg, thresh))
     return grown, score
+
+
+#: The share of a box's peak difference from the older background that a pixel needs to
+#: join it (sky-contrast's extent share; the motion expert's own 0.15 let a drone's box
+#: grow over the haze around it).
+OLDER_RELATIVE = 0.3
+#: Only boxes up to this side (pixels) grow over the older background: a slow small
+#: target's fragments. A larger moving box is most often drifting cloud, which grew with it
+#: into a box the tracker then followed instead of the drone (rendered hard scenes).
+OLDER_MAX_SEED_PX = 40.0
 
 
 def _grown_by_polarity(
@@ -228,8 +241,13 @@ def _grown_by_polarity(
     ``margin`` of the box's size and 2 px around it): a whole-frame median and difference
     cost 2-4 ms a 720p frame."""
     h, w = gray.shape
+    # Drifting cloud moves further over the older background's span: as much more of its
+    # texture's shift is tolerated.
+    shift_px = cfg.clutter_shift_px * max(cfg.extent_lags_frames) / max(cfg.lags_frames)
     out = boxes.copy()
     for i, (x0, y0, x1, y1) in enumerate(boxes.tolist()):
+        if max(x1 - x0, y1 - y0) > OLDER_MAX_SEED_PX:
+            continue
         mx, my = (x1 - x0) * margin + 2, (y1 - y0) * margin + 2
         wx0, wy0 = int(max(x0 - mx, 0)), int(max(y0 - my, 0))
         wx1, wy1 = int(min(x1 + mx, w)), int(min(y1 + my, h))
@@ -244,8 +262,8 @@ def _grown_by_polarity(
         grown = grow_boxes(
             local,
             strength,
-            functools.partial(clutter_window, before, float(cfg.clutter_shift_px)),
-            relative=cfg.extent_relative,
+            functools.partial(clutter_window, before, shift_px),
+            relative=OLDER_RELATIVE,
             margin=margin,
             floor_offset=floor,
         )[0]

@@ -96,39 +96,36 @@ def test_motion_sees_a_slow_elongated_target_whole(rng):
     assert share.max() < 0.7  # the short lags alone: about half of it
 
 
+class _HeadWatch:
+    """An expert that finds nothing and notes, frame by frame, how many head frames the
+    consensus still holds."""
+
+    name = "watch"
+    lookahead_frames = 7
+
+    def __init__(self) -> None:
+        self.held: list[int] = []
+
+    def detect(self, stream, consensus):
+        for f in stream:
+            self.held.append(len(consensus.head()))
+            yield Detections.empty(f.index, f.t_s)
+
+
 def test_the_head_holds_only_what_the_experts_ask_for(rng):
-    frames = _moving_square(40, rng)
-    seen: list[int] = []
-
-    class Peek:
-        name = "peek"
-        lookahead_frames = 7
-
-        def detect(self, stream, consensus):
-            seen.append(len(consensus.head()))
-            for f in stream:
-                yield Detections.empty(f.index, f.t_s)
-
-    fused, _ = detect_and_fuse(iter(frames), [Peek(), MotionExpert()], FusionConfig())
-    assert seen == [40] and len(fused) == 40  # motion's 2 × 30 frames: the whole clip, once
+    watch = _HeadWatch()
+    fused, _ = detect_and_fuse(
+        iter(_moving_square(40, rng)), [watch, MotionExpert()], FusionConfig()
+    )
+    # motion's 2 × 30 frames: the whole clip, each frame fused once
+    assert watch.held[0] == 40 and len(fused) == 40
 
 
 def test_the_head_is_let_go_once_the_experts_have_started(rng):
-    frames = _moving_square(80, rng)
-    held: list[int] = []
-
-    class Watch:
-        name = "watch"
-        lookahead_frames = 7
-
-        def detect(self, stream, consensus):
-            for f in stream:
-                held.append(len(consensus.head()))
-                yield Detections.empty(f.index, f.t_s)
-
-    detect_and_fuse(iter(frames), [Watch(), MotionExpert()], FusionConfig())
-    assert held[0] == 60 and held[-1] == 0  # motion asks for 2 × 30 frames
-    assert held.index(0) == 61  # kept through the head, and one frame past it
+    watch = _HeadWatch()
+    detect_and_fuse(iter(_moving_square(80, rng)), [watch, MotionExpert()], FusionConfig())
+    assert watch.held[0] == 60 and watch.held[-1] == 0  # motion asks for 2 × 30 frames
+    assert watch.held.index(0) == 61  # kept through the head, and one frame past it
 
 
 class _Feed:

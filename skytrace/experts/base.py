@@ -308,10 +308,9 @@ def grow_boxes(
     h, w = strength.shape
     # Python floats, math.ceil and a bincount instead of np.unique: this loop runs on every
     # box of every frame in each expert's thread, with the interpreter lock held.
-    for i, (x0, y0, x1, y1) in enumerate(boxes.tolist()):
-        mx, my = (x1 - x0) * margin + 2, (y1 - y0) * margin + 2
-        wx0, wy0 = int(max(x0 - mx, 0)), int(max(y0 - my, 0))
-        wx1, wy1 = int(min(x1 + mx, w)), int(min(y1 + my, h))
+    for i, box in enumerate(boxes.tolist()):
+        x0, y0, x1, y1 = box
+        wx0, wy0, wx1, wy1 = growth_window(box, margin, h, w)
         sub = strength[wy0:wy1, wx0:wx1]
         iy0, iy1 = int(y0) - wy0, math.ceil(y1) - wy0
         ix0, ix1 = int(x0) - wx0, math.ceil(x1) - wx0
@@ -338,6 +337,15 @@ def grow_boxes(
             (st[:, 1] + st[:, 3]).max() + wy0,
         ]
     return out
+
+
+def growth_window(box: list[float], margin: float, h: int, w: int) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1) whole pixels where :func:`grow_boxes` looks for a box's extent: the
+    box (x0, y0, x1, y1, pixels) enlarged by ``margin`` of its size and 2 px, inside an
+    ``h`` x ``w`` frame."""
+    x0, y0, x1, y1 = box
+    mx, my = (x1 - x0) * margin + 2, (y1 - y0) * margin + 2
+    return int(max(x0 - mx, 0)), int(max(y0 - my, 0)), int(min(x1 + mx, w)), int(min(y1 + my, h))
 
 
 def merge_overlapping(boxes: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

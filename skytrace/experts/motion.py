@@ -45,6 +45,7 @@ from skytrace.experts.base import (
     as_gray,
     blobs_from_mask,
     grow_boxes,
+    growth_window,
     head_frames,
     logistic,
     merge_overlapping,
@@ -115,7 +116,8 @@ class MotionExpert:
 
     def detect(self, frames: Iterable[Frame], consensus: ConsensusFeed) -> Iterator[Detections]:
         cfg = self.config
-        history: deque[np.ndarray] = deque(maxlen=self._longest_lag + 1)
+        longest = self._longest_lag
+        history: deque[np.ndarray] = deque(maxlen=longest + 1)
         head = [as_gray(f.image) for f in head_frames(consensus)] if cfg.look_ahead else []
 
         def frames_at(t: int, lags: tuple[int, ...]) -> tuple[np.ndarray, ...] | None:
@@ -132,7 +134,7 @@ class MotionExpert:
         for t, frame in enumerate(frames):
             gray = as_gray(frame.image)
             history.append(gray)
-            if len(history) > self._longest_lag:
+            if len(history) > longest:
                 head = []  # the past suffices from here on
             recent = frames_at(t, cfg.lags_frames)
             if recent is None:
@@ -237,20 +239,19 @@ def _grown_by_polarity(
 ) -> np.ndarray:
     """``boxes`` grown over the pixels brighter than the median of the ``older`` frames (the
     box's own pixels are, on the whole) or darker than it (else): the body of a slow target,
-    without its ghost. Computed in each box's growth window only (``grow_boxes``' window:
-    ``margin`` of the box's size and 2 px around it): a whole-frame median and difference
+    without its ghost. Computed in each box's :func:`growth_window` only (where
+    ``grow_boxes`` looks too): a whole-frame median and difference
     cost 2-4 ms a 720p frame."""
     h, w = gray.shape
     # Drifting cloud moves further over the older background's span: as much more of its
     # texture's shift is tolerated.
     shift_px = cfg.clutter_shift_px * max(cfg.extent_lags_frames) / max(cfg.lags_frames)
     out = boxes.copy()
-    for i, (x0, y0, x1, y1) in enumerate(boxes.tolist()):
+    for i, box in enumerate(boxes.tolist()):
+        x0, y0, x1, y1 = box
         if max(x1 - x0, y1 - y0) > OLDER_MAX_SEED_PX:
             continue
-        mx, my = (x1 - x0) * margin + 2, (y1 - y0) * margin + 2
-        wx0, wy0 = int(max(x0 - mx, 0)), int(max(y0 - my, 0))
-        wx1, wy1 = int(min(x1 + mx, w)), int(min(y1 + my, h))
+        wx0, wy0, wx1, wy1 = growth_window(box, margin, h, w)
         window = np.s_[wy0:wy1, wx0:wx1]
         before = median3(*(f[window] for f in older))
         here = gray[window]

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from skytrace.config import build
 from skytrace.experts.base import NoConsensus, merge_overlapping
-from skytrace.experts.motion import MotionConfig, MotionExpert
+from skytrace.experts.motion import OLDER_MAX_SEED_PX, MotionConfig, MotionExpert
 from skytrace.experts.sky_contrast import SkyContrastConfig, SkyContrastExpert
 from skytrace.experts.tracker import CorrelationTrackerExpert, TrackerConfig
 from skytrace.labelling.fusion import FusionConfig
@@ -94,6 +94,32 @@ def test_motion_sees_a_slow_elongated_target_whole(rng):
     assert share.min() >= 0.9 and length.max() <= 1.05  # the bar, not its ghost too
     share, _ = covered(MotionConfig(extent_lags_frames=()))
     assert share.max() < 0.7  # the short lags alone: about half of it
+
+
+def test_older_background_leaves_large_boxes_as_the_recent_one_measures_them(rng):
+    """A seed over OLDER_MAX_SEED_PX is not grown over the older background, and its box is
+    the recent growth's: a faint halo that the seed's threshold takes in but the extent's
+    relative test leaves out stays out (it was once put back by a union with the seed, and
+    a drone's box grew by its haze)."""
+    frames = []
+    for t in range(80):  # a frame large enough that the target is under max_area_frac
+        img = np.clip(rng.normal(60, 2.0, (360, 640)), 0, 255).astype(np.uint8)
+        x = 20 + 5 * t
+        img[27:79, x - 3 : x + 23] = 72  # halo: over 5 sigma, under 0.15 of the body's contrast
+        img[30:76, x : x + 20] = 200  # 46 px tall
+        frames.append(Frame(t, t / 30.0, img))
+
+    def boxes(cfg: MotionConfig) -> list[np.ndarray]:
+        return [d.xyxy_px for d in MotionExpert(cfg).detect(iter(frames), NoConsensus())]
+
+    on, off = boxes(MotionConfig()), boxes(MotionConfig(extent_lags_frames=()))
+    assert OLDER_MAX_SEED_PX < 46  # this test's premise
+    for t in range(40, 70):
+        np.testing.assert_array_equal(on[t], off[t])
+        x = 20 + 5 * t
+        overlap = np.minimum(on[t][:, 2], x + 20) - np.maximum(on[t][:, 0], x)
+        body = on[t][np.argmax(overlap)]
+        assert body[1] >= 30 and body[3] <= 76  # the halo left out
 
 
 class _HeadWatch:

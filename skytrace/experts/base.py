@@ -287,6 +287,7 @@ def grow_boxes(
     relative: float = 0.3,
     margin: float = 0.5,
     floor_offset: float = 0.0,
+    unfound: np.ndarray | None = None,
 ) -> np.ndarray:
     """Grow each box over the strong-enough pixels connected to it, within a bounded window.
 
@@ -303,8 +304,12 @@ def grow_boxes(
     merging with unrelated texture at the low threshold; requiring the
     components to touch the box keeps stray noise pixels out. Faint parts
     joined to the target (rotor discs) are taken in.
+
+    The result spans those components, so it may also be smaller than the box (a seed
+    closed over a faint halo). A box that no component touches comes back as it is, or as
+    its row of ``unfound`` where given.
     """
-    out = boxes.copy()
+    out = boxes.copy() if unfound is None else unfound.astype(np.float32, copy=True)
     h, w = strength.shape
     # Python floats, math.ceil and a bincount instead of np.unique: this loop runs on every
     # box of every frame in each expert's thread, with the interpreter lock held.

@@ -215,7 +215,7 @@ def _changed(
         # Over the older background at the seed threshold, not the extent one: drifting cloud
         # and haze differ from a second ago by more than from half of it, a target's body
         # by its full contrast.
-        grown = _union(grown, _grown_by_polarity(gray, older, boxes, cfg, thresh))
+        grown = _grown_by_polarity(gray, older, boxes, grown, cfg, thresh)
     return grown, score
 
 
@@ -232,22 +232,27 @@ OLDER_MAX_SEED_PX = 40.0
 def _grown_by_polarity(
     gray: np.ndarray,
     older: tuple[np.ndarray, ...],
-    boxes: np.ndarray,
+    seeds: np.ndarray,
+    grown: np.ndarray,
     cfg: MotionConfig,
     floor: float,
     margin: float = 0.5,
 ) -> np.ndarray:
-    """``boxes`` grown over the pixels brighter than the median of the ``older`` frames (the
-    box's own pixels are, on the whole) or darker than it (else): the body of a slow target,
-    without its ghost. Computed in each box's :func:`growth_window` only (where
+    """``grown`` (the ``seeds`` grown over the recent background), each also spanning what
+    its seed grows to over the pixels brighter than the median of the ``older`` frames (the
+    seed's own pixels are, on the whole) or darker than it (else): the body of a slow target,
+    without its ghost. Rows whose seed is over ``OLDER_MAX_SEED_PX``, or that find nothing
+    over the older background, are ``grown``'s as they are: a seed's own extent, which the
+    recent growth's relative test may have trimmed (a halo the closing took in), is never
+    put back. Computed in each box's :func:`growth_window` only (where
     ``grow_boxes`` looks too): a whole-frame median and difference
     cost 2-4 ms a 720p frame."""
     h, w = gray.shape
     # Drifting cloud moves further over the older background's span: as much more of its
     # texture's shift is tolerated.
     shift_px = cfg.clutter_shift_px * max(cfg.extent_lags_frames) / max(cfg.lags_frames)
-    out = boxes.copy()
-    for i, box in enumerate(boxes.tolist()):
+    out = grown.copy()
+    for i, box in enumerate(seeds.tolist()):
         x0, y0, x1, y1 = box
         if max(x1 - x0, y1 - y0) > OLDER_MAX_SEED_PX:
             continue
@@ -259,16 +264,18 @@ def _grown_by_polarity(
         darker = cv2.subtract(before, here)
         inside = np.s_[int(y0) - wy0 : math.ceil(y1) - wy0, int(x0) - wx0 : math.ceil(x1) - wx0]
         strength = brighter if int(brighter[inside].sum()) >= int(darker[inside].sum()) else darker
-        local = np.array([[x0 - wx0, y0 - wy0, x1 - wx0, y1 - wy0]], np.float32)
-        grown = grow_boxes(
+        offset = np.array([wx0, wy0, wx0, wy0], np.float32)
+        local = np.array([[x0, y0, x1, y1]], np.float32) - offset
+        older_grown = grow_boxes(
             local,
             strength,
             functools.partial(clutter_window, before, shift_px),
             relative=OLDER_RELATIVE,
             margin=margin,
             floor_offset=floor,
-        )[0]
-        out[i] = grown + np.array([wx0, wy0, wx0, wy0], np.float32)
+            unfound=grown[i : i + 1] - offset,
+        )
+        out[i] = _union(grown[i : i + 1], older_grown + offset)[0]
     return out
 
 

@@ -60,14 +60,24 @@ def read_clips(root: Path) -> list[dict[str, str]]:
 
 
 def read_labels(path: Path, n_frames: int) -> np.ndarray:
-    """(n_frames, 4) xyxy pixels, NaN where the frame has no labelled object."""
-    boxes = np.full((n_frames, 4), np.nan)
+    """(n_frames, 4) xyxy pixels of each frame's first labelled object, NaN where the frame
+    has none (a clip of one object; :func:`read_all_labels` for clips of several)."""
+    return read_all_labels(path, n_frames)[:, 0]
+
+
+def read_all_labels(path: Path, n_frames: int) -> np.ndarray:
+    """(n_frames, K, 4) xyxy pixels of every labelled object of each frame, in the file's
+    order, K the most any frame has (at least 1), NaN-padded."""
+    rows: dict[int, list[list[float]]] = {}
     with path.open() as fh:
         for row in csv.DictReader(fh):
             f = int(row["frame"])
             if 0 <= f < n_frames and row.get("x"):
                 x, y, w, h = (float(row[k]) for k in ("x", "y", "width", "height"))
-                boxes[f] = [x, y, x + w, y + h]
+                rows.setdefault(f, []).append([x, y, x + w, y + h])
+    boxes = np.full((n_frames, max(map(len, rows.values()), default=1), 4), np.nan)
+    for f, found in rows.items():
+        boxes[f, : len(found)] = found
     return boxes
 
 
@@ -78,20 +88,30 @@ def score_clip(root: Path, meta: dict[str, str], config: LabelConfig) -> ClipSco
     clip = meta["clip"]
     result = label_video(root / "videos" / f"{clip}.mp4", config)
     t2 = result.track2d
-    labels = read_labels(root / "labels" / f"{clip}_LABELS.csv", len(t2))
+    # Some clips hold two drones (or a flock): a fused box on any labelled object counts.
+    objects = read_all_labels(root / "labels" / f"{clip}_LABELS.csv", len(t2))
+    present = np.all(np.isfinite(objects), axis=2)  # (frames, K)
+    labelled = present.any(axis=1)
     centers = t2.observed_center_px
-    labelled = np.all(np.isfinite(labels), axis=1)
     fused = t2.measured
-    inside = np.zeros(len(t2), bool)
-    both = labelled & fused
-    if both.any():
-        inside[both] = center_in_box(centers[both], labels[both])
-    lc = box_centers(labels)
-    err = np.linalg.norm(centers - lc, axis=1)
     fb = t2.xyxy_px
-    overlap = (np.minimum(fb[:, 2], labels[:, 2]) > np.maximum(fb[:, 0], labels[:, 0])) & (
-        np.minimum(fb[:, 3], labels[:, 3]) > np.maximum(fb[:, 1], labels[:, 1])
-    )
+    inside_each = np.zeros(present.shape, bool)
+    overlap = np.zeros(len(t2), bool)
+    err = np.full(len(t2), np.inf)
+    for k in range(objects.shape[1]):
+        labels = objects[:, k]
+        both_k = present[:, k] & fused
+        if both_k.any():
+            inside_each[both_k, k] = center_in_box(centers[both_k], labels[both_k])
+        with np.errstate(invalid="ignore"):
+            overlap |= (np.minimum(fb[:, 2], labels[:, 2]) > np.maximum(fb[:, 0], labels[:, 0])) & (
+                np.minimum(fb[:, 3], labels[:, 3]) > np.maximum(fb[:, 1], labels[:, 1])
+            )
+        err = np.fmin(err, np.linalg.norm(centers - box_centers(labels), axis=1))
+    inside = inside_each.any(axis=1)
+    both = labelled & fused
+    # The object whose box holds the fused centre (the first such), for the height ratio.
+    holding = objects[np.arange(len(t2)), np.argmax(inside_each, axis=1)]
     false_box = fused & ~(labelled & overlap)
     head = labelled & (np.arange(len(t2)) < HEAD_FRAMES)
     z = result.track3d.position_m[:, 2]
@@ -107,7 +127,7 @@ def score_clip(root: Path, meta: dict[str, str], config: LabelConfig) -> ClipSco
         float(inside[head].mean()) if head.any() else float("nan"),
         int(head.sum()),
         float(np.median(err[both])) if both.any() else float("nan"),
-        _median_height_ratio(fb[inside], labels[inside]),
+        _median_height_ratio(fb[inside], holding[inside]),
         float(false_box.sum() / fused.sum()) if fused.any() else 0.0,
         result.frames / result.seconds["total"],
         float(np.nanmedian(z)) if np.isfinite(z).any() else float("nan"),

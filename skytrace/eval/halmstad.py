@@ -90,8 +90,8 @@ def score_clip(root: Path, meta: dict[str, str], config: LabelConfig) -> ClipSco
     t2 = result.track2d
     # Some clips hold two drones (or a flock): a fused box on any labelled object counts.
     objects = read_all_labels(root / "labels" / f"{clip}_LABELS.csv", len(t2))
-    present = np.all(np.isfinite(objects), axis=2)  # (frames, K)
-    labelled = present.any(axis=1)
+    present: np.ndarray = np.all(np.isfinite(objects), axis=2)  # (frames, K)
+    labelled = np.asarray(present.any(axis=1))
     centers = t2.observed_center_px
     fused = t2.measured
     fb = t2.xyxy_px
@@ -108,7 +108,7 @@ def score_clip(root: Path, meta: dict[str, str], config: LabelConfig) -> ClipSco
                 np.minimum(fb[:, 3], labels[:, 3]) > np.maximum(fb[:, 1], labels[:, 1])
             )
         err = np.fmin(err, np.linalg.norm(centers - box_centers(labels), axis=1))
-    inside = inside_each.any(axis=1)
+    inside = np.asarray(inside_each.any(axis=1))
     both = labelled & fused
     # The object whose box holds the fused centre (the first such), for the height ratio.
     holding = objects[np.arange(len(t2)), np.argmax(inside_each, axis=1)]

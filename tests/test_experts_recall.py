@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from skytrace.config import build
-from skytrace.experts.base import NoConsensus, blobs_from_mask, merge_overlapping
+from skytrace.experts.base import NoConsensus, merge_overlapping
 from skytrace.experts.motion import OLDER_MAX_SEED_PX, MotionConfig, MotionExpert
 from skytrace.experts.sky_contrast import SkyContrastConfig, SkyContrastExpert
 from skytrace.experts.tracker import CorrelationTrackerExpert, TrackerConfig
@@ -481,52 +481,3 @@ def test_merging_overlapping_boxes_keeps_every_group_as_its_union(corners, rando
     merged, best = merge_overlapping(boxes, scores)
     got = sorted((*map(float, b), float(c)) for b, c in zip(merged, best, strict=True))
     assert got == _merged_by_pairs(boxes, scores)
-
-
-@settings(deadline=None, derandomize=True, database=None, max_examples=300)
-@given(
-    st.lists(
-        st.tuples(st.integers(0, 60), st.integers(0, 60), st.integers(1, 40), st.integers(1, 40)),
-        max_size=12,
-    )
-)
-def test_merging_boxes_of_unlike_sizes_keeps_them_apart(corners):
-    """With a side ratio, every box still ends up inside a returned one, and two returned
-    boxes that intersect are unlike in size (else they would have merged)."""
-    ratio = 2.0
-    boxes = np.array([[x, y, x + w, y + h] for x, y, w, h in corners], np.float32).reshape(-1, 4)
-    merged, _ = merge_overlapping(boxes, np.ones(len(boxes), np.float32), max_side_ratio=ratio)
-    for b in boxes:
-        assert np.any(np.all((merged[:, :2] <= b[:2]) & (merged[:, 2:] >= b[2:]), axis=1))
-    side = np.maximum(merged[:, 2] - merged[:, 0], merged[:, 3] - merged[:, 1])
-    for i in range(len(merged)):
-        for j in range(i + 1, len(merged)):
-            a, b = merged[i], merged[j]
-            if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
-                assert max(side[i], side[j]) > ratio * min(side[i], side[j])
-
-
-def test_a_drone_beside_a_cloud_blob_keeps_its_own_box():
-    cloud = np.array([[500.0, 200.0, 760.0, 420.0]], np.float32)
-    drone = np.array([[740.0, 400.0, 772.0, 412.0]], np.float32)  # overlapping its corner
-    fragments = np.array([[100.0, 100.0, 110.0, 108.0], [108.0, 101.0, 121.0, 109.0]], np.float32)
-    boxes = np.concatenate([cloud, drone, fragments])
-    merged, _ = merge_overlapping(boxes, np.ones(4, np.float32), max_side_ratio=2.0)
-    assert any(np.array_equal(m, drone[0]) for m in merged)
-    assert any(np.array_equal(m, [100.0, 100.0, 121.0, 109.0]) for m in merged)  # one drone's parts
-    assert len(merge_overlapping(boxes, np.ones(4, np.float32))[0]) == 2  # any size: swallowed
-
-
-def test_blobs_longer_than_the_limit_are_dropped_before_the_strongest_are_kept():
-    """A cloud's edge or a wire that sky-contrast's top-hat traces, 200 px long and stronger
-    than a compact target, no longer takes the target's place among the strongest."""
-    mask = np.zeros((240, 320), np.uint8)
-    score = np.zeros((240, 320), np.float32)
-    mask[60, 40:240], score[60, 40:240] = 1, 50.0  # the line
-    mask[150:156, 150:160], score[150:156, 150:160] = 1, 20.0  # the target
-    kept, _, _ = blobs_from_mask(mask, score, min_area_px=3, max_area_frac=0.03, max_blobs=1)
-    np.testing.assert_array_equal(kept, [[40, 60, 240, 61]])
-    kept, _, _ = blobs_from_mask(
-        mask, score, min_area_px=3, max_area_frac=0.03, max_blobs=1, max_side_px=120
-    )
-    np.testing.assert_array_equal(kept, [[150, 150, 160, 156]])

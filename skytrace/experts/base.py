@@ -113,15 +113,13 @@ def blobs_from_mask(
     max_area_frac: float,
     max_blobs: int,
     score_divisor: float = 1.0,
-    max_side_px: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Boxes (N, 4) xyxy, mean score and area of the connected components of ``mask``.
 
     ``score_image / score_divisor`` is any per-pixel strength (a contrast SNR); the mean
     over the component is returned (the division is done on the mask's pixels only). Components smaller than ``min_area_px`` or
     covering more than ``max_area_frac`` of the frame are dropped; at most
-    ``max_blobs`` of the strongest come back; components whose box is longer than
-    ``max_side_px`` on either side are dropped before they are ranked.
+    ``max_blobs`` of the strongest come back.
     """
     h, w = mask.shape
     on = _set_pixels(mask)
@@ -140,8 +138,6 @@ def blobs_from_mask(
         | (stats[:, 1] + stats[:, 3] >= h)
     )
     keep &= ~(touches & (np.minimum(stats[:, 2], stats[:, 3]) <= 2))
-    if max_side_px is not None:
-        keep &= np.maximum(stats[:, 2], stats[:, 3]) <= max_side_px
     if not keep.any():
         return np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64)
     # Only mask pixels carry a label: summing over them alone gives the same sums, in the
@@ -357,16 +353,8 @@ def growth_window(box: list[float], margin: float, h: int, w: int) -> tuple[int,
     return int(max(x0 - mx, 0)), int(max(y0 - my, 0)), int(min(x1 + mx, w)), int(min(y1 + my, h))
 
 
-def merge_overlapping(
-    boxes: np.ndarray, scores: np.ndarray, max_side_ratio: float | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """Replace groups of intersecting boxes by their union, keeping the best score.
-
-    With ``max_side_ratio``, two boxes merge only where neither's longer side is more than
-    that many times the other's: a small box that overlaps a much larger one (a drone
-    beside a cloud's blob) is kept apart instead of vanishing into it, and a chain of
-    overlapping cloud boxes does not union into one the size of the frame.
-    """
+def merge_overlapping(boxes: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Replace groups of intersecting boxes by their union, keeping the best score."""
     boxes, scores = boxes.copy(), scores.copy()
     alive = np.ones(len(boxes), bool)
     changed = True
@@ -383,9 +371,6 @@ def merge_overlapping(
                 & (boxes[:, 1] < b[3])
                 & (boxes[:, 3] > b[1])
             )
-            if max_side_ratio is not None:
-                side = np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
-                hit &= (side <= max_side_ratio * side[i]) & (side[i] <= max_side_ratio * side)
             hit[i] = False
             if hit.any():
                 group = np.flatnonzero(hit)

@@ -32,7 +32,7 @@ from skytrace.experts.base import (
     shrink,
 )
 from skytrace.geometry.boxes import centers, longest_side
-from skytrace.types import AT_LEAST_ONE, POSITIVE, Detections, Frame, check_fields
+from skytrace.types import Detections, Frame, check_fields
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -46,16 +46,6 @@ class SkyContrastConfig:
     min_abs_diff: float = 8.0  # grey levels
     min_area_px: int = 3
     max_area_frac: float = 0.03
-    # A seed longer than this many structuring elements (kernel_px at the coarsest scale)
-    # is not a target the top-hat outlines but cloud texture or a line it traces; on the
-    # bench's renders such blobs reached 250 px, swallowed the drone beside them and took
-    # the pool's places (the coarse pass, coarse_factor, is for large objects). None (inf
-    # in a TOML file): off.
-    max_seed_elements: float | None = 2.0
-    # Boxes merge only where neither's longer side is more than this many times the
-    # other's (base.merge_overlapping): chains of overlapping cloud boxes had united into
-    # boxes of most of the frame in 0.72 of the easy scenes' frames. None (inf): any size.
-    merge_side_ratio: float | None = 2.0
     max_blobs: int = 6
     # Rank every blob by clutter-weighted confidence before the pool is cut: finds a drone
     # above textured trees (real clips) but also every clean bird in open sky (renders with
@@ -74,12 +64,7 @@ class SkyContrastConfig:
     coarse_max_area_frac: float = 0.0625  # up to a quarter of the frame's width and height
 
     def __post_init__(self) -> None:
-        check_fields(
-            self,
-            coarse_factor=COARSE_FACTOR,
-            max_seed_elements=POSITIVE,
-            merge_side_ratio=AT_LEAST_ONE,
-        )
+        check_fields(self, coarse_factor=COARSE_FACTOR)
 
 
 def _contrast(
@@ -140,9 +125,6 @@ class SkyContrastExpert:
             min_area_px=cfg.min_area_px,
             max_area_frac=max_area_frac,
             max_blobs=seeds.size if cfg.rank_all else pool,  # every blob, or the strongest
-            max_side_px=None
-            if cfg.max_seed_elements is None
-            else cfg.max_seed_elements * cfg.kernel_px * max(scales),
         )
         if len(boxes) == 0:
             return boxes, score
@@ -160,7 +142,7 @@ class SkyContrastExpert:
         )
         clutter = self._clutter(seeds, boxes, area)
         conf = logistic(score, cfg.confidence_mid_snr, cfg.confidence_scale_snr) * (1.0 - clutter)
-        boxes, conf = merge_overlapping(boxes, conf, cfg.merge_side_ratio)
+        boxes, conf = merge_overlapping(boxes, conf)
         order = np.argsort(-conf)[:max_blobs]
         return boxes[order], conf[order].astype(np.float32)
 

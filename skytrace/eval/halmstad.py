@@ -100,9 +100,7 @@ def score_clip(root: Path, meta: dict[str, str], config: LabelConfig) -> ClipSco
     err = np.full(len(t2), np.inf)
     for k in range(objects.shape[1]):
         labels = objects[:, k]
-        both_k = present[:, k] & fused
-        if both_k.any():
-            inside_each[both_k, k] = center_in_box(centers[both_k], labels[both_k])
+        inside_each[:, k] = fused & center_in_box(centers, labels)  # False where either is NaN
         with np.errstate(invalid="ignore"):
             overlap |= (np.minimum(fb[:, 2], labels[:, 2]) > np.maximum(fb[:, 0], labels[:, 0])) & (
                 np.minimum(fb[:, 3], labels[:, 3]) > np.maximum(fb[:, 1], labels[:, 1])

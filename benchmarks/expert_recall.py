@@ -54,19 +54,15 @@ def main() -> None:
         truth_boxes = run.truth.box_xyxy_px.astype(np.float32)
         for raw, fused, truth in zip(run.raw, run.fused, truth_boxes, strict=True):
             frames[level] += 1
-            names = [str(e) for e in raw.expert]
-            for name in sorted(set(names)):
-                box = raw.xyxy_px[np.array(names) == name]
+            names = raw.expert.astype(str)
+            by_expert = {name: raw.xyxy_px[names == name] for name in np.unique(names)}
+            for name, box in by_expert.items():
                 if np.any((box[:, 2:] - box[:, :2] > half).any(axis=1)):
                     giant.setdefault(name, Counter())[level] += 1
             if not np.all(np.isfinite(truth)):
                 continue
             visible[level] += 1
-            good = [
-                name
-                for name in sorted(set(names))
-                if on_target(raw.xyxy_px[np.array(names) == name], truth)
-            ]
+            good = [name for name, box in by_expert.items() if on_target(box, truth)]
             for name in good:
                 hits.setdefault(name, Counter())[level] += 1
             if fused.found and on_target(fused.xyxy_px[None].astype(np.float32), truth):

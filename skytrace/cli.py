@@ -981,7 +981,22 @@ def train_classifier(
     ),
     seed: int | None = typer.Option(None, "--seed"),
     epochs: int | None = typer.Option(None, "--epochs"),
+    members: int | None = typer.Option(
+        None,
+        "--members",
+        help=_help("Networks averaged (seeds seed, seed + 1, ...)", TrainConfig, "members"),
+    ),
     max_clips: int | None = typer.Option(None, "--max-clips", help="Use the first N clips."),
+    init: Path | None = typer.Option(
+        None,
+        "--init",
+        help="Start from this model folder's weights (fine-tune, e.g. skytrace/models/weights).",
+    ),
+    learning_rate: float | None = typer.Option(
+        None,
+        "--learning-rate",
+        help=_help("Adam's learning rate (lower it to fine-tune)", TrainConfig, "learning_rate"),
+    ),
     renders: int | None = typer.Option(
         None,
         "--renders-per-type",
@@ -1006,7 +1021,10 @@ def train_classifier(
         **_given(
             seed=seed,
             epochs=epochs,
+            members=members,
             max_clips=max_clips,
+            init_from=None if init is None else str(init),
+            learning_rate=learning_rate,
             renders_per_type=renders,
             render_types=None if render_types is None else _names(render_types),
         )
@@ -1025,8 +1043,8 @@ def train_classifier(
         report = tp.train(crops, types, cfg, out, (lambda w, d, n: bar(d, n, w)) if bar else None)
     typer.echo(
         f"{len(crops)} crops from {report.train_clips + report.val_clips} clips; best epoch "
-        f"{report.best_epoch}, validation balanced accuracy {report.val_balanced_accuracy:.3f} "
-        f"({report.seconds:.0f} s)"
+        f"{', '.join(str(e) for e in report.member_epochs)}, validation balanced accuracy "
+        f"{report.val_balanced_accuracy:.3f} ({report.seconds:.0f} s)"
     )
     dev = (
         tp.evaluate_clips(report_on, PatchClassifier(str(out)), ClassifyConfig())

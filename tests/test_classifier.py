@@ -21,6 +21,7 @@ from skytrace.labelling.classify import (
     verdict,
 )
 from skytrace.models.patch import PatchClassifier, crop_patch, standardise, weights_dir
+from skytrace.models.train_patch import CropSet
 
 # -- the vote ------------------------------------------------------------------------------
 
@@ -251,7 +252,9 @@ def test_shipped_network_equals_torch_on_the_same_crops():
 
     clf = PatchClassifier()
     meta = json.loads((weights_dir() / "patch_classifier.json").read_text())
-    net = build_network(len(CATEGORIES), len(meta["drone_types"]), len(clf.frame_lags_s))
+    net = build_network(
+        len(CATEGORIES), len(meta["drone_types"]), len(clf.frame_lags_s), meta.get("members", 1)
+    )
     net.load_state_dict(torch.load(weights_dir() / "patch_classifier.pt"))
     net.eval()
     labels = {
@@ -413,6 +416,92 @@ def test_train_command_on_a_tiny_dataset(tmp_path):
     assert (out / "patch_classifier.onnx").read_bytes() == (
         again / "patch_classifier.onnx"
     ).read_bytes()
+
+
+def _random_crops(n_per_clip: int = 12) -> CropSet:
+    """Six clips of three categories: dark discs (drone), bright bars (bird), noise (clutter)."""
+    rng = np.random.default_rng(0)
+    crops, cats, clips = [], [], []
+    for c, (cat, kind) in enumerate([(0, "disc"), (0, "disc"), (1, "bar"), (1, "bar")]):
+        for _ in range(n_per_clip):
+            img = rng.normal(128, 8, (3, 40, 40))
+            r = int(rng.integers(4, 9))
+            if kind == "disc":
+                yy, xx = np.mgrid[:40, :40]
+                img[:, (yy - 20) ** 2 + (xx - 20) ** 2 < r * r] -= 80
+            else:
+                img[:, 20 - r // 2 : 20 + r // 2, 8:32] += 80
+            crops.append(img)
+            cats.append(cat)
+            clips.append(f"clip{c}")
+    for c in range(2):
+        crops += [rng.normal(128, 20, (3, 40, 40)) for _ in range(n_per_clip)]
+        cats += [CATEGORIES.index("clutter")] * n_per_clip
+        clips += [f"clutter{c}"] * n_per_clip
+    return CropSet(
+        np.clip(np.stack(crops), 0, 255).astype(np.uint8),
+        np.array(cats),
+        np.array([0 if k == 0 else -1 for k in cats]),
+        np.array(clips, dtype=object),
+    )
+
+
+def test_an_ensemble_averages_the_logits_of_networks_each_seeded_as_alone(tmp_path):
+    torch = pytest.importorskip("torch")
+    from skytrace.models.train_patch import TrainConfig, build_network, train
+
+    data = _random_crops()
+    cfg = TrainConfig(epochs=2, batch_size=16, val_fraction=0.5)
+    train(data, ("dji-f450",), cfg, tmp_path / "one")
+    report = train(data, ("dji-f450",), replace(cfg, members=2), tmp_path / "two")
+    assert len(report.member_epochs) == 2 and len(report.member_accuracy) == 2
+    meta = json.loads((tmp_path / "two" / "patch_classifier.json").read_text())
+    assert meta["members"] == 2
+    single = build_network(len(CATEGORIES), 1, 3)
+    single.load_state_dict(torch.load(tmp_path / "one" / "patch_classifier.pt"))
+    pair = build_network(len(CATEGORIES), 1, 3, members=2)
+    pair.load_state_dict(torch.load(tmp_path / "two" / "patch_classifier.pt"))
+    # The first member is the network the same seed trains alone (same split, same draws);
+    # the second, from the next seed, is a different one.
+    for name, value in single.state_dict().items():
+        torch.testing.assert_close(pair.members[0].state_dict()[name], value)
+    assert any(
+        not torch.equal(pair.members[1].state_dict()[k], v) for k, v in single.state_dict().items()
+    )
+    x = torch.from_numpy(standardise(data.crops[:20]))
+    single.eval(), pair.eval()
+    with torch.no_grad():
+        mean = (pair.members[0](x) + pair.members[1](x)) / 2
+        torch.testing.assert_close(pair(x), mean)
+    # The exported ensemble (OpenCV's dnn) answers what torch does.
+    clf = PatchClassifier(str(tmp_path / "two"))
+    np.testing.assert_allclose(clf.logits(data.crops[:20]), mean.numpy(), atol=1e-4)
+
+
+def test_fine_tuning_starts_from_the_given_weights_and_refuses_a_mismatch(tmp_path):
+    torch = pytest.importorskip("torch")
+    from skytrace.models.train_patch import TrainConfig, build_network, train
+    from skytrace.types import SkytraceError
+
+    data = _random_crops()
+    cfg = TrainConfig(epochs=1, batch_size=16, val_fraction=0.5)
+    train(data, ("dji-f450",), cfg, tmp_path / "base")
+    # At learning rate 0 the optimiser moves nothing: every parameter is the start's (only
+    # batch norm's running statistics follow the data).
+    still = replace(cfg, init_from=str(tmp_path / "base"), learning_rate=0.0, seed=3)
+    train(data, ("dji-f450",), still, tmp_path / "still")
+    nets = {}
+    for name in ("base", "still"):
+        nets[name] = build_network(len(CATEGORIES), 1, 3)
+        nets[name].load_state_dict(torch.load(tmp_path / name / "patch_classifier.pt"))
+    for a, b in zip(nets["base"].parameters(), nets["still"].parameters(), strict=True):
+        torch.testing.assert_close(a, b)
+    meta = json.loads((tmp_path / "still" / "patch_classifier.json").read_text())
+    assert meta["config"]["init_from"] == str(tmp_path / "base")
+    with pytest.raises(SkytraceError, match="drone_types"):
+        train(data, ("dji-f450", "dji-m300"), still, tmp_path / "other")
+    with pytest.raises(SkytraceError, match="needs patch_classifier.pt"):
+        train(data, ("dji-f450",), replace(still, init_from=str(tmp_path)), tmp_path / "x")
 
 
 # -- the CLIP backend ----------------------------------------------------------------------

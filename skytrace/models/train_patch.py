@@ -28,7 +28,7 @@ import time
 import warnings
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -74,6 +74,14 @@ class TrainConfig:
     lowres_probability: float = 0.3
     val_fraction: float = 0.2  # of the clips of each category
     seed: int = 0
+    # Networks trained from seeds seed, seed + 1, ... on the same clips and split, their
+    # logits averaged in the exported model: one retrain's clip-level accuracy swings by
+    # 0.05-0.1 with its seed alone, and an average of several swings less.
+    members: int = 1
+    # A model folder (``patch_classifier.pt`` and ``.json``) whose weights each member starts
+    # from instead of random ones: fine-tuning the shipped network on your own clips, with
+    # fewer epochs and a lower learning rate than a training from scratch.
+    init_from: str | None = None
     max_clips: int | None = None  # for quick runs and tests
     # Rendered clips per catalog type (skytrace/eval/synth): drones of every type, at ranges
     # and sizes the real clips lack, over clouds and skylines that make hard clutter.
@@ -391,9 +399,24 @@ def split_by_clip(data: CropSet, val_fraction: float, seed: int) -> np.ndarray:
     return np.array([str(c) in val for c in data.clip])
 
 
-def build_network(n_categories: int, n_types: int, n_frames: int = 1) -> Any:
-    """The CNN on (N, n_frames, S, S) stacks: category logits, then drone-type logits."""
+def build_network(n_categories: int, n_types: int, n_frames: int = 1, members: int = 1) -> Any:
+    """The CNN on (N, n_frames, S, S) stacks: category logits, then drone-type logits; with
+    ``members`` > 1, that many of them whose logits are averaged (the softmax of the mean
+    logit is the normalised geometric mean of the members' probabilities)."""
+    import torch
     import torch.nn as nn
+
+    if members > 1:
+
+        class Ensemble(nn.Module):
+            def __init__(self, nets: list[Any]) -> None:
+                super().__init__()
+                self.members = nn.ModuleList(nets)
+
+            def forward(self, x: Any) -> Any:
+                return torch.stack([m(x) for m in self.members]).mean(0)
+
+        return Ensemble([build_network(n_categories, n_types, n_frames) for _ in range(members)])
 
     def block(i: int, o: int, pool: bool) -> list[Any]:
         layers: list[Any] = [nn.Conv2d(i, o, 3, padding=1), nn.BatchNorm2d(o), nn.ReLU()]
@@ -416,10 +439,21 @@ class TrainReport:
     crops: dict[str, int]
     train_clips: int
     val_clips: int
-    best_epoch: int
-    val_balanced_accuracy: float  # per crop, mean of per-category recall
+    best_epoch: int  # of the first member
+    val_balanced_accuracy: float  # per crop, mean of per-category recall (of the export)
     val_confusion: list[list[int]]  # rows truth, columns prediction, CATEGORIES order
     seconds: float
+    # Per member (seeds seed, seed + 1, ...): its best epoch and its own balanced accuracy.
+    member_epochs: list[int] = field(default_factory=list)
+    member_accuracy: list[float] = field(default_factory=list)
+
+
+def _balanced(truth: np.ndarray, pred: np.ndarray, n_cat: int) -> tuple[float, np.ndarray]:
+    """Mean per-category recall over the categories present, and the confusion matrix."""
+    confusion = np.zeros((n_cat, n_cat), np.int64)
+    np.add.at(confusion, (truth, pred), 1)
+    present = confusion.sum(1) > 0
+    return float(np.mean(np.diag(confusion)[present] / confusion.sum(1)[present])), confusion
 
 
 def train(
@@ -429,20 +463,82 @@ def train(
     out: Path,
     progress: Progress | None = None,
 ) -> TrainReport:
-    """Train on ``data``, keep the epoch with the best validation balanced accuracy, export."""
+    """Train ``cfg.members`` networks on ``data`` (one split), each kept at the epoch with
+    its best validation balanced accuracy, and export them (averaged when several)."""
     try:
         import torch
     except ImportError:
         raise SkytraceError("training needs torch: pip install 'skytrace[train]'") from None
     t0 = time.perf_counter()
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
     val = split_by_clip(data, cfg.val_fraction, cfg.seed)
     tr, va = data.subset(~val), data.subset(val)
     if not len(va):  # too few clips to hold any out: validate on the training clips
         va = tr
     n_cat, n_type = len(CATEGORIES), len(drone_types)
+    start = _initial_state(cfg, drone_types)
+    x_va = torch.from_numpy(standardise(va.crops))
+    states, epochs, accuracy = [], [], []
+    for member in range(cfg.members):
+
+        def member_progress(what: str, done: int, total: int, m: int = member) -> None:
+            if progress:
+                label = f"member {m + 1}/{cfg.members}, {what}" if cfg.members > 1 else what
+                progress(label, m * cfg.epochs + done, cfg.members * cfg.epochs)
+
+        state, epoch, bal = _train_member(
+            tr, x_va, va, n_type, cfg, cfg.seed + member, member_progress, start
+        )
+        states.append(state)
+        epochs.append(epoch)
+        accuracy.append(bal)
+    net = build_network(n_cat, n_type, len(cfg.frame_lags_s), cfg.members)
+    if cfg.members > 1:
+        for m, state in zip(net.members, states, strict=True):
+            m.load_state_dict(state)
+    else:
+        net.load_state_dict(states[0])
+    net.eval()
+    with torch.no_grad():
+        pred = net(x_va)[:, :n_cat].argmax(1).numpy()
+    bal, confusion = _balanced(va.category, pred, n_cat)
+    export(net, drone_types, cfg, out)
+    report = TrainReport(
+        crops={c: int((data.category == i).sum()) for i, c in enumerate(CATEGORIES)},
+        train_clips=len(set(tr.clip)),
+        val_clips=len(set(va.clip)) if va is not tr else 0,
+        best_epoch=epochs[0],
+        val_balanced_accuracy=bal,
+        val_confusion=confusion.tolist(),
+        seconds=time.perf_counter() - t0,
+        member_epochs=epochs,
+        member_accuracy=accuracy,
+    )
+    meta = json.loads((out / META).read_text())
+    meta["training"] = asdict(report)
+    (out / META).write_text(json.dumps(meta, indent=2))
+    return report
+
+
+def _train_member(
+    tr: CropSet,
+    x_va: Any,
+    va: CropSet,
+    n_type: int,
+    cfg: TrainConfig,
+    seed: int,
+    progress: Progress,
+    start: dict[str, Any] | None = None,
+) -> tuple[dict[str, Any], int, float]:
+    """One network from ``seed`` (its weights from ``start`` if given, else random): its
+    state at its best epoch (1-based) and that accuracy."""
+    import torch
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    n_cat = len(CATEGORIES)
     net = build_network(n_cat, n_type, len(cfg.frame_lags_s))
+    if start is not None:
+        net.load_state_dict(start)
     counts = np.bincount(tr.category, minlength=n_cat).astype(np.float64)
     weight = torch.tensor(counts.sum() / np.maximum(counts, 1) / n_cat, dtype=torch.float32)
     cat_loss = torch.nn.CrossEntropyLoss(weight=weight)
@@ -452,8 +548,7 @@ def train(
     x_tr = torch.from_numpy(standardise(tr.crops))
     y_tr = torch.from_numpy(tr.category.astype(np.int64))
     t_tr = torch.from_numpy(tr.drone_type.astype(np.int64))
-    x_va = torch.from_numpy(standardise(va.crops))
-    best: tuple[float, int, dict[str, Any], np.ndarray] | None = None
+    best: tuple[float, int, dict[str, Any]] | None = None
     for epoch in range(cfg.epochs):
         net.train()
         order = torch.from_numpy(rng.permutation(len(tr)))
@@ -479,32 +574,41 @@ def train(
         net.eval()
         with torch.no_grad():
             pred = net(x_va)[:, :n_cat].argmax(1).numpy()
-        confusion = np.zeros((n_cat, n_cat), np.int64)
-        np.add.at(confusion, (va.category, pred), 1)
-        present = confusion.sum(1) > 0
-        bal = float(np.mean(np.diag(confusion)[present] / confusion.sum(1)[present]))
-        log.info("epoch %d: validation balanced accuracy %.3f", epoch, bal)
-        if progress:
-            progress(f"epoch {epoch + 1}: val {bal:.3f}", epoch + 1, cfg.epochs)
+        bal, _ = _balanced(va.category, pred, n_cat)
+        log.info("seed %d, epoch %d: validation balanced accuracy %.3f", seed, epoch, bal)
+        progress(f"epoch {epoch + 1}: val {bal:.3f}", epoch + 1, cfg.epochs)
         if best is None or bal > best[0]:
-            best = (bal, epoch, {k: v.clone() for k, v in net.state_dict().items()}, confusion)
+            best = (bal, epoch, {k: v.clone() for k, v in net.state_dict().items()})
     assert best is not None
-    net.load_state_dict(best[2])
-    net.eval()
-    export(net, drone_types, cfg, out)
-    report = TrainReport(
-        crops={c: int((data.category == i).sum()) for i, c in enumerate(CATEGORIES)},
-        train_clips=len(set(tr.clip)),
-        val_clips=len(set(va.clip)) if va is not tr else 0,
-        best_epoch=best[1] + 1,
-        val_balanced_accuracy=best[0],
-        val_confusion=best[3].tolist(),
-        seconds=time.perf_counter() - t0,
-    )
-    meta = json.loads((out / META).read_text())
-    meta["training"] = asdict(report)
-    (out / META).write_text(json.dumps(meta, indent=2))
-    return report
+    return best[2], best[1] + 1, best[0]
+
+
+def _initial_state(cfg: TrainConfig, drone_types: tuple[str, ...]) -> dict[str, Any] | None:
+    """The torch state of ``cfg.init_from`` (None without one), checked to fit this
+    training: one network with the same categories, drone types and input."""
+    if cfg.init_from is None:
+        return None
+    import torch
+
+    folder = Path(cfg.init_from)
+    if not (folder / STATE).exists() or not (folder / META).exists():
+        raise SkytraceError(f"--init {folder}: needs {STATE} and {META} (a trained model folder)")
+    meta = json.loads((folder / META).read_text())
+    mine = {
+        "categories": list(CATEGORIES),
+        "drone_types": list(drone_types),
+        "size": cfg.size,
+        "frame_lags_s": list(cfg.frame_lags_s),
+        "members": 1,
+    }
+    theirs = {k: meta.get(k, 1 if k == "members" else None) for k in mine}
+    for key, value in mine.items():
+        if theirs[key] != value:
+            raise SkytraceError(
+                f"--init {folder}: its {key} {theirs[key]} are not this training's {value}"
+            )
+    state: dict[str, Any] = torch.load(folder / STATE)
+    return state
 
 
 def _lower_resolution(xb: Any, rng: np.random.Generator, probability: float) -> Any:
@@ -549,6 +653,7 @@ def export(net: Any, drone_types: tuple[str, ...], cfg: TrainConfig, out: Path) 
         "size": cfg.size,
         "context": cfg.context,
         "frame_lags_s": list(cfg.frame_lags_s),
+        "members": cfg.members,  # networks whose logits the model averages
         "input": "grey patches of the same window in the frames frame_lags_s before the"
         " current one, standardised over the stack: (x - mean) / (std + 2)",
         "config": asdict(cfg),
@@ -638,6 +743,8 @@ def write_model_card(
     dev_root: Path | None,
 ) -> Path:
     meta = json.loads((out / META).read_text())
+    members, seed = int(meta["config"].get("members", 1)), int(meta["config"]["seed"])
+    init = meta["config"].get("init_from")
     lines = [
         "# Model card: skytrace `patch` crop classifier",
         "",
@@ -649,7 +756,13 @@ def write_model_card(
         f" {', '.join(f'{v:g}' for v in meta.get('frame_lags_s', [0.0]))} s before the current"
         " one (oldest first, one channel each), standardised over the stack.",
         "- Network: four 3x3 conv blocks (16/32/64/96 channels, batch norm, ReLU, max-pool),"
-        " global average pooling, one linear layer for both heads.",
+        " global average pooling, one linear layer for both heads"
+        + (
+            f"; {members} of them, trained from seeds {seed} to {seed + members - 1} on the"
+            " same clips, their logits averaged."
+            if members > 1
+            else "."
+        ),
         f"- Training data: `{data_root.name}` ({report.train_clips} training and"
         f" {report.val_clips} validation clips, split by clip). Crops:"
         f" {', '.join(f'{k} {v}' for k, v in report.crops.items())}. Clutter is random"
@@ -670,15 +783,37 @@ def write_model_card(
             if meta["config"].get("renders_per_type")
             else ""
         ),
-        f"- Training: seed {meta['config']['seed']}, {meta['config']['epochs']} epochs, best"
-        f" epoch {report.best_epoch} by validation balanced accuracy"
-        f" ({report.val_balanced_accuracy:.3f} per crop), {report.seconds:.0f} s on CPU."
+        f"- Training: seed {seed}, {meta['config']['epochs']} epochs, best"
+        f" epoch {', '.join(str(e) for e in report.member_epochs or [report.best_epoch])}"
+        " by validation balanced accuracy"
+        + (
+            f" ({', '.join(f'{a:.3f}' for a in report.member_accuracy)} per crop; averaged"
+            f" {report.val_balanced_accuracy:.3f})"
+            if members > 1
+            else f" ({report.val_balanced_accuracy:.3f} per crop)"
+        )
+        + f", {report.seconds:.0f} s on CPU."
         " Augmented: mirrored (half the patches), grey levels inverted"
         f" ({meta['config'].get('invert_probability', 0):g}), shrunk 1.5-3x and enlarged back"
         f" ({meta['config'].get('lowres_probability', 0):g}), noise; the clips are all"
         " visible-light, so inversion and shrinking stand in for thermal cameras.",
         "- Rebuild: `skytrace train classifier --data ../shared/data/halmstad-train"
-        " --out skytrace/models/weights --report-on ../shared/data/halmstad`.",
+        " --out skytrace/models/weights --report-on ../shared/data/halmstad"
+        + (f" --members {members}" if members > 1 else "")
+        + (f" --seed {seed}" if seed else "")
+        + (
+            f" --init {init} --epochs {meta['config']['epochs']}"
+            f" --learning-rate {meta['config']['learning_rate']:g}"
+            if init
+            else ""
+        )
+        + "`"
+        + (
+            f", starting from the weights in `{init}` (fine-tuned; those weights' own card"
+            " says how they were trained)."
+            if init
+            else "."
+        ),
         "- Licence: the weights are derived from the Halmstad drone-detection dataset"
         " (Svanström, Alonso-Fernandez, Englund; CC0 1.0) and are released under the project's"
         " licence (Apache-2.0).",

@@ -122,6 +122,64 @@ def test_older_background_leaves_large_boxes_as_the_recent_one_measures_them(rng
         assert body[1] >= 30 and body[3] <= 76  # the halo left out
 
 
+def _slow_large_target(rng: np.random.Generator, two_tone: bool = False) -> list[Frame]:
+    """A 70 x 30 px drone crossing a noisy sky at 4 px a frame (less than its length in the
+    5-frame lag, so the median background still holds it where it just was): a shaded
+    body and faint rotor discs at its ends; or, ``two_tone``, a bright half and a dark half on a
+    mid-grey sky."""
+    frames = []
+    for t in range(60):
+        img = np.clip(rng.normal(160 if not two_tone else 120, 2.0, (720, 1280)), 0, 255)
+        x = 500 - 4 * t
+        if two_tone:
+            img[100:130, x : x + 35] = 220
+            img[100:130, x + 35 : x + 70] = 30
+        else:
+            # The body shades from dark to mid-grey along its length, so where it covers
+            # itself moved it still differs: one blob, the drone and its ghost.
+            img[100:130, x + 12 : x + 58] = np.linspace(20, 100, 46)
+            img[104:112, x : x + 12] = 125  # faint discs, a fifth of the body's contrast
+            img[104:112, x + 58 : x + 70] = 125
+        frames.append(Frame(t, t / 30.0, img.astype(np.uint8)))
+    return frames
+
+
+def _box_on(dets: Detections, x: int) -> np.ndarray:
+    """The detection that overlaps the target at ``x .. x + 70`` most."""
+    overlap = np.minimum(dets.xyxy_px[:, 2], x + 70) - np.maximum(dets.xyxy_px[:, 0], x)
+    return dets.xyxy_px[np.argmax(overlap)]
+
+
+def test_a_slow_large_target_is_boxed_without_its_ghost(rng):
+    """Without the trim the box runs on behind the drone, over where the background still
+    holds it; with it, the box is the drone's own extent, faint rotor discs included."""
+    frames = _slow_large_target(rng)
+
+    def boxes(trim: bool) -> list[Detections]:
+        cfg = MotionConfig(trim_ghosts=trim, extent_lags_frames=())
+        return list(MotionExpert(cfg).detect(iter(frames), NoConsensus()))
+
+    trimmed, untrimmed = boxes(True), boxes(False)
+    for t in range(20, 55):
+        x = 500 - 4 * t
+        np.testing.assert_allclose(_box_on(trimmed[t], x), [x, 100, x + 70, 130], atol=1)
+        assert _box_on(untrimmed[t], x)[2] > x + 80  # the ghost, trailing behind
+        # The ghost's own fragments go with it.
+        assert not any(b[0] >= x + 70 and b[2] <= x + 140 for b in trimmed[t].xyxy_px)
+
+
+def test_a_two_tone_target_is_not_cut_as_a_ghost(rng):
+    """A target whose two parts both stand out from the sky now keeps both."""
+    frames = _slow_large_target(rng, two_tone=True)
+    dets = list(
+        MotionExpert(MotionConfig(extent_lags_frames=())).detect(iter(frames), NoConsensus())
+    )
+    for t in range(20, 55):
+        x = 500 - 4 * t
+        box = _box_on(dets[t], x)
+        assert box[0] <= x + 1 and box[2] >= x + 69
+
+
 class _HeadWatch:
     """An expert that finds nothing and notes, frame by frame, how many head frames the
     consensus still holds."""

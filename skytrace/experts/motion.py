@@ -13,7 +13,10 @@ over what differs from an older background (t-10, t-20, t-30: ``extent_lags_fram
 on pixels of the box's own polarity only: a bright target is brighter than that
 background, while its ghost, where the background still holds it, is darker.
 Seeds stay with the short lags, whose background drifts least under moving
-cloud. A
+cloud. A large target that slow is also still in the background behind it: its ghost
+(the sky now, against the drone then) joins its blob, with the opposite sign, and the
+box runs on along its path; such a box is cut to what stands out from the sky in the
+current frame (``trim_ghosts``). A
 pixel counts as changed when it differs from the background by more than
 ``k_sigma`` noise levels plus what a shift of ``clutter_shift_px`` of the
 background's own texture could explain (|∇B|·shift): drifting clouds and
@@ -77,6 +80,9 @@ class MotionConfig:
     # The older background that boxes also grow over (see the module docstring); () off.
     extent_lags_frames: tuple[int, ...] = (10, 20, 30)
     look_ahead: bool = True  # the first frames take their background from later ones
+    # Cut a large box that spans a slow target and its ghost down to the target (see
+    # _without_ghosts).
+    trim_ghosts: bool = True
     confidence_mid_snr: float = 8.0  # SNR at which confidence is 0.5
     confidence_scale_snr: float = 2.0
 
@@ -216,7 +222,102 @@ def _changed(
         # and haze differ from a second ago by more than from half of it, a target's body
         # by its full contrast.
         grown = _grown_by_polarity(gray, older, boxes, grown, cfg, thresh)
+    if cfg.trim_ghosts and len(grown):
+        trimmed = _without_ghosts(
+            gray, background, grown, thresh, extent_floor, cfg.extent_relative
+        )
+        keep = _outside_ghosts(grown, trimmed)
+        grown, score = trimmed[keep], score[keep]
     return grown, score
+
+
+def _outside_ghosts(before: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """(N,) bool: False for the boxes that lie inside a box's ghost (inside it before
+    :func:`_without_ghosts` cut it, clear of it after): fragments of the same ghost, which
+    the untrimmed box took in when overlapping boxes were merged."""
+    keep = np.ones(len(before), bool)
+    for i in np.flatnonzero(np.any(before != after, axis=1)):
+        inside = np.all(before[:, :2] >= before[i, :2], axis=1) & np.all(
+            before[:, 2:] <= before[i, 2:], axis=1
+        )
+        clear = (
+            (before[:, 0] >= after[i, 2])
+            | (before[:, 2] <= after[i, 0])
+            | (before[:, 1] >= after[i, 3])
+            | (before[:, 3] <= after[i, 1])
+        )
+        keep &= ~(inside & clear) | (np.arange(len(before)) == i)
+    return keep
+
+
+#: Boxes over this side (pixels) are checked for a ghost: a target that moves less than its
+#: own length in a lag is still in the background where it just was.
+GHOST_MIN_SIDE_PX = 40.0
+#: A box is a target and its ghost when each polarity holds this share of its changed
+#: pixels ...
+GHOST_SHARE = 0.2
+#: ... and one polarity's pixels stand out from the sky around the box in the current frame
+#: by less than this share of how much the other's do (a ghost is sky now).
+GHOST_CONTRAST_RATIO = 0.5
+
+
+def _without_ghosts(
+    gray: np.ndarray,
+    background: np.ndarray,
+    boxes: np.ndarray,
+    thresh: float,
+    floor: float,
+    relative: float,
+    ring_px: int = 3,
+) -> np.ndarray:
+    """``boxes`` with each large one that spans a target and its ghost cut to the target.
+
+    A large drone moving slowly is still in the median background where it was a few
+    frames ago: the difference there (the sky now against the drone then) has the opposite
+    sign of the difference on the drone, and both join in one blob, a box up to twice the
+    drone's length along its path. Of the two polarities, the ghost's pixels look like the
+    sky around the box in the current frame; the drone's do not. The box becomes the
+    current frame's silhouette in it: pixels that differ from that sky, with the target's
+    sign, by more than ``floor`` and ``relative`` of the target part's typical contrast
+    (the extent thresholds of the box's growth). ``thresh`` (grey levels) is the change
+    that counts a pixel to either part.
+    """
+    h, w = gray.shape
+    out = boxes.copy()
+    for i, (x0, y0, x1, y1) in enumerate(boxes.tolist()):
+        if max(x1 - x0, y1 - y0) <= GHOST_MIN_SIDE_PX:
+            continue
+        ix0, iy0 = max(int(x0), 0), max(int(y0), 0)
+        ix1, iy1 = min(math.ceil(x1), w), min(math.ceil(y1), h)
+        here = gray[iy0:iy1, ix0:ix1].astype(np.int16)
+        signed = here - background[iy0:iy1, ix0:ix1].astype(np.int16)
+        brighter, darker = signed > thresh, signed < -thresh
+        n_bright, n_dark = int(brighter.sum()), int(darker.sum())
+        if min(n_bright, n_dark) < GHOST_SHARE * (n_bright + n_dark):
+            continue
+        rx0, ry0 = max(ix0 - ring_px, 0), max(iy0 - ring_px, 0)
+        rx1, ry1 = min(ix1 + ring_px, w), min(iy1 + ring_px, h)
+        ring = gray[ry0:ry1, rx0:rx1].astype(np.int16)
+        outside = np.ones(ring.shape, bool)
+        outside[iy0 - ry0 : iy1 - ry0, ix0 - rx0 : ix1 - rx0] = False
+        if not outside.any():
+            continue  # the box fills the frame: no sky to compare with
+        above_sky = here - np.int16(np.median(ring[outside]))  # the current frame, vs sky
+        c_bright = float(np.abs(above_sky[brighter]).mean())
+        c_dark = float(np.abs(above_sky[darker]).mean())
+        if min(c_bright, c_dark) >= GHOST_CONTRAST_RATIO * max(c_bright, c_dark):
+            continue  # both parts stand out now: a two-tone target, not a ghost
+        # The target's own polarity against the sky: a bright cloud beside a dark drone
+        # stays out.
+        # (The ghost's sign is no test of a pixel: where a slow drone's faint rotor disc now
+        # covers what its dark body covered then, the disc is brighter than the background.)
+        silhouette, target = (above_sky, brighter) if c_bright >= c_dark else (-above_sky, darker)
+        level = max(floor, relative * float(np.percentile(silhouette[target], 90)))
+        ys, xs = np.nonzero(silhouette > level)
+        if len(xs) == 0:
+            continue
+        out[i] = (ix0 + xs.min(), iy0 + ys.min(), ix0 + xs.max() + 1, iy0 + ys.max() + 1)
+    return out
 
 
 #: The share of a box's peak difference from the older background that a pixel needs to

@@ -180,6 +180,27 @@ def test_a_two_tone_target_is_not_cut_as_a_ghost(rng):
         assert box[0] <= x + 1 and box[2] >= x + 69
 
 
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**31),
+    corners=st.lists(st.tuples(st.integers(0, 150), st.integers(0, 110)), min_size=2, max_size=8),
+)
+def test_ghost_trimming_only_ever_shrinks_a_box(seed, corners):
+    from skytrace.experts.motion import _without_ghosts
+
+    rng = np.random.default_rng(seed)
+    gray = rng.integers(0, 256, (120, 160), dtype=np.uint8)
+    background = rng.integers(0, 256, (120, 160), dtype=np.uint8)
+    boxes = np.array(
+        [[x, y, x + 1 + (13 * x) % 60, y + 1 + (7 * y) % 50] for x, y in corners], np.float32
+    )
+    boxes[:, 2:] = np.minimum(boxes[:, 2:], [160, 120])
+    out = _without_ghosts(gray, background, boxes, 8.0, 4.0, 0.15)
+    assert out.shape == boxes.shape
+    assert np.all(out[:, :2] >= boxes[:, :2]) and np.all(out[:, 2:] <= boxes[:, 2:])
+    assert np.all(out[:, 2:] > out[:, :2])
+
+
 class _HeadWatch:
     """An expert that finds nothing and notes, frame by frame, how many head frames the
     consensus still holds."""

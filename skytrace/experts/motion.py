@@ -293,8 +293,8 @@ def _without_ghosts(
         signed = here - background[iy0:iy1, ix0:ix1].astype(np.int16)
         brighter, darker = signed > thresh, signed < -thresh
         n_bright, n_dark = int(brighter.sum()), int(darker.sum())
-        if min(n_bright, n_dark) < GHOST_SHARE * (n_bright + n_dark):
-            continue
+        if n_bright + n_dark == 0 or min(n_bright, n_dark) < GHOST_SHARE * (n_bright + n_dark):
+            continue  # one sign only: no ghost joined
         rx0, ry0 = max(ix0 - ring_px, 0), max(iy0 - ring_px, 0)
         rx1, ry1 = min(ix1 + ring_px, w), min(iy1 + ring_px, h)
         ring = gray[ry0:ry1, rx0:rx1].astype(np.int16)

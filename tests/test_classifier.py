@@ -500,6 +500,8 @@ def test_fine_tuning_starts_from_the_given_weights_and_refuses_a_mismatch(tmp_pa
     assert meta["config"]["init_from"] == str(tmp_path / "base")
     with pytest.raises(SkytraceError, match="drone_types"):
         train(data, ("dji-f450", "dji-m300"), still, tmp_path / "other")
+    with pytest.raises(SkytraceError, match="members must be >= 1"):
+        TrainConfig(members=0)
     with pytest.raises(SkytraceError, match="needs patch_classifier.pt"):
         train(data, ("dji-f450",), replace(still, init_from=str(tmp_path)), tmp_path / "x")
 

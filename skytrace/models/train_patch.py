@@ -37,7 +37,15 @@ import numpy as np
 from skytrace.geometry.boxes import iou_matrix
 from skytrace.labelling.classify import CATEGORIES
 from skytrace.models.patch import META, STATE, WEIGHTS, crop_stack, standardise
-from skytrace.types import Detections, Frame, FusedBox, SkytraceError
+from skytrace.types import (
+    AT_LEAST_ONE,
+    NON_NEGATIVE,
+    Detections,
+    Frame,
+    FusedBox,
+    SkytraceError,
+    check_fields,
+)
 
 log = logging.getLogger(__name__)
 
@@ -96,6 +104,9 @@ class TrainConfig:
         "dji-avata",
         "dji-m300",
     )
+
+    def __post_init__(self) -> None:
+        check_fields(self, members=AT_LEAST_ONE, epochs=AT_LEAST_ONE, learning_rate=NON_NEGATIVE)
 
 
 @dataclass(frozen=True)

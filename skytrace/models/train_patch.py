@@ -487,6 +487,12 @@ def train(
         va = tr
     n_cat, n_type = len(CATEGORIES), len(drone_types)
     start = _initial_state(cfg, drone_types)
+    # Standardised once for all members (N x K x S x S floats: hundreds of MB on the full set).
+    train_xy = (
+        torch.from_numpy(standardise(tr.crops)),
+        torch.from_numpy(tr.category.astype(np.int64)),
+        torch.from_numpy(tr.drone_type.astype(np.int64)),
+    )
     x_va = torch.from_numpy(standardise(va.crops))
     states, epochs, accuracy = [], [], []
     for member in range(cfg.members):
@@ -497,7 +503,7 @@ def train(
                 progress(label, m * cfg.epochs + done, cfg.members * cfg.epochs)
 
         state, epoch, bal = _train_member(
-            tr, x_va, va, n_type, cfg, cfg.seed + member, member_progress, start
+            tr, train_xy, x_va, va, n_type, cfg, cfg.seed + member, member_progress, start
         )
         states.append(state)
         epochs.append(epoch)
@@ -532,6 +538,7 @@ def train(
 
 def _train_member(
     tr: CropSet,
+    train_xy: tuple[Any, Any, Any],
     x_va: Any,
     va: CropSet,
     n_type: int,
@@ -540,7 +547,8 @@ def _train_member(
     progress: Progress,
     start: dict[str, Any] | None = None,
 ) -> tuple[dict[str, Any], int, float]:
-    """One network from ``seed`` (its weights from ``start`` if given, else random): its
+    """One network from ``seed`` (its weights from ``start`` if given, else random), trained
+    on ``tr`` as the tensors ``train_xy`` (standardised crops, categories, drone types): its
     state at its best epoch (1-based) and that accuracy."""
     import torch
 
@@ -556,9 +564,7 @@ def _train_member(
     type_loss = torch.nn.CrossEntropyLoss(ignore_index=-1)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.epochs, 1))
-    x_tr = torch.from_numpy(standardise(tr.crops))
-    y_tr = torch.from_numpy(tr.category.astype(np.int64))
-    t_tr = torch.from_numpy(tr.drone_type.astype(np.int64))
+    x_tr, y_tr, t_tr = train_xy
     best: tuple[float, int, dict[str, Any]] | None = None
     for epoch in range(cfg.epochs):
         net.train()

@@ -4,9 +4,11 @@
 
 Renders 1280x720 Mavic 3 clips of the given lengths (cached in the work
 folder), then for each runs, in a fresh process, (a) decode-only and (b)
-the full `label` pipeline with and without the crop classifier, and (c) the same without
-decoding ahead in a thread, and reports frames/s, their ratio and the peak
-resident memory (VmHWM) of each process. With ``--stages`` it also says where the time
+the full `label` pipeline with and without the crop classifier, (c) the same without
+decoding ahead in a thread, and (d) with every expert in the labelling process (no expert
+processes), and reports frames/s, their ratio and the peak resident memory of each run:
+VmHWM for decoding, and for labelling the peak of the labelling process and its expert
+processes together (sampled at 20 Hz). With ``--stages`` it also says where the time
 goes: milliseconds a frame on one thread (OpenCV's too) for decoding, for each expert
 that runs on its own (needing no consensus), and for the rest of a one-thread `label`
 (tracker, fusion, crops, refinement).
@@ -54,17 +56,43 @@ elif mode == "stages":
     print(json.dumps(ms))
     sys.exit()
 else:
+    import os, threading
     from skytrace.labelling.classify import ClassifyConfig
     from skytrace.run.label import LabelConfig, label_video
+
+    def tree_rss_kb(pid):  # resident kB of a process and its descendants (expert processes)
+        try:
+            kb = int(next(l for l in open(f"/proc/{pid}/status") if l.startswith("VmRSS:")).split()[1])
+            kids = set()
+            for task in os.listdir(f"/proc/{pid}/task"):
+                kids.update(int(c) for c in open(f"/proc/{pid}/task/{task}/children").read().split())
+        except (OSError, StopIteration, ValueError):
+            return 0
+        return kb + sum(tree_rss_kb(k) for k in kids)
+
+    peak, done = [0], threading.Event()
+
+    def sample():
+        while not done.wait(0.05):
+            peak[0] = max(peak[0], tree_rss_kb(os.getpid()))
+
+    threading.Thread(target=sample, daemon=True).start()
     classify = ClassifyConfig(classifier=None) if mode == "label-no-classifier" else ClassifyConfig()
     serial = dict(prefetch_frames=0) if mode == "label-serial" else {}
+    if mode == "label-one-process":
+        serial = dict(expert_processes=0)
     cfg = LabelConfig(drone_class="dji-mavic-3", classify=classify, **serial)
+    t = time.perf_counter()
     n = label_video(path, cfg).frames
+    done.set()
 dt = time.perf_counter() - t
 # VmHWM, not ru_maxrss: exec keeps the parent's high-water mark in ru_maxrss, and the
 # parent may just have rendered a long clip.
 hwm = next(l for l in open("/proc/self/status") if l.startswith("VmHWM:")).split()[1]
-print(json.dumps({"frames": n, "seconds": dt, "fps": n / dt, "peak_rss_mb": int(hwm) / 1024}))
+row = {"frames": n, "seconds": dt, "fps": n / dt, "peak_rss_mb": int(hwm) / 1024}
+if mode != "decode":  # this process and its expert processes together, sampled at 20 Hz
+    row["peak_tree_rss_mb"] = max(peak[0], int(hwm)) / 1024
+print(json.dumps(row))
 """
 
 
@@ -96,6 +124,7 @@ def main() -> None:
         dec, lab = measure("decode", clip), measure("label", clip)
         bare = measure("label-no-classifier", clip)
         serial = measure("label-serial", clip)
+        one = measure("label-one-process", clip)
         stages = measure("stages", clip) if args.stages else None
         rows.append(
             {
@@ -105,14 +134,17 @@ def main() -> None:
                 "label": lab,
                 "label_no_classifier": bare,
                 "label_serial": serial,
+                "label_one_process": one,
                 "ratio": lab["fps"] / dec["fps"],
             }
         )
         print(
             f"{seconds:6.0f} s clip: decode {dec['fps']:7.1f} fps ({dec['peak_rss_mb']:.0f} MB)  "
-            f"label {lab['fps']:6.1f} fps ({lab['peak_rss_mb']:.0f} MB), without the classifier "
-            f"{bare['fps']:6.1f} fps ({bare['peak_rss_mb']:.0f} MB), no decode thread "
-            f"{serial['fps']:6.1f} fps  label/decode {lab['fps'] / dec['fps']:.3f}",
+            f"label {lab['fps']:6.1f} fps ({lab['peak_tree_rss_mb']:.0f} MB with its expert "
+            f"processes), without the classifier {bare['fps']:6.1f} fps "
+            f"({bare['peak_tree_rss_mb']:.0f} MB), no decode thread {serial['fps']:6.1f} fps, "
+            f"experts in one process {one['fps']:6.1f} fps ({one['peak_tree_rss_mb']:.0f} MB)  "
+            f"label/decode {lab['fps'] / dec['fps']:.3f}",
             flush=True,
         )
         if stages:

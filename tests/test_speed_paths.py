@@ -3,7 +3,9 @@ decode-ahead (issue 9's speed work must not move a single box)."""
 
 from __future__ import annotations
 
+import os
 import threading
+from pathlib import Path
 from unittest import mock
 
 import cv2
@@ -165,6 +167,111 @@ def test_a_run_ahead_expert_that_fails_or_stops_short_fails_the_clip_in_the_call
     assert len(fused) == 40 and a.seen == b.seen == list(range(40))
     mine = ("skytrace-a", "skytrace-b", "skytrace-expert")
     assert not [t for t in threading.enumerate() if t.name.startswith(mine)]
+
+
+def _rings() -> set[str]:
+    from skytrace.experts.worker import _shared_dir
+
+    return {p.name for p in Path(_shared_dir()).glob("skytrace-frames-*")}
+
+
+def test_experts_in_child_processes_give_the_boxes_of_threads_and_leave_nothing(tmp_path):
+    clip = render_small(tmp_path / "c.mp4", duration_s=3.0, birds=2, seed=12)
+    names = ("motion", "sky-contrast", "tracker")
+    before = _rings()
+
+    def run(processes):
+        raw = []
+        fused, counts = detect_and_fuse(
+            prefetch(iter_frames(clip, "gray"), 3),
+            build_experts(names),
+            FusionConfig(),
+            threads=2,
+            record=raw,
+            processes=processes,
+        )
+        return np.array([b.xyxy_px for b in fused]), raw, counts
+
+    threads = run(0)
+    for processes in (1, 2):  # motion alone, then motion and sky-contrast, in children
+        other = run(processes)
+        assert np.array_equal(threads[0], other[0], equal_nan=True)
+        assert threads[2] == other[2]
+        for a, b in zip(threads[1], other[1], strict=True):
+            assert np.array_equal(a.xyxy_px, b.xyxy_px) and list(a.expert) == list(b.expert)
+            assert np.array_equal(a.confidence, b.confidence)
+    assert np.isfinite(threads[0]).any() and threads[2]["motion"] > 0
+    assert _rings() == before
+
+
+def test_label_moves_experts_into_processes_on_long_clips_only_with_the_same_result(
+    tmp_path, monkeypatch
+):
+    from skytrace.experts import worker
+    from skytrace.labelling import track2d
+    from skytrace.run.label import (
+        EXPERT_PROCESS_MIN_FRAMES,
+        LabelConfig,
+        expert_processes,
+        label_video,
+    )
+
+    long = EXPERT_PROCESS_MIN_FRAMES
+    assert expert_processes(None, long - 1, 3) == 0 and expert_processes(None, long, 3) == 3
+    assert expert_processes(0, 10 * long, 3) == 0 and expert_processes(1, 5, 3) == 1
+    with pytest.raises(SkytraceError, match="expert_processes must be >= 0"):
+        LabelConfig(expert_processes=-1)
+    started = []
+
+    class Counted(worker.ExpertProcess):
+        def __init__(self, expert, *args):
+            started.append(expert.name)
+            super().__init__(expert, *args)
+
+    monkeypatch.setattr(track2d, "ExpertProcess", Counted)
+    monkeypatch.setattr(cv2, "getNumThreads", lambda: 2)  # as on the 2 cores CI has
+    clip = render_small(tmp_path / "c.mp4", duration_s=2.0, seed=13)
+    here, there = (
+        label_video(clip, LabelConfig(drone_class="dji-mavic-3", expert_processes=n))
+        for n in (0, 2)
+    )
+    assert np.array_equal(here.track3d.state, there.track3d.state, equal_nan=True)
+    assert here.detections_per_expert == there.detections_per_expert
+    assert started == ["motion", "sky-contrast"]  # the tracker reads the consensus: it stays
+    assert np.isfinite(here.track3d.state).any()
+
+
+class _Exits(_Quiet):
+    """Ends its process at ``exit_at`` (a crash the child cannot report)."""
+
+    def __init__(self, name: str, exit_at: int) -> None:
+        super().__init__(name)
+        self.exit_at = exit_at
+
+    def detect(self, frames, consensus):
+        for f in frames:
+            if f.index == self.exit_at:
+                os._exit(3)
+            yield Detections.empty(f.index, f.t_s)
+
+
+def test_an_expert_that_fails_in_its_process_fails_the_clip_in_the_caller():
+    from skytrace.experts.worker import can_move
+
+    frames = [Frame(i, i / 30, np.full((8, 8), i, np.uint8)) for i in range(40)]
+    assert can_move(_Quiet("a")) and not can_move(build_experts(["tracker"])[0])
+    cases = [
+        (_Quiet("a", fail_at=5), ValueError, "frame 5 is broken"),
+        (_Quiet("a", stop_after=7), SkytraceError, "'a' stopped before the clip ended"),
+        (_Exits("a", exit_at=9), SkytraceError, "'a': its process ended without an answer"),
+    ]
+    before = _rings()
+    for expert, error, message in cases:
+        with pytest.raises(error, match=message):
+            detect_and_fuse(
+                iter(frames), [expert, _Quiet("b")], FusionConfig(), threads=2, processes=2
+            )
+    assert _rings() == before
 
 
 def test_prefetch_keeps_order_raises_where_the_producer_failed_and_stops_early():

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from skytrace.experts.base import Expert
+from skytrace.experts.worker import ExpertProcess, FrameRing, can_move
 from skytrace.geometry import boxes
 from skytrace.labelling.fusion import FusionConfig, fuse_frame
 from skytrace.labelling.spline import SplineConfig, smooth_track
@@ -82,6 +83,7 @@ def detect_and_fuse(
     prefer: Callable[[Frame, np.ndarray], np.ndarray] | None = None,
     threads: int | None = 1,
     backfill_frames: int = 0,
+    processes: int = 0,
 ) -> tuple[list[FusedBox], dict[str, int]]:
     """Run the experts in lock-step over ``frames`` and fuse each frame's boxes.
 
@@ -96,8 +98,18 @@ def detect_and_fuse(
     (:class:`_Backfill`); those frames are fused again with the boxes they add. Their raw
     detections reach ``record`` once they leave that window, ``on_fused`` sees only the
     forward pass, and no frame after the gap changes.
+
+    Up to ``processes`` of the experts that run ahead run each in a child process, given
+    the frames through shared memory (:mod:`skytrace.experts.worker`): the same
+    detections, without their share of this process's interpreter lock.
     """
     slot = _Slot()
+    # None: one thread per expert, at most as many as OpenCV's own threads (the cores; 1 in
+    # a worker process of a parallel run, where the workers already fill the cores).
+    workers = min(len(experts), cv2.getNumThreads()) if threads is None else max(1, threads)
+    batched = [i for i, e in enumerate(experts) if callable(getattr(e, "detect_batch", None))]
+    movable = [i for i, e in enumerate(experts) if i not in batched and can_move(e)]
+    moved = movable[: max(0, processes)] if workers > 1 else []
     # Experts that look ahead get the clip's first frames before the lock-step starts; the
     # same frames are then replayed to every expert, so only this many are ever held.
     lookahead = max((int(getattr(e, "lookahead_frames", 0)) for e in experts), default=0)
@@ -106,13 +118,9 @@ def detect_and_fuse(
     consensus = _LatestConsensus(head)
     frames = itertools.chain(head, frames)
     del head  # the chain and the consensus hold it while they need it
-    # None: one thread per expert, at most as many as OpenCV's own threads (the cores; 1 in
-    # a worker process of a parallel run, where the workers already fill the cores).
-    workers = min(len(experts), cv2.getNumThreads()) if threads is None else max(1, threads)
     # Experts with ``detect_batch`` (learned detectors: no state across frames) see frames
     # in chunks of their ``batch_size``, run before the frame-by-frame experts step through
     # the chunk; those keep their lock-step and their per-frame consensus.
-    batched = [i for i, e in enumerate(experts) if callable(getattr(e, "detect_batch", None))]
     chunk = max((int(getattr(experts[i], "batch_size", 1)) for i in batched), default=1)
     # Experts that never read the consensus (``runs_ahead``) need not wait for fusion: with
     # threads to spare each runs in its own thread, up to RUN_AHEAD_FRAMES ahead, so a slow
@@ -122,7 +130,22 @@ def detect_and_fuse(
         if workers > 1
         else []
     )
-    ahead = {i: _RunAhead(experts[i], consensus) for i in ahead_ix}
+    # A child's frame slot is written again this many frames later: after the frames fed
+    # ahead of the one fused, and a batch pulled at once, have all been answered.
+    ring = FrameRing(RUN_AHEAD_FRAMES + chunk + 1)
+    ahead: dict[int, _RunAhead | ExpertProcess] = {}
+    try:
+        for i in ahead_ix:
+            ahead[i] = (
+                ExpertProcess(experts[i], ring, consensus.head())
+                if i in moved
+                else _RunAhead(experts[i], consensus)
+            )
+    except BaseException:
+        for a in ahead.values():
+            a.close()
+        ring.close()
+        raise
     streaming = [i for i in range(len(experts)) if i not in batched and i not in ahead]
     streams = [experts[i].detect(slot.stream(), consensus) for i in streaming]
     fused: list[FusedBox] = []
@@ -164,7 +187,7 @@ def detect_and_fuse(
                     [
                         by_batch[i][j]
                         if i in by_batch
-                        else ahead[i].result()
+                        else ahead[i].result(frame)
                         if i in ahead
                         else next(mine)
                         for i in range(len(experts))
@@ -204,6 +227,7 @@ def detect_and_fuse(
     finally:
         for a in ahead.values():
             a.close()
+        ring.close()
         if pool is not None:
             pool.shutdown()
         slot.frame = None
@@ -264,7 +288,7 @@ class _RunAhead:
     def feed(self, frame: Frame) -> None:
         self._frames.put(frame)
 
-    def result(self) -> Detections:
+    def result(self, frame: Frame | None = None) -> Detections:
         """The next frame's detections (waits for them); the expert's error, if it failed."""
         found = self._found.get()
         if isinstance(found, BaseException):

@@ -75,6 +75,12 @@ class LabelConfig:
     # fight over the kernel's page faults and 1 is fastest).
     expert_threads: int | None = None
     prefetch_frames: int = 4  # decoded ahead by a background thread (0: decode in turn)
+    # At most this many experts that run ahead, each moved into a child process and given
+    # the frames through shared memory (skytrace.experts.worker), past this process's
+    # interpreter lock. None: all that can, where there are threads to spare and the clip
+    # is long enough to repay a child's start (EXPERT_PROCESS_MIN_FRAMES); 0: none.
+    # Results do not depend on it.
+    expert_processes: int | None = None
     # Where a box is first fused after frames without one, the tracker follows it back
     # through up to this many earlier frames (0: off). Frames without a box are kept for it:
     # at most this many, 0.9 MB each at 720p grey. The label_throughput clips peak the same
@@ -82,7 +88,12 @@ class LabelConfig:
     backfill_frames: int = 90
 
     def __post_init__(self) -> None:
-        check_fields(self, backfill_frames=NON_NEGATIVE, prefetch_frames=NON_NEGATIVE)
+        check_fields(
+            self,
+            backfill_frames=NON_NEGATIVE,
+            prefetch_frames=NON_NEGATIVE,
+            expert_processes=NON_NEGATIVE,
+        )
         named = tuple(dict.fromkeys(e for e in self.experts if e))
         if not named:
             raise SkytraceError(
@@ -130,6 +141,21 @@ def label_video(
             info.frame_count,
         )
     return result
+
+
+#: Clips shorter than this get no expert process by default: its start (about 0.5 s of
+#: imports on one core) costs more than it saves (about 3 ms a 720p frame on 2 cores).
+EXPERT_PROCESS_MIN_FRAMES = 300
+
+
+def expert_processes(chosen: int | None, frame_count: int, experts: int) -> int:
+    """How many experts to move into child processes at most: ``chosen``, or by default
+    every one that can move (of ``experts``) in a clip of at least EXPERT_PROCESS_MIN_FRAMES
+    frames. The driver moves none where it has no thread to spare, so a worker of a
+    parallel run keeps to its one core."""
+    if chosen is not None:
+        return max(0, chosen)
+    return experts if frame_count >= EXPERT_PROCESS_MIN_FRAMES else 0
 
 
 def wants_rgb(
@@ -247,6 +273,7 @@ def _label(
         else None,
         threads=config.expert_threads,
         backfill_frames=config.backfill_frames,
+        processes=expert_processes(config.expert_processes, info.frame_count, len(experts)),
     )
     t1 = time.perf_counter()
     track2d = track_from_fused(fused, config.spline)

@@ -169,6 +169,30 @@ def test_a_run_ahead_expert_that_fails_or_stops_short_fails_the_clip_in_the_call
     assert not [t for t in threading.enumerate() if t.name.startswith(mine)]
 
 
+@settings(max_examples=60, deadline=None)
+@given(
+    st.sampled_from([2, 3, 4, 8, 16]),
+    st.integers(1, 12),
+    st.integers(1, 12),
+    st.integers(0, 2**32 - 1),
+    st.booleans(),
+)
+def test_shrink_equals_opencvs_area_average(factor, rows, cols, seed, extremes):
+    from skytrace.experts.base import shrink
+
+    rng = np.random.default_rng(seed)
+    shape = (rows * factor + (seed % 2) * (factor > 2), cols * factor)  # some not divisible
+    image = rng.integers(0, 256, shape).astype(np.uint8)
+    if extremes:  # blocks of 0 and 255 only: the sums land on halves, where rounding differs
+        image = (image > 127).astype(np.uint8) * 255
+    want = cv2.resize(
+        image,
+        (max(shape[1] // factor, 1), max(shape[0] // factor, 1)),
+        interpolation=cv2.INTER_AREA,
+    )
+    np.testing.assert_array_equal(shrink(image, factor), want)
+
+
 def _rings() -> set[str]:
     from skytrace.experts.worker import _shared_dir
 

@@ -290,6 +290,11 @@ def test_an_expert_that_fails_in_its_process_fails_the_clip_in_the_caller():
         (_Exits("a", exit_at=9), SkytraceError, "'a': its process ended without an answer"),
     ]
     before = _rings()
+    with mock.patch("skytrace.experts.worker._shared_dir", return_value="/nonexistent/shm"):
+        with pytest.raises(SkytraceError, match="cannot map a ring of .* expert_processes = 0"):
+            detect_and_fuse(
+                iter(frames), [_Quiet("a"), _Quiet("b")], FusionConfig(), threads=2, processes=2
+            )
     for expert, error, message in cases:
         with pytest.raises(error, match=message):
             detect_and_fuse(

@@ -101,7 +101,14 @@ class FrameRing:
         if frame is not self._last:
             image = frame.image
             if self._ring is None:
-                self._ring = _Ring(image.shape, self.slots)
+                try:
+                    self._ring = _Ring(image.shape, self.slots)
+                except OSError as error:
+                    raise SkytraceError(
+                        f"cannot map a ring of {self.slots} frames in {_shared_dir()} for the "
+                        f"expert processes ({error}); [label] expert_processes = 0 keeps "
+                        "every expert in this process"
+                    ) from None
             if image.shape != self._ring.shape:
                 raise SkytraceError(
                     f"frame {frame.index} is {image.shape}, the first was {self._ring.shape}"

@@ -291,7 +291,8 @@ def _serve(requests: IO[bytes], answers: IO[bytes]) -> None:
         feed = _Head(head)
         for found in expert.detect(itertools.chain([first], stream), feed):
             send("detections", _packed(found))
-            feed._head = []  # taken when the expert started; past that, only memory
+            # Taken when the expert started; past that, only memory (55 MB at 720p).
+            feed._head = head = []
         send("end", None)  # read only if a frame is still wanted: an expert that stopped short
     except BrokenPipeError:
         return  # the driver has stopped listening

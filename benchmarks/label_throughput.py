@@ -78,10 +78,8 @@ else:
 
     threading.Thread(target=sample, daemon=True).start()
     classify = ClassifyConfig(classifier=None) if mode == "label-no-classifier" else ClassifyConfig()
-    serial = dict(prefetch_frames=0) if mode == "label-serial" else {}
-    if mode == "label-one-process":
-        serial = dict(expert_processes=0)
-    cfg = LabelConfig(drone_class="dji-mavic-3", classify=classify, **serial)
+    changed = {"label-serial": dict(prefetch_frames=0), "label-one-process": dict(expert_processes=0)}
+    cfg = LabelConfig(drone_class="dji-mavic-3", classify=classify, **changed.get(mode, {}))
     t = time.perf_counter()
     n = label_video(path, cfg).frames
     done.set()

@@ -49,11 +49,9 @@ def can_move(expert: object) -> bool:
 
 def _shared_dir() -> str:
     """Where the ring's file lives: memory-backed where the system has it."""
-    return (
-        "/dev/shm"
-        if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK)
-        else (tempfile.gettempdir())
-    )
+    if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK):
+        return "/dev/shm"
+    return tempfile.gettempdir()
 
 
 class _Ring:
@@ -92,7 +90,7 @@ class FrameRing:
     def __init__(self, slots: int) -> None:
         self.slots = max(2, slots)
         self._ring: _Ring | None = None
-        self._written = -1  # how many frames are in (the last one's place, counted from 0)
+        self._slot = -1  # where the last frame written is
         self._last: Frame | None = None
 
     def put(self, frame: Frame) -> tuple[str, tuple[int, ...], int, int]:
@@ -113,11 +111,11 @@ class FrameRing:
                 raise SkytraceError(
                     f"frame {frame.index} is {image.shape}, the first was {self._ring.shape}"
                 )
-            self._written += 1
-            self._ring.images[self._written % self.slots] = image
+            self._slot = (self._slot + 1) % self.slots
+            self._ring.images[self._slot] = image
             self._last = frame
         assert self._ring is not None
-        return self._ring.path, self._ring.shape, self.slots, self._written % self.slots
+        return self._ring.path, self._ring.shape, self.slots, self._slot
 
     def close(self) -> None:
         if self._ring is not None:

@@ -108,8 +108,6 @@ def detect_and_fuse(
     # a worker process of a parallel run, where the workers already fill the cores).
     workers = min(len(experts), cv2.getNumThreads()) if threads is None else max(1, threads)
     batched = [i for i, e in enumerate(experts) if callable(getattr(e, "detect_batch", None))]
-    movable = [i for i, e in enumerate(experts) if i not in batched and can_move(e)]
-    moved = movable[: max(0, processes)] if workers > 1 else []
     # Experts that look ahead get the clip's first frames before the lock-step starts; the
     # same frames are then replayed to every expert, so only this many are ever held.
     lookahead = max((int(getattr(e, "lookahead_frames", 0)) for e in experts), default=0)
@@ -130,6 +128,8 @@ def detect_and_fuse(
         if workers > 1
         else []
     )
+    # Checked (each pickled once) only where children are wanted.
+    moved = [i for i in ahead_ix if can_move(experts[i])][:processes] if processes > 0 else []
     # A child's frame slot is written again this many frames later: after the frames fed
     # ahead of the one fused, and a batch pulled at once, have all been answered.
     ring = FrameRing(RUN_AHEAD_FRAMES + chunk + 1)
@@ -289,7 +289,8 @@ class _RunAhead:
         self._frames.put(frame)
 
     def result(self, frame: Frame | None = None) -> Detections:
-        """The next frame's detections (waits for them); the expert's error, if it failed."""
+        """The next frame's detections (waits for them); the expert's error, if it failed.
+        ``frame`` is not needed here (the thread saw the same frames); a child checks it."""
         found = self._found.get()
         if isinstance(found, BaseException):
             raise found

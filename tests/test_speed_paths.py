@@ -265,6 +265,47 @@ def test_label_moves_experts_into_processes_on_long_clips_only_with_the_same_res
     assert np.isfinite(here.track3d.state).any()
 
 
+class _ThreadsSeen:
+    """An expert that reads the consensus (so it stays in the driver) and notes how many
+    threads OpenCV has in the driver at each frame."""
+
+    name = "threads-seen"
+
+    def __init__(self) -> None:
+        self.seen: list[int] = []
+
+    def detect(self, frames, consensus):
+        for f in frames:
+            self.seen.append(cv2.getNumThreads())
+            yield Detections.empty(f.index, f.t_s)
+
+
+def test_the_driver_gives_opencvs_threads_to_its_children_while_they_run():
+    frames = [Frame(i, i / 30, np.zeros((8, 8), np.uint8)) for i in range(12)]
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(4)  # as on 4 cores: 2 children leave the driver 2
+    try:
+        for processes, expected in ((0, 4), (1, 3), (2, 2)):
+            seen = _ThreadsSeen()
+            detect_and_fuse(
+                iter(frames),
+                [_Quiet("a"), _Quiet("b"), seen],
+                FusionConfig(),
+                threads=3,
+                processes=processes,
+            )
+            assert set(seen.seen) == {expected}, processes
+            assert cv2.getNumThreads() == 4  # given back after the clip
+        cv2.setNumThreads(2)  # 2 cores, 2 children: one thread, never none
+        seen = _ThreadsSeen()
+        detect_and_fuse(
+            iter(frames), [_Quiet("a"), _Quiet("b"), seen], FusionConfig(), threads=2, processes=2
+        )
+        assert set(seen.seen) == {1} and cv2.getNumThreads() == 2
+    finally:
+        cv2.setNumThreads(before)
+
+
 class _Exits(_Quiet):
     """Ends its process at ``exit_at`` (a crash the child cannot report)."""
 

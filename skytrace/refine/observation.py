@@ -24,7 +24,7 @@ from typing import ClassVar, Protocol
 import numpy as np
 
 from skytrace.geometry import boxes
-from skytrace.geometry.camera import image_offsets, project, project_jacobian
+from skytrace.geometry.camera import project, project_jacobian
 from skytrace.labelling import drones
 from skytrace.labelling.depth import SizeSide, size_prior_m
 from skytrace.refine.config import ObservationName, RefineConfig
@@ -146,6 +146,11 @@ class PaperWidthModel(PaperHeightModel):
 MIN_BOX_PX = 0.5
 
 
+#: Which of linearize's 7 positions (x + step 0..2, x - step 0..2, x) each of its 13 states
+#: (x + step 0..5, x - step 0..5, x) sits at: a velocity step keeps x's position.
+_POSITION_OF_STEP = np.array([0, 1, 2, 6, 6, 6, 3, 4, 5, 6, 6, 6, 6])
+
+
 class BoxShapeModel(_Pinhole):
     """z = [u, v, log w, log h] (pixels) with w and h predicted from the drone's 3D shape.
 
@@ -179,7 +184,10 @@ class BoxShapeModel(_Pinhole):
         forward = np.cross(right, down)  # FRD is right-handed: forward × right = down
         self.level_to_cam = np.column_stack([forward, right, down])
         rot = np.stack([drones.yaw_rotation(y) for y in self._yaws])
-        self._avg_points = np.einsum("ij,yjk,nk->yni", self.level_to_cam, rot, self.points_body)
+        # Points as (3, N) columns, here and in _sizes: see _box_size.
+        self._points_t = np.ascontiguousarray(self.points_body.T)
+        self._avg_points = self.level_to_cam @ rot @ self._points_t  # (yaws, 3, N)
+        self._offset = np.array([config.box_offset_w_px, config.box_offset_h_px])
 
     @classmethod
     def for_drone(
@@ -188,13 +196,15 @@ class BoxShapeModel(_Pinhole):
         return cls(k, drone_slug, config)
 
     def _box_size(self, pts_cam: np.ndarray) -> np.ndarray:
+        """(..., 2) pixel extents (w, h) of camera-frame points (..., 3, N), metres: the
+        coordinates on the middle axis and the points last, so each extent is one reduction
+        over a contiguous axis."""
         # The principal point cancels in a box's extent, so offsets suffice; a point
         # behind the camera is clamped to 1 mm depth rather than flipped.
-        uv = image_offsets(pts_cam, self.k, min_depth_m=1e-3)
-        # Extent over the points with them on the last axis: numpy reduces a middle axis
-        # of (..., N, 2) seven times slower (it was a third of the refinement's time).
-        by_axis = np.ascontiguousarray(np.swapaxes(uv, -1, -2))
-        return by_axis.max(axis=-1) - by_axis.min(axis=-1)
+        z = np.maximum(pts_cam[..., 2, :], 1e-3)
+        u = self.k.fx * pts_cam[..., 0, :] / z
+        v = self.k.fy * pts_cam[..., 1, :] / z
+        return np.stack([u.max(axis=-1) - u.min(axis=-1), v.max(axis=-1) - v.min(axis=-1)], -1)
 
     def size(self, x: np.ndarray) -> np.ndarray:
         """Predicted (w, h) in pixels."""
@@ -203,31 +213,37 @@ class BoxShapeModel(_Pinhole):
     def sizes(self, xs: np.ndarray) -> np.ndarray:
         """(M, 2) predicted (w, h) in pixels of M states (M, 6), in one pass: the filter
         needs 13 per update (the state and its central differences)."""
-        pos = xs[:, None, None, :3]
-        mean_wh = self._box_size(self._avg_points[None] + pos).mean(axis=1)
+        return self._sizes(xs, self._mean_sizes(xs[:, :3]))
+
+    def _mean_sizes(self, positions: np.ndarray) -> np.ndarray:
+        """(M, 2) the box (w, h), pixels, averaged over headings, at M positions (M, 3), m."""
+        return self._box_size(self._avg_points[None] + positions[:, None, :, None]).mean(axis=1)
+
+    def _sizes(self, xs: np.ndarray, mean_wh: np.ndarray) -> np.ndarray:
+        """:meth:`sizes` given the heading-averaged boxes of the states' positions, which
+        do not depend on velocity (:meth:`linearize` shares them)."""
         vel_level = xs[:, 3:] @ self.level_to_cam
         speed2 = vel_level[:, 0] ** 2 + vel_level[:, 1] ** 2
         weight = speed2 / (speed2 + self.config.hover_speed_mps**2)
         yaw = np.arctan2(vel_level[:, 1], vel_level[:, 0])
         c, s = np.cos(yaw), np.sin(yaw)
-        zero, one = np.zeros_like(yaw), np.ones_like(yaw)
-        rot = np.stack([c, -s, zero, s, c, zero, zero, zero, one], axis=-1).reshape(-1, 3, 3)
-        # A multirotor flies pitched into its heading, nose down, more the faster it goes.
+        # A multirotor flies pitched into its heading, nose down, more the faster it goes:
+        # the yaw rotation times the nose-down pitch, multiplied out.
         cfg = self.config
         tilt = np.radians(np.minimum(cfg.tilt_per_mps_deg * np.sqrt(speed2), cfg.max_tilt_deg))
         ct, st = np.cos(tilt), np.sin(tilt)
-        nose_down = np.stack([ct, zero, -st, zero, one, zero, st, zero, ct], axis=-1).reshape(
-            -1, 3, 3
-        )
-        pts = np.einsum("ij,mjk,nk->mni", self.level_to_cam, rot @ nose_down, self.points_body)
-        heading_wh = self._box_size(pts + pos[:, 0])
+        zero = np.zeros_like(yaw)
+        attitude = np.stack(
+            [c * ct, -s, -c * st, s * ct, c, -s * st, st, zero, ct], axis=-1
+        ).reshape(-1, 3, 3)
+        pts = self.level_to_cam @ attitude @ self._points_t + xs[:, :3, None]
+        heading_wh = self._box_size(pts)
         blended = weight[:, None] * heading_wh + (1.0 - weight[:, None]) * mean_wh
         # Below a thousandth the heading is noise: the heading-averaged box alone.
         hull_wh = np.where(weight[:, None] < 1e-3, mean_wh, blended)
         # What the experts measure of that hull (RefineConfig.box_offset_*); a box is never
         # predicted under MIN_BOX_PX, however far the drone.
-        offset = np.array([cfg.box_offset_w_px, cfg.box_offset_h_px])
-        return np.maximum(hull_wh + offset, MIN_BOX_PX)
+        return np.maximum(hull_wh + self._offset, MIN_BOX_PX)
 
     def h(self, x: np.ndarray) -> np.ndarray:
         return np.concatenate([self._center(x), np.log(self.size(x))])
@@ -244,7 +260,12 @@ class BoxShapeModel(_Pinhole):
         # extreme points switch); central differences are exact enough.
         steps = np.array([1e-4 * max(1.0, abs(x[i])) if i < 3 else 1e-3 for i in range(6)])
         dx = np.diag(steps)
-        wh = self.sizes(np.concatenate([x + dx, x - dx, x[None]]))
+        # The heading average depends on position alone: 7 distinct ones among the 13
+        # states (the velocity steps keep x's), so 7 averages, each over 12 headings.
+        mean_wh = self._mean_sizes(
+            np.concatenate([x[:3] + dx[:3, :3], x[:3] - dx[:3, :3], x[None, :3]])
+        )
+        wh = self._sizes(np.concatenate([x + dx, x - dx, x[None]]), mean_wh[_POSITION_OF_STEP])
         log_wh = np.log(wh)
         j = np.zeros((4, 6))
         j[:2] = self._center_jac(x)

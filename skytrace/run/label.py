@@ -7,8 +7,10 @@ This module composes the stages and holds no algorithm: the 2D track is built in
 
 from __future__ import annotations
 
+import importlib
 import itertools
 import logging
+import threading
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, field, replace
@@ -233,6 +235,26 @@ def _frame_shape(image: np.ndarray, index: int) -> tuple[int, ...]:
     return shape
 
 
+#: What the stages after detection import on first use: the spline's banded solver, the box
+#: model's hull and the gate's χ² quantile. About 0.25 s, loaded while the experts run
+#: rather than after the last frame (6 % of labelling a 10 s clip).
+LATER_IMPORTS = ("scipy.linalg", "scipy.spatial", "scipy.special")
+
+
+def _import_later_stages() -> None:
+    """Import :data:`LATER_IMPORTS` in a background thread (the stage itself imports what
+    it needs too: a failure here is only reported there)."""
+
+    def load() -> None:
+        for name in LATER_IMPORTS:
+            try:
+                importlib.import_module(name)
+            except Exception:  # noqa: S112 - the stage that needs it raises, with context
+                continue
+
+    threading.Thread(target=load, name="skytrace-imports", daemon=True).start()
+
+
 def _label(
     frames: Iterator[Frame],
     info: VideoInfo,
@@ -243,6 +265,7 @@ def _label(
 ) -> LabelResult:
     seconds: dict[str, float] = {}
     reuse_freed_memory()
+    _import_later_stages()
     k = resolve_intrinsics(
         width_px=info.width,
         height_px=info.height,

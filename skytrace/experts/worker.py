@@ -131,8 +131,13 @@ class ExpertProcess:
     the driver shares among its children and closes after them.
     """
 
-    def __init__(self, expert: Any, ring: FrameRing, head: Sequence[Frame] = ()) -> None:
+    def __init__(self, expert: Any, ring: FrameRing) -> None:
+        """Start the child and hand it ``expert``; :meth:`start` gives it the clip's head.
+
+        A child takes about 0.3 s to import what it runs, so the driver starts its children
+        before it decodes the head, and they start side by side."""
         self.name = str(getattr(expert, "name", type(expert).__name__))
+        self._wanted = int(getattr(expert, "lookahead_frames", 0))
         self._ring = ring
         self._ring_sent = False
         env = dict(os.environ)
@@ -147,12 +152,13 @@ class ExpertProcess:
         assert self._child.stdin is not None and self._child.stdout is not None
         self._requests: IO[bytes] = self._child.stdin
         self._answers: IO[bytes] = self._child.stdout
-        self._send("expert", expert)
-        # The clip's first frames, for an expert that looks ahead, sent whole once (this
-        # waits for the child to start reading: the first answer would wait for it anyway).
-        wanted = int(getattr(expert, "lookahead_frames", 0))
-        if wanted > 0:
-            self._send("head", list(head[:wanted]))
+        self._send("expert", expert)  # a few hundred bytes: the pipe takes them at once
+
+    def start(self, head: Sequence[Frame] = ()) -> None:
+        """The clip's first frames, for an expert that looks ahead, sent whole once (this
+        waits for the child to start reading: the first answer would wait for it anyway)."""
+        if self._wanted > 0:
+            self._send("head", list(head[: self._wanted]))
 
     def _send(self, kind: str, value: object) -> None:
         try:

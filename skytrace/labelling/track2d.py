@@ -111,11 +111,6 @@ def detect_and_fuse(
     # Experts that look ahead get the clip's first frames before the lock-step starts; the
     # same frames are then replayed to every expert, so only this many are ever held.
     lookahead = max((int(getattr(e, "lookahead_frames", 0)) for e in experts), default=0)
-    frames = iter(frames)
-    head = list(itertools.islice(frames, lookahead))
-    consensus = _LatestConsensus(head)
-    frames = itertools.chain(head, frames)
-    del head  # the chain and the consensus hold it while they need it
     # Experts with ``detect_batch`` (learned detectors: no state across frames) see frames
     # in chunks of their ``batch_size``, run before the frame-by-frame experts step through
     # the chunk; those keep their lock-step and their per-frame consensus.
@@ -134,15 +129,24 @@ def detect_and_fuse(
     # ahead of the one fused, and a batch pulled at once, have all been answered.
     ring = FrameRing(RUN_AHEAD_FRAMES + chunk + 1)
     ahead: dict[int, _RunAhead | ExpertProcess] = {}
+    children: dict[int, ExpertProcess] = {}
     try:
+        # The children start first: they import while this process decodes the head.
+        for i in moved:
+            children[i] = ExpertProcess(experts[i], ring)
+        frames = iter(frames)
+        head = list(itertools.islice(frames, lookahead))
+        consensus = _LatestConsensus(head)
+        frames = itertools.chain(head, frames)
+        del head  # the chain and the consensus hold it while they need it
         for i in ahead_ix:
-            ahead[i] = (
-                ExpertProcess(experts[i], ring, consensus.head())
-                if i in moved
-                else _RunAhead(experts[i], consensus)
-            )
+            if i in children:
+                children[i].start(consensus.head())
+                ahead[i] = children[i]
+            else:
+                ahead[i] = _RunAhead(experts[i], consensus)
     except BaseException:
-        for a in ahead.values():
+        for a in {**children, **ahead}.values():
             a.close()
         ring.close()
         raise

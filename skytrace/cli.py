@@ -788,8 +788,10 @@ def config_show(
             if dataclasses.is_dataclass(value):
                 out[f.name] = table(value)
             elif f.name in ("classifier_options", "scorer_options"):
+                # Scalars as they are (``mirror = false`` shown as "False" would read back
+                # as a true string); anything else (a chat config) as its text.
                 out["options" if f.name == "classifier_options" else f.name] = {
-                    k: str(v) for k, v in value
+                    k: v if isinstance(v, bool | int | float | str) else str(v) for k, v in value
                 }
             elif f.name == "intrinsics" and value is not None:
                 k = (

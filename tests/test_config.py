@@ -154,6 +154,18 @@ def test_config_show_prints_what_reads_back_the_same(tmp_path):
     assert f"r_size_px = {RefineConfig().r_size_px!r}" in defaults.stdout
 
 
+def test_config_show_keeps_the_classifiers_options_their_types(tmp_path):
+    """A shown ``mirror = false`` must read back false: as the string "False" it was true."""
+    from skytrace.config import load
+
+    config = _write(tmp_path, "[label.classify.options]\nmirror = false\nfolder = 'w'\n")
+    shown = run_cli("config", "show", "--config", str(config))
+    assert shown.returncode == 0, shown.stderr
+    assert "mirror = false" in shown.stdout and 'folder = "w"' in shown.stdout
+    resolved = _write(tmp_path, shown.stdout, "resolved.toml")
+    assert load(resolved).label.classify.classifier_options == (("folder", "w"), ("mirror", False))
+
+
 def test_run_takes_its_executor_from_the_file(tmp_path, tiny_clip_video):
     folder = tmp_path / "videos"
     folder.mkdir()

@@ -111,7 +111,14 @@ def main() -> None:
         rows = validation_clips(args.data, cfg)
         label = replace(
             base,
-            classify=replace(base.classify, classifier_options=(("folder", str(folder)),)),
+            # The config's other options (e.g. mirror = false) kept, the folder the model's.
+            classify=replace(
+                base.classify,
+                classifier_options=(
+                    *(o for o in base.classify.classifier_options if o[0] != "folder"),
+                    ("folder", str(folder)),
+                ),
+            ),
         )
         report(f"{folder}", args.data, rows, label)
         if args.unseen:

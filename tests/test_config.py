@@ -155,15 +155,21 @@ def test_config_show_prints_what_reads_back_the_same(tmp_path):
 
 
 def test_config_show_keeps_the_classifiers_options_their_types(tmp_path):
-    """A shown ``mirror = false`` must read back false: as the string "False" it was true."""
+    """A shown ``local_files_only = false`` must read back false: shown as the string
+    "False" it read back true."""
     from skytrace.config import load
 
-    config = _write(tmp_path, "[label.classify.options]\nmirror = false\nfolder = 'w'\n")
+    text = "[label.classify]\nclassifier = 'clip'\n[label.classify.options]\n"
+    config = _write(tmp_path, text + "local_files_only = false\ncrop_px = 64\nmodel = 'm'\n")
     shown = run_cli("config", "show", "--config", str(config))
     assert shown.returncode == 0, shown.stderr
-    assert "mirror = false" in shown.stdout and 'folder = "w"' in shown.stdout
+    assert "local_files_only = false" in shown.stdout and "crop_px = 64" in shown.stdout
     resolved = _write(tmp_path, shown.stdout, "resolved.toml")
-    assert load(resolved).label.classify.classifier_options == (("folder", "w"), ("mirror", False))
+    assert load(resolved).label.classify.classifier_options == (
+        ("crop_px", 64),
+        ("local_files_only", False),
+        ("model", "m"),
+    )
 
 
 def test_run_takes_its_executor_from_the_file(tmp_path, tiny_clip_video):

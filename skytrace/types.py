@@ -438,6 +438,8 @@ class LabelResult:
     seconds: dict[str, float]  # wall time per stage
     parameters: dict[str, Any] = field(default_factory=dict)  # every setting used (label.json)
     expert_boxes: ExpertBoxes | None = None  # each expert's raw boxes (the dataset's frames table)
+    # Whether the camera held still (skytrace.labelling.camera_motion.CameraMotion)
+    camera_motion: Any = None
 
     @property
     def frames(self) -> int:

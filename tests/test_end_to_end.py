@@ -69,6 +69,9 @@ def test_default_labels_against_truth(mavic_clip, tmp_path):
         assert col in header
     doc = json.loads(paths["label"].read_text())
     assert doc["intrinsics"]["source"] == "given" and doc["class"] == "dji-mavic-3"
+    # The renderer's camera holds still; its clouds drift, which must not read as a pan.
+    assert doc["camera"]["static"] is True and doc["camera"]["pairs"] >= 10
+    assert result.camera_motion.warning() is None
 
 
 def test_refinement_lowers_depth_error_against_the_raw_cue(mavic_clip):

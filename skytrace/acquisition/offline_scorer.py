@@ -15,10 +15,10 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.special import expit as _expit
 
 from skytrace.geometry.boxes import centers, longest_side
 from skytrace.geometry.camera import DEFAULT_HFOV_DEG
+from skytrace.labelling.camera_motion import StaticViewConfig, camera_motion, small_grey
 from skytrace.labelling.classify import CATEGORIES, FrameHistory, frame_lags, make_classifier
 from skytrace.types import Burst, Detections, FrameScore
 
@@ -86,7 +86,6 @@ class OfflineScorer:
         return 1 + math.ceil(max(lags) * 30 - 1e-9)
 
     def score(self, bursts: Iterable[Burst]) -> Iterator[FrameScore]:
-        import cv2
 
         from skytrace.experts.base import NoConsensus, as_gray
         from skytrace.experts.motion import MotionConfig, MotionExpert
@@ -103,16 +102,13 @@ class OfflineScorer:
         history: list[tuple[float, np.ndarray, np.ndarray]] = []  # (t, full grey, small float grey)
         track: tuple[float, np.ndarray, float] | None = None  # (last agreement t, box, last seen t)
         fx_small = cfg.analysis_width_px / (2 * math.tan(math.radians(cfg.hfov_deg) / 2))
+        static = _static_view(cfg)
         classifier = make_classifier(cfg.classifier) if cfg.classifier else None
         for burst in bursts:
             frame = burst.frames[-1]
             gray = as_gray(frame.image)
             h, w = gray.shape
-            small = cv2.resize(
-                gray,
-                (cfg.analysis_width_px, max(int(round(h * cfg.analysis_width_px / w)), 8)),
-                interpolation=cv2.INTER_AREA,
-            ).astype(np.float32)
+            small = small_grey(gray, cfg.analysis_width_px)
             if history and not 0 < burst.t_s - history[-1][0] <= cfg.max_gap_s:
                 history, track = [], None  # a gap (a seek, a dropped sample): start over
             as_frame = type(frame)
@@ -158,7 +154,7 @@ class OfflineScorer:
                     p_drone = cfg.continuation_p
                     track = (track[0], near, burst.t_s)
             measured = (
-                _camera_motion(history[-1][2], small, burst.t_s - history[-1][0], fx_small, cfg)
+                camera_motion(history[-1][2], small, burst.t_s - history[-1][0], fx_small, static)
                 if history
                 else None
             )
@@ -273,30 +269,13 @@ def _visibility(consensus: bool, confidence: float, fired: list[bool]) -> float:
     return 0.1
 
 
-def _camera_motion(
-    a: np.ndarray, b: np.ndarray, dt_s: float, fx_px: float, cfg: OfflineScorerConfig
-) -> tuple[float, float] | None:
-    """(p_static, angular speed in °/s) from two grey frames, or None when there is no texture."""
-    import cv2
-
-    texture = float(np.sqrt(np.mean(cv2.Laplacian(b, cv2.CV_32F) ** 2)))
-    if texture < cfg.min_texture or dt_s <= 0:
-        return None
-    window = cv2.createHanningWindow((a.shape[1], a.shape[0]), cv2.CV_32F)
-    (dx, dy), response = cv2.phaseCorrelate(a, b, window)
-    if response < cfg.min_response:
-        # No coherent shift (a spurious peak): judge by what changed between the unshifted frames.
-        dx = dy = 0.0
-    speed = math.degrees(math.hypot(dx, dy) / fx_px) / dt_s
-    # What a pure shift cannot explain (roll, zoom, parallax) shows up as change left after aligning.
-    m = np.array([[1, 0, dx], [0, 1, dy]], np.float32)
-    aligned = cv2.warpAffine(a, m, (a.shape[1], a.shape[0]), borderMode=cv2.BORDER_REPLICATE)
-    inner = (slice(a.shape[0] // 8, -a.shape[0] // 8), slice(a.shape[1] // 8, -a.shape[1] // 8))
-    residual = float(np.mean(np.abs(aligned[inner] - b[inner])))
-    p_rotation = (
-        _expit((cfg.static_below_deg_s - speed) / cfg.static_scale_deg_s)
-        if response >= cfg.min_response
-        else 1.0
+def _static_view(cfg: OfflineScorerConfig) -> StaticViewConfig:
+    """The static-view test's thresholds, as this scorer's config sets them."""
+    return StaticViewConfig(
+        analysis_width_px=cfg.analysis_width_px,
+        static_below_deg_s=cfg.static_below_deg_s,
+        static_scale_deg_s=cfg.static_scale_deg_s,
+        residual_grey=cfg.residual_grey,
+        min_texture=cfg.min_texture,
+        min_response=cfg.min_response,
     )
-    p_residual = _expit((cfg.residual_grey - residual) / (0.25 * cfg.residual_grey))
-    return min(p_rotation, p_residual), speed

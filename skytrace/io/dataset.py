@@ -184,6 +184,8 @@ def label_document(result: LabelResult, parameters: dict[str, Any]) -> dict[str,
             "note": result.label.size_note,
         },
         "intrinsics": result.intrinsics.to_dict(),
+        # Static camera or not (labelling assumes one): see skytrace.labelling.camera_motion.
+        "camera": None if result.camera_motion is None else result.camera_motion.to_dict(),
         "frames": result.frames,
         "frames_with_box": int(result.track2d.measured.sum()),
         "frames_measured_3d": int(result.track3d.measured.sum()),

@@ -24,6 +24,7 @@ from skytrace.experts.base import as_gray, build_experts
 from skytrace.geometry.camera import PinholeSpec, resolve_intrinsics
 from skytrace.io.video import iter_frames, prefetch, probe
 from skytrace.labelling import drones
+from skytrace.labelling.camera_motion import CameraMotionSampler
 from skytrace.labelling.classify import (
     ClassifyConfig,
     CropClassifier,
@@ -46,6 +47,7 @@ from skytrace.types import (
     ClipLabel,
     ExpertBoxesRecorder,
     Frame,
+    FusedBox,
     Intrinsics,
     LabelResult,
     SkytraceError,
@@ -282,7 +284,14 @@ def _label(
     if classifier is None and cc.classifier:
         classifier = make_classifier(cc.classifier, **dict(cc.classifier_options))
     sampler = CropSampler(classifier, cc.sample_hz) if classifier else None
+    camera = CameraMotionSampler(k.fx, info.width)
     raw = ExpertBoxesRecorder()
+
+    def on_fused(frame: Frame, box: FusedBox) -> None:
+        camera(frame, box)
+        if sampler is not None:
+            sampler(frame, box)
+
     fused, counts = detect_and_fuse(
         frames,
         experts,
@@ -290,7 +299,7 @@ def _label(
         progress,
         info.frame_count,
         record=raw,
-        on_fused=sampler,
+        on_fused=on_fused,
         prefer=drone_preference(sampler.classifier, sampler.history, cc.other_flying_weight)
         if sampler and cc.rank_clusters
         else None,
@@ -321,6 +330,9 @@ def _label(
         detect_fuse=t1 - t0, spline=t2 - t1, classify=t3 - t2, refine=t4 - t3, total=t4 - t0
     )
     per_expert = raw.boxes()
+    motion = camera.result()
+    if motion.warning():
+        log.warning("%s: %s", info.path, motion.warning())
     return LabelResult(
-        info, k, label, track2d, track3d, counts, seconds, config.to_dict(), per_expert
+        info, k, label, track2d, track3d, counts, seconds, config.to_dict(), per_expert, motion
     )

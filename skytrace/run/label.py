@@ -243,9 +243,11 @@ def _frame_shape(image: np.ndarray, index: int) -> tuple[int, ...]:
 LATER_IMPORTS = ("scipy.linalg", "scipy.spatial", "scipy.special")
 
 
-def _import_later_stages() -> None:
-    """Import :data:`LATER_IMPORTS` in a background thread (the stage itself imports what
-    it needs too: a failure here is only reported there)."""
+def _import_later_stages() -> threading.Thread:
+    """Import :data:`LATER_IMPORTS` in a background thread, started (the stage itself
+    imports what it needs too: a failure here is only reported there). The caller joins
+    it once detection is done, so it does not outlive a labelling call that succeeds (a
+    fork after could otherwise inherit a held import lock)."""
 
     def load() -> None:
         for name in LATER_IMPORTS:
@@ -254,7 +256,9 @@ def _import_later_stages() -> None:
             except Exception:  # noqa: S112 - the stage that needs it raises, with context
                 continue
 
-    threading.Thread(target=load, name="skytrace-imports", daemon=True).start()
+    thread = threading.Thread(target=load, name="skytrace-imports", daemon=True)
+    thread.start()
+    return thread
 
 
 def _label(
@@ -267,7 +271,7 @@ def _label(
 ) -> LabelResult:
     seconds: dict[str, float] = {}
     reuse_freed_memory()
-    _import_later_stages()
+    imports = _import_later_stages()
     k = resolve_intrinsics(
         width_px=info.width,
         height_px=info.height,
@@ -307,6 +311,7 @@ def _label(
         backfill_frames=config.backfill_frames,
         processes=expert_processes(config.expert_processes, info.frame_count, len(experts)),
     )
+    imports.join()
     t1 = time.perf_counter()
     track2d = track_from_fused(fused, config.spline)
     t2 = time.perf_counter()

@@ -44,13 +44,14 @@ def main() -> None:
     scores = [score_clip(args.root, r, config) for r in rows]
     print(
         f"{'clip':18s} {'class':10s} {'bin':8s} {'in-box':>7s} {'med px':>7s} {'h/hand':>6s} {'false':>6s} "
-        f"{'boxes':>6s} {'fps':>6s} {'Z med':>6s} {'voted':>10s} {'type':>14s}"
+        f"{'boxes':>6s} {'fps':>6s} {'Z med':>6s} {'voted':>10s} {'type':>14s} {'camera':>11s}"
     )
     for s in scores:
         print(
             f"{s.clip:18s} {s.cls:10s} {s.distance_bin:8s} {s.center_in_box:7.3f} {s.median_center_error_px:7.1f} "
             f"{s.median_height_ratio:6.2f} {s.false_box_rate:6.3f} {s.fused_frames / s.frames:6.0%} {s.fps:6.1f} {s.median_depth_m:6.1f} "
-            f"{s.category + (' (dropped)' if s.dropped else ''):>10s} {s.voted_class or '-':>14s}"
+            f"{s.category + (' (dropped)' if s.dropped else ''):>10s} {s.voted_class or '-':>14s} "
+            f"{('static' if s.camera_static else 'turns') + f' {s.camera_deg_s:.1f}°/s':>11s}"
         )
     static = [s for s in scores if s.clip in {r["clip"] for r in static_drone_clips(rows)}]
     tot = overall(static)

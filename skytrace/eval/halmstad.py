@@ -47,6 +47,10 @@ class ClipScore:
     category: str  # what the crop vote said (uncertain without a classifier)
     voted_class: str | None  # the classifier's drone-type vote
     dropped: bool  # the track was dropped as not a drone
+    # The camera's median rotation between frames 0.5 s apart (°/s; NaN: nothing to measure)
+    # and whether label judged it static (skytrace.labelling.camera_motion).
+    camera_deg_s: float = float("nan")
+    camera_static: bool = True
 
 
 def read_clips(root: Path) -> list[dict[str, str]]:
@@ -132,6 +136,8 @@ def score_clip(root: Path, meta: dict[str, str], config: LabelConfig) -> ClipSco
         result.label.category,
         result.label.voted_class,
         result.label.dropped is not None,
+        result.camera_motion.median_deg_s,
+        result.camera_motion.static,
     )
 
 

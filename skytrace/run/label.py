@@ -253,7 +253,7 @@ def _import_later_stages() -> threading.Thread:
         for name in LATER_IMPORTS:
             try:
                 importlib.import_module(name)
-            except Exception:  # noqa: S112 - the stage that needs it raises, with context
+            except Exception:  # the stage that needs it raises, with context
                 continue
 
     thread = threading.Thread(target=load, name="skytrace-imports", daemon=True)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -270,12 +270,6 @@ def _visibility(consensus: bool, confidence: float, fired: list[bool]) -> float:
 
 
 def _static_view(cfg: OfflineScorerConfig) -> StaticViewConfig:
-    """The static-view test's thresholds, as this scorer's config sets them."""
-    return StaticViewConfig(
-        analysis_width_px=cfg.analysis_width_px,
-        static_below_deg_s=cfg.static_below_deg_s,
-        static_scale_deg_s=cfg.static_scale_deg_s,
-        residual_grey=cfg.residual_grey,
-        min_texture=cfg.min_texture,
-        min_response=cfg.min_response,
-    )
+    """The static-view test's thresholds, as this scorer's config sets them (its fields of
+    the same names)."""
+    return StaticViewConfig(**{f.name: getattr(cfg, f.name) for f in fields(StaticViewConfig)})

@@ -426,6 +426,40 @@ class ExpertBoxesRecorder:
 
 
 @dataclass(frozen=True)
+class CameraMotion:
+    """What the static-view test saw over a clip: how many frame pairs it measured, their
+    median rotation (°/s), the share it judged static, and whether the clip is static
+    (at least half its measured pairs; a clip with nothing to measure counts as static)."""
+
+    pairs: int
+    median_deg_s: float
+    static_share: float
+
+    @property
+    def static(self) -> bool:
+        return self.pairs == 0 or self.static_share >= 0.5
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "static": self.static,
+            "pairs": self.pairs,
+            "median_deg_s": None if self.pairs == 0 else round(self.median_deg_s, 3),
+            "static_share": None if self.pairs == 0 else round(self.static_share, 3),
+        }
+
+    def warning(self) -> str | None:
+        """One line for the user when the camera turned, else None."""
+        if self.static:
+            return None
+        return (
+            f"the camera turns ({self.median_deg_s:.1f}°/s median; {1 - self.static_share:.0%} "
+            f"of {self.pairs} frame pairs 0.5 s apart not static): skytrace assumes a static "
+            "camera, so this trajectory is in a turning camera's frame (acquisition keeps "
+            "static-view segments only)"
+        )
+
+
+@dataclass(frozen=True)
 class LabelResult:
     """Everything ``skytrace label`` found in one video, before it is written anywhere."""
 
@@ -438,8 +472,7 @@ class LabelResult:
     seconds: dict[str, float]  # wall time per stage
     parameters: dict[str, Any] = field(default_factory=dict)  # every setting used (label.json)
     expert_boxes: ExpertBoxes | None = None  # each expert's raw boxes (the dataset's frames table)
-    # Whether the camera held still (skytrace.labelling.camera_motion.CameraMotion)
-    camera_motion: Any = None
+    camera_motion: CameraMotion | None = None  # whether the camera held still
 
     @property
     def frames(self) -> int:

@@ -9,13 +9,12 @@ import numpy as np
 import pytest
 
 from skytrace.labelling.camera_motion import (
-    CameraMotion,
     CameraMotionSampler,
     StaticViewConfig,
     camera_motion,
     small_grey,
 )
-from skytrace.types import Frame, FusedBox
+from skytrace.types import CameraMotion, Frame, FusedBox
 
 FPS = 30.0
 NO_BOX = FusedBox(0, 0.0, np.full(4, np.nan), 0.0, 0)

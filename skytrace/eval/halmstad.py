@@ -117,6 +117,7 @@ def score_clip(root: Path, meta: dict[str, str], config: LabelConfig) -> ClipSco
     false_box = fused & ~(labelled & overlap)
     head = labelled & (np.arange(len(t2)) < HEAD_FRAMES)
     z = result.track3d.position_m[:, 2]
+    motion = result.camera_motion
     return ClipScore(
         clip,
         meta["class"],
@@ -136,8 +137,8 @@ def score_clip(root: Path, meta: dict[str, str], config: LabelConfig) -> ClipSco
         result.label.category,
         result.label.voted_class,
         result.label.dropped is not None,
-        result.camera_motion.median_deg_s,
-        result.camera_motion.static,
+        motion.median_deg_s if motion else float("nan"),
+        motion.static if motion else True,
     )
 
 

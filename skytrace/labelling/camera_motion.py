@@ -12,11 +12,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
-from skytrace.types import Frame, FusedBox
+from skytrace.types import CameraMotion, Frame, FusedBox
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -69,40 +68,6 @@ def small_grey(gray: np.ndarray, width_px: int) -> np.ndarray:
     h, w = gray.shape[:2]
     size = (width_px, max(int(round(h * width_px / w)), 8))
     return cv2.resize(gray, size, interpolation=cv2.INTER_AREA).astype(np.float32)
-
-
-@dataclass(frozen=True)
-class CameraMotion:
-    """What the static-view test saw over a clip: how many frame pairs it measured, their
-    median rotation (°/s), the share it judged static, and whether the clip is static
-    (at least half its measured pairs; a clip with nothing to measure counts as static)."""
-
-    pairs: int
-    median_deg_s: float
-    static_share: float
-
-    @property
-    def static(self) -> bool:
-        return self.pairs == 0 or self.static_share >= 0.5
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "static": self.static,
-            "pairs": self.pairs,
-            "median_deg_s": None if self.pairs == 0 else round(self.median_deg_s, 3),
-            "static_share": None if self.pairs == 0 else round(self.static_share, 3),
-        }
-
-    def warning(self) -> str | None:
-        """One line for the user when the camera turned, else None."""
-        if self.static:
-            return None
-        return (
-            f"the camera turns ({self.median_deg_s:.1f}°/s median; {1 - self.static_share:.0%} "
-            f"of {self.pairs} frame pairs 0.5 s apart not static): skytrace assumes a static "
-            "camera, so this trajectory is in a turning camera's frame (acquisition keeps "
-            "static-view segments only)"
-        )
 
 
 class CameraMotionSampler:

@@ -336,8 +336,9 @@ def _label(
     )
     per_expert = raw.boxes()
     motion = camera.result()
-    if motion.warning():
-        log.warning("%s: %s", info.path, motion.warning())
+    turned = motion.warning()
+    if turned:
+        log.warning("%s: %s", info.path, turned)
     return LabelResult(
         info, k, label, track2d, track3d, counts, seconds, config.to_dict(), per_expert, motion
     )

@@ -28,15 +28,16 @@ class OfflineScorerConfig:
     history_samples: int = (
         3  # background = median of the previous 3 samples (0.5, 1.0, 1.5 s back at 2 Hz)
     )
-    analysis_width_px: int = 320  # camera motion is measured at this width
+    # Camera motion: the labeller's static-view test and its defaults (StaticViewConfig).
+    analysis_width_px: int = StaticViewConfig.analysis_width_px
     hfov_deg: float = DEFAULT_HFOV_DEG  # to turn pixels into degrees when the camera is unknown
-    static_below_deg_s: float = 1.0  # camera rotation at which p(static) = 0.5
-    static_scale_deg_s: float = 0.25
-    residual_grey: float = 6.0  # mean change left after aligning at which p(static) = 0.5
-    min_texture: float = 1.5  # Laplacian RMS (grey levels) below which motion cannot be measured
+    static_below_deg_s: float = StaticViewConfig.static_below_deg_s
+    static_scale_deg_s: float = StaticViewConfig.static_scale_deg_s
+    residual_grey: float = StaticViewConfig.residual_grey
+    min_texture: float = StaticViewConfig.min_texture
     textureless_p_static: float = 0.7  # a featureless sky shows no motion: assume a static camera
     max_gap_s: float = 1.5  # samples further apart than this are not compared
-    min_response: float = 0.3  # phase-correlation peak below which a measured shift is not trusted
+    min_response: float = StaticViewConfig.min_response
     clutter_shift_px: float = 6.0  # cloud drift tolerated by the motion cue over 1.5 s
     # The two cues agree when their boxes overlap by IoU ≥ this. On the rendered filter suite, a
     # drone's pairs had IoU 0.54-0.89 (10th-90th percentile) and drifting-cloud pairs 0.02-0.30.

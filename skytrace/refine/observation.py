@@ -198,7 +198,8 @@ class BoxShapeModel(_Pinhole):
     def _box_size(self, pts_cam: np.ndarray) -> np.ndarray:
         """(..., 2) pixel extents (w, h) of camera-frame points (..., 3, N), metres: the
         coordinates on the middle axis and the points last, so each extent is one reduction
-        over a contiguous axis."""
+        over a contiguous axis (geometry.camera.image_offsets's projection, which puts the
+        coordinates last and left the refinement a third slower)."""
         # The principal point cancels in a box's extent, so offsets suffice; a point
         # behind the camera is clamped to 1 mm depth rather than flipped.
         z = np.maximum(pts_cam[..., 2, :], 1e-3)

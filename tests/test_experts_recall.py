@@ -560,3 +560,49 @@ def test_merging_overlapping_boxes_keeps_every_group_as_its_union(corners, rando
     merged, best = merge_overlapping(boxes, scores)
     got = sorted((*map(float, b), float(c)) for b, c in zip(merged, best, strict=True))
     assert got == _merged_by_pairs(boxes, scores)
+
+
+class _Measuring:
+    """An expert that measures a target's true box in every frame (a perfect motion expert)."""
+
+    name = "seer"
+
+    def __init__(self, truth: list[np.ndarray]) -> None:
+        self.truth = truth
+
+    def detect(self, frames, consensus):
+        for f in frames:
+            yield Detections.from_boxes([self.truth[f.index]], [0.9], self.name, f.index, f.t_s)
+
+
+def _closing_target(n: int, rng: np.random.Generator) -> tuple[list[Frame], list[np.ndarray]]:
+    """A dark square growing from 10 to 40 px as it crosses a noisy sky (a drone closing in)."""
+    frames, truth = [], []
+    for t in range(n):
+        img = np.clip(rng.normal(170, 2.0, (H, W)), 0, 255).astype(np.uint8)
+        side = 10 + 30 * t / (n - 1)
+        x0, y0 = 30 + 1.5 * t, 60 - side / 2
+        box = np.array([x0, y0, x0 + side, y0 + side])
+        img[int(round(y0)) : int(round(y0 + side)), int(round(x0)) : int(round(x0 + side))] = 60
+        frames.append(Frame(t, t / 30.0, img))
+        truth.append(box)
+    return frames, truth
+
+
+def test_the_fused_box_keeps_up_with_a_closing_drone_whatever_size_the_tracker_carries(rng):
+    frames, truth = _closing_target(60, rng)
+
+    def heights(config: FusionConfig) -> tuple[np.ndarray, dict[str, int]]:
+        experts = [_Measuring(truth), CorrelationTrackerExpert()]  # seeded by the one chain
+        fused, counts = detect_and_fuse(iter(frames), experts, config)
+        return np.array([b.xyxy_px[3] - b.xyxy_px[1] for b in fused]), counts
+
+    true_h = np.array([b[3] - b[1] for b in truth])
+    measured, counts = heights(FusionConfig())
+    assert counts["tracker"] > 45  # the tracker ran and sat in the clusters
+    after_seed = slice(10, None)
+    np.testing.assert_allclose(measured[after_seed], true_h[after_seed], atol=1e-3)
+    # Averaged in, the tracker's size (a copy of an older consensus) drags the fused box
+    # below the drone, until the two no longer overlap enough to fuse at all.
+    averaged, _ = heights(FusionConfig(average_carried_sizes=True))
+    assert np.nanmedian(averaged[after_seed] / true_h[after_seed]) < 0.97

@@ -150,3 +150,24 @@ def test_grown_boxes_keep_their_centre_and_only_grow_to_the_floor(rows, side):
     np.testing.assert_allclose((grown[:, :2] + grown[:, 2:]) / 2, (xyxy[:, :2] + xyxy[:, 2:]) / 2)
     size, before = grown[:, 2:] - grown[:, :2], xyxy[:, 2:] - xyxy[:, :2]
     np.testing.assert_allclose(size, np.maximum(before, side), atol=1e-9)
+
+
+def test_an_expert_that_carries_its_size_over_centres_the_box_but_does_not_size_it():
+    boxes = dets([(10, 10, 40, 30, 0.9, "motion"), (12, 11, 36, 28, 0.8, "tracker")])
+    f = fuse_frame(boxes, carried_size={"tracker"})
+    assert f.support == 2
+    np.testing.assert_allclose(f.xyxy_px, [9.5, 9.75, 39.5, 29.75])  # mean centre, motion's size
+    plain = fuse_frame(boxes, FusionConfig(average_carried_sizes=True), carried_size={"tracker"})
+    np.testing.assert_allclose(plain.xyxy_px, fuse_frame(boxes).xyxy_px)  # the paper's mean
+    both = dets([(10, 10, 40, 30, 0.9, "tracker"), (12, 11, 36, 28, 0.8, "other")])
+    np.testing.assert_allclose(  # nobody measured the size: the plain mean stands
+        fuse_frame(both, carried_size={"tracker", "other"}).xyxy_px, fuse_frame(both).xyxy_px
+    )
+
+
+def test_only_the_tracker_among_the_builtin_experts_carries_its_size_over():
+    from skytrace.experts.base import build_experts
+    from skytrace.labelling.fusion import carried_size_experts
+
+    built = build_experts(["motion", "sky-contrast", "tracker"])
+    assert carried_size_experts(built) == {"tracker"}

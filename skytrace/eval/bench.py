@@ -13,6 +13,7 @@ Difficulty sets range, speed, field of view, tilt, clutter and distractors.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import time
@@ -194,7 +195,7 @@ def _cache_key(
             "experts": list(experts),
             "expert_options": [[n, [list(kv) for kv in o]] for n, o in options],
             "classifier": classifier_fingerprint(classify or ClassifyConfig()),
-            "v": 11,  # bumped whenever the renderer or the experts change what they give
+            "v": 13,  # bumped whenever the renderer or the experts change what they give
         },
         default=str,
         sort_keys=True,
@@ -342,8 +343,19 @@ def load_run(seq: BenchSequence, work: Path) -> SequenceRun:
 def _fuse(d: Detections, cfg: FusionConfig, keep: Sequence[str] | None = None) -> FusedBox:
     if keep is not None:
         d = d[np.isin(d.expert, list(keep))]
-    box = fuse_frame(d, cfg)
+    names = keep if keep is not None else [str(e) for e in np.unique(d.expert)]
+    box = fuse_frame(d, cfg, carried_size=_carried_size(tuple(names)))
     return FusedBox(d.frame_index, d.t_s, box.xyxy_px, box.confidence, box.support)
+
+
+@functools.cache
+def _carried_size(names: tuple[str, ...]) -> frozenset[str]:
+    """Which of the named experts carry their box size over (see fusion.fuse_frame)."""
+    from skytrace import registry
+    from skytrace.labelling.fusion import carried_size_experts
+
+    known = [n for n in names if n in registry.available("experts")]
+    return carried_size_experts([registry.resolve("experts", n) for n in known])
 
 
 def run_suite(

@@ -17,6 +17,11 @@ once and holds no more than that many.
 An expert whose detections depend on the frames alone, never on the consensus, may set
 ``runs_ahead = True``: the driver may then run it in a thread of its own, a few frames
 ahead of fusion, instead of in lock-step (same detections, less waiting).
+
+An expert whose box size is carried over from the consensus rather than measured (a
+template tracker re-initialised from it) sets ``measures_extent = False``: fusion then
+centres on its box but sizes the fused box from the other experts' (a stale size averaged
+in would feed back into the consensus and lag a drone that closes in).
 """
 
 from __future__ import annotations

@@ -37,6 +37,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Generator, Iterable, Iterator
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -228,6 +229,9 @@ def _rigid_travel(path: np.ndarray, travel_px: float, config: TrackerConfig) -> 
 class CorrelationTrackerExpert:
     config: TrackerConfig = field(default_factory=TrackerConfig)
     name: str = "tracker"
+    # Its box keeps the size of the consensus it was cut from; fusion takes a cluster's
+    # size from the experts that measure it (see skytrace.labelling.fusion).
+    measures_extent: ClassVar[bool] = False
 
     def detect(self, frames: Iterable[Frame], consensus: ConsensusFeed) -> Iterator[Detections]:
         cfg = self.config

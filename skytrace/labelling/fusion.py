@@ -4,11 +4,17 @@ Boxes whose IoU is at least τ' are linked and the connected groups form
 clusters; a cluster is kept only when at least two distinct experts support
 it; among kept clusters the one with the highest mean confidence wins and its
 boxes are averaged into the fused box.
+
+One departure from a plain average: an expert that carries its box's size over from the
+consensus instead of measuring it (``measures_extent = False``, the correlation tracker)
+gives the fused box its centre but not its size. Averaged in, its stale size fed back
+into the consensus it re-initialises from, and the fused box lagged a drone's growth:
+a rendered Avata closing from 10 to 6 m kept 16 px of its 24 px height.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +34,9 @@ class FusionConfig:
     # 0.83 of frames in the box, but the standard bench's medium scenes 9.1 -> 11.0 m
     # (fragments and wrong objects fuse as readily), so it is off by default.
     min_match_px: float = 0.0
+    # The paper's plain average, where a box whose expert carries its size over from the
+    # consensus (the tracker) counts towards the fused size too (see the module docstring).
+    average_carried_sizes: bool = False
 
     def __post_init__(self) -> None:
         check_fields(self, iou_threshold=SHARE, min_support=AT_LEAST_ONE, min_match_px=NON_NEGATIVE)
@@ -65,6 +74,7 @@ def fuse_frame(
     dets: Detections,
     config: FusionConfig = FusionConfig(),
     prefer: Callable[[np.ndarray], np.ndarray] | None = None,
+    carried_size: Collection[str] = (),
 ) -> FusedBox:
     """The fused box of one frame, or an empty ``FusedBox`` when no cluster has enough support.
 
@@ -74,6 +84,10 @@ def fuse_frame(
     clusters qualify and ``prefer`` is given, it maps their averaged boxes (C, 4) to
     weights (C,) in [0, 1] (a crop classifier's p(drone)) that multiply the clusters'
     confidences, so a confident bird loses to a drone.
+
+    ``carried_size`` names the experts whose box size is carried over, not measured: the
+    fused box is centred on the mean of every chosen box, and sized by the mean of the
+    others' where a cluster has any (unless ``config.average_carried_sizes``).
     """
     none = FusedBox(dets.frame_index, dets.t_s, np.full(4, np.nan), 0.0, 0)
     if len(dets) < config.min_support:
@@ -96,6 +110,8 @@ def fuse_frame(
         )
         score = float(dets.confidence[chosen].mean())
         box = dets.xyxy_px[chosen].astype(np.float64).mean(axis=0)
+        if carried_size and not config.average_carried_sizes:
+            box = _measured_size(box, dets.xyxy_px[chosen], dets.expert[chosen], carried_size)
         candidates.append((box, score, len(unique), int(chosen[0])))
     if not candidates:
         return none
@@ -108,3 +124,25 @@ def fuse_frame(
     )
     box, score, support, _ = candidates[best]
     return FusedBox(dets.frame_index, dets.t_s, box, score, support)
+
+
+def _measured_size(
+    box: np.ndarray, chosen: np.ndarray, experts: np.ndarray, carried: Collection[str]
+) -> np.ndarray:
+    """(4,) ``box`` (xyxy pixels, the mean of ``chosen``) resized to the mean size of the
+    chosen boxes whose experts are not in ``carried``; as it is where all are."""
+    measured = ~np.isin(experts, list(carried))
+    if measured.all() or not measured.any():
+        return box
+    sides = chosen[measured].astype(np.float64)
+    half = (sides[:, 2:] - sides[:, :2]).mean(axis=0) / 2
+    centre = (box[:2] + box[2:]) / 2
+    return np.concatenate([centre - half, centre + half])
+
+
+def carried_size_experts(experts: Collection[object]) -> frozenset[str]:
+    """Names of the ``experts`` whose boxes carry their size over from the consensus
+    (``measures_extent = False``) instead of measuring it."""
+    return frozenset(
+        str(getattr(e, "name", "")) for e in experts if not getattr(e, "measures_extent", True)
+    )

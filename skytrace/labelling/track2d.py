@@ -25,7 +25,7 @@ import numpy as np
 from skytrace.experts.base import Expert
 from skytrace.experts.worker import ExpertProcess, FrameRing, can_move
 from skytrace.geometry import boxes
-from skytrace.labelling.fusion import FusionConfig, fuse_frame
+from skytrace.labelling.fusion import FusionConfig, carried_size_experts, fuse_frame
 from skytrace.labelling.spline import SplineConfig, smooth_track
 from skytrace.types import Detections, Frame, FusedBox, SkytraceError, Track2D
 
@@ -204,9 +204,10 @@ def detect_and_fuse(
                     ],
                 )
 
+    carried = carried_size_experts(experts)
     backward = [e for e in experts if callable(getattr(e, "track_back", None))]
     backfill = (
-        _Backfill(backward, fused, counts, fusion, prefer, record, backfill_frames)
+        _Backfill(backward, fused, counts, fusion, prefer, record, backfill_frames, carried)
         if backward and backfill_frames > 0
         else None
     )
@@ -220,7 +221,7 @@ def detect_and_fuse(
                 Detections.concat(parts), frame_index=frame.index, t_s=frame.t_s
             )
             consensus.raw = raw
-            box = _fused(frame, raw, fusion, prefer)
+            box = _fused(frame, raw, fusion, prefer, carried)
             if box.found:
                 consensus.box = box
             fused.append(box)
@@ -254,11 +255,13 @@ def _fused(
     raw: Detections,
     fusion: FusionConfig,
     prefer: Callable[[Frame, np.ndarray], np.ndarray] | None,
+    carried_size: frozenset[str] = frozenset(),
 ) -> FusedBox:
     """The fused box of ``frame`` from its raw detections, stamped with the frame's index
-    and time; ``prefer`` weighs competing clusters (see :func:`detect_and_fuse`)."""
+    and time; ``prefer`` weighs competing clusters (see :func:`detect_and_fuse`), and the
+    experts in ``carried_size`` do not size it (see :func:`fuse_frame`)."""
     rank = None if prefer is None else functools.partial(prefer, frame)
-    box = fuse_frame(raw, fusion, rank)
+    box = fuse_frame(raw, fusion, rank, carried_size)
     return FusedBox(frame.index, frame.t_s, box.xyxy_px, box.confidence, box.support)
 
 
@@ -343,9 +346,11 @@ class _Backfill:
         prefer: Callable[[Frame, np.ndarray], np.ndarray] | None,
         record: DetectionsSink | None,
         frames: int,
+        carried_size: frozenset[str] = frozenset(),
     ) -> None:
         self.experts, self.fused, self.counts = experts, fused, counts
         self.fusion, self.prefer, self.record, self.frames = fusion, prefer, record, frames
+        self.carried_size = carried_size
         self.kept: collections.deque[_Kept] = collections.deque()
 
     def add(self, frame: Frame, raw: Detections) -> None:
@@ -392,7 +397,7 @@ class _Backfill:
                     t_s=frame.t_s,
                 )
                 self.counts[expert.name] += len(found) - int(own.sum())
-                box = _fused(frame, entry.raw, self.fusion, self.prefer)
+                box = _fused(frame, entry.raw, self.fusion, self.prefer, self.carried_size)
                 if box.found:
                     self.fused[entry.place] = box
                     entry.frame = None  # it has a box now: not followed back into again

@@ -606,3 +606,52 @@ def test_the_fused_box_keeps_up_with_a_closing_drone_whatever_size_the_tracker_c
     # below the drone, until the two no longer overlap enough to fuse at all.
     averaged, _ = heights(FusionConfig(average_carried_sizes=True))
     assert np.nanmedian(averaged[after_seed] / true_h[after_seed]) < 0.97
+
+
+def test_a_track_lost_for_a_frame_resumes_on_the_drone_not_on_a_passing_bird(rng):
+    """A large drone drifts slowly and changes its look at frame 35 (the tracker's template
+    no longer matches); a small bird crosses nearby. One expert sees both throughout, a
+    second the drone for the first 10 frames (the consensus the tracker starts from)."""
+    n = 50
+    frames, drone, bird = [], [], []
+    for t in range(n):
+        img = np.clip(rng.normal(170, 2.0, (H, W)), 0, 255).astype(np.uint8)
+        d = np.array([60 + 0.2 * t, 40, 90 + 0.2 * t, 70])
+        b = np.array([20 + 2.5 * t, 90, 26 + 2.5 * t, 95])
+        x0, y0 = int(round(d[0])), int(round(d[1]))
+        patch = np.full((30, 30), 60, np.uint8)
+        patch[::6] = 120
+        if t >= 35:  # lights on: the tracker's template (cut at frame 30) stops matching
+            patch = 255 - patch
+        img[y0 : y0 + 30, x0 : x0 + 30] = patch
+        img[int(b[1]) : int(b[3]), int(round(b[0])) : int(round(b[0])) + 6] = 90
+        frames.append(Frame(t, t / 30.0, img))
+        drone.append(d)
+        bird.append(b)
+
+    class _Both:
+        name = "seer"
+
+        def detect(self, stream, consensus):
+            for f in stream:
+                boxes = [drone[f.index], bird[f.index]]
+                yield Detections.from_boxes(boxes, [0.9, 0.9], self.name, f.index, f.t_s)
+
+    class _Early:
+        name = "early"
+
+        def detect(self, stream, consensus):
+            for f in stream:
+                boxes = [drone[f.index]] if f.index < 10 else np.zeros((0, 4))
+                yield Detections.from_boxes(boxes, [0.9] * len(boxes), self.name, f.index, f.t_s)
+
+    def on_drone(config: TrackerConfig) -> np.ndarray:
+        experts = [_Both(), _Early(), CorrelationTrackerExpert(config)]
+        fused, _ = detect_and_fuse(iter(frames), experts, FusionConfig())
+        centre_x = np.array([(b.xyxy_px[0] + b.xyxy_px[2]) / 2 for b in fused])
+        return np.abs(centre_x - np.array([(d[0] + d[2]) / 2 for d in drone])) < 5
+
+    resumed = on_drone(TrackerConfig())
+    assert resumed[:35].all() and resumed[37:].all()
+    chains_only = on_drone(TrackerConfig(continue_frames=0))
+    assert chains_only[:35].all() and not chains_only[37:].any()  # the bird's chain took it

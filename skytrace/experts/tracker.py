@@ -8,7 +8,9 @@ and re-initialises whenever a newer consensus disagrees with it or has not
 been taken for ``reinit_every_frames``. The peak normalised
 cross-correlation is the confidence.
 
-Where there is no consensus, one expert that reports the same object
+A track lost a frame after a consensus (its template aged) starts again from the box
+another expert gives where that consensus was. Otherwise, where there is no consensus,
+one expert that reports the same object
 ``seed_frames`` frames running (each box overlapping the one before), moving
 at least ``seed_travel`` of its size over those frames, starts the track too (a
 cloud or a mast one expert keeps reporting stays where it is). A drone in
@@ -65,6 +67,10 @@ class TrackerConfig:
     seed_travel_px: float | None = 4.0
     seed_steadiness: float = 2.0  # ... each corner that many times its wander off its line
     seed_corner_agreement: float = 0.8  # ... both corners the same way (cosine of velocities)
+    # A track lost while the experts still agreed on the object a frame or two ago starts
+    # again from the raw box that continues that consensus (IoU >= reinit_iou), before any
+    # chain is looked at; 0: chains only.
+    continue_frames: int = 2
     coarse_above_px: int = 64  # templates larger than this are matched at half size first
 
 
@@ -173,6 +179,27 @@ class _Persistent:
         i = long[ok][np.argmax(self.runs[long[ok]])]
         return FusedBox(frame_index, float("nan"), self.boxes[i], 0.0, 1)
 
+    def continuation(
+        self, recent: FusedBox | None, frame_index: int, max_age: int, min_iou: float
+    ) -> FusedBox | None:
+        """The box of ``frame_index`` (another expert's) that continues the consensus
+        ``recent``, made at most ``max_age`` frames before it: the one overlapping it most,
+        if by ``min_iou``. A drone the tracker lost for one frame (its template had aged)
+        is still what the other experts see there; a chain chosen for its travel could be
+        a bird passing nearby."""
+        if (
+            recent is None
+            or self.frame != frame_index
+            or not len(self.boxes)
+            or not 0 < frame_index - recent.frame_index <= max_age
+        ):
+            return None
+        overlap = iou_matrix(self.boxes, recent.xyxy_px[None])[:, 0]
+        best = int(np.argmax(overlap))
+        if overlap[best] < min_iou:
+            return None
+        return FusedBox(frame_index, float("nan"), self.boxes[best], 0.0, 1)
+
     def _path(self, chains: np.ndarray) -> np.ndarray:
         """(n, k, 4) boxes of the ``chains`` (indices into the newest frame's boxes) over the
         last n frames, oldest first, pixels."""
@@ -251,7 +278,10 @@ class CorrelationTrackerExpert:
             if fused is not None:
                 last_source = max(last_source, fused.frame_index)
             if fused is None or fused.frame_index != frame.index - 1:
-                fused = persistent.seed(frame.index - 1, gray.shape)
+                recent = fused
+                fused = persistent.continuation(
+                    recent, frame.index - 1, cfg.continue_frames, cfg.reinit_iou
+                ) or persistent.seed(frame.index - 1, gray.shape)
                 if fused is not None:
                     last_source = frame.index - 1
             if fused is not None and prev_gray is not None:

@@ -359,3 +359,45 @@ def test_a_filter_without_measurements_for_a_while_starts_afresh(rng):
     assert not stale.measured[100:105].any()  # ... which the stale guess gated out
     err = np.abs(fresh.state[100:110, 2] - pos[100:110, 2])
     assert np.median(err) < 0.2 * np.median(pos[100:110, 2])
+
+
+def test_depth_cues_ahead_are_consistent_only_within_the_ratio():
+    from skytrace.refine.ekf import consistent_ahead
+
+    cue = np.array([10.0, 11.0, 100.0, 10.5, 10.0, 9.8, np.nan, 10.0, 10.0])
+    np.testing.assert_array_equal(
+        consistent_ahead(cue, 3, 2.0),
+        [False, False, False, True, False, False, False, False, False],
+    )
+    np.testing.assert_array_equal(consistent_ahead(cue, 1, 2.0), np.isfinite(cue))
+    assert consistent_ahead(cue, 3, 20.0)[:3].all()  # a loose enough ratio takes the outlier in
+    assert not consistent_ahead(cue[:2], 3, 2.0).any()  # the clip ends before the run does
+
+
+def test_a_fragment_box_at_the_head_of_a_run_does_not_start_the_filter(rng):
+    """After a gap, the first box is a 2 px fragment of something else, the next ones the
+    drone's: the filter starts from the first of the drone's, not ten times too far."""
+    track, pos, *_ = _simulated_track(rng)
+    xyxy, support = track.xyxy_px.copy(), track.support.copy()
+    xyxy[:12], support[:12] = np.nan, 0
+    c = (track.xyxy_px[12, :2] + track.xyxy_px[12, 2:]) / 2 + 15
+    xyxy[12], support[12] = [c[0] - 1, c[1] - 1, c[0] + 1, c[1] + 1], 2
+    head = Track2D(
+        track.frame_index,
+        track.t_s,
+        xyxy,
+        track.confidence,
+        support,
+        np.where(support[:, None] > 0, (xyxy[:, :2] + xyxy[:, 2:]) / 2, np.nan),
+        xyxy[:, 2:] - xyxy[:, :2],
+    )
+    base = RefineConfig(tilt_per_mps_deg=0.0)
+    worst = {}
+    for ratio, fooled in ((2.0, False), (1e6, True)):
+        cfg = dataclasses.replace(base, init_max_depth_ratio=ratio)
+        est = refine(head, K, "generic", 30.0, cfg)
+        assert bool(est.measured[12]) is fooled
+        assert est.measured[13:40].all() or fooled  # from frame 13 on, every box is used
+        worst[fooled] = np.nanmax(np.abs(est.state[13:30, 2] - pos[13:30, 2]) / pos[13:30, 2])
+    # (The simulated box is twice as wide as high, not the generic drone's shape: 0.24.)
+    assert worst[False] < 0.3

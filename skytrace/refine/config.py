@@ -72,6 +72,9 @@ class RefineConfig:
     # A filter starts only where this many frames in a row have a box: one stray box (a
     # bird's wing, a speck) would otherwise start it far off and gate the real ones out.
     init_min_run: int = 3
+    # ... and where their depth cues agree within this factor: a fragment's 2 px box among
+    # a drone's 28 px ones starts nothing (a box's height moves a few percent a frame).
+    init_max_depth_ratio: float = 2.0
     init_depth_rel_sigma: float = 0.3  # prior σ_Z as a fraction of the first depth cue
     init_velocity_sigma_mps: float = 3.0
     camera_pitch_deg: float = 0.0  # camera tilt above the horizon, for the box model
@@ -92,12 +95,14 @@ class RefineConfig:
             camera_pitch_deg=_PITCH,
             gate_probability=SHARE,  # 1: no gating
             init_min_run=AT_LEAST_ONE,
+            init_max_depth_ratio=_RATIO,
             **dict.fromkeys(_SCALES, NON_NEGATIVE),
         )
         if self.size_scale_sigma is not None:
             check_fields(self, size_scale_sigma=NON_NEGATIVE)
 
 
+_RATIO: Rule = ("at least 1 (a factor between two depths)", lambda v: v >= 1.0)
 _PITCH: Rule = ("between -90 and 90 degrees", lambda v: -90.0 <= v <= 90.0)
 #: The noise scales, sigmas, speeds and times of the config: none can be negative.
 _SCALES = (

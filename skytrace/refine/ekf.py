@@ -65,7 +65,9 @@ def refine(
     used = np.zeros(t_len, dtype=bool)
     starts = np.zeros(t_len, dtype=bool)  # frames where a filter run (re)starts
     valid = np.all(np.isfinite(zs), axis=1) & np.isfinite(depth_cue)
-    can_start = runs_ahead(valid) >= config.init_min_run
+    can_start = (runs_ahead(valid) >= config.init_min_run) & consistent_ahead(
+        depth_cue, config.init_min_run, config.init_max_depth_ratio
+    )
     g: Gaussian | None = None
     gated_run = 0
     last_used_s = -np.inf
@@ -92,7 +94,7 @@ def refine(
                     gated_run = 0
                 else:
                     gated_run += 1
-                    if gated_run > config.max_gated_run:
+                    if gated_run > config.max_gated_run and can_start[i]:
                         g = _initial_state(zs[i], float(depth_cue[i]), k, config)
                         used[i] = starts[i] = True
                         gated_run = 0
@@ -122,6 +124,28 @@ def runs_ahead(valid: np.ndarray) -> np.ndarray:
     csum = np.cumsum(v)
     reset = np.maximum.accumulate(np.where(v == 0, csum, 0))
     return (csum - reset)[::-1]
+
+
+def consistent_ahead(depth_m: np.ndarray, frames: int, max_ratio: float) -> np.ndarray:
+    """(T,) bool: whether the depth cues of each frame and the ``frames - 1`` after it (NaN
+    where there is no box) lie within a factor ``max_ratio`` of each other; False where
+    the clip ends first or a cue is missing.
+
+    One box in a run of real ones can be a 2 px fragment of something else: a filter
+    started from it begins ten times too far, gates the real boxes out and takes the next
+    fragment for the drone (a rendered M300 at 48 m was put at 469 m for half a second).
+    """
+    t = len(depth_m)
+    out = np.zeros(t, dtype=bool)
+    if frames <= 1:
+        return np.isfinite(depth_m)
+    if t < frames:
+        return out
+    with np.errstate(invalid="ignore"):
+        window = np.lib.stride_tricks.sliding_window_view(np.log(depth_m), frames)
+        spread = window.max(axis=1) - window.min(axis=1)  # NaN where a cue is missing
+        out[: t - frames + 1] = spread <= np.log(max_ratio)
+    return out
 
 
 def with_scale_uncertainty(means: np.ndarray, covs: np.ndarray, sigma: float) -> np.ndarray:

@@ -76,7 +76,7 @@ def test_intrinsics_round_trip_through_metadata():
 
 def _simulated_track(rng, n=120, fps=30.0):
     t = np.arange(n) / fps
-    pos = np.column_stack([-2 + 3 * t, -1 + 0.5 * t, 25 - 4 * t])
+    pos = np.column_stack([-2 + 1 * t, -1 + 0.5 * t, 25 - 4 * t])  # inside the frame throughout
     uv = project(pos, K)
     h = 0.2 * K.fy / pos[:, 2]
     uv_n = uv + rng.normal(0, 0.5, uv.shape)
@@ -401,3 +401,26 @@ def test_a_fragment_box_at_the_head_of_a_run_does_not_start_the_filter(rng):
         worst[fooled] = np.nanmax(np.abs(est.state[13:30, 2] - pos[13:30, 2]) / pos[13:30, 2])
     # (The simulated box is twice as wide as high, not the generic drone's shape: 0.24.)
     assert worst[False] < 0.3
+
+
+def test_a_box_cut_by_the_frame_edge_gives_no_depth():
+    from skytrace.geometry.boxes import cut_by_frame
+    from skytrace.labelling.depth import raw_depth
+
+    xyxy = np.array([[10, 10, 30, 20], [0, 10, 30, 20], [10, 10, 30, 479], [5, 5, 635, 475]], float)
+    np.testing.assert_array_equal(cut_by_frame(xyxy, 640, 480, 3.0), [False, True, True, False])
+    assert not cut_by_frame(xyxy, 640, 480, 0.5)[2]  # 1 px in: not cut, at that margin
+    assert not cut_by_frame(np.full((1, 4), np.nan), 640, 480).any()
+    n = len(xyxy)
+    track = Track2D(
+        np.arange(n),
+        np.arange(n) / 30.0,
+        xyxy,
+        np.ones(n),
+        np.full(n, 2),
+        (xyxy[:, :2] + xyxy[:, 2:]) / 2,
+        xyxy[:, 2:] - xyxy[:, :2],
+    )
+    k = Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480, "given")
+    z = raw_depth(track, k, "generic")
+    assert np.isfinite(z[[0, 3]]).all() and np.isnan(z[[1, 2]]).all()

@@ -28,6 +28,22 @@ def longest_side(xyxy_px: np.ndarray) -> np.ndarray:
     return np.max(sizes(xyxy_px), axis=-1)
 
 
+def cut_by_frame(
+    xyxy_px: np.ndarray, width_px: int, height_px: int, margin_px: float = 1.0
+) -> np.ndarray:
+    """(N,) bool: boxes (N, 4) that reach within ``margin_px`` of the frame's edge, where
+    the object may go on beyond it (its box measures the visible part only); False for
+    NaN rows."""
+    b = np.asarray(xyxy_px, dtype=np.float64).reshape(-1, 4)
+    with np.errstate(invalid="ignore"):
+        return (
+            (b[:, 0] < margin_px)
+            | (b[:, 1] < margin_px)
+            | (b[:, 2] > width_px - margin_px)
+            | (b[:, 3] > height_px - margin_px)
+        )
+
+
 def to_cxcywh(xyxy_px: np.ndarray) -> np.ndarray:
     """(..., 4) centre and size (cx, cy, w, h), pixels."""
     return np.concatenate([centers(xyxy_px), sizes(xyxy_px)], axis=-1)

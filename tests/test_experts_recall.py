@@ -655,3 +655,24 @@ def test_a_track_lost_for_a_frame_resumes_on_the_drone_not_on_a_passing_bird(rng
     assert resumed[:35].all() and resumed[37:].all()
     chains_only = on_drone(TrackerConfig(continue_frames=0))
     assert chains_only[:35].all() and not chains_only[37:].any()  # the bird's chain took it
+
+
+def test_the_backfill_window_holds_no_more_images_than_its_byte_cap_newest_first():
+    """90 frames of 4K grey would be 750 MB: past the cap the oldest held images go, so a
+    long gap is followed back only as far as the newest of them."""
+    from skytrace.labelling.track2d import _Backfill
+
+    fused: list[FusedBox] = []
+    nan = np.full(4, np.nan)
+    window = _Backfill([], fused, {}, FusionConfig(), None, None, frames=50, max_bytes=3 * 64)
+    for t in range(20):  # no box at all: every frame would be held
+        fused.append(FusedBox(t, t / 30.0, nan, 0.0, 0))
+        window.add(Frame(t, t / 30.0, np.zeros((8, 8), np.uint8)), Detections.empty(t, t / 30.0))
+        held = [e.frame.index for e in window.kept if e.frame is not None]
+        assert held == list(range(max(0, t - 2), t + 1))
+        assert window.held_bytes == 64 * len(held)
+    unbounded = _Backfill([], fused[:0], {}, FusionConfig(), None, None, frames=50)
+    for t in range(20):
+        unbounded.fused.append(FusedBox(t, t / 30.0, nan, 0.0, 0))
+        unbounded.add(Frame(t, t / 30.0, np.zeros((8, 8), np.uint8)), Detections.empty(t, t / 30.0))
+    assert sum(e.frame is not None for e in unbounded.kept) == 20

@@ -83,6 +83,7 @@ def detect_and_fuse(
     prefer: Callable[[Frame, np.ndarray], np.ndarray] | None = None,
     threads: int | None = 1,
     backfill_frames: int = 0,
+    backfill_max_bytes: int | None = None,
     processes: int = 0,
 ) -> tuple[list[FusedBox], dict[str, int]]:
     """Run the experts in lock-step over ``frames`` and fuse each frame's boxes.
@@ -93,7 +94,8 @@ def detect_and_fuse(
     classifier are cut there, so no frame has to be kept). ``prefer(frame, boxes)`` weighs
     competing clusters (see :func:`skytrace.labelling.fusion.fuse_frame`).
 
-    With ``backfill_frames``, the last that many frames are kept, and where a box is fused
+    With ``backfill_frames``, the last that many frames are kept (the images of those
+    without a box, up to ``backfill_max_bytes`` of them), and where a box is fused
     after frames without one, experts with ``track_back`` follow it back through them
     (:class:`_Backfill`); those frames are fused again with the boxes they add. Their raw
     detections reach ``record`` once they leave that window, ``on_fused`` sees only the
@@ -207,7 +209,17 @@ def detect_and_fuse(
     carried = carried_size_experts(experts)
     backward = [e for e in experts if callable(getattr(e, "track_back", None))]
     backfill = (
-        _Backfill(backward, fused, counts, fusion, prefer, record, backfill_frames, carried)
+        _Backfill(
+            backward,
+            fused,
+            counts,
+            fusion,
+            prefer,
+            record,
+            backfill_frames,
+            carried,
+            backfill_max_bytes,
+        )
         if backward and backfill_frames > 0
         else None
     )
@@ -347,11 +359,14 @@ class _Backfill:
         record: DetectionsSink | None,
         frames: int,
         carried_size: frozenset[str] = frozenset(),
+        max_bytes: int | None = None,
     ) -> None:
         self.experts, self.fused, self.counts = experts, fused, counts
         self.fusion, self.prefer, self.record, self.frames = fusion, prefer, record, frames
         self.carried_size = carried_size
         self.kept: collections.deque[_Kept] = collections.deque()
+        self.max_bytes = max_bytes  # None: as many images as the window has frames
+        self.held_bytes = 0  # of the images kept, which only frames without a box hold
 
     def add(self, frame: Frame, raw: Detections) -> None:
         """The frame just fused (the last of ``fused``) and its raw detections."""
@@ -360,7 +375,9 @@ class _Backfill:
         if found and self.kept and self.kept[-1].frame is not None:
             for expert in self.experts:
                 self._follow_back(expert, frame)
-        self.kept.append(_Kept(place, raw, None if found else frame))
+        self.kept.append(_Kept(place, raw, None))
+        if not found:
+            self._hold(self.kept[-1], frame)
         if len(self.kept) > self.frames:
             self._release()
 
@@ -368,10 +385,28 @@ class _Backfill:
         while self.kept:
             self._release()
 
+    def _hold(self, entry: _Kept, frame: Frame) -> None:
+        """Keep ``frame``'s image on ``entry``; past ``max_bytes``, the oldest held images
+        go first (a gap is then followed back only as far as the newest of them)."""
+        entry.frame = frame
+        self.held_bytes += frame.image.nbytes
+        if self.max_bytes is None:
+            return
+        for old in self.kept:
+            if self.held_bytes <= self.max_bytes:
+                break
+            self._let_go(old)
+
+    def _let_go(self, entry: _Kept) -> None:
+        if entry.frame is not None:
+            self.held_bytes -= entry.frame.image.nbytes
+            entry.frame = None
+
     def _release(self) -> None:
-        raw = self.kept.popleft().raw
+        entry = self.kept.popleft()
+        self._let_go(entry)
         if self.record is not None:
-            self.record.append(raw)
+            self.record.append(entry.raw)
 
     def _follow_back(self, expert: Expert, start_frame: Frame) -> None:
         gap: dict[int, tuple[_Kept, Frame]] = {}  # frame index: entry, newest first
@@ -400,7 +435,7 @@ class _Backfill:
                 box = _fused(frame, entry.raw, self.fusion, self.prefer, self.carried_size)
                 if box.found:
                     self.fused[entry.place] = box
-                    entry.frame = None  # it has a box now: not followed back into again
+                    self._let_go(entry)  # it has a box now: not followed back into again
                 found = steps.send(box if box.found else None)
         except StopIteration:
             return

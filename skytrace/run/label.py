@@ -87,14 +87,18 @@ class LabelConfig:
     expert_processes: int | None = None
     # Where a box is first fused after frames without one, the tracker follows it back
     # through up to this many earlier frames (0: off). Frames without a box are kept for it:
-    # at most this many, 0.9 MB each at 720p grey. The label_throughput clips peak the same
-    # with 90 as with 0 (60 s: 248 and 247 MB; 300 s: 269 and 274 MB): their gaps are short.
+    # at most this many, 0.9 MB each at 720p grey, and no more than backfill_max_mb of them
+    # (the oldest are let go first): 90 frames of 4K grey would be 750 MB. What a clip holds
+    # is its longest gap, not its length: the 300 s label_throughput clip holds 46 frames at
+    # once (41 MB) and its 60 s one 7.
     backfill_frames: int = 90
+    backfill_max_mb: float = 256.0
 
     def __post_init__(self) -> None:
         check_fields(
             self,
             backfill_frames=NON_NEGATIVE,
+            backfill_max_mb=NON_NEGATIVE,
             prefetch_frames=NON_NEGATIVE,
             expert_processes=NON_NEGATIVE,
         )
@@ -309,6 +313,7 @@ def _label(
         else None,
         threads=config.expert_threads,
         backfill_frames=config.backfill_frames,
+        backfill_max_bytes=int(config.backfill_max_mb * 2**20),
         processes=expert_processes(config.expert_processes, info.frame_count, len(experts)),
     )
     imports.join()

@@ -276,3 +276,18 @@ def test_the_configured_crop_classifier_reaches_the_bench_and_its_cache_key(tmp_
     with pytest.raises(SkytraceError, match="no patch classifier in"):
         bench.run_sequence(seq, tmp_path / "work", experts, (), empty)
     assert not (tmp_path / "work" / f"{seq.name}.mp4").exists()
+
+
+def test_the_sequence_summary_names_the_sequence_with_the_fewest_boxes():
+    seq = {
+        "s_easy_a": {"difficulty": "easy", "depth_rel": 0.05, "box_rate": 0.9},
+        "s_easy_b": {"difficulty": "easy", "depth_rel": 0.15, "box_rate": 0.4},
+        "s_easy_c": {"difficulty": "easy", "depth_rel": 0.10, "box_rate": 1.0},
+        "s_hard_a": {"difficulty": "hard", "depth_rel": float("nan"), "box_rate": 0.0},
+    }
+    lines = bench.sequence_summary({"m": {"per_sequence": seq}, "other": {}})
+    assert lines[0].startswith("per sequence (m)")
+    assert "|ΔZ|/Z mean 0.100, median 0.100" in lines[1]
+    assert "least 0.40 (s_easy_b), 0 at zero" in lines[1]
+    assert "|ΔZ|/Z n/a" in lines[2] and "1 at zero" in lines[2]
+    assert len(lines) == 3  # no medium sequence, no line

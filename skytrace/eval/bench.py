@@ -633,7 +633,9 @@ def table(runs: list[SequenceRun], methods: Sequence[Method]) -> dict[str, Any]:
             if sel:
                 entry["per_difficulty"][diff] = aggregate(sel)
         entry["per_sequence"] = {
-            r.seq.name: {k: v for k, v in x.items() if k not in _ARRAYS} for r, x in rows
+            r.seq.name: {k: v for k, v in x.items() if k not in _ARRAYS}
+            | {"difficulty": r.seq.difficulty}
+            for r, x in rows
         }
         out[m.name] = entry
     return out
@@ -647,6 +649,35 @@ PAPER_OURS = {
     "accuracy": 0.960,
     "fps": 23.50,
 }
+
+
+def sequence_summary(result: dict[str, Any]) -> list[str]:
+    """Lines on the first method's sequences, per difficulty: depth error over range
+    (|ΔZ|/Z, mean and median over sequences) and the least share of frames with a box,
+    with how many sequences have none; a mean over frames hides a sequence gone blind."""
+    if not result:
+        return []
+    name, entry = next(iter(result.items()))
+    seqs = entry.get("per_sequence", {})
+    lines = [f"per sequence ({name}), by difficulty:"]
+    for diff in DIFFICULTIES:
+        sel = {n: q for n, q in seqs.items() if q.get("difficulty") == diff}
+        if not sel:
+            continue
+        rel = np.array([q["depth_rel"] for q in sel.values()], float)
+        rel = rel[np.isfinite(rel)]
+        least = min(sel, key=lambda n: sel[n]["box_rate"])
+        blind = sum(q["box_rate"] == 0 for q in sel.values())
+        depth = (
+            f"|ΔZ|/Z mean {rel.mean():.3f}, median {np.median(rel):.3f}"
+            if len(rel)
+            else "|ΔZ|/Z n/a"
+        )
+        lines.append(
+            f"  {diff:8s} {len(sel):2d} sequences: {depth}; frames with a box: least "
+            f"{sel[least]['box_rate']:.2f} ({least}), {blind} at zero"
+        )
+    return lines
 
 
 def format_table(result: dict[str, Any], title: str) -> str:
@@ -679,6 +710,7 @@ def format_table(result: dict[str, Any], title: str) -> str:
         lines.append("per difficulty:")
         for diff, r in entry["per_difficulty"].items():
             lines.append(row(f"  {diff}", r))
+    lines += ["", *sequence_summary(result)]
     lines.append(
         "errors in metres (MSE: the paper's e_3D formula, mean squared norm, m²); Acc: share of "
         "30-frame pieces whose crop vote names the true type (the crop classifier, every row); "

@@ -316,7 +316,8 @@ def load_run(seq: BenchSequence, work: Path) -> SequenceRun:
         )
         for i, (a, b) in enumerate(zip(bounds[:-1], bounds[1:], strict=True))
     ]
-    fused = [_fuse(d, FusionConfig()) for d in raw]
+    carried = _carried_size(tuple(names))
+    fused = [_fuse(d, FusionConfig(), carried) for d in raw]
     detect_s = float(z["detect_s"])
     ranked = [
         FusedBox(i, float(t_s[i]), z["ranked_xyxy"][i], float(z["ranked_conf"][i]), int(s))
@@ -340,11 +341,17 @@ def load_run(seq: BenchSequence, work: Path) -> SequenceRun:
     )
 
 
-def _fuse(d: Detections, cfg: FusionConfig, keep: Sequence[str] | None = None) -> FusedBox:
+def _fuse(
+    d: Detections,
+    cfg: FusionConfig,
+    carried: frozenset[str],
+    keep: Sequence[str] | None = None,
+) -> FusedBox:
+    """One frame fused as labelling fuses it; ``carried``: :func:`_carried_size` of the
+    run's experts."""
     if keep is not None:
         d = d[np.isin(d.expert, list(keep))]
-    names = keep if keep is not None else [str(e) for e in np.unique(d.expert)]
-    box = fuse_frame(d, cfg, carried_size=_carried_size(tuple(names)))
+    box = fuse_frame(d, cfg, carried_size=carried)
     return FusedBox(d.frame_index, d.t_s, box.xyxy_px, box.confidence, box.support)
 
 
@@ -424,7 +431,8 @@ def _track2d(run: SequenceRun, method: Method):
     fused = run.ranked if method.rank_clusters else run.fused
     if method.experts is not None:
         cfg = FusionConfig(min_support=min(2, len(method.experts)))
-        fused = [_fuse(d, cfg, method.experts) for d in run.raw]
+        carried = _carried_size(tuple(method.experts))
+        fused = [_fuse(d, cfg, carried, method.experts) for d in run.raw]
     if method.oracle:
         tb = run.truth.box_xyxy_px
         out = []

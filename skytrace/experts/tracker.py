@@ -278,9 +278,8 @@ class CorrelationTrackerExpert:
             if fused is not None:
                 last_source = max(last_source, fused.frame_index)
             if fused is None or fused.frame_index != frame.index - 1:
-                recent = fused
                 fused = persistent.continuation(
-                    recent, frame.index - 1, cfg.continue_frames, cfg.reinit_iou
+                    fused, frame.index - 1, cfg.continue_frames, cfg.reinit_iou
                 ) or persistent.seed(frame.index - 1, gray.shape)
                 if fused is not None:
                     last_source = frame.index - 1

@@ -135,10 +135,10 @@ def consistent_ahead(depth_m: np.ndarray, frames: int, max_ratio: float) -> np.n
     started from it begins ten times too far, gates the real boxes out and takes the next
     fragment for the drone (a rendered M300 at 48 m was put at 469 m for half a second).
     """
-    t = len(depth_m)
-    out = np.zeros(t, dtype=bool)
     if frames <= 1:
         return np.isfinite(depth_m)
+    t = len(depth_m)
+    out = np.zeros(t, dtype=bool)
     if t < frames:
         return out
     with np.errstate(invalid="ignore"):

@@ -251,3 +251,29 @@ def test_a_rendered_drone_pitches_its_nose_down_with_speed():
             world = attitude(yaw, speed * heading) @ nose
             assert np.degrees(np.arcsin(-world[2])) == pytest.approx(tilt, abs=1e-9)
             assert world[:2] @ heading[:2] > 0  # still pointing where it flies
+
+
+def test_a_rendered_drone_leans_into_its_travel_whatever_its_heading():
+    """Thrust tilts the way a multirotor moves, so the rotor plane leans into the velocity
+    by the same 2° per m/s while the nose points elsewhere (the heading lags a turn); the
+    heading only turns the airframe about the thrust axis. (The first law pitched the nose
+    down whatever the direction of travel.)"""
+    from scipy.spatial.transform import Rotation
+
+    from skytrace.eval.synth.scene import attitude
+
+    up = np.array([0.0, 0.0, -1.0])  # FRD body up: the thrust axis
+    for travel, yaw in ((0.0, 1.2), (2.0, -0.4), (-2.5, 2.9)):
+        direction = np.array([np.cos(travel), np.sin(travel), 0.0])
+        body_to_world = attitude(yaw, 5.0 * direction)
+        thrust = body_to_world @ up
+        assert np.degrees(np.arccos(thrust[2])) == pytest.approx(10.0, abs=1e-9)
+        np.testing.assert_allclose(
+            thrust[:2] / np.linalg.norm(thrust[:2]), direction[:2], atol=1e-12
+        )
+        # What the flight adds to the hovering attitude is a turn about the horizontal axis
+        # across the travel: the heading is the hovering one.
+        lean = Rotation.from_matrix(body_to_world @ attitude(yaw, np.zeros(3)).T).as_rotvec()
+        across = np.cross([0.0, 0.0, 1.0], direction)
+        np.testing.assert_allclose(lean, np.radians(10.0) * across, atol=1e-12)
+        np.testing.assert_allclose(body_to_world.T @ body_to_world, np.eye(3), atol=1e-12)

@@ -11,7 +11,6 @@ import numpy as np
 
 from skytrace.geometry.camera import pixel_rays
 from skytrace.io.frame_size import check_frame_size
-from skytrace.labelling import drones
 from skytrace.types import Intrinsics, SkytraceError
 
 
@@ -161,7 +160,15 @@ def trajectory(
 
 
 def attitude(yaw: float, velocity_world: np.ndarray, tilt_per_mps_deg: float = 2.0) -> np.ndarray:
-    """Body-to-world rotation: yaw about up, nose pitched down with speed (max 25°)."""
+    """Body-to-world rotation: heading ``yaw`` about up, then the rotor plane tilted into the
+    direction of travel by ``tilt_per_mps_deg`` per m/s of horizontal speed (max 25°).
+
+    A multirotor moves where its thrust leans, whatever its heading: the tilt follows the
+    velocity, and the heading (which lags the velocity, see the renderer) only turns the
+    airframe about the thrust axis. Flying nose first this is the nose pitched down; the
+    first law pitched the nose down whatever the direction of travel, so a drone still
+    turning to its new course leant one way while it flew another.
+    """
     speed = float(np.linalg.norm(velocity_world[:2]))
     tilt = math.radians(min(25.0, tilt_per_mps_deg * speed))
     # Body frame is FRD; world is ENU. Heading yaw measured from east, counter-clockwise.
@@ -172,4 +179,11 @@ def attitude(yaw: float, velocity_world: np.ndarray, tilt_per_mps_deg: float = 2
             [0.0, 0.0, -1.0],
         ]
     )
-    return frd_to_enu @ drones.pitch_down(tilt)
+    if tilt == 0.0:
+        return frd_to_enu
+    dx, dy = float(velocity_world[0]) / speed, float(velocity_world[1]) / speed
+    # Rodrigues about up × travel = (-dy, dx, 0), the horizontal axis that turns up towards
+    # the travel; ``cross`` is that axis's cross-product matrix.
+    cross = np.array([[0.0, 0.0, dx], [0.0, 0.0, dy], [-dx, -dy, 0.0]])
+    lean = np.eye(3) + math.sin(tilt) * cross + (1.0 - math.cos(tilt)) * (cross @ cross)
+    return lean @ frd_to_enu

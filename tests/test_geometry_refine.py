@@ -52,7 +52,8 @@ def test_projection_jacobian_matches_finite_differences(rng):
 
 @pytest.mark.parametrize("model_cls", ["paper", "box"])
 def test_measurement_jacobians_match_finite_differences(model_cls, rng):
-    cfg = RefineConfig(camera_pitch_deg=10.0)
+    # The box's full derivative, velocity columns included (sizes_inform_velocity).
+    cfg = RefineConfig(camera_pitch_deg=10.0, sizes_inform_velocity=True)
     model = (
         PaperHeightModel(K, 0.2, cfg)
         if model_cls == "paper"
@@ -62,6 +63,39 @@ def test_measurement_jacobians_match_finite_differences(model_cls, rng):
         x = np.concatenate([rng.uniform([-3, -3, 8], [3, 3, 40]), rng.uniform(-6, 6, 3)])
         num = np.column_stack([(model.h(x + e) - model.h(x - e)) / 2e-5 for e in np.eye(6) * 1e-5])
         np.testing.assert_allclose(model.jacobian(x), num, rtol=2e-2, atol=2e-3)
+
+
+def test_by_default_a_box_size_does_not_correct_the_velocity(rng):
+    """The size rows' velocity columns are zero unless ``sizes_inform_velocity``; the
+    position columns and everything else are the full model's."""
+    full = BoxShapeModel(K, "dji-mavic-3", RefineConfig(sizes_inform_velocity=True))
+    model = BoxShapeModel(K, "dji-mavic-3", RefineConfig())
+    x = np.array([1.0, -0.5, 15.0, 4.0, 0.5, -3.0])
+    z_full, j_full, r_full = full.linearize(x)
+    z, j, r = model.linearize(x)
+    assert np.abs(j_full[2:, 3:]).max() > 1e-3  # a moving drone's box does follow its speed
+    np.testing.assert_array_equal(j[2:, 3:], 0.0)
+    np.testing.assert_array_equal(j[:, :3], j_full[:, :3])
+    np.testing.assert_array_equal(z, z_full)
+    np.testing.assert_array_equal(r, r_full)
+
+
+def test_box_model_linearises_many_states_as_it_does_one(rng):
+    """The batched linearisation (an iterated smoother's) gives each state's own numbers,
+    over more states than one block holds."""
+    from skytrace.refine import observation
+
+    model = BoxShapeModel(K, "dji-phantom-4", RefineConfig(camera_pitch_deg=5.0))
+    n = observation._BLOCK * 2 + 7
+    xs = np.column_stack([rng.uniform([-4, -3, 4], [4, 3, 60], (n, 3)), rng.normal(0, 3, (n, 3))])
+    many = model.linearize_many(xs)
+    one = [model.linearize(x) for x in xs]
+    for k in range(3):
+        np.testing.assert_allclose(many[k], np.stack([o[k] for o in one]), rtol=1e-12, atol=1e-12)
+    assert [a.shape for a in model.linearize_many(xs[:0])] == [(0, 4), (0, 4, 6), (0, 4, 4)]
+    paper = PaperHeightModel(K, 0.2, RefineConfig())
+    lin = paper.linearize_many(xs[:3])
+    np.testing.assert_allclose(lin[1][2], paper.jacobian(xs[2]))
 
 
 def test_intrinsics_round_trip_through_metadata():
@@ -136,7 +170,7 @@ def test_ekf_and_rts_match_filterpy(rng):
         K,
         "generic",
         30.0,
-        dataclasses.replace(cfg, method="rts"),
+        dataclasses.replace(cfg, method="rts", smoother_iterations=0),  # the plain RTS
     )
     np.testing.assert_allclose(ours_rts.state, sm, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(ours_rts.covariance, sp, rtol=1e-4, atol=1e-8)
@@ -424,3 +458,95 @@ def test_a_box_cut_by_the_frame_edge_gives_no_depth():
     k = Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480, "given")
     z = raw_depth(track, k, "generic")
     assert np.isfinite(z[[0, 3]]).all() and np.isnan(z[[1, 2]]).all()
+
+
+def _scipy_map(track, model, cfg, prior, fps):
+    """The track's MAP under the filter's own model (prior at frame 0, constant-velocity
+    steps with Q, measurements with R), by scipy's least squares: what an iterated smoother
+    converges to."""
+    from scipy.optimize import least_squares
+
+    zs = model.measure(track)
+    n = len(track)
+    f, q = transition(1 / fps), process_noise(cfg)
+    w0 = np.linalg.inv(np.linalg.cholesky(prior.cov))
+    wq = np.linalg.inv(np.linalg.cholesky(q))
+    wr = np.linalg.inv(np.linalg.cholesky(model.R))
+    measured = np.flatnonzero(np.all(np.isfinite(zs), axis=1))[1:]  # frame 0 is the prior's
+    rows = 6 * n + 3 * len(measured)
+
+    def residuals(flat):
+        x = flat.reshape(n, 6)
+        steps = (x[1:] - x[:-1] @ f.T) @ wq.T
+        seen = [wr @ (zs[t] - model.h(x[t])) for t in measured]
+        return np.concatenate([w0 @ (x[0] - prior.mean), steps.ravel(), np.ravel(seen)])
+
+    def jacobian(flat):
+        x = flat.reshape(n, 6)
+        jac = np.zeros((rows, 6 * n))
+        jac[:6, :6] = w0
+        for t in range(1, n):
+            jac[6 * t : 6 * t + 6, 6 * (t - 1) : 6 * t] = -wq @ f
+            jac[6 * t : 6 * t + 6, 6 * t : 6 * t + 6] = wq
+        for row, t in enumerate(measured):
+            jac[6 * n + 3 * row : 6 * n + 3 * row + 3, 6 * t : 6 * t + 6] = -wr @ model.jacobian(
+                x[t]
+            )
+        return jac
+
+    start = refine(track, K, "generic", fps, dataclasses.replace(cfg, smoother_iterations=0))
+    fit = least_squares(
+        residuals, start.state.ravel(), jac=jacobian, method="lm", xtol=1e-15, ftol=1e-15
+    )
+    return fit.x.reshape(n, 6)
+
+
+def test_the_iterated_smoother_converges_to_scipys_map(rng):
+    """Relinearising at the smoothed states is a Gauss-Newton step on the whole track's MAP:
+    iterated, the smoother lands where scipy's least squares does, which the single-pass
+    RTS (linearised at the forward predictions) does not."""
+    from skytrace.refine import ekf as ekf_mod
+
+    cfg = RefineConfig(
+        method="rts",
+        observation="paper",
+        gate_probability=1.0,
+        size_scale_sigma=0.0,
+        center_bias_u_px=0.0,
+        center_bias_v_px=0.0,
+        report_horizon_s=1e9,
+    )
+    track, *_ = _simulated_track(rng)
+    model = PaperHeightModel(K, size_prior_m("generic", "height"), cfg)
+    z0 = model.measure(track)[0]
+    prior = ekf_mod._initial_state(z0, K.fy * model.size_m / z0[2], K, cfg)
+    best = _scipy_map(track, model, cfg, prior, 30.0)
+    plain = refine(track, K, "generic", 30.0, dataclasses.replace(cfg, smoother_iterations=0))
+    iterated = refine(track, K, "generic", 30.0, dataclasses.replace(cfg, smoother_iterations=16))
+    np.testing.assert_allclose(iterated.state, best, rtol=1e-6, atol=1e-6)
+    assert np.abs(plain.state - best).max() > 0.1  # so the iterations are what got there
+
+
+def test_iterating_the_smoother_removes_the_depth_bias_of_an_accelerating_drone():
+    """Boxes exactly as the box model predicts them, of a drone that speeds up away from
+    the camera and comes back: the single pass, linearised where it predicted, puts it too
+    close for seconds; one relinearised pass recovers the depth."""
+    n, fps = 240, 30.0
+    t = np.arange(n) / fps
+    pos = np.column_stack([-1.5 + 0.4 * t, 0.8 - 0.1 * t, 7.0 + 5.0 * (1 - np.cos(np.pi * t / 4))])
+    vel = np.gradient(pos, axis=0) * fps
+    cfg = RefineConfig(camera_pitch_deg=10.0)
+    model = BoxShapeModel(K, "dji-m300", cfg)
+    wh = model.sizes(np.column_stack([pos, vel]))
+    uv = project(pos, K)
+    xyxy = np.column_stack([uv - wh / 2, uv + wh / 2])
+    track = Track2D(np.arange(n), t, xyxy, np.ones(n), np.full(n, 2), uv, wh)
+
+    def depth_error(iterations: int) -> float:
+        config = dataclasses.replace(cfg, smoother_iterations=iterations)
+        z = refine(track, K, "dji-m300", fps, config).state[:, 2]
+        return float(np.nanmean(np.abs(z / pos[:, 2] - 1)))
+
+    plain, once = depth_error(0), depth_error(1)
+    assert once < 0.6 * plain
+    assert once < 0.03

@@ -85,6 +85,18 @@ class RefineConfig:
     # renderer's law; small DJI drones reach 25-35° at full speed.
     tilt_per_mps_deg: float = 2.0
     max_tilt_deg: float = 25.0
+    # Whether a box's measured size may correct the velocity, through the tilt and heading
+    # the box model derives from it. It may not by default: the silhouette depends on the
+    # velocity only through an assumed attitude law, and letting sizes move the velocity
+    # makes depth and speed trade off (a drone read as slower is predicted less tilted, so
+    # with a smaller box, so nearer). On boxes the model itself predicts of rendered easy
+    # scenes this alone took the depth error from 0.065 to 0.042 of range.
+    sizes_inform_velocity: bool = False
+    # The smoother ("rts") runs this many more passes, each linearising the box model at the
+    # last pass's smoothed states instead of at the forward filter's predictions (iterated
+    # extended RTS). One pass took the rendered easy scenes' depth error (standard seed 1,
+    # mean over sequences) from 0.092 to 0.079 of range; 0: the plain EKF + RTS.
+    smoother_iterations: int = 1
     # A 3D state is reported only within this many seconds of a measurement (ARCHITECTURE:
     # skytrace never reports a position that no measurement supports).
     report_horizon_s: float = 0.5
@@ -96,6 +108,7 @@ class RefineConfig:
             gate_probability=SHARE,  # 1: no gating
             init_min_run=AT_LEAST_ONE,
             init_max_depth_ratio=_RATIO,
+            smoother_iterations=NON_NEGATIVE,
             **dict.fromkeys(_SCALES, NON_NEGATIVE),
         )
         if self.size_scale_sigma is not None:

@@ -24,7 +24,7 @@ from skytrace.refine.filter import (
     transition,
     update,
 )
-from skytrace.refine.observation import make_model, model_class
+from skytrace.refine.observation import MeasurementModel, make_model, model_class
 from skytrace.types import Intrinsics, Track2D, Track3D
 
 
@@ -69,6 +69,7 @@ def refine(
         depth_cue, config.init_min_run, config.init_max_depth_ratio
     )
     g: Gaussian | None = None
+    priors: dict[int, Gaussian] = {}  # where each filter run starts, and from what
     gated_run = 0
     last_used_s = -np.inf
     for i in range(t_len):
@@ -77,7 +78,7 @@ def refine(
         if g is None:
             if not can_start[i]:
                 continue
-            g = _initial_state(zs[i], float(depth_cue[i]), k, config)
+            g = priors[i] = _initial_state(zs[i], float(depth_cue[i]), k, config)
             used[i] = starts[i] = True
         else:
             dt = float(track.t_s[i] - track.t_s[i - 1]) if i > 0 else 1.0 / fps
@@ -95,7 +96,7 @@ def refine(
                 else:
                     gated_run += 1
                     if gated_run > config.max_gated_run and can_start[i]:
-                        g = _initial_state(zs[i], float(depth_cue[i]), k, config)
+                        g = priors[i] = _initial_state(zs[i], float(depth_cue[i]), k, config)
                         used[i] = starts[i] = True
                         gated_run = 0
             if g.mean[2] <= 0.05:  # the filter diverged behind the camera: start over
@@ -106,6 +107,11 @@ def refine(
         means[i], covs[i] = g.mean, g.cov
     if config.method == "rts":
         means, covs = rts_smooth(means, covs, pred_means, pred_covs, fs, starts)
+        for _ in range(config.smoother_iterations):
+            again = _relinearised(track, zs, model, config, fps, means, used, priors)
+            if again is None:
+                break
+            means, covs = again
     # The RTS smoother carries later measurements backwards; the forward filter does not.
     unsupported = ~near_measurement(
         track.t_s, used, config.report_horizon_s, after_too=config.method == "rts"
@@ -115,6 +121,63 @@ def refine(
     covs = with_scale_uncertainty(means, covs, model.scale_sigma if scale is None else scale)
     covs = with_center_bias(means, covs, k, config.center_bias_u_px, config.center_bias_v_px)
     return Track3D(track.frame_index.copy(), track.t_s.copy(), means, covs, used, depth_cue)
+
+
+def _relinearised(
+    track: Track2D,
+    zs: np.ndarray,
+    model: MeasurementModel,
+    config: RefineConfig,
+    fps: float,
+    smoothed: np.ndarray,
+    used: np.ndarray,
+    priors: dict[int, Gaussian],
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The filter and smoother run again with every used measurement linearised at the
+    ``smoothed`` states of the last pass rather than at the prediction: one step of the
+    iterated extended RTS smoother (a Gauss-Newton step on the whole track's MAP).
+
+    A forward EKF linearises where it predicts, which early in a run (or after a turn) can
+    be far from where the drone is, and the smoother inherits that error: given boxes its
+    own model predicts exactly, the rendered easy scenes' depth came out 6.5 % off on
+    average, mostly too close. The pass keeps the first one's gating, starts and starting
+    priors; None if it loses the target (a state behind the camera), so the last pass
+    stands.
+    """
+    t_len = len(track)
+    alive = np.all(np.isfinite(smoothed), axis=1)
+    means = np.full((t_len, 6), np.nan)
+    covs = np.full((t_len, 6, 6), np.nan)
+    pred_means = np.full((t_len, 6), np.nan)
+    pred_covs = np.full((t_len, 6, 6), np.nan)
+    fs = np.zeros((t_len, 6, 6))
+    starts = np.zeros(t_len, dtype=bool)
+    at = np.flatnonzero(used & alive)
+    zhat, hm, r = model.linearize_many(smoothed[at])  # all at once: the points are known
+    where = dict(zip(at.tolist(), range(len(at)), strict=True))
+    g: Gaussian | None = None
+    for i in range(t_len):
+        if not alive[i]:
+            g = None
+            continue
+        if i in priors:
+            g, starts[i] = priors[i], True
+        elif g is None:  # the first pass ran here from a start: cannot happen, but stay safe
+            continue
+        else:
+            dt = float(track.t_s[i] - track.t_s[i - 1])
+            dt = dt if dt > 0 else 1.0 / fps
+            f = transition(dt)
+            g = predict(g, f, process_noise(config, steps=dt * fps))
+            fs[i] = f
+            pred_means[i], pred_covs[i] = g.mean, g.cov
+            if used[i]:
+                j = where[i]
+                g, _ = update(g, zs[i], model, linearised=(smoothed[i], zhat[j], hm[j], r[j]))
+        if g.mean[2] <= 0.05:
+            return None
+        means[i], covs[i] = g.mean, g.cov
+    return rts_smooth(means, covs, pred_means, pred_covs, fs, starts)
 
 
 def runs_ahead(valid: np.ndarray) -> np.ndarray:

@@ -52,6 +52,10 @@ def predict(g: Gaussian, f: np.ndarray, q: np.ndarray) -> Gaussian:
     return Gaussian(f @ g.mean, f @ g.cov @ f.T + q)
 
 
+#: A measurement model linearised at a state a: (a, h(a), H(a), R(a)).
+Linearisation = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
 @dataclass(frozen=True)
 class Innovation:
     """What one measurement ``z`` says against the prediction ``g``: the model's Jacobian H
@@ -65,25 +69,43 @@ class Innovation:
     d2: float
 
 
-def innovation(g: Gaussian, z: np.ndarray, model: MeasurementModel) -> Innovation:
+def innovation(
+    g: Gaussian,
+    z: np.ndarray,
+    model: MeasurementModel,
+    linearised: Linearisation | None = None,
+) -> Innovation:
     """The innovation of ``z``; gate on its ``d2``, then :func:`update` with it (the model
-    is evaluated once for both)."""
-    zhat, hm, r = model.linearize(g.mean)
-    nu = z - zhat
+    is evaluated once for both).
+
+    ``linearised``: (a, h(a), H(a), R(a)), the model linearised at a point a other than the
+    prediction (an iterated smoother passes its last smoothed state): ν = z − h(a) − H(a)·(x̂ − a).
+    """
+    if linearised is None:
+        zhat, hm, r = model.linearize(g.mean)
+        nu = z - zhat
+    else:
+        at, zhat, hm, r = linearised
+        nu = z - zhat - hm @ (g.mean - at)
     s_inv = np.linalg.inv(hm @ g.cov @ hm.T + r)
     return Innovation(g, hm, r, nu, s_inv, float(nu @ s_inv @ nu))
 
 
 def update(
-    g: Gaussian, z: np.ndarray, model: MeasurementModel, given: Innovation | None = None
+    g: Gaussian,
+    z: np.ndarray,
+    model: MeasurementModel,
+    given: Innovation | None = None,
+    linearised: Linearisation | None = None,
 ) -> tuple[Gaussian, float]:
     """EKF update; returns the posterior and the innovation's squared Mahalanobis distance.
 
-    ``given``: the innovation of this ``z`` already computed (for the gate).
+    ``given``: the innovation of this ``z`` already computed (for the gate); ``linearised``:
+    the model linearised elsewhere than at the prediction (see :func:`innovation`).
     Joseph form, (I-KH) P (I-KH)^T + K R K^T, keeps the covariance symmetric
     positive definite under round-off where the short form does not.
     """
-    inn = given if given is not None and given.g is g else innovation(g, z, model)
+    inn = given if given is not None and given.g is g else innovation(g, z, model, linearised)
     k = g.cov @ inn.hm.T @ inn.s_inv
     i_kh = np.eye(len(g.mean)) - k @ inn.hm
     cov = i_kh @ g.cov @ i_kh.T + k @ inn.r @ k.T

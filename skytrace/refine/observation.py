@@ -52,6 +52,11 @@ class MeasurementModel(Protocol):
         """``h(x)``, ``jacobian(x)`` and ``noise(x)`` at once (what an EKF update needs)."""
         ...
 
+    def linearize_many(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`linearize` at each of the states ``xs`` (M, 6): (M, dim), (M, dim, 6) and
+        (M, dim, dim)."""
+        ...
+
     def measure(self, track: Track2D) -> np.ndarray: ...
 
 
@@ -71,6 +76,14 @@ class _Pinhole:
         """``h(x)``, ``jacobian(x)`` and ``noise(x)``; a model that can share work between
         them overrides this."""
         return self.h(x), self.jacobian(x), self.noise(x)  # type: ignore[attr-defined]
+
+    def linearize_many(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`linearize` state by state; a model that can batch them overrides this."""
+        parts = [self.linearize(x) for x in np.asarray(xs, dtype=np.float64)]
+        dim = int(self.dim)  # type: ignore[attr-defined]
+        if not parts:
+            return np.zeros((0, dim)), np.zeros((0, dim, 6)), np.zeros((0, dim, dim))
+        return tuple(np.stack([p[k] for p in parts]) for k in range(3))  # type: ignore[return-value]
 
     def _center_jac(self, x: np.ndarray) -> np.ndarray:
         j = np.zeros((2, 6))
@@ -145,6 +158,10 @@ class PaperWidthModel(PaperHeightModel):
 #: expert boxes covers at least about a pixel.
 MIN_BOX_PX = 0.5
 
+
+#: States linearised together: the heading averages of a block take 7 x 12 x 24 points a
+#: state, 4 MB at this size.
+_BLOCK = 128
 
 #: Which of linearize's 7 positions (x + step 0..2, x - step 0..2, x) each of its 13 states
 #: (x + step 0..5, x - step 0..5, x) sits at: a velocity step keeps x's position.
@@ -256,22 +273,53 @@ class BoxShapeModel(_Pinhole):
         """``h(x)``, ``jacobian(x)`` and ``noise(x)`` from one :meth:`sizes` pass over x and
         its 12 central differences (the filter needs all three at every update; three
         passes were half the refinement's time)."""
-        x = np.asarray(x, dtype=np.float64)
+        zhat, j, r = self.linearize_many(np.asarray(x, dtype=np.float64)[None])
+        return zhat[0], j[0], r[0]
+
+    def linearize_many(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`linearize` at M states (M, 6) in one pass per block of states: (M, 4),
+        (M, 4, 6) and (M, 4, 4). An iterated smoother linearises at every smoothed state
+        of a track at once."""
+        xs = np.asarray(xs, dtype=np.float64).reshape(-1, 6)
+        out = [self._linearized(xs[i : i + _BLOCK]) for i in range(0, len(xs), _BLOCK)]
+        if not out:
+            return np.zeros((0, 4)), np.zeros((0, 4, 6)), np.zeros((0, 4, 4))
+        return tuple(np.concatenate([o[k] for o in out]) for k in range(3))  # type: ignore[return-value]
+
+    def _linearized(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        m = len(xs)
         # The box of projected points has no closed-form derivative (the
         # extreme points switch); central differences are exact enough.
-        steps = np.array([1e-4 * max(1.0, abs(x[i])) if i < 3 else 1e-3 for i in range(6)])
-        dx = np.diag(steps)
+        steps = np.where(np.arange(6) < 3, 1e-4 * np.maximum(1.0, np.abs(xs)), 1e-3)
+        dx = steps[:, :, None] * np.eye(6)  # (M, 6, 6): row k steps coordinate k
         # The heading average depends on position alone: 7 distinct ones among the 13
         # states (the velocity steps keep x's), so 7 averages, each over 12 headings.
-        mean_wh = self._mean_sizes(
-            np.concatenate([x[:3] + dx[:3, :3], x[:3] - dx[:3, :3], x[None, :3]])
-        )
-        wh = self._sizes(np.concatenate([x + dx, x - dx, x[None]]), mean_wh[_POSITION_OF_STEP])
+        positions = np.concatenate(
+            [xs[:, None, :3] + dx[:, :3, :3], xs[:, None, :3] - dx[:, :3, :3], xs[:, None, :3]],
+            axis=1,
+        )  # (M, 7, 3)
+        mean_wh = self._mean_sizes(positions.reshape(-1, 3)).reshape(m, 7, 2)
+        states = np.concatenate([xs[:, None] + dx, xs[:, None] - dx, xs[:, None]], axis=1)
+        wh = self._sizes(
+            states.reshape(-1, 6), mean_wh[:, _POSITION_OF_STEP].reshape(-1, 2)
+        ).reshape(m, 13, 2)
         log_wh = np.log(wh)
-        j = np.zeros((4, 6))
-        j[:2] = self._center_jac(x)
-        j[2:] = ((log_wh[:6] - log_wh[6:12]) / (2 * steps[:, None])).T
-        return np.concatenate([self._center(x), log_wh[12]]), j, self._noise_of(wh[12])
+        j = np.zeros((m, 4, 6))
+        z = xs[:, 2]
+        j[:, 0, 0] = self.k.fx / z
+        j[:, 0, 2] = -self.k.fx * xs[:, 0] / z**2
+        j[:, 1, 1] = self.k.fy / z
+        j[:, 1, 2] = -self.k.fy * xs[:, 1] / z**2
+        j[:, 2:] = ((log_wh[:, :6] - log_wh[:, 6:12]) / (2 * steps[:, :, None])).transpose(0, 2, 1)
+        if not self.config.sizes_inform_velocity:
+            j[:, 2:, 3:] = 0.0
+        zhat = np.concatenate([project(xs[:, :3], self.k), log_wh[:, 12]], axis=1)
+        c = self.config
+        size_var = c.gamma_r_h**2 * (c.r_size_floor_px**2 / wh[:, 12] ** 2 + c.r_size_rel**2)
+        r = np.zeros((m, 4, 4))
+        r[:, 0, 0] = r[:, 1, 1] = c.r_center_box_px**2
+        r[:, 2, 2], r[:, 3, 3] = size_var[:, 0], size_var[:, 1]
+        return zhat, j, r
 
     @property
     def R(self) -> np.ndarray:  # noqa: N802

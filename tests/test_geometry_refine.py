@@ -126,18 +126,23 @@ def _simulated_track(rng, n=120, fps=30.0):
     return track, pos, uv_n, h_n, support
 
 
-def test_ekf_and_rts_match_filterpy(rng):
-    from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter
-
-    # The filter itself, without the reported scale term (tested on its own below).
-    cfg = RefineConfig(
-        method="ekf",
+def _bare_filter(**changes) -> RefineConfig:
+    """The paper's filter without gating or the reported σ's extra terms (tested on their
+    own below)."""
+    bare = RefineConfig(
         observation="paper",
         gate_probability=1.0,
         size_scale_sigma=0.0,
         center_bias_u_px=0.0,
         center_bias_v_px=0.0,
     )
+    return dataclasses.replace(bare, **changes)
+
+
+def test_ekf_and_rts_match_filterpy(rng):
+    from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter
+
+    cfg = _bare_filter(method="ekf")
     track, _, uv, h, support = _simulated_track(rng)
     from skytrace.refine import ekf as ekf_mod
 
@@ -507,15 +512,7 @@ def test_the_iterated_smoother_converges_to_scipys_map(rng):
     RTS (linearised at the forward predictions) does not."""
     from skytrace.refine import ekf as ekf_mod
 
-    cfg = RefineConfig(
-        method="rts",
-        observation="paper",
-        gate_probability=1.0,
-        size_scale_sigma=0.0,
-        center_bias_u_px=0.0,
-        center_bias_v_px=0.0,
-        report_horizon_s=1e9,
-    )
+    cfg = _bare_filter(method="rts", report_horizon_s=1e9)
     track, *_ = _simulated_track(rng)
     model = PaperHeightModel(K, size_prior_m("generic", "height"), cfg)
     z0 = model.measure(track)[0]

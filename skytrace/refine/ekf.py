@@ -57,13 +57,8 @@ def refine(
     from scipy.special import chdtri
 
     gate = float(chdtri(model.dim, 1.0 - config.gate_probability))
-    means = np.full((t_len, 6), np.nan)
-    covs = np.full((t_len, 6, 6), np.nan)
-    pred_means = np.full((t_len, 6), np.nan)
-    pred_covs = np.full((t_len, 6, 6), np.nan)
-    fs = np.zeros((t_len, 6, 6))
+    means, covs, pred_means, pred_covs, fs, starts = _pass_arrays(t_len)
     used = np.zeros(t_len, dtype=bool)
-    starts = np.zeros(t_len, dtype=bool)  # frames where a filter run (re)starts
     valid = np.all(np.isfinite(zs), axis=1) & np.isfinite(depth_cue)
     can_start = (runs_ahead(valid) >= config.init_min_run) & consistent_ahead(
         depth_cue, config.init_min_run, config.init_max_depth_ratio
@@ -123,6 +118,20 @@ def refine(
     return Track3D(track.frame_index.copy(), track.t_s.copy(), means, covs, used, depth_cue)
 
 
+def _pass_arrays(t_len: int) -> tuple[np.ndarray, ...]:
+    """What one filter pass fills in, per frame: the means and covariances (NaN where no
+    filter runs), the predictions and the transitions the smoother needs, and where a
+    filter run (re)starts."""
+    return (
+        np.full((t_len, 6), np.nan),
+        np.full((t_len, 6, 6), np.nan),
+        np.full((t_len, 6), np.nan),
+        np.full((t_len, 6, 6), np.nan),
+        np.zeros((t_len, 6, 6)),
+        np.zeros(t_len, dtype=bool),
+    )
+
+
 def _relinearised(
     track: Track2D,
     zs: np.ndarray,
@@ -146,12 +155,7 @@ def _relinearised(
     """
     t_len = len(track)
     alive = np.all(np.isfinite(smoothed), axis=1)
-    means = np.full((t_len, 6), np.nan)
-    covs = np.full((t_len, 6, 6), np.nan)
-    pred_means = np.full((t_len, 6), np.nan)
-    pred_covs = np.full((t_len, 6, 6), np.nan)
-    fs = np.zeros((t_len, 6, 6))
-    starts = np.zeros(t_len, dtype=bool)
+    means, covs, pred_means, pred_covs, fs, starts = _pass_arrays(t_len)
     at = np.flatnonzero(used & alive)
     zhat, hm, r = model.linearize_many(smoothed[at])  # all at once: the points are known
     where = dict(zip(at.tolist(), range(len(at)), strict=True))

@@ -67,9 +67,15 @@ def backproject(uv_px: np.ndarray, depth_m: np.ndarray, k: Intrinsics) -> np.nda
 
 
 def project_jacobian(point_cam_m: np.ndarray, k: Intrinsics) -> np.ndarray:
-    """d(u, v)/d(X, Y, Z) at one camera-frame point, (2, 3)."""
-    x, y, z = (float(c) for c in point_cam_m)
-    return np.array([[k.fx / z, 0.0, -k.fx * x / z**2], [0.0, k.fy / z, -k.fy * y / z**2]])
+    """d(u, v)/d(X, Y, Z) at a camera-frame point (3,), (2, 3); at (..., 3) points, (..., 2, 3)."""
+    p = np.asarray(point_cam_m, dtype=np.float64)
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    j = np.zeros((*p.shape[:-1], 2, 3))
+    j[..., 0, 0] = k.fx / z
+    j[..., 0, 2] = -k.fx * x / z**2
+    j[..., 1, 1] = k.fy / z
+    j[..., 1, 2] = -k.fy * y / z**2
+    return j
 
 
 def from_hfov(width_px: int, height_px: int, hfov_deg: float = DEFAULT_HFOV_DEG) -> Intrinsics:

@@ -94,8 +94,8 @@ class RefineConfig:
     sizes_inform_velocity: bool = False
     # The smoother ("rts") runs this many more passes, each linearising the box model at the
     # last pass's smoothed states instead of at the forward filter's predictions (iterated
-    # extended RTS). One pass took the rendered easy scenes' depth error (standard seed 1,
-    # mean over sequences) from 0.092 to 0.079 of range; 0: the plain EKF + RTS.
+    # extended RTS). One pass took the standard suite's RTS e_3D from 6.15 to 5.97 m (seed
+    # 1), 5.61 m with sizes_inform_velocity off as well; 0: the plain EKF + RTS.
     smoother_iterations: int = 1
     # A 3D state is reported only within this many seconds of a measurement (ARCHITECTURE:
     # skytrace never reports a position that no measurement supports).

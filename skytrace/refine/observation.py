@@ -305,21 +305,12 @@ class BoxShapeModel(_Pinhole):
         ).reshape(m, 13, 2)
         log_wh = np.log(wh)
         j = np.zeros((m, 4, 6))
-        z = xs[:, 2]
-        j[:, 0, 0] = self.k.fx / z
-        j[:, 0, 2] = -self.k.fx * xs[:, 0] / z**2
-        j[:, 1, 1] = self.k.fy / z
-        j[:, 1, 2] = -self.k.fy * xs[:, 1] / z**2
+        j[:, :2, :3] = project_jacobian(xs[:, :3], self.k)
         j[:, 2:] = ((log_wh[:, :6] - log_wh[:, 6:12]) / (2 * steps[:, :, None])).transpose(0, 2, 1)
         if not self.config.sizes_inform_velocity:
             j[:, 2:, 3:] = 0.0
         zhat = np.concatenate([project(xs[:, :3], self.k), log_wh[:, 12]], axis=1)
-        c = self.config
-        size_var = c.gamma_r_h**2 * (c.r_size_floor_px**2 / wh[:, 12] ** 2 + c.r_size_rel**2)
-        r = np.zeros((m, 4, 4))
-        r[:, 0, 0] = r[:, 1, 1] = c.r_center_box_px**2
-        r[:, 2, 2], r[:, 3, 3] = size_var[:, 0], size_var[:, 1]
-        return zhat, j, r
+        return zhat, j, self._noise_of(wh[:, 12])
 
     @property
     def R(self) -> np.ndarray:  # noqa: N802
@@ -335,9 +326,13 @@ class BoxShapeModel(_Pinhole):
         return self._noise_of(self.size(x))
 
     def _noise_of(self, wh: np.ndarray) -> np.ndarray:
+        """R (4, 4) for a predicted box (w, h), pixels; (..., 4, 4) for (..., 2) boxes."""
         c = self.config
         size_var = c.gamma_r_h**2 * (c.r_size_floor_px**2 / wh**2 + c.r_size_rel**2)
-        return np.diag([c.r_center_box_px**2, c.r_center_box_px**2, *size_var])
+        r = np.zeros((*np.shape(wh)[:-1], 4, 4))
+        r[..., 0, 0] = r[..., 1, 1] = c.r_center_box_px**2
+        r[..., 2, 2], r[..., 3, 3] = size_var[..., 0], size_var[..., 1]
+        return r
 
     def measure(self, track: Track2D) -> np.ndarray:
         """(T, 4) [u, v, log w, log h], pixels; NaN rows where the track has no box."""

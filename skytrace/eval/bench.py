@@ -258,6 +258,7 @@ def run_sequence(
     truth = render(video, seq.scene)
     save_mmaud(truth, work / f"{seq.name}.mmaud")
     raw: list[Detections] = []
+    label = LabelConfig()  # the window labelling follows gaps back through
     every_frame = CropSampler(classifier, sample_hz=1e6)  # a crop of every fused box
     t0 = time.perf_counter()
     fused, _ = detect_and_fuse(
@@ -267,7 +268,8 @@ def run_sequence(
         record=raw,
         on_fused=every_frame,
         prefer=drone_preference(classifier, every_frame.history, classify.other_flying_weight),
-        backfill_frames=LabelConfig().backfill_frames,
+        backfill_frames=label.backfill_frames,
+        backfill_max_bytes=label.backfill_max_bytes,
     )
     detect_s = time.perf_counter() - t0
     preds = every_frame.predictions()

@@ -76,11 +76,7 @@ def refine(
             g = priors[i] = _initial_state(zs[i], float(depth_cue[i]), k, config)
             used[i] = starts[i] = True
         else:
-            dt = float(track.t_s[i] - track.t_s[i - 1]) if i > 0 else 1.0 / fps
-            dt = dt if dt > 0 else 1.0 / fps
-            f = transition(dt)
-            g = predict(g, f, process_noise(config, steps=dt * fps))
-            fs[i] = f
+            g, fs[i] = _predicted(g, track.t_s, i, fps, config)
             pred_means[i], pred_covs[i] = g.mean, g.cov
             if valid[i] and g.mean[2] > 0.05:
                 inn = innovation(g, zs[i], model)
@@ -116,6 +112,17 @@ def refine(
     covs = with_scale_uncertainty(means, covs, model.scale_sigma if scale is None else scale)
     covs = with_center_bias(means, covs, k, config.center_bias_u_px, config.center_bias_v_px)
     return Track3D(track.frame_index.copy(), track.t_s.copy(), means, covs, used, depth_cue)
+
+
+def _predicted(
+    g: Gaussian, t_s: np.ndarray, i: int, fps: float, config: RefineConfig
+) -> tuple[Gaussian, np.ndarray]:
+    """The state of frame ``i`` predicted from frame ``i - 1``'s, and the transition F used
+    (a step of 1 / ``fps`` where the clip's times give none)."""
+    dt = float(t_s[i] - t_s[i - 1]) if i > 0 else 1.0 / fps
+    dt = dt if dt > 0 else 1.0 / fps
+    f = transition(dt)
+    return predict(g, f, process_noise(config, steps=dt * fps)), f
 
 
 def _pass_arrays(t_len: int) -> tuple[np.ndarray, ...]:
@@ -166,14 +173,11 @@ def _relinearised(
             continue
         if i in priors:
             g, starts[i] = priors[i], True
-        elif g is None:  # the first pass ran here from a start: cannot happen, but stay safe
-            continue
         else:
-            dt = float(track.t_s[i] - track.t_s[i - 1])
-            dt = dt if dt > 0 else 1.0 / fps
-            f = transition(dt)
-            g = predict(g, f, process_noise(config, steps=dt * fps))
-            fs[i] = f
+            # The first pass ran here, so it ran on from a start (in priors) through frames
+            # that are all alive: the filter is running.
+            assert g is not None
+            g, fs[i] = _predicted(g, track.t_s, i, fps, config)
             pred_means[i], pred_covs[i] = g.mean, g.cov
             if used[i]:
                 j = where[i]

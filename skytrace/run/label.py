@@ -115,6 +115,11 @@ class LabelConfig:
                 f"{self.fusion.min_support} (default {','.join(DEFAULT_EXPERTS)})"
             )
 
+    @property
+    def backfill_max_bytes(self) -> int:
+        """``backfill_max_mb`` in bytes, as the backfill window counts its images."""
+        return int(self.backfill_max_mb * 2**20)
+
     def to_dict(self) -> dict[str, Any]:
         """Every parameter, as ``label.json`` records it."""
         return asdict(self)
@@ -313,7 +318,7 @@ def _label(
         else None,
         threads=config.expert_threads,
         backfill_frames=config.backfill_frames,
-        backfill_max_bytes=int(config.backfill_max_mb * 2**20),
+        backfill_max_bytes=config.backfill_max_bytes,
         processes=expert_processes(config.expert_processes, info.frame_count, len(experts)),
     )
     imports.join()

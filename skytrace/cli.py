@@ -242,6 +242,20 @@ def render(
     max_range: float | None = typer.Option(
         None, "--max-range", help=_help("metres", SceneConfig, "max_range_m")
     ),
+    max_speed: float | None = typer.Option(
+        None, "--max-speed", help=_help("m/s", SceneConfig, "max_speed_mps")
+    ),
+    aircraft: str | None = typer.Option(
+        None,
+        "--aircraft",
+        help="Render an airplane or a helicopter instead of the drone (a classifier's negative;"
+        " give it its ranges and --max-speed, e.g. 150-900 m and 60 m/s for an airplane).",
+    ),
+    span: float | None = typer.Option(
+        None,
+        "--span",
+        help=_help("the aircraft's wingspan or rotor, metres", SceneConfig, "aircraft_span_m"),
+    ),
 ) -> None:
     """Render a synthetic clip with exact ground truth (<out>.truth.csv/json)."""
     from skytrace.eval.synth import render as do_render
@@ -256,6 +270,9 @@ def render(
             height_px=height,
             min_range_m=min_range,
             max_range_m=max_range,
+            max_speed_mps=max_speed,
+            aircraft=aircraft,
+            aircraft_span_m=span,
         )
     )
     catalog.get(cfg.drone)

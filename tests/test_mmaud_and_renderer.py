@@ -15,6 +15,7 @@ from scipy.spatial.transform import Rotation
 from skytrace.eval import mmaud
 from skytrace.eval.synth import load_truth, save_mmaud
 from skytrace.io.video import iter_frames
+from skytrace.types import SkytraceError
 
 
 def _track(n: int = 50, seed: int = 0) -> mmaud.TruthTrack:
@@ -277,3 +278,63 @@ def test_a_rendered_drone_leans_into_its_travel_whatever_its_heading():
         across = np.cross([0.0, 0.0, 1.0], direction)
         np.testing.assert_allclose(lean, np.radians(10.0) * across, atol=1e-12)
         np.testing.assert_allclose(body_to_world.T @ body_to_world, np.eye(3), atol=1e-12)
+
+
+def test_a_rendered_airplane_flies_a_straight_line_nose_first_with_level_wings():
+    from skytrace.eval.synth import SceneConfig
+    from skytrace.eval.synth.scene import camera_rotation, nose_first, trajectory
+    from skytrace.geometry.camera import from_hfov
+
+    cfg = SceneConfig(aircraft="airplane", min_range_m=200, max_range_m=900, max_speed_mps=60)
+    k = from_hfov(cfg.width_px, cfg.height_px, cfg.hfov_deg)
+    t = np.arange(90) / 30.0
+    pos, vel = trajectory(cfg, k, camera_rotation(cfg.pitch_deg), np.random.default_rng(4), t)
+    np.testing.assert_allclose(vel, np.tile(vel[0], (len(t), 1)))
+    np.testing.assert_allclose(pos, pos[0] + np.outer(t, vel[0]), atol=1e-9)
+    assert 0.6 * 60 <= np.linalg.norm(vel[0]) <= 60
+    rng = np.random.default_rng(5)
+    for v in rng.normal(0, 30, (20, 3)):
+        r = nose_first(v, 0.3)
+        np.testing.assert_allclose(r.T @ r, np.eye(3), atol=1e-12)
+        assert np.linalg.det(r) == pytest.approx(1.0)
+        np.testing.assert_allclose(r[:, 0], v / np.linalg.norm(v), atol=1e-12)  # nose
+        assert abs(r[2, 1]) < 1e-12  # the right wing is level
+        assert r[2, 2] < 0  # and body down points down (FRD in ENU)
+
+
+@pytest.mark.parametrize("kind", ["airplane", "helicopter"])
+def test_aircraft_renders_with_a_tight_truth_box_and_a_new_airframe_per_seed(tmp_path, kind):
+    from skytrace.eval.synth import SceneConfig, render
+    from skytrace.eval.synth.mesh import aircraft_mesh
+
+    scene = SceneConfig(
+        aircraft=kind,
+        aircraft_span_m=12.0,
+        min_range_m=120.0,
+        max_range_m=300.0,
+        max_speed_mps=10.0,
+        duration_s=1.0,
+        width_px=320,
+        height_px=192,
+        clouds=0.0,
+        seed=2,
+    )
+    truth = render(tmp_path / "a.mp4", scene)
+    assert truth.drone == kind and truth.visible.any()
+    frames = {f.index: f.image.astype(float) for f in iter_frames(tmp_path / "a.mp4", "gray")}
+    empty = dataclasses.replace(scene, draw_drone=False)
+    render(tmp_path / "empty.mp4", empty)
+    sky = {f.index: f.image.astype(float) for f in iter_frames(tmp_path / "empty.mp4", "gray")}
+    for i in np.flatnonzero(truth.visible)[:5]:
+        x0, y0, x1, y1 = truth.box_xyxy_px[i].astype(int)
+        diff = np.abs(frames[i] - sky[i])
+        assert diff[y0:y1, x0:x1].max() > 25  # the aircraft is drawn inside its box
+        outside = diff.copy()
+        outside[max(y0 - 2, 0) : y1 + 2, max(x0 - 2, 0) : x1 + 2] = 0
+        assert outside.max() < 20  # ... and nowhere else (codec noise only)
+    a, b = (aircraft_mesh(kind, 12.0, np.random.default_rng(s)) for s in (0, 1))
+    assert not all(np.allclose(p, q) for (p, *_), (q, *_) in zip(a, b, strict=False))
+    with pytest.raises(ValueError, match="aircraft must be"):
+        aircraft_mesh("glider", 12.0, np.random.default_rng(0))
+    with pytest.raises(SkytraceError, match="aircraft must be"):
+        SceneConfig(aircraft="glider")

@@ -78,6 +78,18 @@ def test_render_odd_size_is_refused(capsys, tmp_path):
     assert "640x360" in result[2] and not list(tmp_path.iterdir())
 
 
+def test_render_draws_an_aircraft_and_refuses_an_unknown_one(capsys, tmp_path):
+    assert_user_error(
+        cli(capsys, "render", tmp_path / "g.mp4", "--aircraft", "glider"), "aircraft must be"
+    )
+    args = ["--aircraft", "helicopter", "--min-range", "100", "--max-range", "200"]
+    args += ["--width", "320", "--height", "192", "--duration", "0.5"]
+    code, _, err = cli(capsys, "render", tmp_path / "h.mp4", *args)
+    assert code == 0, err
+    truth = json.loads((tmp_path / "h.truth.json").read_text())
+    assert truth["drone"] == "helicopter"
+
+
 def test_intrinsics_file_is_a_file_whatever_its_suffix(capsys, tmp_path, small_clip):
     cam = tmp_path / "cam.txt"
     cam.write_text(json.dumps({"fx": 300.0, "fy": 300.0, "cx": 160.0, "cy": 120.0}))

@@ -10,12 +10,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from skytrace.eval.synth.mesh import drone_mesh
+from skytrace.eval.synth.mesh import aircraft_mesh, drone_mesh
 from skytrace.eval.synth.scene import (
     SceneConfig,
     attitude,
     camera_path,
     camera_rotation,
+    nose_first,
     trajectory,
 )
 from skytrace.eval.synth.sky import Distractors, SkyRenderer
@@ -50,7 +51,12 @@ def render(path: str | Path, cfg: SceneConfig = SceneConfig()) -> GroundTruth:
             yaw[i] = yaw[i - 1] + alpha * err
         else:
             yaw[i] = yaw[i - 1]
-    mesh = drone_mesh(cfg.drone)
+    if cfg.aircraft is None:
+        mesh = drone_mesh(cfg.drone)
+    else:
+        mesh = aircraft_mesh(
+            cfg.aircraft, cfg.aircraft_span_m, np.random.default_rng([cfg.seed, 3])
+        )
     normals_body = []
     for pts, _, _ in mesh:
         nrm = np.cross(pts[1] - pts[0], pts[2] - pts[0])
@@ -78,7 +84,10 @@ def render(path: str | Path, cfg: SceneConfig = SceneConfig()) -> GroundTruth:
         for i in range(n):
             image = sky.view(t[i], cam_deg[i])
             r_i = r_cw if moving is None else moving[i]
-            body_to_world = attitude(yaw[i], vel_w[i])
+            if cfg.aircraft == "airplane":
+                body_to_world = nose_first(vel_w[i], yaw[i])
+            else:
+                body_to_world = attitude(yaw[i], vel_w[i])
             polys = [(((r_i @ (body_to_world @ p.T)).T + r_i @ pos_w[i]), a, o) for p, a, o in mesh]
             normals = [body_to_world @ nb for nb in normals_body]
             blur = None
@@ -117,7 +126,7 @@ def render(path: str | Path, cfg: SceneConfig = SceneConfig()) -> GroundTruth:
         boxes,
         visible,
         yaw,
-        cfg.drone,
+        cfg.aircraft or cfg.drone,
         k,
         cfg.pitch_deg,
         world_from_camera,

@@ -42,6 +42,12 @@ class SceneConfig:
     shake_deg: float = 1.5
     horizon: bool = False  # ground, buildings and trees below elevation 0
     draw_drone: bool = True  # False renders the same scene with no drone (truth: never visible)
+    # "airplane" or "helicopter": that aircraft flies in the drone's place (its truth box, a
+    # negative for the crop classifier): an airplane on a straight line, nose first, at
+    # max_speed_mps; a helicopter on the drone's waypoint path. Its size: aircraft_span_m,
+    # the wingspan or main rotor's diameter.
+    aircraft: str | None = None
+    aircraft_span_m: float = 12.0
     # Distractors and optics (all off by default).
     birds: int = 0  # birds crossing the view: small dark flapping shapes
     bird_size_px: tuple[float, float] = (2.5, 7.0)  # a bird's half-span range at 1280 px width
@@ -70,6 +76,10 @@ class SceneConfig:
                 f"--max-range ({self.max_range_m:g} m) must exceed --min-range "
                 f"({self.min_range_m:g} m)"
             )
+        if self.aircraft is not None and self.aircraft not in ("airplane", "helicopter"):
+            problems.append(f"aircraft must be airplane or helicopter, got {self.aircraft!r}")
+        if not self.aircraft_span_m > 0:
+            problems.append(f"aircraft_span_m must be > 0, got {self.aircraft_span_m:g}")
         if not 1.0 < self.hfov_deg < 179.0:
             problems.append(f"hfov_deg must be between 1 and 179, got {self.hfov_deg:g}")
         if problems:
@@ -133,7 +143,8 @@ def camera_path(cfg: SceneConfig, t: np.ndarray, rng: np.random.Generator) -> np
 def trajectory(
     cfg: SceneConfig, k: Intrinsics, r_cw: np.ndarray, rng: np.random.Generator, t: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """World positions and velocities (T, 3) along a smooth path through in-view waypoints."""
+    """World positions and velocities (T, 3) along a smooth path through in-view waypoints
+    (an airplane's: a straight line at constant speed through one, at mid-clip)."""
     from scipy.interpolate import CubicSpline
 
     def in_view_point() -> np.ndarray:
@@ -144,6 +155,19 @@ def trajectory(
         cam = pixel_rays(np.array([u, v]), k) * z
         return r_cw.T @ cam
 
+    if cfg.aircraft == "airplane":
+        middle = in_view_point()
+        heading = rng.uniform(-np.pi, np.pi)
+        climb = rng.uniform(-0.15, 0.15)  # radians
+        direction = np.array(
+            [
+                math.cos(heading) * math.cos(climb),
+                math.sin(heading) * math.cos(climb),
+                math.sin(climb),
+            ]
+        )
+        velocity = rng.uniform(0.6, 1.0) * cfg.max_speed_mps * direction
+        return middle + np.outer(t - cfg.duration_s / 2, velocity), np.tile(velocity, (len(t), 1))
     pts = [in_view_point()]
     times = [0.0]
     while times[-1] < cfg.duration_s:
@@ -187,3 +211,15 @@ def attitude(yaw: float, velocity_world: np.ndarray, tilt_per_mps_deg: float = 2
     cross = np.array([[0.0, 0.0, dx], [0.0, 0.0, dy], [-dx, -dy, 0.0]])
     lean = np.eye(3) + math.sin(tilt) * cross + (1.0 - math.cos(tilt)) * (cross @ cross)
     return lean @ frd_to_enu
+
+
+def nose_first(velocity_world: np.ndarray, yaw: float) -> np.ndarray:
+    """Body-to-world rotation of a fixed-wing aircraft flying nose first along
+    ``velocity_world``, wings level (heading ``yaw`` from east while it stands still)."""
+    speed = float(np.linalg.norm(velocity_world))
+    if speed < 1e-6 or float(np.linalg.norm(velocity_world[:2])) < 1e-3 * speed:
+        return attitude(yaw, np.zeros(3))
+    forward = velocity_world / speed
+    right = np.cross(forward, np.array([0.0, 0.0, 1.0]))
+    right /= np.linalg.norm(right)
+    return np.column_stack([forward, right, np.cross(forward, right)])

@@ -1026,6 +1026,13 @@ def train_classifier(
         "--render-types",
         help=_with_default("Catalog types to render", ",".join(TrainConfig().render_types)),
     ),
+    render_aircraft: int | None = typer.Option(
+        None,
+        "--render-aircraft",
+        help=_help(
+            "Rendered clips of an airplane and of a helicopter", TrainConfig, "render_aircraft"
+        ),
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Train the patch crop classifier (drone, bird, airplane, helicopter, clutter; drone type)."""
@@ -1046,13 +1053,14 @@ def train_classifier(
             learning_rate=learning_rate,
             renders_per_type=renders,
             render_types=None if render_types is None else _names(render_types),
+            render_aircraft=render_aircraft,
         )
     )
     ensure_output_dir(out)
     types = tuple(dict.fromkeys((*tp.halmstad_types().values(), *cfg.render_types)))
     with _progress(quiet, "crops") as bar:
         crops = tp.build_crops(data, cfg, types, (lambda w, d, n: bar(d, n, w)) if bar else None)
-    if cfg.renders_per_type:
+    if cfg.renders_per_type or cfg.render_aircraft:
         with tempfile.TemporaryDirectory() as work, _progress(quiet, "renders") as bar:
             rendered = tp.render_crops(
                 cfg, types, Path(work), (lambda w, d, n: bar(d, n, w)) if bar else None

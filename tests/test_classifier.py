@@ -819,3 +819,28 @@ def test_label_takes_the_models_size_for_an_unknown_type(tmp_path, monkeypatch):
     assert prior["from"] == "classifier (g_size)" and prior["width_m"] == 1.6
     assert json.loads(doc)["class"] == "generic" and json.loads(doc)["voted_class"] == "skydio x10"
     assert json.loads(plain.write(tmp_path / "p")["label"].read_text())["size_prior"]["note"]
+
+
+def test_rendered_aircraft_are_crops_of_their_class_split_apart_from_the_other_clips(tmp_path):
+    from skytrace.models.train_patch import TrainConfig, concat, render_crops, split_by_clip
+
+    cfg = TrainConfig(render_types=(), render_aircraft=1, render_birds=0)
+    rendered = render_crops(cfg, ("dji-mavic-3",), tmp_path)
+    for kind in ("airplane", "helicopter"):
+        own = rendered.category[rendered.clip == f"render_{kind}_0"]
+        assert (own == CATEGORIES.index(kind)).sum() >= 10  # every 3rd frame it is in view
+        assert set(own) <= {CATEGORIES.index(kind), CATEGORIES.index("clutter")}
+    assert np.all(rendered.drone_type == -1)
+    # Adding them moves no other clip across the split.
+    clips = _random_crops()
+    before = split_by_clip(clips, 0.5, seed=3)
+    many = concat([clips, *[_renamed(rendered, k) for k in range(4)]])
+    after = split_by_clip(many, 0.5, seed=3)
+    np.testing.assert_array_equal(after[: len(clips)], before)
+    held = {str(c) for c in many.clip[after] if str(c).startswith("render_")}
+    assert held and held != {str(c) for c in many.clip if str(c).startswith("render_")}
+
+
+def _renamed(crops: CropSet, k: int) -> CropSet:
+    names = np.array([f"{c}{k}" for c in crops.clip], dtype=object)
+    return CropSet(crops.crops, crops.category, crops.drone_type, names)

@@ -104,6 +104,11 @@ class TrainConfig:
         "dji-avata",
         "dji-m300",
     )
+    # Rendered clips of each other aircraft (skytrace/eval/synth: a fixed-wing airplane, a
+    # helicopter), every one a new airframe at 6-90 px: the real clips' airplanes and
+    # helicopters are a few dozen airframes, and a distant one seen head on looks much like
+    # a drone.
+    render_aircraft: int = 0
 
     def __post_init__(self) -> None:
         check_fields(self, members=AT_LEAST_ONE, epochs=AT_LEAST_ONE, learning_rate=NON_NEGATIVE)
@@ -293,6 +298,7 @@ def render_crops(
 ) -> CropSet:
     """Crops from rendered clips: the drone (truth box, its type) and sky-contrast clutter."""
     from skytrace.eval.synth import SceneConfig, render
+    from skytrace.eval.synth.mesh import AIRCRAFT
     from skytrace.eval.synth.sky import Distractors
     from skytrace.experts.base import NoConsensus
     from skytrace.experts.sky_contrast import SkyContrastExpert
@@ -303,26 +309,34 @@ def render_crops(
     sky = SkyContrastExpert()
     out = _Crops()
     jobs = [(slug, k) for slug in cfg.render_types for k in range(cfg.renders_per_type)]
+    jobs += [(kind, k) for kind in AIRCRAFT for k in range(cfg.render_aircraft)]
     for n, (slug, k) in enumerate(jobs):
         name = f"render_{slug}_{k}"
         if progress:
             progress(name, n, len(jobs))
-        scene = SceneConfig(
-            drone=slug,
+        common: dict[str, Any] = dict(
             seed=int(rng.integers(1 << 30)),
             duration_s=4.0,
             width_px=640,
             height_px=360,
             hfov_deg=float(rng.uniform(40, 80)),
             pitch_deg=float(rng.uniform(0, 30)),
-            min_range_m=float(rng.uniform(3, 10)),
-            max_range_m=float(rng.uniform(15, 60)),
             clouds=float(rng.uniform(0, 0.9)),
             horizon=bool(rng.random() < 0.5),
             birds=int(rng.integers(0, cfg.render_birds + 1)),
             bird_size_px=(2.5, 24.0),
             insects=int(rng.random() < 0.3),
         )
+        if slug in AIRCRAFT:
+            scene = SceneConfig(**common, **_aircraft_flight(slug, common["hfov_deg"], rng))
+        else:
+            scene = SceneConfig(
+                **common,
+                drone=slug,
+                min_range_m=float(rng.uniform(3, 10)),
+                max_range_m=float(rng.uniform(15, 60)),
+            )
+        category = scene.aircraft or "drone"
         truth = render(work / f"{name}.mp4", scene)
         # The renderer's distractors, rebuilt from the scene's seed: where each bird and
         # insect is drawn (birds that beat their wings: what the frame stack is for).
@@ -335,7 +349,7 @@ def render_crops(
             if frame.index % cfg.stride_frames or box is None or not np.all(np.isfinite(box)):
                 continue
             stack = history.frames()
-            out.add(_object_crop(stack, box, cfg, rng), "drone", t_index, name)
+            out.add(_object_crop(stack, box, cfg, rng), category, t_index, name)
             others = distractors.boxes(float(truth.t_s[frame.index]))
             for label, where in (("bird", others["bird"]), ("clutter", others["insect"])):
                 for other in where[_away(where, box[None])]:
@@ -349,6 +363,24 @@ def render_crops(
                     crop = crop_stack(stack, negative, cfg.size, cfg.context)
                     out.add(crop, "clutter", -1, name)
     return out.crop_set(cfg)
+
+
+def _aircraft_flight(kind: str, hfov_deg: float, rng: np.random.Generator) -> dict[str, Any]:
+    """Scene settings of a rendered airplane or helicopter: its size (wingspan 8-35 m, rotor
+    8-15 m), ranges at which it spans 6-90 px of a 640 px frame, and a speed that carries it
+    across 5-30 % of the view in the clip's 4 s (a helicopter half as fast, and it hovers)."""
+    span = float(rng.uniform(8, 35) if kind == "airplane" else rng.uniform(8, 15))
+    fx = 320.0 / math.tan(math.radians(hfov_deg) / 2)
+    near, far = span * fx / 90.0, span * fx / 6.0
+    middle = math.sqrt(near * far)
+    speed = middle * math.radians(hfov_deg) * float(rng.uniform(0.05, 0.3)) / 4.0
+    return {
+        "aircraft": kind,
+        "aircraft_span_m": span,
+        "min_range_m": near,
+        "max_range_m": far,
+        "max_speed_mps": speed if kind == "airplane" else speed / 2,
+    }
 
 
 def concat(parts: list[CropSet]) -> CropSet:
@@ -392,15 +424,21 @@ def _random_box(
 
 
 def split_by_clip(data: CropSet, val_fraction: float, seed: int) -> np.ndarray:
-    """Boolean mask of validation crops: ``val_fraction`` of each category's clips."""
+    """Boolean mask of validation crops: ``val_fraction`` of each category's clips.
+
+    Rendered airplanes and helicopters are split after, and apart from, the clips of their
+    category, so adding them leaves the split of every other clip as it was (weights trained
+    before them keep their validation clips).
+    """
     rng = np.random.default_rng(seed)
-    clip_category: dict[str, int] = {}
+    clip_group: dict[str, int] = {}
     for clip, cat in zip(data.clip, data.category, strict=True):
         if cat != CATEGORIES.index("clutter"):
-            clip_category.setdefault(str(clip), int(cat))
+            aircraft = str(clip).startswith(("render_airplane_", "render_helicopter_"))
+            clip_group.setdefault(str(clip), int(cat) + (len(CATEGORIES) if aircraft else 0))
     val: set[str] = set()
-    for cat in sorted(set(clip_category.values())):
-        members = sorted(c for c, k in clip_category.items() if k == cat)
+    for group in sorted(set(clip_group.values())):
+        members = sorted(c for c, k in clip_group.items() if k == group)
         take = int(round(val_fraction * len(members)))
         if len(members) > 1:
             take = min(max(take, 1), len(members) - 1)
@@ -798,6 +836,12 @@ def write_model_card(
             f" {meta['config'].get('render_birds', 0)} flapping birds (bird) and sometimes an"
             " insect near the lens (clutter)."
             if meta["config"].get("renders_per_type")
+            else ""
+        )
+        + (
+            f" Rendered aircraft: {meta['config']['render_aircraft']} clips each of an airplane"
+            " and a helicopter, each a new airframe at 6-90 px (their classes)."
+            if meta["config"].get("render_aircraft")
             else ""
         ),
         f"- Training: seed {seed}, {meta['config']['epochs']} epochs, best"

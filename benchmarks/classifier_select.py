@@ -36,24 +36,20 @@ from skytrace.experts.base import shrink
 from skytrace.io.files import VideoWriter
 from skytrace.io.video import iter_frames, probe
 from skytrace.labelling.classify import CATEGORIES
-from skytrace.models.train_patch import CropSet, TrainConfig, split_by_clip
+from skytrace.models.train_patch import TrainConfig, held_out_clips
 from skytrace.run.label import LabelConfig
 
 
-def validation_clips(root: Path, cfg: TrainConfig) -> list[dict[str, str]]:
+def validation_clips(root: Path, cfg: TrainConfig, meta: dict) -> list[dict[str, str]]:
+    """The rows of ``root``'s clips that the model held out: as its metadata records them,
+    or rebuilt from its training config (weights from before the record)."""
     rows = read_clips(root)[: cfg.max_clips]
-    names = [r["clip"] for r in rows]
-    cats = [CATEGORIES.index(r["class"].lower()) for r in rows]
-    renders = [f"render_{s}_{k}" for s in cfg.render_types for k in range(cfg.renders_per_type)]
-    names += renders
-    cats += [CATEGORIES.index("drone")] * len(renders)
-    fake = CropSet(
-        np.zeros((len(names), 1, 1), np.uint8),
-        np.array(cats),
-        np.full(len(names), -1),
-        np.array(names, dtype=object),
-    )
-    val = {str(c) for c in fake.clip[split_by_clip(fake, cfg.val_fraction, cfg.seed)]}
+    if "validation_clips" in meta:
+        val = set(meta["validation_clips"])
+    else:
+        names = [r["clip"] for r in rows]
+        cats = [CATEGORIES.index(r["class"].lower()) for r in rows]
+        val, _ = held_out_clips(cfg, names, cats)
     return [r for r in rows if r["clip"] in val]
 
 
@@ -106,9 +102,10 @@ def main() -> None:
         meta = json.loads((folder / "patch_classifier.json").read_text())
         known = TrainConfig.__dataclass_fields__
         cfg = TrainConfig(
-            **{k: v for k, v in meta["config"].items() if k in known and k != "render_types"}
+            **{k: v for k, v in meta["config"].items() if k in known and k != "render_types"},
+            render_types=tuple(meta["config"].get("render_types", TrainConfig().render_types)),
         )
-        rows = validation_clips(args.data, cfg)
+        rows = validation_clips(args.data, cfg, meta)
         label = replace(
             base,
             # The config's other options (e.g. mirror = false) kept, the folder the model's.

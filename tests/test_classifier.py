@@ -844,3 +844,43 @@ def test_rendered_aircraft_are_crops_of_their_class_split_apart_from_the_other_c
 def _renamed(crops: CropSet, k: int) -> CropSet:
     names = np.array([f"{c}{k}" for c in crops.clip], dtype=object)
     return CropSet(crops.crops, crops.category, crops.drone_type, names)
+
+
+def test_fine_tuning_validates_on_the_clips_its_start_held_out(tmp_path):
+    pytest.importorskip("torch")
+    from skytrace.models.train_patch import (
+        TrainConfig,
+        concat,
+        held_out_clips,
+        split_by_clip,
+        train,
+        validation_mask,
+        weights_split,
+    )
+
+    data = _random_crops()
+    cfg = TrainConfig(epochs=1, batch_size=16, val_fraction=0.5, render_types=())
+    train(data, ("dji-f450",), cfg, tmp_path / "base")
+    meta = json.loads((tmp_path / "base" / "patch_classifier.json").read_text())
+    expected = {str(c) for c in data.clip[split_by_clip(data, 0.5, 0)]}
+    assert set(meta["validation_clips"]) == expected
+    assert set(meta["training_clips"]) == {str(c) for c in data.clip} - expected
+    # Weights from before the record: the split is rebuilt from their config, the same.
+    for key in ("validation_clips", "training_clips"):
+        del meta[key]
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "patch_classifier.json").write_text(json.dumps(meta))
+    real = [f"clip{k}" for k in range(4)]
+    assert (
+        weights_split(tmp_path / "old", data)[0] - {"clutter0", "clutter1"}
+        == (held_out_clips(cfg, real, [0, 0, 1, 1])[0])
+    )
+    # A fine-tune with another seed (one that alone splits these clips otherwise) and new
+    # clips keeps the start's validation clips and splits only the new ones.
+    first = split_by_clip(data, 0.5, 0).tolist()
+    seed = next(k for k in range(1, 99) if split_by_clip(data, 0.5, k).tolist() != first)
+    more = concat([data, _renamed(data, 7)])
+    tuned = replace(cfg, init_from=str(tmp_path / "base"), seed=seed)
+    mask = validation_mask(more, tuned)
+    np.testing.assert_array_equal(mask[: len(data)], np.isin(data.clip.astype(str), list(expected)))
+    np.testing.assert_array_equal(mask[len(data) :], split_by_clip(_renamed(data, 7), 0.5, seed))

@@ -448,6 +448,68 @@ def split_by_clip(data: CropSet, val_fraction: float, seed: int) -> np.ndarray:
     return np.array([str(c) in val for c in data.clip])
 
 
+def validation_mask(data: CropSet, cfg: TrainConfig) -> np.ndarray:
+    """Boolean mask of validation crops. From scratch: :func:`split_by_clip`. Fine-tuning
+    (``cfg.init_from``): the clips the starting weights were validated on, so that no clip
+    either network learnt from is scored; clips those weights never met (new renders, your
+    own clips) are split afresh."""
+    if cfg.init_from is None:
+        return split_by_clip(data, cfg.val_fraction, cfg.seed)
+    clip = data.clip.astype(str)
+    held, seen = weights_split(Path(cfg.init_from), data)
+    mask = np.isin(clip, sorted(held))
+    new = ~np.isin(clip, sorted(seen))
+    if new.any():
+        mask[new] = split_by_clip(data.subset(new), cfg.val_fraction, cfg.seed)
+    return mask
+
+
+def weights_split(folder: Path, data: CropSet) -> tuple[set[str], set[str]]:
+    """The validation clips of the weights in ``folder`` and every clip they were trained or
+    validated on: as their metadata records them, or, for weights from before it did,
+    rebuilt by their training config's split over ``data``'s real clips and their renders."""
+    meta = json.loads((folder / META).read_text())
+    if "validation_clips" in meta:
+        held = set(meta["validation_clips"])
+        return held, held | set(meta["training_clips"])
+    known = TrainConfig.__dataclass_fields__
+    config = {k: v for k, v in meta["config"].items() if k in known}
+    config.update(
+        render_types=tuple(config.get("render_types", ())),
+        frame_lags_s=tuple(config.get("frame_lags_s", (0.0,))),
+        init_from=None,
+    )
+    theirs = TrainConfig(**config)
+    real: dict[str, int] = {}
+    for c, k in zip(data.clip.astype(str), data.category, strict=True):
+        if not c.startswith("render_") and k != CATEGORIES.index("clutter"):
+            real.setdefault(c, int(k))
+    return held_out_clips(theirs, list(real), list(real.values()))
+
+
+def held_out_clips(
+    cfg: TrainConfig, clips: list[str], categories: list[int]
+) -> tuple[set[str], set[str]]:
+    """The clips a training with ``cfg`` on these real clips (names and category indices)
+    and its renders holds out for validation, and all of them."""
+    from skytrace.eval.synth.mesh import AIRCRAFT
+
+    renders = [
+        (f"render_{s}_{k}", "drone") for s in cfg.render_types for k in range(cfg.renders_per_type)
+    ]
+    renders += [(f"render_{a}_{k}", a) for a in AIRCRAFT for k in range(cfg.render_aircraft)]
+    names = [*clips, *(n for n, _ in renders)]
+    cats = [*categories, *(CATEGORIES.index(c) for _, c in renders)]
+    one_each = CropSet(
+        np.zeros((len(names), 1, 1, 1), np.uint8),
+        np.array(cats),
+        np.full(len(names), -1),
+        np.array(names, dtype=object),
+    )
+    held = one_each.clip[split_by_clip(one_each, cfg.val_fraction, cfg.seed)]
+    return {str(c) for c in held}, set(names)
+
+
 def build_network(n_categories: int, n_types: int, n_frames: int = 1, members: int = 1) -> Any:
     """The CNN on (N, n_frames, S, S) stacks: category logits, then drone-type logits; with
     ``members`` > 1, that many of them whose logits are averaged (the softmax of the mean
@@ -519,12 +581,12 @@ def train(
     except ImportError:
         raise SkytraceError("training needs torch: pip install 'skytrace[train]'") from None
     t0 = time.perf_counter()
-    val = split_by_clip(data, cfg.val_fraction, cfg.seed)
+    start = _initial_state(cfg, drone_types)  # first: it says what is wrong with init_from
+    val = validation_mask(data, cfg)
     tr, va = data.subset(~val), data.subset(val)
     if not len(va):  # too few clips to hold any out: validate on the training clips
         va = tr
     n_cat, n_type = len(CATEGORIES), len(drone_types)
-    start = _initial_state(cfg, drone_types)
     # Standardised once for all members (N x K x S x S floats: hundreds of MB on the full set).
     train_xy = (
         torch.from_numpy(standardise(tr.crops)),
@@ -556,7 +618,8 @@ def train(
     with torch.no_grad():
         pred = net(x_va)[:, :n_cat].argmax(1).numpy()
     bal, confusion = _balanced(va.category, pred, n_cat)
-    export(net, drone_types, cfg, out)
+    clips = (sorted({str(c) for c in tr.clip}), sorted({str(c) for c in va.clip}))
+    export(net, drone_types, cfg, out, clips)
     report = TrainReport(
         crops={c: int((data.category == i).sum()) for i, c in enumerate(CATEGORIES)},
         train_clips=len(set(tr.clip)),
@@ -681,8 +744,15 @@ def _lower_resolution(xb: Any, rng: np.random.Generator, probability: float) -> 
     return torch.where(chosen[:, None, None, None], low, xb)
 
 
-def export(net: Any, drone_types: tuple[str, ...], cfg: TrainConfig, out: Path) -> None:
-    """Write ``patch_classifier.onnx``, its torch state and its metadata into ``out``."""
+def export(
+    net: Any,
+    drone_types: tuple[str, ...],
+    cfg: TrainConfig,
+    out: Path,
+    clips: tuple[list[str], list[str]] = ([], []),
+) -> None:
+    """Write ``patch_classifier.onnx``, its torch state and its metadata into ``out``;
+    ``clips``: the names of the training and the validation clips, recorded."""
     import torch
 
     out.mkdir(parents=True, exist_ok=True)
@@ -712,6 +782,8 @@ def export(net: Any, drone_types: tuple[str, ...], cfg: TrainConfig, out: Path) 
         "input": "grey patches of the same window in the frames frame_lags_s before the"
         " current one, standardised over the stack: (x - mean) / (std + 2)",
         "config": asdict(cfg),
+        "training_clips": clips[0],
+        "validation_clips": clips[1],
     }
     (out / META).write_text(json.dumps(meta, indent=2))
 

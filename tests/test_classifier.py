@@ -824,7 +824,7 @@ def test_label_takes_the_models_size_for_an_unknown_type(tmp_path, monkeypatch):
 def test_rendered_aircraft_are_crops_of_their_class_split_apart_from_the_other_clips(tmp_path):
     from skytrace.models.train_patch import TrainConfig, concat, render_crops, split_by_clip
 
-    cfg = TrainConfig(render_types=(), render_aircraft=1, render_birds=0)
+    cfg = TrainConfig(render_types=(), render_aircraft=1)  # birds only in drone renders
     rendered = render_crops(cfg, ("dji-mavic-3",), tmp_path)
     for kind in ("airplane", "helicopter"):
         own = rendered.category[rendered.clip == f"render_{kind}_0"]

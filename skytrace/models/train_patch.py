@@ -95,6 +95,10 @@ class TrainConfig:
     # and sizes the real clips lack, over clouds and skylines that make hard clutter.
     renders_per_type: int = 3
     render_birds: int = 4  # up to this many flapping birds per render (crops of class bird)
+    # ... in the first this many renders of each drone type only: more renders of a type add
+    # drones, not rendered birds (which would outnumber the real birds' crops), and aircraft
+    # renders fly alone.
+    bird_renders_per_type: int = 3
     render_types: tuple[str, ...] = (
         "dji-f450",
         "hubsan-h107d",
@@ -327,6 +331,8 @@ def render_crops(
             bird_size_px=(2.5, 24.0),
             insects=int(rng.random() < 0.3),
         )
+        if slug in AIRCRAFT or k >= cfg.bird_renders_per_type:
+            common["birds"] = 0
         if slug in AIRCRAFT:
             scene = SceneConfig(**common, **_aircraft_flight(slug, common["hfov_deg"], rng))
         else:

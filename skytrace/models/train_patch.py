@@ -27,7 +27,7 @@ import math
 import time
 import warnings
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -186,12 +186,16 @@ def build_crops(
     cfg: TrainConfig,
     drone_types: tuple[str, ...],
     progress: Progress | None = None,
+    only: Collection[str] | None = None,
 ) -> CropSet:
-    """Crops of every clip in ``root`` (see the module docstring)."""
+    """Crops of every clip in ``root`` (see the module docstring), or of the clips named
+    in ``only``."""
     from skytrace.eval.halmstad import read_clips, single_type
 
     rng = np.random.default_rng(cfg.seed)
     clips = read_clips(root)[: cfg.max_clips]
+    if only is not None:
+        clips = [c for c in clips if c["clip"] in only]
     out = _Crops()
     for n, meta in enumerate(clips):
         if progress:

@@ -87,6 +87,11 @@ def load(path: str | os.PathLike[str]) -> FileConfig:
     if "options" in classify:
         classify["classifier_options"] = _pairs(classify.pop("options"), "label.classify.options")
         label_data["classify"] = classify
+    elif isinstance(classify.get("classifier_options"), dict):
+        # The field's own name, written as an inline table: the same options.
+        where = "label.classify.classifier_options"
+        classify["classifier_options"] = _pairs(classify["classifier_options"], where)
+        label_data["classify"] = classify
     experts = _table(data.get("experts", {}), "experts")
     if experts:
         label_data["expert_options"] = tuple(

@@ -172,6 +172,16 @@ def test_config_show_keeps_the_classifiers_options_their_types(tmp_path):
     )
 
 
+def test_classifier_options_read_the_same_as_a_table_or_inline(tmp_path):
+    from skytrace.config import load
+
+    table = "[label.classify]\nclassifier = 'patch'\n[label.classify.options]\nfolder = 'w'\n"
+    inline = "[label.classify]\nclassifier = 'patch'\nclassifier_options = { folder = 'w' }\n"
+    a, b = (load(_write(tmp_path, t, f"{n}.toml")) for n, t in (("a", table), ("b", inline)))
+    assert a.label.classify.classifier_options == (("folder", "w"),)
+    assert b.label.classify.classifier_options == a.label.classify.classifier_options
+
+
 def test_run_takes_its_executor_from_the_file(tmp_path, tiny_clip_video):
     folder = tmp_path / "videos"
     folder.mkdir()

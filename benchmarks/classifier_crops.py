@@ -22,7 +22,7 @@ from classifier_select import validation_clips
 
 from skytrace.labelling.classify import CATEGORIES
 from skytrace.models.patch import PatchClassifier
-from skytrace.models.train_patch import TrainConfig, build_crops
+from skytrace.models.train_patch import build_crops, config_of
 
 
 def main() -> None:
@@ -31,22 +31,13 @@ def main() -> None:
     ap.add_argument("models", type=Path, nargs="+")
     args = ap.parse_args()
     metas = [json.loads((f / "patch_classifier.json").read_text()) for f in args.models]
-    known = TrainConfig.__dataclass_fields__
-    cfgs = [
-        TrainConfig(
-            **{k: v for k, v in m["config"].items() if k in known and k != "render_types"},
-            render_types=tuple(m["config"].get("render_types", TrainConfig().render_types)),
-        )
-        for m in metas
-    ]
-    held = [
-        {r["clip"] for r in validation_clips(args.data, c, m)}
-        for c, m in zip(cfgs, metas, strict=True)
-    ]
+    held = [{r["clip"] for r in validation_clips(args.data, m)} for m in metas]
     for folder, theirs in zip(args.models[1:], held[1:], strict=True):
         if not held[0] <= theirs:
             raise SystemExit(f"{folder} was trained on {', '.join(sorted(held[0] - theirs))}")
-    crops = build_crops(args.data, cfgs[0], tuple(metas[0]["drone_types"]), only=held[0])
+    crops = build_crops(
+        args.data, config_of(metas[0]), tuple(metas[0]["drone_types"]), only=held[0]
+    )
     print(f"{len(crops)} crops of {len(held[0])} held-out clips: {', '.join(sorted(held[0]))}")
     truth = crops.category
     for folder in args.models:

@@ -36,20 +36,15 @@ from skytrace.experts.base import shrink
 from skytrace.io.files import VideoWriter
 from skytrace.io.video import iter_frames, probe
 from skytrace.labelling.classify import CATEGORIES
-from skytrace.models.train_patch import TrainConfig, held_out_clips
+from skytrace.models.train_patch import TrainConfig, config_of, recorded_split
 from skytrace.run.label import LabelConfig
 
 
-def validation_clips(root: Path, cfg: TrainConfig, meta: dict) -> list[dict[str, str]]:
-    """The rows of ``root``'s clips that the model held out: as its metadata records them,
-    or rebuilt from its training config (weights from before the record)."""
-    rows = read_clips(root)[: cfg.max_clips]
-    if "validation_clips" in meta:
-        val = set(meta["validation_clips"])
-    else:
-        names = [r["clip"] for r in rows]
-        cats = [CATEGORIES.index(r["class"].lower()) for r in rows]
-        val, _ = held_out_clips(cfg, names, cats)
+def validation_clips(root: Path, meta: dict) -> list[dict[str, str]]:
+    """The rows of ``root``'s clips that the model with metadata ``meta`` held out."""
+    rows = read_clips(root)[: config_of(meta).max_clips]
+    names = [r["clip"] for r in rows]
+    val, _ = recorded_split(meta, names, [CATEGORIES.index(r["class"].lower()) for r in rows])
     return [r for r in rows if r["clip"] in val]
 
 
@@ -100,12 +95,8 @@ def main() -> None:
     base = (load_config(args.config).label if args.config else None) or LabelConfig()
     for folder in args.models:
         meta = json.loads((folder / "patch_classifier.json").read_text())
-        known = TrainConfig.__dataclass_fields__
-        cfg = TrainConfig(
-            **{k: v for k, v in meta["config"].items() if k in known and k != "render_types"},
-            render_types=tuple(meta["config"].get("render_types", TrainConfig().render_types)),
-        )
-        rows = validation_clips(args.data, cfg, meta)
+        cfg = config_of(meta)
+        rows = validation_clips(args.data, meta)
         label = replace(
             base,
             # The config's other options (e.g. mirror = false) kept, the folder the model's.

@@ -84,13 +84,11 @@ def load(path: str | os.PathLike[str]) -> FileConfig:
     label_data = dict(data.get("label", {}))
     intrinsics = label_data.pop("intrinsics", None)
     classify = dict(_table(label_data.get("classify", {}), "label.classify"))
-    if "options" in classify:
-        classify["classifier_options"] = _pairs(classify.pop("options"), "label.classify.options")
-        label_data["classify"] = classify
-    elif isinstance(classify.get("classifier_options"), dict):
-        # The field's own name, written as an inline table: the same options.
-        where = "label.classify.classifier_options"
-        classify["classifier_options"] = _pairs(classify["classifier_options"], where)
+    # The options as a [label.classify.options] table, or as the field's own name written
+    # as an inline table: the same options.
+    key = "options" if "options" in classify else "classifier_options"
+    if key == "options" or isinstance(classify.get(key), dict):
+        classify["classifier_options"] = _pairs(classify.pop(key), f"label.classify.{key}")
         label_data["classify"] = classify
     experts = _table(data.get("experts", {}), "experts")
     if experts:

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from skytrace.eval.synth.scene import AIRCRAFT
 from skytrace.geometry.boxes import iou_matrix
 from skytrace.labelling.classify import CATEGORIES
 from skytrace.models.patch import META, STATE, WEIGHTS, crop_stack, standardise
@@ -306,7 +307,6 @@ def render_crops(
 ) -> CropSet:
     """Crops from rendered clips: the drone (truth box, its type) and sky-contrast clutter."""
     from skytrace.eval.synth import SceneConfig, render
-    from skytrace.eval.synth.mesh import AIRCRAFT
     from skytrace.eval.synth.sky import Distractors
     from skytrace.experts.base import NoConsensus
     from skytrace.experts.sky_contrast import SkyContrastExpert
@@ -441,10 +441,11 @@ def split_by_clip(data: CropSet, val_fraction: float, seed: int) -> np.ndarray:
     before them keep their validation clips).
     """
     rng = np.random.default_rng(seed)
+    rendered_aircraft = tuple(f"render_{a}_" for a in AIRCRAFT)
     clip_group: dict[str, int] = {}
     for clip, cat in zip(data.clip, data.category, strict=True):
         if cat != CATEGORIES.index("clutter"):
-            aircraft = str(clip).startswith(("render_airplane_", "render_helicopter_"))
+            aircraft = str(clip).startswith(rendered_aircraft)
             clip_group.setdefault(str(clip), int(cat) + (len(CATEGORIES) if aircraft else 0))
     val: set[str] = set()
     for group in sorted(set(clip_group.values())):
@@ -476,25 +477,37 @@ def validation_mask(data: CropSet, cfg: TrainConfig) -> np.ndarray:
 
 def weights_split(folder: Path, data: CropSet) -> tuple[set[str], set[str]]:
     """The validation clips of the weights in ``folder`` and every clip they were trained or
-    validated on: as their metadata records them, or, for weights from before it did,
-    rebuilt by their training config's split over ``data``'s real clips and their renders."""
-    meta = json.loads((folder / META).read_text())
-    if "validation_clips" in meta:
-        held = set(meta["validation_clips"])
-        return held, held | set(meta["training_clips"])
-    known = TrainConfig.__dataclass_fields__
-    config = {k: v for k, v in meta["config"].items() if k in known}
-    config.update(
-        render_types=tuple(config.get("render_types", ())),
-        frame_lags_s=tuple(config.get("frame_lags_s", (0.0,))),
-        init_from=None,
-    )
-    theirs = TrainConfig(**config)
+    validated on (see :func:`recorded_split`), over ``data``'s real clips."""
     real: dict[str, int] = {}
     for c, k in zip(data.clip.astype(str), data.category, strict=True):
         if not c.startswith("render_") and k != CATEGORIES.index("clutter"):
             real.setdefault(c, int(k))
-    return held_out_clips(theirs, list(real), list(real.values()))
+    meta = json.loads((folder / META).read_text())
+    return recorded_split(meta, list(real), list(real.values()))
+
+
+def recorded_split(
+    meta: dict[str, Any], clips: list[str], categories: list[int]
+) -> tuple[set[str], set[str]]:
+    """The validation clips of the weights whose metadata is ``meta``, and all their clips:
+    as the metadata records them, or, for weights from before it did, rebuilt by their
+    training config's split (:func:`held_out_clips`) over these real clips (names and
+    category indices) and their renders."""
+    if "validation_clips" in meta:
+        held = set(meta["validation_clips"])
+        return held, held | set(meta["training_clips"])
+    return held_out_clips(config_of(meta), clips, categories)
+
+
+def config_of(meta: dict[str, Any]) -> TrainConfig:
+    """The :class:`TrainConfig` a model folder's metadata records (lists as tuples; keys of
+    other skytrace versions left out)."""
+    known = TrainConfig.__dataclass_fields__
+    config = {k: v for k, v in meta["config"].items() if k in known}
+    for name in ("render_types", "frame_lags_s"):
+        if name in config:
+            config[name] = tuple(config[name])
+    return TrainConfig(**config)
 
 
 def held_out_clips(
@@ -502,8 +515,6 @@ def held_out_clips(
 ) -> tuple[set[str], set[str]]:
     """The clips a training with ``cfg`` on these real clips (names and category indices)
     and its renders holds out for validation, and all of them."""
-    from skytrace.eval.synth.mesh import AIRCRAFT
-
     renders = [
         (f"render_{s}_{k}", "drone") for s in cfg.render_types for k in range(cfg.renders_per_type)
     ]

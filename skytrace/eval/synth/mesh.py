@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 
+from skytrace.eval.synth.scene import AIRCRAFT
 from skytrace.labelling import drones
 
 
@@ -70,11 +71,6 @@ def drone_mesh(slug: str) -> list[tuple[np.ndarray, float, float]]:
             )
             polys.append((leg, albedo * 0.9, 1.0))
     return polys
-
-
-#: What :func:`aircraft_mesh` builds besides drones: the sky's other flying objects a crop
-#: classifier must tell from a drone (crops of class "airplane" and "helicopter").
-AIRCRAFT: tuple[str, ...] = ("airplane", "helicopter")
 
 
 def aircraft_mesh(

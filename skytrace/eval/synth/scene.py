@@ -13,6 +13,11 @@ from skytrace.geometry.camera import pixel_rays
 from skytrace.io.frame_size import check_frame_size
 from skytrace.types import Intrinsics, SkytraceError
 
+#: What may fly in the drone's place (``SceneConfig.aircraft``): the sky's other flying
+#: objects a crop classifier must tell from a drone (crops of class "airplane" and
+#: "helicopter").
+AIRCRAFT: tuple[str, ...] = ("airplane", "helicopter")
+
 
 @dataclass(frozen=True, kw_only=True)
 class SceneConfig:
@@ -76,8 +81,8 @@ class SceneConfig:
                 f"--max-range ({self.max_range_m:g} m) must exceed --min-range "
                 f"({self.min_range_m:g} m)"
             )
-        if self.aircraft is not None and self.aircraft not in ("airplane", "helicopter"):
-            problems.append(f"aircraft must be airplane or helicopter, got {self.aircraft!r}")
+        if self.aircraft is not None and self.aircraft not in AIRCRAFT:
+            problems.append(f"aircraft must be {' or '.join(AIRCRAFT)}, got {self.aircraft!r}")
         if not self.aircraft_span_m > 0:
             problems.append(f"aircraft_span_m must be > 0, got {self.aircraft_span_m:g}")
         if not 1.0 < self.hfov_deg < 179.0:

@@ -356,6 +356,8 @@ class ClipLabel:
     # tip-to-tip width in metres; the size prior is the generic one scaled to that width.
     sized_type: tuple[str, float] | None = None
     size_note: str | None = None  # why a g_size answer was not used, when one was refused
+    # Fused boxes emptied because their crop was no drone (ClassifyConfig.box_min_drone_p).
+    boxes_not_drone: int = 0
 
 
 @dataclass(frozen=True)

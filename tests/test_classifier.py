@@ -215,6 +215,7 @@ def test_frame_history_gives_the_frame_nearest_each_lag_and_holds_few():
         held = [int(f[0, 0]) for f in history.frames()]
         assert held == [max(i - 6, 0), max(i - 3, 0), i]
         assert len(history) <= 8  # one frame older than 0.24 s, no more
+        assert history.complete == (i >= 6)  # the first 6 frames lack their 0.24 s lag
     frame = history.latest
     assert int(frame[0, 0]) == 99
 
@@ -742,6 +743,128 @@ def test_label_drops_a_track_voted_bird_and_takes_the_voted_type(tmp_path, monke
         clip, LabelConfig(drone_class="dji-f450", classify=ClassifyConfig(classifier="m300"))
     )
     assert (given.label.drone_class, given.label.voted_class) == ("dji-f450", "dji-m300")
+
+
+class _BirdForAWhile(_Always):
+    """Says drone for every crop but the 11th to the 20th it is given, which it calls bird
+    (crops come in frame order); cheap enough to check every box."""
+
+    checks_every_box = True
+
+    def __init__(self) -> None:
+        super().__init__("drone")
+        self.seen = 0
+
+    def predict(self, crops):
+        cat, kind = super().predict(crops)
+        index = self.seen + np.arange(len(crops))
+        bird = (index >= 10) & (index < 20)
+        cat[bird] = 0.0
+        cat[bird, CATEGORIES.index("bird")] = 0.98
+        cat[bird, CATEGORIES.index("drone")] = 0.02
+        self.seen += len(crops)
+        return cat, kind
+
+
+def bird_for_a_while() -> _BirdForAWhile:
+    return _BirdForAWhile()
+
+
+def test_the_vote_sees_the_crops_a_sampler_at_its_rate_takes_when_every_box_is_classified():
+    from skytrace.labelling.classify import CropSampler, at_rate
+    from skytrace.types import Frame, FusedBox
+
+    rng = np.random.default_rng(3)
+    image = rng.integers(0, 255, (60, 80), dtype=np.uint8)
+    every, sampled = (
+        CropSampler(_Always("drone"), 2.0, every_box=True),
+        CropSampler(_Always("drone"), 2.0),
+    )
+    # 30 frames/s with irregular gaps (no box) and a dropped frame time
+    times = np.cumsum(rng.choice([1 / 30, 2 / 30], size=200))
+    with_box = rng.random(200) > 0.3
+    for i, (t, found) in enumerate(zip(times, with_box, strict=True)):
+        frame = Frame(i, float(t), image)
+        box = np.array([30.0, 20.0, 40.0, 30.0]) if found else np.full(4, np.nan)
+        fused = FusedBox(i, float(t), box, 0.9 if found else 0.0, 2 if found else 0)
+        every(frame, fused)
+        sampled(frame, fused)
+    assert len(every.predictions()) == int(with_box.sum())
+    assert [p.frame_index for p in every.vote_samples()] == [
+        p.frame_index for p in sampled.predictions()
+    ]
+    assert at_rate(sampled.predictions(), 2.0) == sampled.predictions()
+
+
+def test_a_box_is_no_drone_where_its_object_s_crops_say_so_not_one_crop_alone():
+    from skytrace.labelling.classify import CropPrediction, without_non_drone_boxes
+    from skytrace.types import FusedBox
+
+    here, there = np.array([10.0, 10.0, 20.0, 20.0]), np.array([50.0, 50.0, 60.0, 60.0])
+    # 30 frames/s: a drone (here) with one crop that says bird at frame 3, a bird (there)
+    # for frames 10-15, the drone again, one unanswered crop, one frame never cropped.
+    where = [here] * 10 + [there] * 6 + [here] * 6
+    fused = [FusedBox(i, i / 30, b, 0.8, 2) for i, b in enumerate(where)]
+    fused.append(FusedBox(22, 22 / 30, np.full(4, np.nan), 0.0, 0))
+
+    def p(frame: int, drone: float) -> CropPrediction:
+        cat = np.zeros(len(CATEGORIES))
+        cat[0], cat[1] = drone, 1.0 - drone
+        return CropPrediction(frame, frame / 30, cat, np.zeros(0))
+
+    drone_p = {i: 0.9 for i in range(22)} | {3: 0.01} | {i: 0.02 for i in range(10, 16)}
+    preds = [p(i, v) for i, v in drone_p.items() if i not in (18, 21)]
+    preds.append(CropPrediction(18, 18 / 30, np.zeros(len(CATEGORIES)), np.zeros(0)))
+
+    out, emptied = without_non_drone_boxes(fused, preds, 0.1, span_s=0.2)
+    gone = [b.frame_index for b, o in zip(fused, out, strict=True) if b.found and not o.found]
+    # The bird's boxes go (its neighbours there agree; the drone's boxes beside it do not
+    # overlap it); the drone's lone bird crop is outvoted by its neighbours.
+    assert gone == list(range(10, 16)) and emptied == 6
+    assert out[0] is fused[0] and np.isnan(out[12].xyxy_px).all() and out[12].frame_index == 12
+    # Judged alone (no span), the lone crop goes too; frames in ``keep`` never do.
+    alone, n_alone = without_non_drone_boxes(fused, preds, 0.1, span_s=0.0)
+    assert n_alone == 7 and not alone[3].found
+    kept, n_kept = without_non_drone_boxes(fused, preds, 0.1, span_s=0.0, keep={3, 10})
+    assert n_kept == 5 and kept[3].found and kept[10].found
+    # Boxes without an answer (18) or a crop (21), and empty frames, stay as they were.
+    assert all(out[i] is fused[i] for i in (18, 21, 22))
+
+
+@pytest.mark.slow
+def test_label_leaves_the_frames_whose_box_is_no_drone_without_a_box(tmp_path, monkeypatch):
+    from conftest import render_small
+
+    from skytrace.io.dataset import write_outputs
+    from skytrace.run.label import LabelConfig, label_video
+
+    clip = render_small(tmp_path / "clip.mp4", duration_s=4.0)
+    _register_classifiers(monkeypatch, flicker="bird_for_a_while", drone="always_m300")
+    # Each crop judged alone (span 0), so exactly the crops that say bird count.
+    on = label_video(
+        clip, LabelConfig(classify=ClassifyConfig(classifier="flicker", box_check_span_s=0.0))
+    )
+    off = label_video(
+        clip, LabelConfig(classify=ClassifyConfig(classifier="flicker", box_min_drone_p=0.0))
+    )
+    # Without the check the same boxes are fused (the classifier ranks nothing: one cluster
+    # a frame, or the same p(drone) for all); with it, the 11th to the 20th fused boxes go.
+    boxed_off = np.flatnonzero(np.isfinite(off.track2d.xyxy_px[:, 0]))
+    boxed_on = np.flatnonzero(np.isfinite(on.track2d.xyxy_px[:, 0]))
+    assert len(boxed_off) > 40
+    assert on.label.boxes_not_drone == 10 and off.label.boxes_not_drone == 0
+    assert set(boxed_on) == set(boxed_off) - set(boxed_off[10:20])
+    doc = json.loads(
+        write_outputs(on, {"refine": {"observation": "box"}}, tmp_path / "o")["label"].read_text()
+    )
+    assert doc["boxes_not_drone"] == 10
+    # The vote still sees crops at 2 Hz only, and the bird crops did not make a bird clip.
+    times = [v["time_s"] for v in doc["vote_samples"]]
+    assert min(np.diff(times)) >= 0.5 - 1e-6 and on.label.category == "drone"
+    # A classifier that does not say it is cheap is asked about 2 crops a second only.
+    m300 = label_video(clip, LabelConfig(classify=ClassifyConfig(classifier="drone")))
+    assert m300.label.boxes_not_drone == 0
+    np.testing.assert_array_equal(m300.track2d.xyxy_px, off.track2d.xyxy_px)
 
 
 # -- g_size: a type the catalog lacks, sized by the VLM -------------------------------------

@@ -39,6 +39,7 @@ from skytrace.labelling.classify import (
     drone_preference,
     make_classifier,
     verdict,
+    without_non_drone_boxes,
 )
 from skytrace.labelling.fusion import FusionConfig, fuse_frame
 from skytrace.refine.config import RefineConfig
@@ -409,6 +410,8 @@ class Method:
     intrinsics: str = "given"  # given | fov-prior (65°)
     oracle: str | None = None  # None | "boxes" | "centres" | "sizes": truth replaces that part
     rank_clusters: bool = False  # fusion weighs competing clusters by the crops' p(drone)
+    # ... and a box whose crop has p(drone) below this is none (as ``skytrace label``; 0: off)
+    box_min_drone_p: float = 0.0
     size_prior: str = "truth"  # truth | classifier (the type the crop vote chose)
 
 
@@ -419,9 +422,16 @@ TABLE_I_METHODS = (
     Method(
         name="raw depth cue (h, no filter)", refine=RefineConfig(method="none", observation="paper")
     ),
-    Method(name="skytrace + classifier fusion (type given)", rank_clusters=True),
     Method(
-        name="skytrace + classifier (no type given)", rank_clusters=True, size_prior="classifier"
+        name="skytrace + classifier fusion (type given)",
+        rank_clusters=True,
+        box_min_drone_p=ClassifyConfig().box_min_drone_p,
+    ),
+    Method(
+        name="skytrace + classifier (no type given)",
+        rank_clusters=True,
+        box_min_drone_p=ClassifyConfig().box_min_drone_p,
+        size_prior="classifier",
     ),
 )
 
@@ -431,6 +441,11 @@ def _track2d(run: SequenceRun, method: Method):
     from skytrace.labelling.track2d import track_from_fused
 
     fused = run.ranked if method.rank_clusters else run.fused
+    if method.rank_clusters and method.box_min_drone_p > 0:
+        # The cache holds the classifier's answer on every ranked box.
+        fused, _ = without_non_drone_boxes(
+            fused, run.predictions, method.box_min_drone_p, ClassifyConfig().box_check_span_s
+        )
     if method.experts is not None:
         cfg = FusionConfig(min_support=min(2, len(method.experts)))
         carried = _carried_size(tuple(method.experts))

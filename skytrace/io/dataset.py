@@ -168,6 +168,8 @@ def label_document(result: LabelResult, parameters: dict[str, Any]) -> dict[str,
             for s in result.label.samples
         ],
         "dropped": result.label.dropped,
+        # Frames whose fused box the classifier called no drone, left without a box.
+        "boxes_not_drone": result.label.boxes_not_drone,
         "size_prior": {
             "slug": slug,
             "name": d.name,

@@ -14,7 +14,7 @@ default shipped with skytrace, :mod:`skytrace.models.patch`).
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, replace
 from typing import Any, Literal, Protocol
 
@@ -30,6 +30,7 @@ from skytrace.types import (
     ClipLabel,
     Frame,
     FusedBox,
+    Rule,
     check_fields,
 )
 
@@ -37,6 +38,9 @@ from skytrace.types import (
 #: glare, insects on the lens, branches).
 CATEGORIES: tuple[str, ...] = ("drone", "bird", "airplane", "helicopter", "clutter")
 UNCERTAIN = "uncertain"
+
+
+_BELOW_ONE: Rule = ("in [0, 1)", lambda v: 0 <= v < 1)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -63,10 +67,21 @@ class ClassifyConfig:
     # drone and bird as a small target turns or its box slips; a few seconds' crops agree
     # more often on what it is (2.5 s: 5 samples at 2 Hz, the window N at that rate).
     smooth_s: float = 2.5
+    # A fused box whose crop the classifier gives p(drone) below this is not the drone: its
+    # frame gets no box (0: off). Fusion's rank only chooses between clusters; when the one
+    # cluster of a frame is a bird, it was the box. Every fused box is then classified, by
+    # classifiers cheap enough for that (``checks_every_box``: the patch network, 0.2 ms a
+    # crop); the vote still sees the crops at ``sample_hz`` only.
+    box_min_drone_p: float = 0.05
+    # ... judged on the mean p(drone) of the boxes overlapping it within ± half this many
+    # seconds (the same object), not on its crop alone (see without_non_drone_boxes).
+    box_check_span_s: float = 0.2
 
     def __post_init__(self) -> None:
         check_fields(
             self,
+            box_min_drone_p=_BELOW_ONE,
+            box_check_span_s=NON_NEGATIVE,
             sample_hz=POSITIVE,
             window=AT_LEAST_ONE,
             smooth_s=NON_NEGATIVE,
@@ -162,6 +177,14 @@ class FrameHistory:
 
     def __len__(self) -> int:
         return len(self._frames)
+
+    @property
+    def complete(self) -> bool:
+        """Whether the held frames reach back the longest lag (at a stream's start they do
+        not, and the oldest frame stands in for the missing ones)."""
+        return bool(self._frames) and (
+            self._frames[-1][1] - self._frames[0][1] >= self.span_s - 1e-6
+        )
 
     @property
     def latest(self) -> np.ndarray:
@@ -300,12 +323,24 @@ class CropSampler:
     crops at once grew the peak by 80 MB at 300 s).
     """
 
-    def __init__(self, classifier: CropClassifier, sample_hz: float, batch: int = 64) -> None:
+    def __init__(
+        self,
+        classifier: CropClassifier,
+        sample_hz: float,
+        batch: int = 64,
+        *,
+        every_box: bool = False,
+    ) -> None:
         self.classifier = classifier
-        self.period_s = 1.0 / sample_hz
+        self.sample_hz = sample_hz
+        # Every fused box (for the box check), or one every 1 / sample_hz seconds.
+        self.period_s = 0.0 if every_box else 1.0 / sample_hz
         self.next_t_s = float("-inf")
         self.batch = batch
         self.history = FrameHistory(frame_lags(classifier))
+        # Frames whose crop stack lacked its older frames (the clip's first tenths of a
+        # second): the network never saw such stacks in training.
+        self.partial: set[int] = set()
         self.crops: list[np.ndarray] = []
         self.frames: list[tuple[int, float]] = []
         self._done: list[CropPrediction] = []
@@ -315,6 +350,8 @@ class CropSampler:
         if not box.found or frame.t_s < self.next_t_s - 1e-9:
             return
         self.crops.append(self.history.crop(self.classifier, box.xyxy_px))
+        if not self.history.complete:
+            self.partial.add(frame.index)
         self.frames.append((frame.index, frame.t_s))
         self.next_t_s = frame.t_s + self.period_s
         if len(self.crops) >= self.batch:
@@ -330,8 +367,82 @@ class CropSampler:
         self.crops, self.frames = [], []
 
     def predictions(self) -> list[CropPrediction]:
+        """Every classified crop, in frame order."""
         self._classify_pending()
         return list(self._done)
+
+    def vote_samples(self) -> list[CropPrediction]:
+        """The crops the vote sees: one every 1 / ``sample_hz`` seconds, the same crops a
+        sampler without ``every_box`` takes."""
+        return at_rate(self.predictions(), self.sample_hz)
+
+
+def at_rate(predictions: Sequence[CropPrediction], sample_hz: float) -> list[CropPrediction]:
+    """Of ``predictions`` (in time order), the first and then each first one at least
+    1 / ``sample_hz`` seconds after the last taken: what :class:`CropSampler` takes at that
+    rate from the frames these were cut from."""
+    period, next_t, out = 1.0 / sample_hz, float("-inf"), []
+    for p in predictions:
+        if p.t_s >= next_t - 1e-9:
+            out.append(p)
+            next_t = p.t_s + period
+    return out
+
+
+def without_non_drone_boxes(
+    fused: Sequence[FusedBox],
+    predictions: Sequence[CropPrediction],
+    min_drone_p: float,
+    span_s: float = 0.2,
+    keep: Collection[int] = (),
+) -> tuple[list[FusedBox], int]:
+    """``fused`` with the boxes that are no drone emptied, and how many were.
+
+    A box is no drone where the mean p(drone) of its crop and of the crops of the boxes
+    that overlap it within ± ``span_s`` / 2 seconds (the same object, a frame or two on) is
+    below ``min_drone_p``. One crop of a small drone now and then says bird as it turns
+    (real drones lost 1.8 % of their boxes to single crops judged alone); a bird's crops say
+    bird frame after frame. Boxes without a crop (``predictions`` holds none for their
+    frame, or an unanswered one), and frames in ``keep``, are kept.
+    """
+    i_drone = CATEGORIES.index("drone")
+    by_frame = {p.frame_index: p for p in predictions if np.any(p.category_p > 0)}
+    rows = [k for k, b in enumerate(fused) if b.found and b.frame_index in by_frame]
+    out = list(fused)
+    if not rows:
+        return out, 0
+    t = np.array([fused[k].t_s for k in rows])
+    xyxy = np.stack([fused[k].xyxy_px for k in rows]).astype(np.float64)
+    p = np.array([by_frame[fused[k].frame_index].category_p[i_drone] for k in rows])
+    # The neighbours of each box: the boxes up to ``reach`` places on either side, of those
+    # within the span, and overlapping it; summed offset by offset, in numpy.
+    hi = np.searchsorted(t, t + span_s / 2 + 1e-9, side="right")
+    reach = int(np.max(hi - np.arange(len(t)))) - 1
+    total, count = p.copy(), np.ones(len(p))
+    for d in range(1, reach + 1):
+        a, b = xyxy[:-d], xyxy[d:]
+        w = np.minimum(a[:, 2], b[:, 2]) - np.maximum(a[:, 0], b[:, 0])
+        h = np.minimum(a[:, 3], b[:, 3]) - np.maximum(a[:, 1], b[:, 1])
+        linked = (w > 0) & (h > 0) & (t[d:] - t[:-d] <= span_s / 2 + 1e-9)
+        total[:-d] += np.where(linked, p[d:], 0.0)
+        total[d:] += np.where(linked, p[:-d], 0.0)
+        count[:-d] += linked
+        count[d:] += linked
+    no_drone = (total / count) < min_drone_p
+    kept = set(keep)
+    emptied = 0
+    for k, gone in zip(rows, no_drone, strict=True):
+        box = fused[k]
+        if gone and box.frame_index not in kept:
+            out[k] = FusedBox(box.frame_index, box.t_s, np.full(4, np.nan), 0.0, 0)
+            emptied += 1
+    return out, emptied
+
+
+def checks_every_box(classifier: CropClassifier) -> bool:
+    """Whether ``classifier`` is cheap enough to classify every fused box (its
+    ``checks_every_box``; a chat model or CLIP on a CPU is not)."""
+    return bool(getattr(classifier, "checks_every_box", False))
 
 
 def drop_reason(label: ClipLabel, cfg: ClassifyConfig) -> str | None:

@@ -20,7 +20,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -86,6 +86,8 @@ class PatchClassifier:
 
     folder: str | None = None
     name: str = "patch"
+    # 0.2 ms a crop on one core: cheap enough to check every fused box (ClassifyConfig).
+    checks_every_box: ClassVar[bool] = True
     _net: Any = field(default=None, init=False, repr=False)
     _meta: dict[str, Any] = field(default_factory=dict, init=False, repr=False)
 

@@ -29,12 +29,14 @@ from skytrace.labelling.classify import (
     ClassifyConfig,
     CropClassifier,
     CropSampler,
+    checks_every_box,
     clip_label,
     drone_preference,
     drop_reason,
     make_classifier,
     verdict,
     with_model_size,
+    without_non_drone_boxes,
 )
 from skytrace.labelling.fusion import FusionConfig
 from skytrace.labelling.spline import SplineConfig
@@ -296,7 +298,8 @@ def _label(
     classifier = given
     if classifier is None and cc.classifier:
         classifier = make_classifier(cc.classifier, **dict(cc.classifier_options))
-    sampler = CropSampler(classifier, cc.sample_hz) if classifier else None
+    check_boxes = classifier is not None and cc.box_min_drone_p > 0 and checks_every_box(classifier)
+    sampler = CropSampler(classifier, cc.sample_hz, every_box=check_boxes) if classifier else None
     camera = CameraMotionSampler(k.fx, info.width)
     raw = ExpertBoxesRecorder()
 
@@ -323,13 +326,23 @@ def _label(
     )
     imports.join()
     t1 = time.perf_counter()
+    not_drone = 0
+    if sampler is not None and check_boxes:
+        fused, not_drone = without_non_drone_boxes(
+            fused,
+            sampler.predictions(),
+            cc.box_min_drone_p,
+            cc.box_check_span_s,
+            keep=sampler.partial,
+        )
     track2d = track_from_fused(fused, config.spline)
     t2 = time.perf_counter()
     if sampler is not None:
         types = sampler.classifier.drone_types
-        result = verdict(sampler.predictions(), types, cc)
+        result = verdict(sampler.vote_samples(), types, cc)
         label = clip_label(result, types, sampler.classifier.name, config.drone_class)
         label = with_model_size(label, sampler.classifier)
+        label = replace(label, boxes_not_drone=not_drone)
         reason = drop_reason(label, cc)
         if reason is not None:
             track2d = without_boxes(track2d)

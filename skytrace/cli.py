@@ -191,6 +191,11 @@ def label(
             f"({result.label.category_confidence:.2f}), class {result.label.drone_class} "
             f"({result.label.source})"
             + (f"; dropped: {result.label.dropped}" if result.label.dropped else "")
+            + (
+                f"; {result.label.boxes_not_drone} boxes no drone by their crops"
+                if result.label.boxes_not_drone
+                else ""
+            )
         )
         for p in paths.values():
             typer.echo(f"  wrote {p}")

@@ -291,3 +291,8 @@ def test_the_sequence_summary_names_the_sequence_with_the_fewest_boxes():
     assert "least 0.40 (s_easy_b), 0 at zero" in lines[1]
     assert "|ΔZ|/Z n/a" in lines[2] and "1 at zero" in lines[2]
     assert len(lines) == 3  # no medium sequence, no line
+    # The row that fuses as `label` does is summarised too, after the first.
+    both = bench.sequence_summary(
+        {"m": {"per_sequence": seq}, bench.LABEL_ROW: {"per_sequence": seq}}
+    )
+    assert len(both) == 6 and both[3] == f"per sequence ({bench.LABEL_ROW}), by difficulty:"

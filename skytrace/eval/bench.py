@@ -415,6 +415,10 @@ class Method:
     size_prior: str = "truth"  # truth | classifier (the type the crop vote chose)
 
 
+#: The bench row that fuses as ``skytrace label`` does (with the truth's type), summarised
+#: per sequence beside the first row.
+LABEL_ROW = "skytrace + classifier fusion (type given)"
+
 TABLE_I_METHODS = (
     Method(name="skytrace (box model + RTS)"),
     Method(name="skytrace (box model + EKF)", refine=RefineConfig(method="ekf")),
@@ -423,7 +427,7 @@ TABLE_I_METHODS = (
         name="raw depth cue (h, no filter)", refine=RefineConfig(method="none", observation="paper")
     ),
     Method(
-        name="skytrace + classifier fusion (type given)",
+        name=LABEL_ROW,
         rank_clusters=True,
         box_min_drone_p=ClassifyConfig().box_min_drone_p,
     ),
@@ -677,31 +681,36 @@ PAPER_OURS = {
 
 
 def sequence_summary(result: dict[str, Any]) -> list[str]:
-    """Lines on the first method's sequences, per difficulty: depth error over range
-    (|ΔZ|/Z, mean and median over sequences) and the least share of frames with a box,
-    with how many sequences have none; a mean over frames hides a sequence gone blind."""
+    """Lines on the first method's sequences, and on :data:`LABEL_ROW`'s where the result
+    has it, per difficulty: depth error over range (|ΔZ|/Z, mean and median over sequences)
+    and the least share of frames with a box, with how many sequences have none; a mean
+    over frames hides a sequence gone blind."""
     if not result:
         return []
-    name, entry = next(iter(result.items()))
-    seqs = entry.get("per_sequence", {})
-    lines = [f"per sequence ({name}), by difficulty:"]
-    for diff in DIFFICULTIES:
-        sel = {n: q for n, q in seqs.items() if q.get("difficulty") == diff}
-        if not sel:
-            continue
-        rel = np.array([q["depth_rel"] for q in sel.values()], float)
-        rel = rel[np.isfinite(rel)]
-        least = min(sel, key=lambda n: sel[n]["box_rate"])
-        blind = sum(q["box_rate"] == 0 for q in sel.values())
-        depth = (
-            f"|ΔZ|/Z mean {rel.mean():.3f}, median {np.median(rel):.3f}"
-            if len(rel)
-            else "|ΔZ|/Z n/a"
-        )
-        lines.append(
-            f"  {diff:8s} {len(sel):2d} sequences: {depth}; frames with a box: least "
-            f"{sel[least]['box_rate']:.2f} ({least}), {blind} at zero"
-        )
+    names = [next(iter(result))]
+    if LABEL_ROW in result and LABEL_ROW not in names:
+        names.append(LABEL_ROW)
+    lines: list[str] = []
+    for name in names:
+        seqs = result[name].get("per_sequence", {})
+        lines.append(f"per sequence ({name}), by difficulty:")
+        for diff in DIFFICULTIES:
+            sel = {n: q for n, q in seqs.items() if q.get("difficulty") == diff}
+            if not sel:
+                continue
+            rel = np.array([q["depth_rel"] for q in sel.values()], float)
+            rel = rel[np.isfinite(rel)]
+            least = min(sel, key=lambda n: sel[n]["box_rate"])
+            blind = sum(q["box_rate"] == 0 for q in sel.values())
+            depth = (
+                f"|ΔZ|/Z mean {rel.mean():.3f}, median {np.median(rel):.3f}"
+                if len(rel)
+                else "|ΔZ|/Z n/a"
+            )
+            lines.append(
+                f"  {diff:8s} {len(sel):2d} sequences: {depth}; frames with a box: least "
+                f"{sel[least]['box_rate']:.2f} ({least}), {blind} at zero"
+            )
     return lines
 
 

@@ -10,7 +10,9 @@ with each weights folder (default: the shipped weights), the way ``skytrace labe
 crops at the labeller's sample rate, the temporal vote and the drop rule. It prints, per
 folder, the share of on-target crops called drone by box size, and how many sequences'
 tracks the vote would drop. A retrain that teaches small dark blobs to be birds shows here
-first (one did: 22 of the 50 standard sequences dropped, 9 with the shipped weights).
+first (one did: 22 of the 50 standard sequences dropped, 9 with the shipped weights). With
+the box check on (``box_min_drone_p``), it also classifies every fused box and says which
+share of the boxes on the drone the check would drop, and which share of those off it.
 """
 
 from __future__ import annotations
@@ -29,10 +31,12 @@ from skytrace.io.video import iter_frames
 from skytrace.labelling.classify import (
     ClassifyConfig,
     CropSampler,
+    checks_every_box,
     clip_label,
     drop_reason,
     make_classifier,
     verdict,
+    without_non_drone_boxes,
 )
 from skytrace.types import FusedBox
 
@@ -46,6 +50,10 @@ class RenderScore:
     dropped: list[str]  # sequences whose track the labeller would drop
     on_target_drone: float  # share of on-target crops called drone
     by_size: dict[str, tuple[float, int]]  # the same share and count, per box-size bin
+    # The box check (ClassifyConfig.box_min_drone_p), over every fused box: the share of the
+    # boxes on the drone it drops, and of the boxes off it (birds, cloud); NaN if off.
+    check_drops_on: float = float("nan")
+    check_drops_off: float = float("nan")
 
 
 def score_folder(work: Path, folder: str | None, cfg: ClassifyConfig) -> RenderScore:
@@ -55,6 +63,9 @@ def score_folder(work: Path, folder: str | None, cfg: ClassifyConfig) -> RenderS
     dropped: list[str] = []
     sides: list[float] = []
     called_drone: list[bool] = []
+    check = cfg.box_min_drone_p > 0 and checks_every_box(classifier)
+    dropped_on: list[bool] = []
+    dropped_off: list[bool] = []
     caches = sorted(work.glob("std_*.npz"))
     if not caches:
         raise SystemExit(f"{work}: no cached bench runs (run skytrace bench --work {work})")
@@ -63,15 +74,30 @@ def score_folder(work: Path, folder: str | None, cfg: ClassifyConfig) -> RenderS
         runs = np.load(cache)
         boxes, support = runs["ranked_xyxy"], runs["ranked_support"]
         truth = load_truth(video).box_xyxy_px  # (T, 4), NaN where the drone is not visible
-        sampler = CropSampler(classifier, cfg.sample_hz)
+        sampler = CropSampler(classifier, cfg.sample_hz, every_box=check)
+        fused: list[FusedBox] = []
         for frame in iter_frames(video, "gray"):
             i = frame.index
             if i >= len(boxes):
                 break
             box = boxes[i]
             found = bool(np.all(np.isfinite(box)) and support[i] > 0)
-            sampler(frame, FusedBox(i, frame.t_s, box, 1.0, int(support[i]) if found else 0))
-        predictions = sampler.predictions()
+            fused.append(FusedBox(i, frame.t_s, box, 1.0, int(support[i]) if found else 0))
+            sampler(frame, fused[-1])
+        if check:
+            kept, _ = without_non_drone_boxes(
+                fused,
+                sampler.predictions(),
+                cfg.box_min_drone_p,
+                cfg.box_check_span_s,
+                keep=sampler.partial,
+            )
+            had = np.flatnonzero([b.found for b in fused])
+            on_drone = center_in_box(centers(boxes[had]), truth[had])
+            gone = np.array([not kept[k].found for k in had], bool)
+            dropped_on += gone[on_drone].tolist()
+            dropped_off += gone[~on_drone].tolist()
+        predictions = sampler.vote_samples()
         at = np.array([p.frame_index for p in predictions], np.int64)
         on = center_in_box(centers(boxes[at]), truth[at])
         sides += [float(v) for v in longest_side(boxes[at][on])]
@@ -88,7 +114,19 @@ def score_folder(work: Path, folder: str | None, cfg: ClassifyConfig) -> RenderS
         share = float(drone[m].mean()) if m.any() else float("nan")
         by_size[f"{lo}-{hi if hi < SIZE_BINS_PX[-1] else ''}px"] = (share, int(m.sum()))
     on_target = float(drone.mean()) if len(drone) else float("nan")
-    return RenderScore(len(caches), dict(votes), dropped, on_target, by_size)
+
+    def mean_or_nan(v: list[bool]) -> float:
+        return float(np.mean(v)) if v else float("nan")
+
+    return RenderScore(
+        len(caches),
+        dict(votes),
+        dropped,
+        on_target,
+        by_size,
+        mean_or_nan(dropped_on),
+        mean_or_nan(dropped_off),
+    )
 
 
 def main() -> None:
@@ -103,6 +141,11 @@ def main() -> None:
         print(f"{folder or 'shipped weights'}:")
         print(f"  on-target crops called drone {r.on_target_drone:.2f}; by box size: {sizes}")
         print(f"  clip votes {r.votes}; tracks dropped {len(r.dropped)} of {r.sequences}")
+        if np.isfinite(r.check_drops_on):
+            print(
+                f"  box check (p(drone) < {cfg.box_min_drone_p}): drops {r.check_drops_on:.3f} of "
+                f"the boxes on the drone, {r.check_drops_off:.3f} of those off it"
+            )
         if r.dropped:
             print(f"  dropped: {', '.join(r.dropped)}")
 

@@ -961,7 +961,7 @@ def bench(
                 expert_options=options,
                 classify=_bench_classify(config),
             )
-        result = b.table(runs, b.TABLE_I_METHODS)
+        result = b.table(runs, b.table_methods(_bench_classify(config)))
         typer.echo(
             b.format_table(
                 result,

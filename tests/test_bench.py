@@ -296,3 +296,18 @@ def test_the_sequence_summary_names_the_sequence_with_the_fewest_boxes():
         {"m": {"per_sequence": seq}, bench.LABEL_ROW: {"per_sequence": seq}}
     )
     assert len(both) == 6 and both[3] == f"per sequence ({bench.LABEL_ROW}), by difficulty:"
+
+
+def test_the_rows_that_fuse_as_label_does_check_boxes_as_the_config_says():
+    from skytrace.labelling.classify import ClassifyConfig
+
+    default = {m.name: m for m in bench.table_methods()}
+    assert default[bench.LABEL_ROW].box_min_drone_p == ClassifyConfig().box_min_drone_p > 0
+    assert default["skytrace (box model + RTS)"].box_min_drone_p == 0  # the paper's fusion
+    off = {m.name: m for m in bench.table_methods(ClassifyConfig(box_min_drone_p=0.0))}
+    wide = {m.name: m for m in bench.table_methods(ClassifyConfig(box_check_span_s=1.0))}
+    for m in bench.TABLE_I_METHODS:
+        if m.rank_clusters:
+            assert off[m.name].box_min_drone_p == 0.0 and wide[m.name].box_check_span_s == 1.0
+        else:
+            assert off[m.name] == m == wide[m.name]

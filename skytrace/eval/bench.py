@@ -410,8 +410,10 @@ class Method:
     intrinsics: str = "given"  # given | fov-prior (65°)
     oracle: str | None = None  # None | "boxes" | "centres" | "sizes": truth replaces that part
     rank_clusters: bool = False  # fusion weighs competing clusters by the crops' p(drone)
-    # ... and a box whose crop has p(drone) below this is none (as ``skytrace label``; 0: off)
+    # ... and a box whose crop has p(drone) below this is none (as ``skytrace label``; 0: off),
+    # judged over the boxes of the same object within this span (ClassifyConfig's)
     box_min_drone_p: float = 0.0
+    box_check_span_s: float = field(default_factory=lambda: ClassifyConfig().box_check_span_s)
     size_prior: str = "truth"  # truth | classifier (the type the crop vote chose)
 
 
@@ -440,15 +442,33 @@ TABLE_I_METHODS = (
 )
 
 
+def table_methods(classify: ClassifyConfig | None = None) -> tuple[Method, ...]:
+    """:data:`TABLE_I_METHODS`, with the rows that fuse as ``label`` does checking boxes as
+    ``classify`` (a config's ``[label.classify]``) says; the defaults without one."""
+    if classify is None:
+        return TABLE_I_METHODS
+    return tuple(
+        replace(
+            m,
+            box_min_drone_p=classify.box_min_drone_p,
+            box_check_span_s=classify.box_check_span_s,
+        )
+        if m.rank_clusters
+        else m
+        for m in TABLE_I_METHODS
+    )
+
+
 def _track2d(run: SequenceRun, method: Method):
     from skytrace.labelling.spline import SplineConfig
     from skytrace.labelling.track2d import track_from_fused
 
     fused = run.ranked if method.rank_clusters else run.fused
     if method.rank_clusters and method.box_min_drone_p > 0:
-        # The cache holds the classifier's answer on every ranked box.
+        # The cache holds the classifier's answer on every ranked box (but not which crops
+        # lacked their older frames, which `label` exempts: a clip's first 0.24 s).
         fused, _ = without_non_drone_boxes(
-            fused, run.predictions, method.box_min_drone_p, ClassifyConfig().box_check_span_s
+            fused, run.predictions, method.box_min_drone_p, method.box_check_span_s
         )
     if method.experts is not None:
         cfg = FusionConfig(min_support=min(2, len(method.experts)))

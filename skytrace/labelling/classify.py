@@ -67,8 +67,8 @@ class ClassifyConfig:
     # drone and bird as a small target turns or its box slips; a few seconds' crops agree
     # more often on what it is (2.5 s: 5 samples at 2 Hz, the window N at that rate).
     smooth_s: float = 2.5
-    # A fused box whose crop the classifier gives p(drone) below this is not the drone: its
-    # frame gets no box (0: off). Fusion's rank only chooses between clusters; when the one
+    # A fused box that the classifier gives p(drone) below this is not the drone: its frame
+    # gets no box (0: off). Fusion's rank only chooses between clusters; when the one
     # cluster of a frame is a bird, it was the box. Every fused box is then classified, by
     # classifiers cheap enough for that (``checks_every_box``: the patch network, 0.2 ms a
     # crop); the vote still sees the crops at ``sample_hz`` only.
@@ -400,9 +400,9 @@ def without_non_drone_boxes(
 
     A box is no drone where the mean p(drone) of its crop and of the crops of the boxes
     that overlap it within ± ``span_s`` / 2 seconds (the same object, a frame or two on) is
-    below ``min_drone_p``. One crop of a small drone now and then says bird as it turns
-    (real drones lost 1.8 % of their boxes to single crops judged alone); a bird's crops say
-    bird frame after frame. Boxes without a crop (``predictions`` holds none for their
+    below ``min_drone_p``. One crop of a small drone now and then says bird as it turns (on
+    halmstad-train's static drone clips, crops judged alone at 0.1 took recall from 0.910
+    to 0.892; with their neighbours, 0.902); a bird's crops say bird frame after frame. Boxes without a crop (``predictions`` holds none for their
     frame, or an unanswered one), and frames in ``keep``, are kept.
     """
     i_drone = CATEGORIES.index("drone")

@@ -36,7 +36,6 @@ from skytrace.labelling.classify import (
     drop_reason,
     make_classifier,
     verdict,
-    without_non_drone_boxes,
 )
 from skytrace.types import FusedBox
 
@@ -85,13 +84,7 @@ def score_folder(work: Path, folder: str | None, cfg: ClassifyConfig) -> RenderS
             fused.append(FusedBox(i, frame.t_s, box, 1.0, int(support[i]) if found else 0))
             sampler(frame, fused[-1])
         if check:
-            kept, _ = without_non_drone_boxes(
-                fused,
-                sampler.predictions(),
-                cfg.box_min_drone_p,
-                cfg.box_check_span_s,
-                keep=sampler.partial,
-            )
+            kept, _ = sampler.checked(fused, cfg)
             had = np.flatnonzero([b.found for b in fused])
             on_drone = center_in_box(centers(boxes[had]), truth[had])
             gone = np.array([not kept[k].found for k in had], bool)

@@ -371,6 +371,13 @@ class CropSampler:
         self._classify_pending()
         return list(self._done)
 
+    def checked(self, fused: Sequence[FusedBox], cfg: ClassifyConfig) -> tuple[list[FusedBox], int]:
+        """``fused`` through :func:`without_non_drone_boxes` with these crops, as ``cfg``
+        says, the crops that lacked their older frames exempt."""
+        return without_non_drone_boxes(
+            fused, self.predictions(), cfg.box_min_drone_p, cfg.box_check_span_s, self.partial
+        )
+
     def vote_samples(self) -> list[CropPrediction]:
         """The crops the vote sees: one every 1 / ``sample_hz`` seconds, the same crops a
         sampler without ``every_box`` takes."""

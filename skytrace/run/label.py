@@ -36,7 +36,6 @@ from skytrace.labelling.classify import (
     make_classifier,
     verdict,
     with_model_size,
-    without_non_drone_boxes,
 )
 from skytrace.labelling.fusion import FusionConfig
 from skytrace.labelling.spline import SplineConfig
@@ -328,13 +327,7 @@ def _label(
     t1 = time.perf_counter()
     not_drone = 0
     if sampler is not None and check_boxes:
-        fused, not_drone = without_non_drone_boxes(
-            fused,
-            sampler.predictions(),
-            cc.box_min_drone_p,
-            cc.box_check_span_s,
-            keep=sampler.partial,
-        )
+        fused, not_drone = sampler.checked(fused, cc)
     track2d = track_from_fused(fused, config.spline)
     t2 = time.perf_counter()
     if sampler is not None:

@@ -31,7 +31,7 @@ from skytrace.io.video import iter_frames
 from skytrace.labelling.classify import (
     ClassifyConfig,
     CropSampler,
-    checks_every_box,
+    checks_boxes,
     clip_label,
     drop_reason,
     make_classifier,
@@ -62,7 +62,7 @@ def score_folder(work: Path, folder: str | None, cfg: ClassifyConfig) -> RenderS
     dropped: list[str] = []
     sides: list[float] = []
     called_drone: list[bool] = []
-    check = cfg.box_min_drone_p > 0 and checks_every_box(classifier)
+    check = checks_boxes(classifier, cfg)
     dropped_on: list[bool] = []
     dropped_off: list[bool] = []
     caches = sorted(work.glob("std_*.npz"))

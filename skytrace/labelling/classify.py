@@ -409,8 +409,9 @@ def without_non_drone_boxes(
     that overlap it within ± ``span_s`` / 2 seconds (the same object, a frame or two on) is
     below ``min_drone_p``. One crop of a small drone now and then says bird as it turns (on
     halmstad-train's static drone clips, crops judged alone at 0.1 took recall from 0.910
-    to 0.892; with their neighbours, 0.902); a bird's crops say bird frame after frame. Boxes without a crop (``predictions`` holds none for their
-    frame, or an unanswered one), and frames in ``keep``, are kept.
+    to 0.892; with their neighbours, 0.902); a bird's crops say bird frame after frame.
+    Boxes without a crop (``predictions`` holds none for their frame, or an unanswered
+    one), and frames in ``keep``, are kept.
     """
     i_drone = CATEGORIES.index("drone")
     by_frame = {p.frame_index: p for p in predictions if np.any(p.category_p > 0)}
@@ -446,10 +447,11 @@ def without_non_drone_boxes(
     return out, emptied
 
 
-def checks_every_box(classifier: CropClassifier) -> bool:
-    """Whether ``classifier`` is cheap enough to classify every fused box (its
-    ``checks_every_box``; a chat model or CLIP on a CPU is not)."""
-    return bool(getattr(classifier, "checks_every_box", False))
+def checks_boxes(classifier: CropClassifier, cfg: ClassifyConfig) -> bool:
+    """Whether the box check runs: ``cfg`` asks for it and ``classifier`` is cheap enough to
+    classify every fused box (its ``checks_every_box``; a chat model or CLIP on a CPU is
+    not)."""
+    return cfg.box_min_drone_p > 0 and bool(getattr(classifier, "checks_every_box", False))
 
 
 def drop_reason(label: ClipLabel, cfg: ClassifyConfig) -> str | None:

@@ -29,7 +29,7 @@ from skytrace.labelling.classify import (
     ClassifyConfig,
     CropClassifier,
     CropSampler,
-    checks_every_box,
+    checks_boxes,
     clip_label,
     drone_preference,
     drop_reason,
@@ -297,7 +297,7 @@ def _label(
     classifier = given
     if classifier is None and cc.classifier:
         classifier = make_classifier(cc.classifier, **dict(cc.classifier_options))
-    check_boxes = classifier is not None and cc.box_min_drone_p > 0 and checks_every_box(classifier)
+    check_boxes = classifier is not None and checks_boxes(classifier, cc)
     sampler = CropSampler(classifier, cc.sample_hz, every_box=check_boxes) if classifier else None
     camera = CameraMotionSampler(k.fx, info.width)
     raw = ExpertBoxesRecorder()

@@ -13,6 +13,7 @@ This module imports numpy and nothing heavier.
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -204,7 +205,11 @@ class Detections:
         """Boxes of a single expert; ``expert`` is stamped on every row."""
         xyxy = np.asarray(xyxy_px, dtype=np.float32).reshape(-1, 4)
         conf = np.asarray(confidence, dtype=np.float32)
-        return cls(xyxy, conf, np.full(len(xyxy), expert, dtype=object), frame_index, t_s)
+        names = np.empty(len(xyxy), dtype=object)
+        # fill() stores the one name in every row; np.full would make a str per row (through
+        # a unicode array), and the clip's record of raw boxes kept them all: 60 B a box.
+        names.fill(sys.intern(str(expert)))
+        return cls(xyxy, conf, names, frame_index, t_s)
 
     @classmethod
     def concat(cls, parts: Sequence[Detections]) -> Detections:
@@ -243,7 +248,7 @@ class Detections:
         )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)  # one a frame, kept for the whole clip: no __dict__ each
 class FusedBox:
     """The consensus box of one frame, or none (``xyxy_px`` all NaN, ``support`` 0)."""
 

@@ -793,7 +793,8 @@ def test_the_vote_sees_the_crops_a_sampler_at_its_rate_takes_when_every_box_is_c
     assert [p.frame_index for p in every.vote_samples()] == [
         p.frame_index for p in sampled.predictions()
     ]
-    assert at_rate(sampled.predictions(), 2.0) == sampled.predictions()
+    taken = sampled.predictions()
+    assert [p.frame_index for p in at_rate(taken, 2.0)] == [p.frame_index for p in taken]
 
 
 def test_a_box_is_no_drone_where_its_object_s_crops_say_so_not_one_crop_alone():

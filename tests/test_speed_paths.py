@@ -67,6 +67,23 @@ def test_sparse_blob_sums_equal_the_whole_frame_ones(rng):
         assert np.array_equal(inside, outside)
 
 
+def test_an_experts_boxes_share_one_name_object_across_frames():
+    """A clip's record of raw boxes keeps every row's name: one shared str, not a copy a
+    box (np.full made one per row, 60 bytes each for the whole clip)."""
+    import pickle
+
+    from skytrace.types import Detections, ExpertBoxes
+
+    # Names unpickled frame by frame (as an expert process sends them) are new objects.
+    names = [pickle.loads(pickle.dumps("sky-contrast")) for _ in range(5)]
+    frames = [
+        Detections.from_boxes(np.zeros((3, 4)), np.ones(3), n, i) for i, n in enumerate(names)
+    ]
+    column = ExpertBoxes.from_frames(frames).expert
+    assert list(column) == ["sky-contrast"] * 15
+    assert len({id(n) for n in column}) == 1
+
+
 @settings(max_examples=150, deadline=None)
 @given(
     arrays(np.bool_, st.tuples(st.integers(1, 90), st.integers(1, 40))),

@@ -14,7 +14,7 @@ default shipped with skytrace, :mod:`skytrace.models.patch`).
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Callable, Collection, Sequence
+from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any, Literal, Protocol
 
@@ -343,7 +343,9 @@ class CropSampler:
         self.partial: set[int] = set()
         self.crops: list[np.ndarray] = []
         self.frames: list[tuple[int, float]] = []
-        self._done: list[CropPrediction] = []
+        # Answers as columns, a batch per entry: a CropPrediction a frame cost about 0.5 kB,
+        # a 300 s clip's 9000 of them 4.5 MB that grew with the clip; as columns, 60 bytes.
+        self._done: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
 
     def __call__(self, frame: Frame, box: FusedBox) -> None:
         self.history.push(frame)
@@ -361,39 +363,62 @@ class CropSampler:
         if not self.crops:
             return
         cat_p, type_p = self.classifier.predict(np.stack(self.crops))
-        self._done += [
-            CropPrediction(i, t, cat_p[k], type_p[k]) for k, (i, t) in enumerate(self.frames)
-        ]
+        index, t_s = (np.array(c) for c in zip(*self.frames, strict=True))
+        self._done.append((index.astype(np.int64), t_s.astype(np.float64), cat_p, type_p))
         self.crops, self.frames = [], []
+
+    def _columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every answer so far as (frame index, t_s, category_p, type_p) columns."""
+        self._classify_pending()
+        if len(self._done) > 1:
+            self._done = [tuple(np.concatenate(c) for c in zip(*self._done, strict=True))]  # type: ignore[list-item]
+        if not self._done:
+            types = len(self.classifier.drone_types)
+            return (
+                np.zeros(0, np.int64),
+                np.zeros(0),
+                np.zeros((0, len(CATEGORIES))),
+                np.zeros((0, types)),
+            )
+        return self._done[0]
+
+    def _predictions(self, rows: Iterable[int]) -> list[CropPrediction]:
+        index, t_s, cat_p, type_p = self._columns()
+        return [CropPrediction(int(index[k]), float(t_s[k]), cat_p[k], type_p[k]) for k in rows]
 
     def predictions(self) -> list[CropPrediction]:
         """Every classified crop, in frame order."""
-        self._classify_pending()
-        return list(self._done)
+        return self._predictions(range(len(self._columns()[0])))
 
     def checked(self, fused: Sequence[FusedBox], cfg: ClassifyConfig) -> tuple[list[FusedBox], int]:
         """``fused`` through :func:`without_non_drone_boxes` with these crops, as ``cfg``
         says, the crops that lacked their older frames exempt."""
-        return without_non_drone_boxes(
-            fused, self.predictions(), cfg.box_min_drone_p, cfg.box_check_span_s, self.partial
+        index, _, cat_p, _ = self._columns()
+        return _without_no_drone(
+            fused, index, cat_p, cfg.box_min_drone_p, cfg.box_check_span_s, self.partial
         )
 
     def vote_samples(self) -> list[CropPrediction]:
         """The crops the vote sees: one every 1 / ``sample_hz`` seconds, the same crops a
         sampler without ``every_box`` takes."""
-        return at_rate(self.predictions(), self.sample_hz)
+        return self._predictions(_rows_at_rate(self._columns()[1], self.sample_hz))
 
 
 def at_rate(predictions: Sequence[CropPrediction], sample_hz: float) -> list[CropPrediction]:
     """Of ``predictions`` (in time order), the first and then each first one at least
     1 / ``sample_hz`` seconds after the last taken: what :class:`CropSampler` takes at that
     rate from the frames these were cut from."""
-    period, next_t, out = 1.0 / sample_hz, float("-inf"), []
-    for p in predictions:
-        if p.t_s >= next_t - 1e-9:
-            out.append(p)
-            next_t = p.t_s + period
-    return out
+    return [predictions[k] for k in _rows_at_rate([p.t_s for p in predictions], sample_hz)]
+
+
+def _rows_at_rate(t_s: Iterable[float], sample_hz: float) -> list[int]:
+    """Which of these times (seconds, in order) :func:`at_rate` takes."""
+    period, next_t, rows = 1.0 / sample_hz, float("-inf"), []
+    for k, t in enumerate(t_s):
+        if t >= next_t - 1e-9:
+            rows.append(k)
+            next_t = float(t) + period
+    return rows
 
 
 def without_non_drone_boxes(
@@ -413,15 +438,31 @@ def without_non_drone_boxes(
     Boxes without a crop (``predictions`` holds none for their frame, or an unanswered
     one), and frames in ``keep``, are kept.
     """
-    i_drone = CATEGORIES.index("drone")
-    by_frame = {p.frame_index: p for p in predictions if np.any(p.category_p > 0)}
-    rows = [k for k, b in enumerate(fused) if b.found and b.frame_index in by_frame]
+    index = np.array([p.frame_index for p in predictions], np.int64)
+    category_p = np.array([p.category_p for p in predictions]).reshape(-1, len(CATEGORIES))
+    return _without_no_drone(fused, index, category_p, min_drone_p, span_s, keep)
+
+
+def _without_no_drone(
+    fused: Sequence[FusedBox],
+    frame_index: np.ndarray,
+    category_p: np.ndarray,
+    min_drone_p: float,
+    span_s: float,
+    keep: Collection[int],
+) -> tuple[list[FusedBox], int]:
+    """:func:`without_non_drone_boxes` with the crops' answers as columns: ``frame_index``
+    (N,) and ``category_p`` (N, len(CATEGORIES))."""
+    answered = np.flatnonzero(np.any(category_p > 0, axis=1))
+    row_of_frame = dict(zip(frame_index[answered].tolist(), answered.tolist(), strict=True))
+    rows = [k for k, b in enumerate(fused) if b.found and b.frame_index in row_of_frame]
     out = list(fused)
     if not rows:
         return out, 0
     t = np.array([fused[k].t_s for k in rows])
     xyxy = np.stack([fused[k].xyxy_px for k in rows]).astype(np.float64)
-    p = np.array([by_frame[fused[k].frame_index].category_p[i_drone] for k in rows])
+    crop_rows = [row_of_frame[fused[k].frame_index] for k in rows]
+    p = category_p[crop_rows, CATEGORIES.index("drone")]
     # The neighbours of each box: the boxes up to ``reach`` places on either side, of those
     # within the span, and overlapping it; summed offset by offset, in numpy.
     hi = np.searchsorted(t, t + span_s / 2 + 1e-9, side="right")

@@ -547,3 +547,36 @@ def test_iterating_the_smoother_removes_the_depth_bias_of_an_accelerating_drone(
     plain, once = depth_error(0), depth_error(1)
     assert once < 0.6 * plain
     assert once < 0.03
+
+
+def test_the_smoother_in_place_gives_what_it_gives_on_copies(rng):
+    n = 40
+    means = rng.normal(size=(n, 6))
+    means[17] = np.nan  # a gap ends one run ...
+    a = rng.normal(size=(n, 6, 6))
+    covs = a @ a.transpose(0, 2, 1) + np.eye(6)
+    pred_means = means + rng.normal(0, 0.1, means.shape)
+    pred_covs = covs * 1.5
+    fs = np.stack([transition(1 / 30)] * n)
+    starts = np.zeros(n, bool)
+    starts[30] = True  # ... and a restart another
+    want = rts_smooth(means, covs, pred_means, pred_covs, fs, starts)
+    m, c = means.copy(), covs.copy()
+    got = rts_smooth(m, c, pred_means, pred_covs, fs, starts, in_place=True)
+    assert got[0] is m and got[1] is c
+    for w, g in zip(want, got, strict=True):
+        np.testing.assert_array_equal(w, g)
+
+
+def test_the_iterated_pass_linearises_block_by_block_as_all_at_once(rng, monkeypatch):
+    """Blocks of 7 states (a pass fetches them as it goes, not the clip's at once) and one
+    block of them all give the same track, to the bit."""
+    from skytrace.refine import ekf as ekf_mod
+
+    track, *_ = _simulated_track(rng)
+    cfg = RefineConfig(method="rts", smoother_iterations=2)
+    whole = refine(track, K, "dji-mavic-3", 30.0, cfg)
+    monkeypatch.setattr(ekf_mod._Linearisations, "block", 7)
+    blocks = refine(track, K, "dji-mavic-3", 30.0, cfg)
+    np.testing.assert_array_equal(whole.state, blocks.state)
+    np.testing.assert_array_equal(whole.covariance, blocks.covariance)

@@ -46,7 +46,6 @@ def refine(
     config: RefineConfig = RefineConfig(),
 ) -> Track3D:
     """Estimate the 3D trajectory of a 2D track; see the module docstring."""
-    t_len = len(track)
     depth_cue = raw_depth(track, k, drone_slug, model_class(config.observation).cue_side)
     if config.method == "none":
         return unfiltered(track, k, depth_cue, fps)
@@ -57,6 +56,41 @@ def refine(
     from scipy.special import chdtri
 
     gate = float(chdtri(model.dim, 1.0 - config.gate_probability))
+    means, covs, used, priors = _first_pass(track, zs, depth_cue, model, k, fps, config, gate)
+    if config.method == "rts":
+        for _ in range(config.smoother_iterations):
+            again = _relinearised(track, zs, model, config, fps, means, used, priors)
+            if again is None:
+                break
+            means, covs = again
+    # The RTS smoother carries later measurements backwards; the forward filter does not.
+    unsupported = ~near_measurement(
+        track.t_s, used, config.report_horizon_s, after_too=config.method == "rts"
+    )
+    means[unsupported], covs[unsupported] = np.nan, np.nan
+    scale = config.size_scale_sigma
+    covs = with_scale_uncertainty(means, covs, model.scale_sigma if scale is None else scale)
+    covs = with_center_bias(means, covs, k, config.center_bias_u_px, config.center_bias_v_px)
+    return Track3D(track.frame_index.copy(), track.t_s.copy(), means, covs, used, depth_cue)
+
+
+def _first_pass(
+    track: Track2D,
+    zs: np.ndarray,
+    depth_cue: np.ndarray,
+    model: MeasurementModel,
+    k: Intrinsics,
+    fps: float,
+    config: RefineConfig,
+    gate: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[int, Gaussian]]:
+    """The EKF linearised at its predictions, gating and (re)starting, then RTS smoothed
+    where ``config.method`` asks: (T, 6) means, (T, 6, 6) covariances, which measurements
+    were used, and each run's starting prior by frame.
+
+    A function of its own so that the predictions and transitions the smoother needed (600
+    bytes a frame) are freed before an iterated pass makes its own."""
+    t_len = len(track)
     means, covs, pred_means, pred_covs, fs, starts = _pass_arrays(t_len)
     used = np.zeros(t_len, dtype=bool)
     valid = np.all(np.isfinite(zs), axis=1) & np.isfinite(depth_cue)
@@ -97,21 +131,8 @@ def refine(
             last_used_s = float(track.t_s[i])
         means[i], covs[i] = g.mean, g.cov
     if config.method == "rts":
-        means, covs = rts_smooth(means, covs, pred_means, pred_covs, fs, starts)
-        for _ in range(config.smoother_iterations):
-            again = _relinearised(track, zs, model, config, fps, means, used, priors)
-            if again is None:
-                break
-            means, covs = again
-    # The RTS smoother carries later measurements backwards; the forward filter does not.
-    unsupported = ~near_measurement(
-        track.t_s, used, config.report_horizon_s, after_too=config.method == "rts"
-    )
-    means[unsupported], covs[unsupported] = np.nan, np.nan
-    scale = config.size_scale_sigma
-    covs = with_scale_uncertainty(means, covs, model.scale_sigma if scale is None else scale)
-    covs = with_center_bias(means, covs, k, config.center_bias_u_px, config.center_bias_v_px)
-    return Track3D(track.frame_index.copy(), track.t_s.copy(), means, covs, used, depth_cue)
+        means, covs = rts_smooth(means, covs, pred_means, pred_covs, fs, starts, in_place=True)
+    return means, covs, used, priors
 
 
 def _predicted(
@@ -164,8 +185,7 @@ def _relinearised(
     alive = np.all(np.isfinite(smoothed), axis=1)
     means, covs, pred_means, pred_covs, fs, starts = _pass_arrays(t_len)
     at = np.flatnonzero(used & alive)
-    zhat, hm, r = model.linearize_many(smoothed[at])  # all at once: the points are known
-    where = dict(zip(at.tolist(), range(len(at)), strict=True))
+    linearised = _Linearisations(model, smoothed, at)
     g: Gaussian | None = None
     for i in range(t_len):
         if not alive[i]:
@@ -180,12 +200,34 @@ def _relinearised(
             g, fs[i] = _predicted(g, track.t_s, i, fps, config)
             pred_means[i], pred_covs[i] = g.mean, g.cov
             if used[i]:
-                j = where[i]
-                g, _ = update(g, zs[i], model, linearised=(smoothed[i], zhat[j], hm[j], r[j]))
+                g, _ = update(g, zs[i], model, linearised=linearised.at(i))
         if g.mean[2] <= 0.05:
             return None
         means[i], covs[i] = g.mean, g.cov
-    return rts_smooth(means, covs, pred_means, pred_covs, fs, starts)
+    return rts_smooth(means, covs, pred_means, pred_covs, fs, starts, in_place=True)
+
+
+class _Linearisations:
+    """The model linearised at the smoothed states of frames ``at`` (sorted), a block of
+    ``block`` frames at a time as a pass asks for them in order: batched, as fast as all at
+    once, without their 350 bytes a frame for the whole clip at once."""
+
+    block = 1024  # a multiple of the box model's own batch (observation._BLOCK)
+
+    def __init__(self, model: MeasurementModel, smoothed: np.ndarray, at: np.ndarray) -> None:
+        self.model, self.smoothed, self.frames = model, smoothed, at
+        self._first = -1  # the block held starts at this place in ``at``
+        self._held: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def at(self, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(a, h(a), H(a), R(a)) of ``frame``, one of ``at``, a its smoothed state."""
+        j = int(np.searchsorted(self.frames, frame))
+        first = j - j % self.block
+        if first != self._first or self._held is None:
+            rows = self.frames[first : first + self.block]
+            self._first, self._held = first, self.model.linearize_many(self.smoothed[rows])
+        zhat, hm, r = self._held
+        return self.smoothed[frame], zhat[j - first], hm[j - first], r[j - first]
 
 
 def runs_ahead(valid: np.ndarray) -> np.ndarray:

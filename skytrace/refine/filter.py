@@ -119,14 +119,20 @@ def rts_smooth(
     pred_covs: np.ndarray,
     fs: np.ndarray,
     starts: np.ndarray | None = None,
+    *,
+    in_place: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Rauch–Tung–Striebel smoother over the filter's runs.
 
     ``pred_*[i]`` is the prediction for frame i made with ``fs[i]`` from frame
     i-1. A run ends where the state is NaN or where ``starts`` marks a
     (re)initialisation; the smoother never links across either.
+
+    ``in_place``: the smoothed states overwrite ``means`` and ``covs`` (the same numbers:
+    going backwards, frame i's filtered state is read before it is overwritten), for a
+    caller that needs the filtered ones no more; a long clip's pass then holds one copy.
     """
-    sm, sc = means.copy(), covs.copy()
+    sm, sc = (means, covs) if in_place else (means.copy(), covs.copy())
     finite = np.all(np.isfinite(means), axis=1)
     starts = np.zeros(len(means), dtype=bool) if starts is None else starts
     for i in range(len(means) - 2, -1, -1):

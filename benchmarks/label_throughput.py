@@ -1,6 +1,6 @@
 """End-to-end `label` frames/s against decode-only frames/s, and peak memory vs clip length.
 
-    python benchmarks/label_throughput.py [--seconds 60 300] [--workdir DIR]
+    python benchmarks/label_throughput.py [--seconds 60 300] [--workdir DIR] [--loop 5]
 
 Renders 1280x720 Mavic 3 clips of the given lengths (cached in the work
 folder), then for each runs, in a fresh process, (a) decode-only and (b)
@@ -8,10 +8,12 @@ the full `label` pipeline with and without the crop classifier, (c) the same wit
 decoding ahead in a thread, and (d) with every expert in the labelling process (no expert
 processes), and reports frames/s, their ratio and the peak resident memory of each run:
 VmHWM for decoding, and for labelling the peak of the labelling process and its expert
-processes together (sampled at 20 Hz). With ``--stages`` it also says where the time
-goes: milliseconds a frame on one thread (OpenCV's too) for decoding, for each expert
-that runs on its own (needing no consensus), and for the rest of a one-thread `label`
-(tracker, fusion, crops, refinement).
+processes together (sampled at 20 Hz). A longer render differs from a short one in what it
+shows too (a longer gap without the drone fills the backfill window), so ``--loop`` also
+labels the first clip played over and over: the same frames, only longer. With
+``--stages`` it also says where the time goes: milliseconds a frame on one thread
+(OpenCV's too) for decoding, for each expert that runs on its own (needing no consensus),
+and for the rest of a one-thread `label` (tracker, fusion, crops, refinement).
 """
 
 from __future__ import annotations
@@ -101,6 +103,34 @@ def measure(mode: str, path: Path) -> dict[str, float]:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def looped(src: Path, times: int, dst: Path) -> None:
+    """``src`` played ``times`` times over, into ``dst``: its packets copied with shifted
+    timestamps, so every pass decodes to the same frames (no re-encoding). A clip this long
+    with nothing new in it shows what length alone costs in memory."""
+    import av
+
+    tmp = dst.with_suffix(".part.mp4")
+    with av.open(str(src)) as inp, av.open(str(tmp), "w", format="mp4") as out:
+        for key, value in inp.metadata.items():
+            out.metadata[key] = value  # the intrinsics the renderer wrote
+        s_in = inp.streams.video[0]
+        s_out = out.add_stream_from_template(s_in)
+        span = 0
+        for k in range(times):
+            inp.seek(0)
+            end = 0
+            for packet in inp.demux(s_in):
+                if packet.dts is None:  # the demuxer's flush packet
+                    continue
+                end = max(end, packet.pts + (packet.duration or 0))
+                packet.pts += k * span
+                packet.dts += k * span
+                packet.stream = s_out
+                out.mux(packet)
+            span = span or end
+    tmp.replace(dst)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seconds", type=float, nargs="+", default=[60.0, 300.0])
@@ -108,6 +138,14 @@ def main() -> None:
     ap.add_argument("--json", type=Path)
     ap.add_argument(
         "--stages", action="store_true", help="also time decoding and each expert on one thread"
+    )
+    ap.add_argument(
+        "--loop",
+        type=int,
+        default=5,
+        metavar="N",
+        help="also label the first clip played N times over (the same frames: what length "
+        "alone costs in memory); 0: off",
     )
     args = ap.parse_args()
     from skytrace.eval.synth import SceneConfig, render
@@ -151,6 +189,22 @@ def main() -> None:
                 + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()),
                 flush=True,
             )
+    if args.loop > 1 and rows:
+        first = args.workdir / f"mavic3_{int(args.seconds[0])}s.mp4"
+        clip = args.workdir / f"mavic3_{int(args.seconds[0])}s_x{args.loop}.mp4"
+        if not clip.exists():
+            looped(first, args.loop, clip)
+        lab = measure("label", clip)
+        base = rows[0]["label"]
+        rows.append({"clip_s": args.seconds[0] * args.loop, "looped": args.loop, "label": lab})
+        print(
+            f"{args.seconds[0] * args.loop:6.0f} s: the {args.seconds[0]:.0f} s clip played "
+            f"{args.loop} times: label {lab['fps']:6.1f} fps ({lab['peak_tree_rss_mb']:.0f} MB "
+            f"with its expert processes, the labelling process alone {lab['peak_rss_mb']:.0f}"
+            f" MB), against {base['peak_tree_rss_mb']:.0f} MB ({base['peak_rss_mb']:.0f} MB) "
+            "played once",
+            flush=True,
+        )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))
 

@@ -176,6 +176,10 @@ def test_grey_frames_are_what_the_scaler_gives_whatever_the_encoding(
         expected = [f.to_ndarray(format="gray") for f in decoded]
         # The table is used for planar YUV (else this test would pass on the scaler alone).
         assert (_LumaTable()._build(decoded[0]) is not None) == pix_fmt.startswith("yuv")
+        # ... and limited range takes the arithmetic stretch, which must match it too.
+        luma = _LumaTable()
+        luma.convert(decoded[0])
+        assert luma._stretch == (pix_fmt in ("yuv420p", "yuv444p"))
     ours = [f.image for f in iter_frames(path, "gray")]
     assert len(ours) == len(expected) == 6
     for a, b in zip(ours, expected, strict=True):

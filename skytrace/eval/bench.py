@@ -273,7 +273,7 @@ def run_sequence(
         backfill_max_bytes=label.backfill_max_bytes,
     )
     detect_s = time.perf_counter() - t0
-    preds = every_frame.predictions()
+    cls_frame, _, cls_category, cls_type = every_frame.columns()
     names = sorted(set(experts))
     frame = np.repeat(np.arange(len(raw)), [len(d) for d in raw]).astype(np.int32)
     np.savez_compressed(
@@ -289,11 +289,9 @@ def run_sequence(
         ranked_xyxy=np.array([f.xyxy_px for f in fused], np.float64).reshape(-1, 4),
         ranked_conf=np.array([f.confidence for f in fused], np.float64),
         ranked_support=np.array([f.support for f in fused], np.int64),
-        cls_frame=np.array([p.frame_index for p in preds], np.int64),
-        cls_category=np.array([p.category_p for p in preds], np.float32).reshape(
-            -1, len(CATEGORIES)
-        ),
-        cls_type=np.array([p.type_p for p in preds], np.float32).reshape(-1, n_types),
+        cls_frame=cls_frame.astype(np.int64),
+        cls_category=cls_category.astype(np.float32).reshape(-1, len(CATEGORIES)),
+        cls_type=cls_type.astype(np.float32).reshape(-1, n_types),
         cls_types=np.array(classifier.drone_types),
     )
     stamp.write_text(key)

@@ -367,11 +367,13 @@ class CropSampler:
         self._done.append((index.astype(np.int64), t_s.astype(np.float64), cat_p, type_p))
         self.crops, self.frames = [], []
 
-    def _columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Every answer so far as (frame index, t_s, category_p, type_p) columns."""
+    def columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every answer so far as columns: frame index (N,), t_s (N,), category_p
+        (N, len(CATEGORIES)) and type_p (N, len(drone_types)), in frame order."""
         self._classify_pending()
         if len(self._done) > 1:
-            self._done = [tuple(np.concatenate(c) for c in zip(*self._done, strict=True))]  # type: ignore[list-item]
+            index, t_s, cat_p, type_p = (np.concatenate(c) for c in zip(*self._done, strict=True))
+            self._done = [(index, t_s, cat_p, type_p)]
         if not self._done:
             types = len(self.classifier.drone_types)
             return (
@@ -383,17 +385,17 @@ class CropSampler:
         return self._done[0]
 
     def _predictions(self, rows: Iterable[int]) -> list[CropPrediction]:
-        index, t_s, cat_p, type_p = self._columns()
+        index, t_s, cat_p, type_p = self.columns()
         return [CropPrediction(int(index[k]), float(t_s[k]), cat_p[k], type_p[k]) for k in rows]
 
     def predictions(self) -> list[CropPrediction]:
         """Every classified crop, in frame order."""
-        return self._predictions(range(len(self._columns()[0])))
+        return self._predictions(range(len(self.columns()[0])))
 
     def checked(self, fused: Sequence[FusedBox], cfg: ClassifyConfig) -> tuple[list[FusedBox], int]:
         """``fused`` through :func:`without_non_drone_boxes` with these crops, as ``cfg``
         says, the crops that lacked their older frames exempt."""
-        index, _, cat_p, _ = self._columns()
+        index, _, cat_p, _ = self.columns()
         return _without_no_drone(
             fused, index, cat_p, cfg.box_min_drone_p, cfg.box_check_span_s, self.partial
         )
@@ -401,7 +403,7 @@ class CropSampler:
     def vote_samples(self) -> list[CropPrediction]:
         """The crops the vote sees: one every 1 / ``sample_hz`` seconds, the same crops a
         sampler without ``every_box`` takes."""
-        return self._predictions(_rows_at_rate(self._columns()[1], self.sample_hz))
+        return self._predictions(_rows_at_rate(self.columns()[1], self.sample_hz))
 
 
 def at_rate(predictions: Sequence[CropPrediction], sample_hz: float) -> list[CropPrediction]:

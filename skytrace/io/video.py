@@ -211,8 +211,8 @@ class _LumaTable:
 
     Where the table is the limited-range stretch, round((y - 16) * 255 / 219) clipped, two
     of OpenCV's vector passes (a saturating subtract, a scaled multiply) give the same
-    bytes at half the table's cost (0.37 -> 0.2 ms on one core): used only where they
-    reproduce the table on that frame of every luma value.
+    bytes in two thirds of the table's time (0.37 -> 0.24 ms on one core): used only where
+    they reproduce the table on that frame of every luma value.
     """
 
     #: The limited-range stretch as (offset, scale): grey = saturate((y - 16) * 255 / 219).

@@ -171,3 +171,74 @@ def test_only_the_tracker_among_the_builtin_experts_carries_its_size_over():
 
     built = build_experts(["motion", "sky-contrast", "tracker"])
     assert carried_size_experts(built) == {"tracker"}
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.integers(0, 12), st.integers(0, 12), st.integers(0, 6), st.integers(0, 6)),
+        min_size=2,
+        max_size=12,
+    ),
+    st.sampled_from([0.0, 0.3, 0.5, 1.0]),
+    st.floats(0.5, 2.0),
+)
+def test_a_frames_few_boxes_cluster_as_the_numpy_propagation_does(rows, threshold, scale):
+    # Small integer boxes scaled: duplicates, touching edges, zero areas and exact ties.
+    from skytrace.labelling.fusion import _propagated_labels
+
+    xyxy = np.array([[x, y, x + w, y + h] for x, y, w, h in rows], np.float32) * np.float32(scale)
+    np.testing.assert_array_equal(
+        cluster_labels(xyxy, threshold), _propagated_labels(xyxy, threshold)
+    )
+
+
+def test_boxes_that_are_not_finite_cluster_as_the_numpy_propagation_does():
+    from skytrace.labelling.fusion import _propagated_labels
+
+    xyxy = np.array([[0, 0, 10, 10], [1, 1, 11, 11], [np.nan, 0, 5, 5], [0, 0, 0, 0]], float)
+    np.testing.assert_array_equal(cluster_labels(xyxy, 0.5), _propagated_labels(xyxy, 0.5))
+    assert cluster_labels(xyxy, 0.5).tolist() == [0, 0, 1, 1]  # unlinked boxes share the last
+
+
+def _reference_fused(d: Detections, min_support: int = 2) -> tuple[list[float], float, int]:
+    """The paper's fusion written the plain numpy way, to check the fast one against."""
+    labels = cluster_labels(d.xyxy_px, 0.5)
+    best = None
+    for c in range(len(labels) and labels.max() + 1):
+        idx = np.flatnonzero(labels == c)
+        unique = np.unique(d.expert[idx])
+        if len(unique) < min_support:
+            continue
+        chosen = np.sort(
+            [
+                idx[d.expert[idx] == e][np.argmax(d.confidence[idx[d.expert[idx] == e]])]
+                for e in unique
+            ]
+        )
+        key = (float(d.confidence[chosen].mean()), len(unique), -int(chosen[0]))
+        if best is None or key > best[0]:
+            best = (key, d.xyxy_px[chosen].astype(np.float64).mean(axis=0).tolist())
+    return ([np.nan] * 4, 0.0, 0) if best is None else (best[1], best[0][0], best[0][1])
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.integers(0, 6),  # near one another: clusters of several boxes
+            st.integers(0, 6),
+            st.integers(3, 8),
+            st.integers(3, 8),
+            st.sampled_from([0.5, 1.0]),  # ties in confidence
+            st.sampled_from("abc"),
+        ),
+        max_size=12,
+    )
+)
+def test_fusion_picks_what_the_plain_numpy_fusion_picks(rows):
+    d = dets([(x, y, x + w, y + h, p, e) for x, y, w, h, p, e in rows])
+    f = fuse_frame(d)
+    box, score, support = _reference_fused(d)
+    np.testing.assert_array_equal(f.xyxy_px, box)
+    assert (f.confidence, f.support) == (score, support)

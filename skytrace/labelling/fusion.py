@@ -14,6 +14,7 @@ a rendered Avata closing from 10 to 6 m kept 16 px of its 24 px height.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Collection
 from dataclasses import dataclass
 
@@ -42,15 +43,33 @@ class FusionConfig:
         check_fields(self, iou_threshold=SHARE, min_support=AT_LEAST_ONE, min_match_px=NON_NEGATIVE)
 
 
+#: Frames with at most this many boxes are clustered in plain Python: a frame's handful of
+#: boxes cost 0.26 ms a frame in numpy calls (0.12 in Python), on the labelling process's interpreter lock.
+SMALL_FRAME_BOXES = 32
+
+
 def cluster_labels(xyxy_px: np.ndarray, iou_threshold: float) -> np.ndarray:
-    """Connected components of the graph "IoU ≥ threshold"; (N,) labels 0..C-1."""
+    """Connected components of the graph "IoU ≥ threshold"; (N,) labels 0..C-1, numbered
+    in the order of each component's first box. Boxes linked to nothing, not even
+    themselves (no area, or not finite), share the last label."""
+    n = len(xyxy_px)
+    if n < 2:
+        return np.arange(n)
+    if n <= SMALL_FRAME_BOXES:
+        boxes = np.asarray(xyxy_px, np.float64).tolist()
+        # Finite sum, finite boxes (a sum that overflows only sends them the numpy way).
+        if math.isfinite(sum(map(sum, boxes))):
+            return np.asarray(_small_cluster_labels(boxes, iou_threshold))
+    return _propagated_labels(xyxy_px, iou_threshold)
+
+
+def _propagated_labels(xyxy_px: np.ndarray, iou_threshold: float) -> np.ndarray:
+    """:func:`cluster_labels` in numpy, for frames of many boxes (or any not finite)."""
     n = len(xyxy_px)
     labels = np.arange(n)
-    if n < 2:
-        return labels
     linked = iou_matrix(xyxy_px, xyxy_px) >= iou_threshold
     # Label propagation to the minimum index converges in at most n steps and
-    # stays vectorized; n is the number of boxes in one frame (tens at most).
+    # stays vectorized.
     for _ in range(n):
         new = np.where(linked, labels[None, :], n).min(axis=1)
         if np.array_equal(new, labels):
@@ -58,6 +77,46 @@ def cluster_labels(xyxy_px: np.ndarray, iou_threshold: float) -> np.ndarray:
         labels = new
     _, dense = np.unique(labels, return_inverse=True)
     return dense
+
+
+def _small_cluster_labels(boxes: list[list[float]], iou_threshold: float) -> list[int]:
+    """:func:`cluster_labels` of a few finite boxes, by a search over the links. Each IoU
+    is :func:`skytrace.geometry.boxes.iou_matrix`'s, the same float64 operations in the
+    same order, so the same links."""
+    n = len(boxes)
+    area = [max(x1 - x0, 0.0) * max(y1 - y0, 0.0) for x0, y0, x1, y1 in boxes]
+    touching_links = 0.0 >= iou_threshold  # an IoU of 0 links only at a threshold of 0
+    links: list[list[int]] = [[] for _ in range(n)]
+    for i in range(n):
+        ax0, ay0, ax1, ay1 = boxes[i]
+        for j in range(i, n):
+            bx0, by0, bx1, by1 = boxes[j]
+            w = min(ax1, bx1) - max(ax0, bx0)
+            h = min(ay1, by1) - max(ay0, by0)
+            if w > 0.0 and h > 0.0:
+                inter = w * h
+                union = area[i] + area[j] - inter
+                linked = (inter / union if union > 0 else 0.0) >= iou_threshold
+            else:
+                linked = touching_links
+            if linked:
+                links[i].append(j)
+                if j != i:
+                    links[j].append(i)
+    component = [-1] * n
+    count = 0
+    for first in range(n):  # components are found in the order of their first box
+        if component[first] >= 0 or not links[first]:
+            continue
+        component[first] = count
+        todo = [first]
+        while todo:
+            for j in links[todo.pop()]:
+                if component[j] < 0:
+                    component[j] = count
+                    todo.append(j)
+        count += 1
+    return [count if c < 0 else c for c in component]
 
 
 def at_least(xyxy_px: np.ndarray, side_px: float) -> np.ndarray:
@@ -93,26 +152,36 @@ def fuse_frame(
     if len(dets) < config.min_support:
         return none
     labels = cluster_labels(at_least(dets.xyxy_px, config.min_match_px), config.iou_threshold)
+    members: dict[int, list[int]] = {}
+    for i, c in enumerate(labels.tolist()):
+        members.setdefault(c, []).append(i)
+    names, confidence = dets.expert.tolist(), dets.confidence.tolist()
     candidates: list[tuple[np.ndarray, float, int, int]] = []
-    # Clusters of fewer boxes than min_support cannot have that many experts: most of a
-    # frame's clusters are single boxes, and their checks were most of fusion's time.
-    for c in np.flatnonzero(np.bincount(labels) >= config.min_support):
-        idx = np.flatnonzero(labels == c)
-        experts = dets.expert[idx]
-        unique = np.unique(experts)
-        if len(unique) < config.min_support:
+    # Plain Python over a frame's handful of boxes: in numpy, these checks and choices were
+    # most of fusion's time. Clusters in label order, as before.
+    for c in sorted(members):
+        idx = members[c]
+        # Clusters of fewer boxes than min_support cannot have that many experts: most of a
+        # frame's clusters are single boxes.
+        if len(idx) < config.min_support:
             continue
-        # Most confident box of each expert in this cluster (first on ties).
-        chosen = np.sort(
-            np.asarray(
-                [idx[experts == e][np.argmax(dets.confidence[idx[experts == e]])] for e in unique]
-            )
-        )
+        # Most confident box of each expert in this cluster: the first on ties, and the
+        # first NaN over any number (as numpy's argmax).
+        best_of: dict[str, int] = {}
+        for i in idx:
+            e, p = names[i], confidence[i]
+            if e not in best_of:
+                best_of[e] = i
+            elif p > (q := confidence[best_of[e]]) or (p != p and q == q):
+                best_of[e] = i
+        if len(best_of) < config.min_support:
+            continue
+        chosen = np.array(sorted(best_of.values()))
         score = float(dets.confidence[chosen].mean())
         box = dets.xyxy_px[chosen].astype(np.float64).mean(axis=0)
         if carried_size and not config.average_carried_sizes:
             box = _measured_size(box, dets.xyxy_px[chosen], dets.expert[chosen], carried_size)
-        candidates.append((box, score, len(unique), int(chosen[0])))
+        candidates.append((box, score, len(best_of), int(chosen[0])))
     if not candidates:
         return none
     weights = np.ones(len(candidates))
@@ -131,7 +200,7 @@ def _measured_size(
 ) -> np.ndarray:
     """(4,) ``box`` (xyxy pixels, the mean of ``chosen``) resized to the mean size of the
     chosen boxes whose experts are not in ``carried``; as it is where all are."""
-    measured = ~np.isin(experts, list(carried))
+    measured = np.array([e not in carried for e in experts.tolist()])
     if measured.all() or not measured.any():
         return box
     sides = chosen[measured].astype(np.float64)

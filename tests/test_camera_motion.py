@@ -84,3 +84,13 @@ def test_the_measure_is_the_offline_scorers(rng):
     assert speed == pytest.approx(math.degrees(45 / 2 / 300.0) / 0.5, abs=0.3)
     assert p_static < 0.01
     assert CameraMotion(3, 0.2, 2 / 3).static and not CameraMotion(3, 2.0, 1 / 3).static
+
+
+def test_measuring_leaves_the_frames_as_they_were(rng):
+    # OpenCV 4.x's phaseCorrelate windows its inputs in place; the sampler then compared
+    # windowed frames and called a still camera turning.
+    a, b = (small_grey(f.image, 320) for f in list(_frames(rng, 0.0, n=16))[::15])
+    a0, b0 = a.copy(), b.copy()
+    camera_motion(a, b, 0.5, 300.0, StaticViewConfig())
+    np.testing.assert_array_equal(a, a0)
+    np.testing.assert_array_equal(b, b0)

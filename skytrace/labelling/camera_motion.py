@@ -42,7 +42,10 @@ def camera_motion(
     if texture < cfg.min_texture or dt_s <= 0:
         return None
     window = cv2.createHanningWindow((a.shape[1], a.shape[0]), cv2.CV_32F)
-    (dx, dy), response = cv2.phaseCorrelate(a, b, window)
+    # Copies: OpenCV 4.x (4.12-4.14 measured) multiplies the inputs by the window in place,
+    # and the sampler compares each frame twice (with the one before and the one after):
+    # windowed twice, a still view's frames no longer matched (p_static 0 on every pair).
+    (dx, dy), response = cv2.phaseCorrelate(a.copy(), b.copy(), window)
     if response < cfg.min_response:
         # No coherent shift (a spurious peak): judge by what changed between the unshifted frames.
         dx = dy = 0.0

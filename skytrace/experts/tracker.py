@@ -263,6 +263,7 @@ class CorrelationTrackerExpert:
     def detect(self, frames: Iterable[Frame], consensus: ConsensusFeed) -> Iterator[Detections]:
         cfg = self.config
         template: np.ndarray | None = None
+        flat = True  # whether the template has no contrast to match (set with it)
         offset = np.zeros(2)  # box centre minus template top-left, pixels
         box_wh = np.zeros(2)
         top_left = np.zeros(2)
@@ -291,11 +292,12 @@ class CorrelationTrackerExpert:
                 )
                 if template is None or stale or disagree:
                     template, top_left, box_wh, offset = _template(prev_gray, fused.xyxy_px, cfg)
+                    flat = _flat(template)
                     init_frame = frame.index - 1
             elif template is not None and frame.index - last_source > cfg.max_coast_frames:
                 template, last_box = None, None
             prev_gray = gray
-            if template is None or template.std() < 1e-3:
+            if template is None or flat:
                 yield Detections.empty(frame.index, frame.t_s)
                 continue
             found = _follow(gray, template, top_left, cfg)
@@ -322,10 +324,11 @@ class CorrelationTrackerExpert:
         """
         cfg = self.config
         template, top_left, box_wh, offset = _template(as_gray(start_image), start.xyxy_px, cfg)
+        flat = _flat(template)
         since_init, since_fused = 0, 0
         for frame in earlier:
             gray = as_gray(frame.image)
-            if template.std() < 1e-3:
+            if flat:
                 return
             found = _follow(gray, template, top_left, cfg)
             if found is None:
@@ -344,6 +347,7 @@ class CorrelationTrackerExpert:
                 disagree = iou_matrix(last_box[None], fused.xyxy_px[None])[0, 0] < cfg.reinit_iou
                 if stale or disagree:
                     template, top_left, box_wh, offset = _template(gray, fused.xyxy_px, cfg)
+                    flat = _flat(template)
                     since_init = 0
 
 
@@ -361,6 +365,12 @@ def _template(
         box[2:] - box[:2],
         (box[:2] + box[2:]) / 2 - top_left,
     )
+
+
+def _flat(template: np.ndarray) -> bool:
+    """Whether a template is one grey level (nothing to correlate): checked once per
+    template, not every frame it is matched in (its std cost 15-30 µs a frame)."""
+    return bool(template.std() < 1e-3)
 
 
 def _box(top_left: np.ndarray, offset: np.ndarray, box_wh: np.ndarray) -> np.ndarray:

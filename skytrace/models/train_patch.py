@@ -535,7 +535,6 @@ def build_network(n_categories: int, n_types: int, n_frames: int = 1, members: i
     """The CNN on (N, n_frames, S, S) stacks: category logits, then drone-type logits; with
     ``members`` > 1, that many of them whose logits are averaged (the softmax of the mean
     logit is the normalised geometric mean of the members' probabilities)."""
-    import torch
     import torch.nn as nn
 
     if members > 1:
@@ -546,7 +545,13 @@ def build_network(n_categories: int, n_types: int, n_frames: int = 1, members: i
                 self.members = nn.ModuleList(nets)
 
             def forward(self, x: Any) -> Any:
-                return torch.stack([m(x) for m in self.members]).mean(0)
+                # A sum over a divisor, not stack-and-mean: OpenCV 4.x's dnn (4.14 measured)
+                # reads the exported mean over the stacked axis as one over the batch too,
+                # and answered one row for a batch of 20.
+                total = self.members[0](x)
+                for m in self.members[1:]:
+                    total = total + m(x)
+                return total / len(self.members)
 
         return Ensemble([build_network(n_categories, n_types, n_frames) for _ in range(members)])
 

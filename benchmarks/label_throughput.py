@@ -148,8 +148,17 @@ def main() -> None:
         "alone costs in memory); 0: off",
     )
     args = ap.parse_args()
+    import skytrace
     from skytrace.eval.synth import SceneConfig, render
 
+    # Bytecode first, as an installed package has it: where none is written
+    # (PYTHONDONTWRITEBYTECODE, as on the machine these numbers come from) every expert
+    # process compiled skytrace's modules from source while the clip started, and the
+    # labelling stack took 0.48 s to import against 0.38 s from bytecode.
+    subprocess.run(
+        [sys.executable, "-m", "compileall", "-q", str(Path(skytrace.__file__).parent)],
+        check=True,
+    )
     args.workdir.mkdir(parents=True, exist_ok=True)
     rows = []
     for seconds in args.seconds:

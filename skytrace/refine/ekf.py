@@ -9,6 +9,8 @@ observation model (:mod:`skytrace.refine.observation`) says what is measured.
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
+
 import numpy as np
 
 from skytrace.geometry.camera import backproject
@@ -187,47 +189,76 @@ def _relinearised(
     at = np.flatnonzero(used & alive)
     linearised = _Linearisations(model, smoothed, at)
     g: Gaussian | None = None
-    for i in range(t_len):
-        if not alive[i]:
-            g = None
-            continue
-        if i in priors:
-            g, starts[i] = priors[i], True
-        else:
-            # The first pass ran here, so it ran on from a start (in priors) through frames
-            # that are all alive: the filter is running.
-            assert g is not None
-            g, fs[i] = _predicted(g, track.t_s, i, fps, config)
-            pred_means[i], pred_covs[i] = g.mean, g.cov
-            if used[i]:
-                g, _ = update(g, zs[i], model, linearised=linearised.at(i))
-        if g.mean[2] <= 0.05:
-            return None
-        means[i], covs[i] = g.mean, g.cov
+    try:
+        for i in range(t_len):
+            if not alive[i]:
+                g = None
+                continue
+            if i in priors:
+                g, starts[i] = priors[i], True
+            else:
+                # The first pass ran here, so it ran on from a start (in priors) through
+                # frames that are all alive: the filter is running.
+                assert g is not None
+                g, fs[i] = _predicted(g, track.t_s, i, fps, config)
+                pred_means[i], pred_covs[i] = g.mean, g.cov
+                if used[i]:
+                    g, _ = update(g, zs[i], model, linearised=linearised.at(i))
+            if g.mean[2] <= 0.05:
+                return None
+            means[i], covs[i] = g.mean, g.cov
+    finally:
+        linearised.close()
     return rts_smooth(means, covs, pred_means, pred_covs, fs, starts, in_place=True)
 
 
 class _Linearisations:
     """The model linearised at the smoothed states of frames ``at`` (sorted), a block of
     ``block`` frames at a time as a pass asks for them in order: batched, as fast as all at
-    once, without their 350 bytes a frame for the whole clip at once."""
+    once, without their 350 bytes a frame for the whole clip at once.
 
-    block = 1024  # a multiple of the box model's own batch (observation._BLOCK)
+    The next ``ahead`` blocks are computed in a thread while the pass filters through the
+    one it holds: the batched model is large array operations that release the interpreter
+    lock, the filter small ones that hold it, so the two share the cores a labelling tail
+    otherwise leaves idle. Each block is the same computation either way. :meth:`close`
+    (or the pass's end) stops the thread."""
+
+    block = 256  # a multiple of the box model's own batch (observation._BLOCK)
+    ahead = 2
 
     def __init__(self, model: MeasurementModel, smoothed: np.ndarray, at: np.ndarray) -> None:
         self.model, self.smoothed, self.frames = model, smoothed, at
         self._first = -1  # the block held starts at this place in ``at``
         self._held: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._pool = ThreadPoolExecutor(1, "skytrace-linearise") if len(at) > self.block else None
+        self._coming: dict[int, Future[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+
+    def _linearised(self, first: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.model.linearize_many(self.smoothed[self.frames[first : first + self.block]])
 
     def at(self, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(a, h(a), H(a), R(a)) of ``frame``, one of ``at``, a its smoothed state."""
         j = int(np.searchsorted(self.frames, frame))
         first = j - j % self.block
         if first != self._first or self._held is None:
-            rows = self.frames[first : first + self.block]
-            self._first, self._held = first, self.model.linearize_many(self.smoothed[rows])
+            coming = self._coming.pop(first, None)
+            self._first = first
+            self._held = coming.result() if coming is not None else self._linearised(first)
+            if self._pool is not None:
+                for k in range(1, self.ahead + 1):
+                    nxt = first + k * self.block
+                    if nxt < len(self.frames) and nxt not in self._coming:
+                        self._coming[nxt] = self._pool.submit(self._linearised, nxt)
         zhat, hm, r = self._held
         return self.smoothed[frame], zhat[j - first], hm[j - first], r[j - first]
+
+    def close(self) -> None:
+        """Stop computing blocks no pass will ask for (a block under way is finished)."""
+        if self._pool is not None:
+            for coming in self._coming.values():
+                coming.cancel()
+            self._pool.shutdown(wait=True)
+            self._coming.clear()
 
 
 def runs_ahead(valid: np.ndarray) -> np.ndarray:

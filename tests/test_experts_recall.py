@@ -233,6 +233,31 @@ def test_the_head_is_let_go_once_the_experts_have_started(rng):
     assert watch.held.index(0) == 61  # kept through the head, and one frame past it
 
 
+def test_the_head_frames_are_freed_once_let_go(rng):
+    """Not only dropped from the consensus: nothing else may hold them (a chain of the head
+    and the rest kept a 720p clip's 55 MB of head to its end)."""
+    import gc
+    import weakref
+
+    images: list[weakref.ref] = []
+
+    def frames():  # made one at a time: a list of them would hold them all
+        for t in range(40):
+            f = Frame(t, t / 30.0, rng.integers(0, 256, (H, W), dtype=np.uint8))
+            images.append(weakref.ref(f.image))
+            yield f
+
+    alive_at: dict[int, int] = {}
+
+    def on_fused(frame: Frame, box: FusedBox) -> None:
+        if frame.index == 30:  # the head is 7 frames; let go at frame 8
+            gc.collect()
+            alive_at[30] = sum(ref() is not None for ref in images[:7])
+
+    detect_and_fuse(frames(), [_HeadWatch(), _HeadWatch()], FusionConfig(), on_fused=on_fused)
+    assert alive_at == {30: 0}
+
+
 class _Feed:
     """A consensus feed with no consensus at all, only one expert's raw boxes."""
 

@@ -444,6 +444,31 @@ def test_frame_sized_buffers_come_from_the_heap_once_freed_memory_is_kept():
     del buffers
 
 
+def test_freed_frames_kept_for_reuse_go_back_to_the_os_when_released():
+    """A clip's head freed under :func:`reuse_freed_memory` stays resident until
+    :func:`release_freed_memory` (linux: VmRSS)."""
+    from pathlib import Path
+
+    from skytrace.run.heap import release_freed_memory, reuse_freed_memory
+
+    status = Path("/proc/self/status")
+    if not status.exists() or not reuse_freed_memory():
+        pytest.skip("needs glibc's malloc and /proc")
+
+    def rss_mb() -> float:
+        line = next(x for x in status.read_text().splitlines() if x.startswith("VmRSS:"))
+        return int(line.split()[1]) / 1024
+
+    head = [np.full((720, 1280), i, np.uint8) for i in range(60)]  # 55 MB, pages touched
+    with_head = rss_mb()
+    del head
+    kept = rss_mb()
+    assert release_freed_memory()
+    released = rss_mb()
+    assert kept > with_head - 10  # freed, but kept for the next frames
+    assert released < kept - 30
+
+
 def test_recorder_packs_frames_into_the_columns_a_list_would_give(rng):
     from skytrace.types import Detections, ExpertBoxes, ExpertBoxesRecorder
 

@@ -190,3 +190,24 @@ def test_grey_frames_are_what_the_scaler_gives_whatever_the_encoding(
     for a, b in zip((f.image for f in iter_frames(path, "rgb24")), rgb, strict=True):
         assert a.shape == (h, w, 3)
         np.testing.assert_array_equal(a, b)
+
+
+def test_a_replayed_head_is_let_go_item_by_item():
+    import gc
+    import weakref
+
+    from skytrace.io.video import replayed
+
+    class Item:
+        pass
+
+    head = [Item() for _ in range(3)]
+    refs = [weakref.ref(x) for x in head]
+    stream = replayed(head, iter([7, 8]))
+    del head
+    got = next(stream)
+    assert got is refs[0]()
+    del got
+    gc.collect()
+    assert refs[0]() is None and refs[1]() is not None  # passed on, then not held
+    assert [x if isinstance(x, int) else "item" for x in stream] == ["item", "item", 7, 8]

@@ -19,7 +19,6 @@ answers come back pickled on its stdout, and anything else it prints goes to std
 
 from __future__ import annotations
 
-import itertools
 import mmap
 import os
 import pickle
@@ -32,6 +31,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from skytrace.io.video import replayed
 from skytrace.types import Detections, Frame, SkytraceError
 
 
@@ -253,7 +253,7 @@ def _serve(requests: IO[bytes], answers: IO[bytes]) -> None:
     """The child's side: frames in from the ring, one answer per frame out."""
     import cv2
 
-    from skytrace.run.heap import reuse_freed_memory
+    from skytrace.run.heap import release_freed_memory, reuse_freed_memory
 
     cv2.setNumThreads(1)  # one core's worth: the driver and its other children share the rest
     reuse_freed_memory()
@@ -293,10 +293,17 @@ def _serve(requests: IO[bytes], answers: IO[bytes]) -> None:
         if first is None:
             return
         feed = _Head(head)
-        for found in expert.detect(itertools.chain([first], stream), feed):
+        # Past its head's length an expert that looked ahead holds none of it: what it
+        # freed is then given back (malloc would keep it for the whole clip).
+        release_after = len(head) + 1 if head else 0
+        opened = replayed([first], stream)
+        del first  # the replay holds it only until it is passed on
+        for sent, found in enumerate(expert.detect(opened, feed), 1):
             send("detections", _packed(found))
             # Taken when the expert started; past that, only memory (55 MB at 720p).
             feed._head = head = []
+            if sent == release_after:
+                release_freed_memory()
         send("end", None)  # read only if a frame is still wanted: an expert that stopped short
     except BrokenPipeError:
         return  # the driver has stopped listening

@@ -309,6 +309,18 @@ def keyframe_times(path: str | os.PathLike[str]) -> np.ndarray:
         container.close()
 
 
+def replayed(head: list[T], rest: Iterator[T]) -> Iterator[T]:
+    """The items of ``head``, then those of ``rest``, each let go as it is passed on.
+
+    ``itertools.chain(head, rest)`` keeps ``head`` for as long as it runs: a clip's
+    60-frame head (55 MB at 720p grey) stayed resident to the clip's end. ``head`` is
+    emptied as it is replayed, so pass a list no one else needs."""
+    head.reverse()
+    while head:
+        yield head.pop()
+    yield from rest
+
+
 def prefetch(items: Iterator[T], depth: int = 4) -> Iterator[T]:
     """``items`` produced by a background thread, at most ``depth`` ahead of the consumer.
 

@@ -25,8 +25,10 @@ import numpy as np
 from skytrace.experts.base import Expert
 from skytrace.experts.worker import ExpertProcess, FrameRing, can_move
 from skytrace.geometry import boxes
+from skytrace.io.video import replayed
 from skytrace.labelling.fusion import FusionConfig, carried_size_experts, fuse_frame
 from skytrace.labelling.spline import SplineConfig, smooth_track
+from skytrace.run.heap import release_freed_memory
 from skytrace.types import Detections, Frame, FusedBox, SkytraceError, Track2D
 
 Progress = Callable[[int, int], None]  # (frames done, frames in all)
@@ -139,8 +141,9 @@ def detect_and_fuse(
         frames = iter(frames)
         head = list(itertools.islice(frames, lookahead))
         consensus = _LatestConsensus(head)
-        frames = itertools.chain(head, frames)
-        del head  # the chain and the consensus hold it while they need it
+        # The consensus holds the head until forget_head; the replay lets go frame by frame.
+        frames = replayed(list(head), frames)
+        del head
         for i in ahead_ix:
             if i in children:
                 children[i].start(consensus.head())
@@ -227,6 +230,8 @@ def detect_and_fuse(
         for n, (frame, parts) in enumerate(in_order(), start=1):
             if n == lookahead + 1:
                 consensus.forget_head()
+                if lookahead:
+                    release_freed_memory()  # the head, which nothing will reuse
             for e, d in zip(experts, parts, strict=True):
                 counts[e.name] += len(d)
             raw = dataclasses.replace(

@@ -31,14 +31,20 @@ _TRIM_THRESHOLD_BYTES = 256 << 20
 
 
 @functools.cache
+def _libc() -> ctypes.CDLL | None:
+    """The C library (``find_library`` may run ``ldconfig``: looked up once)."""
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c"))
+    except (OSError, TypeError):
+        return None
+
+
+@functools.cache
 def reuse_freed_memory() -> bool:
     """Tell glibc's malloc to keep freed blocks up to 64 MB; True where it took effect.
     Call once before frames stream (it is cached, so later calls cost nothing)."""
-    name = ctypes.util.find_library("c")
-    try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
-    except (OSError, AttributeError, TypeError):
+    mallopt = getattr(_libc(), "mallopt", None)
+    if mallopt is None:
         return False  # not glibc: its allocator has its own policy
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int
@@ -48,3 +54,16 @@ def reuse_freed_memory() -> bool:
     if not ok:
         log.debug("mallopt refused the thresholds; freed frame buffers go back to the OS")
     return ok
+
+
+def release_freed_memory() -> bool:
+    """Hand the freed memory malloc keeps (see :func:`reuse_freed_memory`) back to the OS
+    now; True where glibc did. For a one-off release of what no frame will reuse, such as
+    a clip's head once the experts that looked ahead have started (60 frames at 720p grey
+    are 55 MB): kept, it stayed resident for the whole clip."""
+    malloc_trim = getattr(_libc(), "malloc_trim", None)
+    if malloc_trim is None:
+        return False
+    malloc_trim.argtypes = [ctypes.c_size_t]
+    malloc_trim.restype = ctypes.c_int
+    return bool(malloc_trim(0))

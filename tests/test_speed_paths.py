@@ -323,6 +323,31 @@ def test_the_driver_gives_opencvs_threads_to_its_children_while_they_run():
         cv2.setNumThreads(before)
 
 
+class _HeadSeen(_Quiet):
+    """Looks ahead at nothing; notes, frame by frame, how many head frames the driver holds."""
+
+    def __init__(self) -> None:
+        super().__init__("head-seen")
+        self.held: list[int] = []
+
+    def detect(self, frames, consensus):
+        for f in frames:
+            self.held.append(len(consensus.head()))
+            yield Detections.empty(f.index, f.t_s)
+
+
+def test_the_driver_lets_the_head_go_at_once_when_only_its_children_look_ahead(rng):
+    from skytrace.experts.motion import MotionExpert
+
+    frames = [Frame(i, i / 30, rng.integers(0, 256, (48, 64), dtype=np.uint8)) for i in range(80)]
+    for processes, first_held in ((1, 0), (0, 60)):  # motion's head: 2 x 30 frames
+        seen = _HeadSeen()
+        detect_and_fuse(
+            iter(frames), [MotionExpert(), seen], FusionConfig(), threads=2, processes=processes
+        )
+        assert seen.held[0] == first_held and seen.held[-1] == 0, processes
+
+
 class _Exits(_Quiet):
     """Ends its process at ``exit_at`` (a crash the child cannot report)."""
 

@@ -275,14 +275,20 @@ def _serve(requests: IO[bytes], answers: IO[bytes]) -> None:
 
     def frames() -> Iterator[Frame]:
         nonlocal ring
+        # The head's frames stand in for the same frames from the ring, as they do in the
+        # driver (where the head and the stream are the same frames): a second copy of them
+        # was 28 MB at 720p while motion's history filled.
+        replay: dict[int, Frame] = {}
         for kind, value in messages:
             if kind == "head":
                 head.extend(value)
+                replay = {f.index: f for f in value}
             elif kind == "ring":
                 ring = _Ring(value[1], value[2], value[0])
             elif kind == "frame" and ring is not None:
                 index, t_s, slot = value
-                yield Frame(index, t_s, ring.images[slot].copy())
+                kept = replay.pop(index, None)
+                yield kept if kept is not None else Frame(index, t_s, ring.images[slot].copy())
 
     try:
         kind, expert = next(messages)
@@ -293,9 +299,10 @@ def _serve(requests: IO[bytes], answers: IO[bytes]) -> None:
         if first is None:
             return
         feed = _Head(head)
-        # Past its head's length an expert that looked ahead holds none of it: what it
-        # freed is then given back (malloc would keep it for the whole clip).
-        release_after = len(head) + 1 if head else 0
+        # A head's length past its head an expert that looked ahead holds none of it (nor,
+        # in a history no longer than its lookahead, the head's frames it was streamed):
+        # what it freed is then given back, as malloc would keep it for the whole clip.
+        release_after = 2 * len(head) + 1 if head else 0
         opened = replayed([first], stream)
         del first  # the replay holds it only until it is passed on
         for sent, found in enumerate(expert.detect(opened, feed), 1):

@@ -150,6 +150,12 @@ def detect_and_fuse(
                 ahead[i] = children[i]
             else:
                 ahead[i] = _RunAhead(experts[i], consensus)
+        # Where only children looked ahead, they have their copies: from here on the head's
+        # frames go as they are replayed, not all at its end (55 MB at 720p held meanwhile).
+        if not any(
+            getattr(e, "lookahead_frames", 0) for i, e in enumerate(experts) if i not in children
+        ):
+            consensus.forget_head()
     except BaseException:
         for a in {**children, **ahead}.values():
             a.close()

@@ -44,7 +44,8 @@ class FusionConfig:
 
 
 #: Frames with at most this many boxes are clustered in plain Python: a frame's handful of
-#: boxes cost 0.26 ms a frame in numpy calls (0.12 in Python), on the labelling process's interpreter lock.
+#: boxes cost 0.26 ms a frame in numpy calls (0.12 in Python), on the labelling process's
+#: interpreter lock.
 SMALL_FRAME_BOXES = 32
 
 

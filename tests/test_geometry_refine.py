@@ -580,3 +580,41 @@ def test_the_iterated_pass_linearises_block_by_block_as_all_at_once(rng, monkeyp
     blocks = refine(track, K, "dji-mavic-3", 30.0, cfg)
     np.testing.assert_array_equal(whole.state, blocks.state)
     np.testing.assert_array_equal(whole.covariance, blocks.covariance)
+
+
+def test_a_hard_turn_is_followed_rather_than_gated_out():
+    """A drone that reverses at 3 m/s within a tenth of a second, boxed as the box model
+    predicts (0.5 px centre noise), with a filter that trusts centres to 1 px: the boxes
+    of the turn leave the constant-velocity prediction and the gate rejects them, unless
+    a rejected box is tried again against a prediction with wider process noise."""
+    n, fps = 240, 30.0
+    t = np.arange(n) / fps
+    vx = 3.0 * np.tanh((4.0 - t) / 0.05)
+    x = np.cumsum(vx) / fps
+    pos = np.column_stack([x - x.mean(), np.full(n, 0.5), 15.0 + 2.0 * np.sin(t / 2)])
+    vel = np.gradient(pos, axis=0) * fps
+    cfg = RefineConfig(camera_pitch_deg=10.0, r_center_box_px=1.0)
+    wh = BoxShapeModel(K, "dji-mavic-3", cfg).sizes(np.column_stack([pos, vel]))
+    uv = project(pos, K) + np.random.default_rng(0).normal(0, 0.5, (n, 2))
+    track = Track2D(
+        np.arange(n),
+        t,
+        np.column_stack([uv - wh / 2, uv + wh / 2]),
+        np.ones(n),
+        np.full(n, 2),
+        uv,
+        wh,
+    )
+
+    def run(scale: float) -> tuple[float, float]:
+        out = refine(
+            track, K, "dji-mavic-3", fps, dataclasses.replace(cfg, manoeuvre_q_scale=scale)
+        )
+        return float(out.measured.mean()), float(
+            np.nanmean(np.linalg.norm(out.state[:, :3] - pos, axis=1))
+        )
+
+    (gated_used, gated_err), (kept_used, kept_err) = run(0.0), run(RefineConfig().manoeuvre_q_scale)
+    assert gated_used < 0.98  # the turn's boxes rejected
+    assert kept_used == 1.0
+    assert kept_err < 0.7 * gated_err

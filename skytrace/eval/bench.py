@@ -422,7 +422,11 @@ LABEL_ROW = "skytrace + classifier fusion (type given)"
 TABLE_I_METHODS = (
     Method(name="skytrace (box model + RTS)"),
     Method(name="skytrace (box model + EKF)", refine=RefineConfig(method="ekf")),
-    Method(name="paper (h + EKF)", refine=RefineConfig(method="ekf", observation="paper")),
+    # The paper's filter as the paper has it: its R, and no second try of a gated box.
+    Method(
+        name="paper (h + EKF)",
+        refine=RefineConfig(method="ekf", observation="paper", manoeuvre_q_scale=0.0),
+    ),
     Method(
         name="raw depth cue (h, no filter)", refine=RefineConfig(method="none", observation="paper")
     ),

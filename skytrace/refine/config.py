@@ -65,6 +65,15 @@ class RefineConfig:
     center_bias_v_px: float = 2.5
     gate_probability: float = 0.999  # innovations beyond this χ² quantile are rejected
     max_gated_run: int = 8  # after this many rejections in a row the track re-initialises
+    # A box the gate rejects is tried once more against the prediction with the process
+    # noise times this (0 or 1: never), and kept if it passes: a drone that turns hard
+    # leaves a constant-velocity prediction within a few frames, and rejecting the boxes
+    # that show the turn leaves the filter coasting on the old velocity (a rendered Mavic 3
+    # that reversed within a second was put 1.8 times too far before the filter restarted).
+    # The frame keeps the widened prediction in the smoother's passes too. 64 (σ eight
+    # times) was chosen on the standard suite's seed 1 among 4-1024 (e_3D 3.20 -> 3.13 m)
+    # and checked on seed 0 (4.00 -> 3.85 m; easy |ΔZ|/Z 0.099 -> 0.092).
+    manoeuvre_q_scale: float = 64.0
     # A filter that has used no measurement for this long stops; the next frames with a box
     # start it afresh. A constant-velocity guess over seconds is no prior for a drone that
     # turns, and a confident wrong one gates the drone out when it is seen again.
@@ -137,4 +146,5 @@ _SCALES = (
     "max_tilt_deg",
     "report_horizon_s",
     "restart_after_s",
+    "manoeuvre_q_scale",
 )

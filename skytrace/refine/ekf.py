@@ -58,10 +58,12 @@ def refine(
     from scipy.special import chdtri
 
     gate = float(chdtri(model.dim, 1.0 - config.gate_probability))
-    means, covs, used, priors = _first_pass(track, zs, depth_cue, model, k, fps, config, gate)
+    means, covs, used, priors, q_scale = _first_pass(
+        track, zs, depth_cue, model, k, fps, config, gate
+    )
     if config.method == "rts":
         for _ in range(config.smoother_iterations):
-            again = _relinearised(track, zs, model, config, fps, means, used, priors)
+            again = _relinearised(track, zs, model, config, fps, means, used, priors, q_scale)
             if again is None:
                 break
             means, covs = again
@@ -85,7 +87,7 @@ def _first_pass(
     fps: float,
     config: RefineConfig,
     gate: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[int, Gaussian]]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[int, Gaussian], np.ndarray]:
     """The EKF linearised at its predictions, gating and (re)starting, then RTS smoothed
     where ``config.method`` asks: (T, 6) means, (T, 6, 6) covariances, which measurements
     were used, and each run's starting prior by frame.
@@ -95,6 +97,7 @@ def _first_pass(
     t_len = len(track)
     means, covs, pred_means, pred_covs, fs, starts = _pass_arrays(t_len)
     used = np.zeros(t_len, dtype=bool)
+    q_scale = np.ones(t_len)
     valid = np.all(np.isfinite(zs), axis=1) & np.isfinite(depth_cue)
     can_start = (runs_ahead(valid) >= config.init_min_run) & consistent_ahead(
         depth_cue, config.init_min_run, config.init_max_depth_ratio
@@ -112,10 +115,20 @@ def _first_pass(
             g = priors[i] = _initial_state(zs[i], float(depth_cue[i]), k, config)
             used[i] = starts[i] = True
         else:
+            prev = g
             g, fs[i] = _predicted(g, track.t_s, i, fps, config)
             pred_means[i], pred_covs[i] = g.mean, g.cov
             if valid[i] and g.mean[2] > 0.05:
                 inn = innovation(g, zs[i], model)
+                if inn.d2 > gate and config.manoeuvre_q_scale > 1:
+                    turned, _ = _predicted(
+                        prev, track.t_s, i, fps, config, config.manoeuvre_q_scale
+                    )
+                    if turned.mean[2] > 0.05:
+                        inn_turned = innovation(turned, zs[i], model)
+                        if inn_turned.d2 <= gate:
+                            g, inn, q_scale[i] = turned, inn_turned, config.manoeuvre_q_scale
+                            pred_means[i], pred_covs[i] = g.mean, g.cov
                 if inn.d2 <= gate:
                     g, _ = update(g, zs[i], model, inn)
                     used[i] = True
@@ -134,18 +147,19 @@ def _first_pass(
         means[i], covs[i] = g.mean, g.cov
     if config.method == "rts":
         means, covs = rts_smooth(means, covs, pred_means, pred_covs, fs, starts, in_place=True)
-    return means, covs, used, priors
+    return means, covs, used, priors, q_scale
 
 
 def _predicted(
-    g: Gaussian, t_s: np.ndarray, i: int, fps: float, config: RefineConfig
+    g: Gaussian, t_s: np.ndarray, i: int, fps: float, config: RefineConfig, q_scale: float = 1.0
 ) -> tuple[Gaussian, np.ndarray]:
     """The state of frame ``i`` predicted from frame ``i - 1``'s, and the transition F used
     (a step of 1 / ``fps`` where the clip's times give none)."""
     dt = float(t_s[i] - t_s[i - 1]) if i > 0 else 1.0 / fps
     dt = dt if dt > 0 else 1.0 / fps
     f = transition(dt)
-    return predict(g, f, process_noise(config, steps=dt * fps)), f
+    q = process_noise(config, steps=dt * fps)
+    return predict(g, f, q if q_scale == 1.0 else q * q_scale), f
 
 
 def _pass_arrays(t_len: int) -> tuple[np.ndarray, ...]:
@@ -171,6 +185,7 @@ def _relinearised(
     smoothed: np.ndarray,
     used: np.ndarray,
     priors: dict[int, Gaussian],
+    q_scale: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """The filter and smoother run again with every used measurement linearised at the
     ``smoothed`` states of the last pass rather than at the prediction: one step of the
@@ -200,7 +215,7 @@ def _relinearised(
                 # The first pass ran here, so it ran on from a start (in priors) through
                 # frames that are all alive: the filter is running.
                 assert g is not None
-                g, fs[i] = _predicted(g, track.t_s, i, fps, config)
+                g, fs[i] = _predicted(g, track.t_s, i, fps, config, float(q_scale[i]))
                 pred_means[i], pred_covs[i] = g.mean, g.cov
                 if used[i]:
                     g, _ = update(g, zs[i], model, linearised=linearised.at(i))

@@ -71,8 +71,8 @@ class RefineConfig:
     # that show the turn leaves the filter coasting on the old velocity (a rendered Mavic 3
     # that reversed within a second was put 1.8 times too far before the filter restarted).
     # The frame keeps the widened prediction in the smoother's passes too. 64 (σ eight
-    # times) was chosen on the standard suite's seed 1 among 4-1024 (e_3D 3.20 -> 3.13 m)
-    # and checked on seed 0 (4.00 -> 3.85 m; easy |ΔZ|/Z 0.099 -> 0.092).
+    # times) was chosen on the standard suite's seed 1 among 4-1024 (the label row's e_3D
+    # 2.97 -> 2.90 m) and checked on seed 0 (3.69 -> 3.54 m; easy |ΔZ|/Z 0.099 -> 0.092).
     manoeuvre_q_scale: float = 64.0
     # A filter that has used no measurement for this long stops; the next frames with a box
     # start it afresh. A constant-velocity guess over seconds is no prior for a drone that

@@ -2,8 +2,9 @@
 
 The runner owns the sequence: it initialises the filter from the first depth cue,
 predicts and updates frame by frame with the pure steps of
-:mod:`skytrace.refine.filter`, gates outliers (χ²), restarts after a run of rejected
-measurements or a divergence behind the camera, and smooths with RTS. The
+:mod:`skytrace.refine.filter`, gates outliers (χ²; a rejected box gets a second try
+against a prediction with wider process noise, as a turn needs), restarts after a run
+of rejected measurements or a divergence behind the camera, and smooths with RTS. The
 observation model (:mod:`skytrace.refine.observation`) says what is measured.
 """
 

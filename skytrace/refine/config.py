@@ -66,13 +66,15 @@ class RefineConfig:
     gate_probability: float = 0.999  # innovations beyond this χ² quantile are rejected
     max_gated_run: int = 8  # after this many rejections in a row the track re-initialises
     # A box the gate rejects is tried once more against the prediction with the process
-    # noise times this (0 or 1: never), and kept if it passes: a drone that turns hard
-    # leaves a constant-velocity prediction within a few frames, and rejecting the boxes
-    # that show the turn leaves the filter coasting on the old velocity (a rendered Mavic 3
-    # that reversed within a second was put 1.8 times too far before the filter restarted).
-    # The frame keeps the widened prediction in the smoother's passes too. 64 (σ eight
-    # times) was chosen on the standard suite's seed 1 among 4-1024 (the label row's e_3D
-    # 2.97 -> 2.90 m) and checked on seed 0 (3.69 -> 3.54 m; easy |ΔZ|/Z 0.099 -> 0.092).
+    # noise of X, Y, VX and VY times this (0 or 1: never), and kept if it passes: a drone
+    # that turns hard leaves a constant-velocity prediction within a few frames, and
+    # rejecting the boxes that show the turn leaves the filter coasting on the old velocity
+    # (a rendered Mavic 3 that reversed within a second was put 1.8 times too far before
+    # the filter restarted). The depth's noise stays as it is: a turn shows first in the
+    # box's centre, and a box of another size (a bird's) still fails. The frame keeps the
+    # widened prediction in the smoother's passes too. 64 (σ eight times) was chosen on
+    # the standard suite's seed 1 (the label row's e_3D 2.97 -> 2.90 m) and checked on
+    # seed 0 and the hard suite (benchmarks/refine_noise.py's seed advice; README).
     manoeuvre_q_scale: float = 64.0
     # A filter that has used no measurement for this long stops; the next frames with a box
     # start it afresh. A constant-velocity guess over seconds is no prior for a drone that

@@ -151,6 +151,10 @@ def _first_pass(
     return means, covs, used, priors, q_scale
 
 
+#: X, Y, VX and VY in the state: what a turn widens (see RefineConfig.manoeuvre_q_scale).
+_LATERAL = np.array([0, 1, 3, 4])
+
+
 def _predicted(
     g: Gaussian, t_s: np.ndarray, i: int, fps: float, config: RefineConfig, q_scale: float = 1.0
 ) -> tuple[Gaussian, np.ndarray]:
@@ -160,7 +164,9 @@ def _predicted(
     dt = dt if dt > 0 else 1.0 / fps
     f = transition(dt)
     q = process_noise(config, steps=dt * fps)
-    return predict(g, f, q if q_scale == 1.0 else q * q_scale), f
+    if q_scale != 1.0:
+        q[_LATERAL, _LATERAL] *= q_scale
+    return predict(g, f, q), f
 
 
 def _pass_arrays(t_len: int) -> tuple[np.ndarray, ...]:

@@ -299,9 +299,10 @@ def _serve(requests: IO[bytes], answers: IO[bytes]) -> None:
         if first is None:
             return
         feed = _Head(head)
-        # A head's length past its head an expert that looked ahead holds none of it (nor,
-        # in a history no longer than its lookahead, the head's frames it was streamed):
-        # what it freed is then given back, as malloc would keep it for the whole clip.
+        # One head's length of frames after the head has been streamed, an expert that
+        # looked ahead holds none of the head (its history is no longer than its
+        # lookahead): what it freed is then given back, as malloc would keep it for the
+        # whole clip.
         release_after = 2 * len(head) + 1 if head else 0
         opened = replayed([first], stream)
         del first  # the replay holds it only until it is passed on

@@ -122,14 +122,15 @@ def _first_pass(
             if valid[i] and g.mean[2] > 0.05:
                 inn = innovation(g, zs[i], model)
                 if inn.d2 > gate and config.manoeuvre_q_scale > 1:
+                    # The same predicted mean (in front of the camera, as checked above),
+                    # with a wider covariance.
                     turned, _ = _predicted(
                         prev, track.t_s, i, fps, config, config.manoeuvre_q_scale
                     )
-                    if turned.mean[2] > 0.05:
-                        inn_turned = innovation(turned, zs[i], model)
-                        if inn_turned.d2 <= gate:
-                            g, inn, q_scale[i] = turned, inn_turned, config.manoeuvre_q_scale
-                            pred_means[i], pred_covs[i] = g.mean, g.cov
+                    inn_turned = innovation(turned, zs[i], model)
+                    if inn_turned.d2 <= gate:
+                        g, inn, q_scale[i] = turned, inn_turned, config.manoeuvre_q_scale
+                        pred_covs[i] = g.cov
                 if inn.d2 <= gate:
                     g, _ = update(g, zs[i], model, inn)
                     used[i] = True

@@ -2,6 +2,9 @@
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
+# pytest's worker processes (pytest-xdist): the suite's tests are mostly one core each, so
+# two workers halve its time on CI's 2 cores. TEST_WORKERS=0 runs it in this process.
+TEST_WORKERS ?= 2
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
 .PHONY: demo test lint bench halmstad filter-bench browser clean
@@ -36,7 +39,7 @@ test: $(STAMP) browser
 	$(VENV)/bin/ruff check skytrace tests benchmarks
 	$(VENV)/bin/ruff format --check skytrace tests benchmarks
 	$(VENV)/bin/mypy
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 bench: $(STAMP)
 	$(PY) benchmarks/label_throughput.py

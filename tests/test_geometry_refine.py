@@ -393,9 +393,14 @@ def test_a_filter_without_measurements_for_a_while_starts_afresh(rng):
     )
     cfg = RefineConfig(observation="paper")
     fresh = refine(track, K, "generic", fps, cfg)
-    stale = refine(track, K, "generic", fps, dataclasses.replace(cfg, restart_after_s=np.inf))
+    never = dataclasses.replace(cfg, restart_after_s=np.inf)
+    stale = refine(
+        track, K, "generic", fps, dataclasses.replace(never, restart_at_first_gated=False)
+    )
     assert fresh.measured[100:].all()  # every box after the gap is used, from the first
     assert not stale.measured[100:105].any()  # ... which the stale guess gated out
+    # Without the time limit, the rejected boxes restart the filter from the first of them.
+    assert refine(track, K, "generic", fps, never).measured[100:].all()
     err = np.abs(fresh.state[100:110, 2] - pos[100:110, 2])
     assert np.median(err) < 0.2 * np.median(pos[100:110, 2])
 
@@ -607,9 +612,9 @@ def test_a_hard_turn_is_followed_rather_than_gated_out():
     )
 
     def run(scale: float) -> tuple[float, float]:
-        out = refine(
-            track, K, "dji-mavic-3", fps, dataclasses.replace(cfg, manoeuvre_q_scale=scale)
-        )
+        # Without the restart from the first rejected box, which would also recover.
+        turn = dataclasses.replace(cfg, manoeuvre_q_scale=scale, restart_at_first_gated=False)
+        out = refine(track, K, "dji-mavic-3", fps, turn)
         return float(out.measured.mean()), float(
             np.nanmean(np.linalg.norm(out.state[:, :3] - pos, axis=1))
         )
@@ -618,3 +623,36 @@ def test_a_hard_turn_is_followed_rather_than_gated_out():
     assert gated_used < 0.98  # the turn's boxes rejected
     assert kept_used == 1.0
     assert kept_err < 0.7 * gated_err
+
+
+def test_boxes_rejected_after_a_gap_restart_the_filter_from_the_first_of_them():
+    """A drone that crosses at 6 m/s, turns back while no box is seen for half a second,
+    and crosses back: after the gap the filter's coasting prediction is metres off, so the
+    gate rejects the boxes until it restarts. It restarts from the first of them, and
+    those frames are refiltered rather than left to the coasting guess."""
+    n, fps = 180, 30.0
+    t = np.arange(n) / fps
+    vx = 6.0 * np.tanh((2.9 - t) / 0.1)
+    x = np.cumsum(vx) / fps
+    pos = np.column_stack([x - x.mean(), np.full(n, 0.3), np.full(n, 15.0)])
+    vel = np.gradient(pos, axis=0) * fps
+    cfg = RefineConfig(camera_pitch_deg=10.0)
+    wh = BoxShapeModel(K, "dji-mavic-3", cfg).sizes(np.column_stack([pos, vel]))
+    uv = project(pos, K) + np.random.default_rng(1).normal(0, 0.3, (n, 2))
+    xyxy = np.column_stack([uv - wh / 2, uv + wh / 2])
+    gap = (t >= 2.7) & (t < 3.2)
+    xyxy[gap], uv[gap], wh[gap] = np.nan, np.nan, np.nan
+    track = Track2D(np.arange(n), t, xyxy, np.ones(n), np.where(gap, 0, 2), uv, wh)
+    after = np.flatnonzero((t >= 3.2) & (t < 4.2))  # the second crossing's first second
+
+    def run(flag: bool) -> tuple[np.ndarray, float]:
+        out = refine(
+            track, K, "dji-mavic-3", fps, dataclasses.replace(cfg, restart_at_first_gated=flag)
+        )
+        err = np.linalg.norm(out.state[after, :3] - pos[after], axis=1)
+        return out.measured[after], float(np.nanmean(err))
+
+    (late_used, late_err), (first_used, first_err) = run(False), run(True)
+    assert not late_used[: RefineConfig().max_gated_run].any()  # rejected until the restart
+    assert first_used.all()  # every box after the gap, from the first one
+    assert first_err < 0.5 * late_err

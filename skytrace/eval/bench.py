@@ -422,10 +422,13 @@ LABEL_ROW = "skytrace + classifier fusion (type given)"
 TABLE_I_METHODS = (
     Method(name="skytrace (box model + RTS)"),
     Method(name="skytrace (box model + EKF)", refine=RefineConfig(method="ekf")),
-    # The paper's filter as the paper has it: its R, and no second try of a gated box.
+    # The paper's filter as the paper has it: its R, no second try of a gated box, and a
+    # restart where the gate has rejected too many boxes, not from the first of them.
     Method(
         name="paper (h + EKF)",
-        refine=RefineConfig(method="ekf", observation="paper", manoeuvre_q_scale=0.0),
+        refine=RefineConfig(
+            method="ekf", observation="paper", manoeuvre_q_scale=0.0, restart_at_first_gated=False
+        ),
     ),
     Method(
         name="raw depth cue (h, no filter)", refine=RefineConfig(method="none", observation="paper")

@@ -65,6 +65,12 @@ class RefineConfig:
     center_bias_v_px: float = 2.5
     gate_probability: float = 0.999  # innovations beyond this χ² quantile are rejected
     max_gated_run: int = 8  # after this many rejections in a row the track re-initialises
+    # ... from the first box of that run of rejections, the run filtered again, where a
+    # filter started there accepts every later box of it (else where the run ends): boxes
+    # that agree with each other and not with the filter say the filter is wrong, and they
+    # are the drone from the first of them (a drone that turned back while out of view was
+    # put 1.8 times too far for those 9 frames).
+    restart_at_first_gated: bool = True
     # A box the gate rejects is tried once more against the prediction with the process
     # noise of X, Y, VX and VY times this (0 or 1: never), and kept if it passes: a drone
     # that turns hard leaves a constant-velocity prediction within a few frames, and

@@ -4,12 +4,14 @@ The runner owns the sequence: it initialises the filter from the first depth cue
 predicts and updates frame by frame with the pure steps of
 :mod:`skytrace.refine.filter`, gates outliers (χ²; a rejected box gets a second try
 against a prediction with wider process noise, as a turn needs), restarts after a run
-of rejected measurements or a divergence behind the camera, and smooths with RTS. The
+of rejected measurements (from the first of them where they agree with each other) or a
+divergence behind the camera, and smooths with RTS. The
 observation model (:mod:`skytrace.refine.observation`) says what is measured.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
@@ -106,7 +108,33 @@ def _first_pass(
     g: Gaussian | None = None
     priors: dict[int, Gaussian] = {}  # where each filter run starts, and from what
     gated_run = 0
+    gated_from = -1  # the first frame of the run of rejections under way
     last_used_s = -np.inf
+
+    def step(g: Gaussian, i: int) -> tuple[Gaussian, Gaussian, np.ndarray, bool, float]:
+        """Frame ``i`` from frame ``i - 1``'s state: the state after it, the prediction
+        (widened where a box needed the second try), F, whether its box was used, and the
+        process noise's scale."""
+        predicted, f = _predicted(g, track.t_s, i, fps, config)
+        if not (valid[i] and predicted.mean[2] > 0.05):
+            return predicted, predicted, f, False, 1.0
+        inn = innovation(predicted, zs[i], model)
+        scale = 1.0
+        if inn.d2 > gate and config.manoeuvre_q_scale > 1:
+            # The same predicted mean (in front of the camera, as checked above), with a
+            # wider covariance.
+            turned, _ = _predicted(g, track.t_s, i, fps, config, config.manoeuvre_q_scale)
+            inn_turned = innovation(turned, zs[i], model)
+            if inn_turned.d2 <= gate:
+                predicted, inn, scale = turned, inn_turned, config.manoeuvre_q_scale
+        if inn.d2 > gate:
+            return predicted, predicted, f, False, scale
+        return update(predicted, zs[i], model, inn)[0], predicted, f, True, scale
+
+    def keep(i: int, g: Gaussian, predicted: Gaussian, f: np.ndarray, scale: float) -> None:
+        pred_means[i], pred_covs[i], fs[i], q_scale[i] = predicted.mean, predicted.cov, f, scale
+        means[i], covs[i] = g.mean, g.cov
+
     for i in range(t_len):
         if g is not None and track.t_s[i] - last_used_s > config.restart_after_s:
             g = None  # a long guess gates the target out when it is seen again
@@ -115,41 +143,86 @@ def _first_pass(
                 continue
             g = priors[i] = _initial_state(zs[i], float(depth_cue[i]), k, config)
             used[i] = starts[i] = True
+            gated_run = 0
+            means[i], covs[i] = g.mean, g.cov
         else:
-            prev = g
-            g, fs[i] = _predicted(g, track.t_s, i, fps, config)
-            pred_means[i], pred_covs[i] = g.mean, g.cov
-            if valid[i] and g.mean[2] > 0.05:
-                inn = innovation(g, zs[i], model)
-                if inn.d2 > gate and config.manoeuvre_q_scale > 1:
-                    # The same predicted mean (in front of the camera, as checked above),
-                    # with a wider covariance.
-                    turned, _ = _predicted(
-                        prev, track.t_s, i, fps, config, config.manoeuvre_q_scale
+            g, predicted, f, used[i], scale = step(g, i)
+            keep(i, g, predicted, f, scale)
+            if used[i]:
+                gated_run = 0
+            elif valid[i] and predicted.mean[2] > 0.05:
+                gated_run += 1
+                gated_from = i if gated_run == 1 else gated_from
+                if gated_run > config.max_gated_run:
+                    # Tried once a run: a run it fails for restarts where it can.
+                    retried = (
+                        _refiltered(gated_from, i, can_start, config, valid, step, zs, depth_cue, k)
+                        if gated_run == config.max_gated_run + 1
+                        else None
                     )
-                    inn_turned = innovation(turned, zs[i], model)
-                    if inn_turned.d2 <= gate:
-                        g, inn, q_scale[i] = turned, inn_turned, config.manoeuvre_q_scale
-                        pred_covs[i] = g.cov
-                if inn.d2 <= gate:
-                    g, _ = update(g, zs[i], model, inn)
-                    used[i] = True
-                    gated_run = 0
-                else:
-                    gated_run += 1
-                    if gated_run > config.max_gated_run and can_start[i]:
+                    if retried is not None:
+                        # The rejected run's boxes agree with each other: they are the
+                        # target from the first of them, and the old run ends before it.
+                        first, g0, frames = retried
+                        g = priors[first] = g0
+                        used[first] = starts[first] = True
+                        pred_means[first], pred_covs[first], fs[first] = np.nan, np.nan, 0.0
+                        means[first], covs[first] = g0.mean, g0.cov
+                        for j, (g, predicted, f, used[j], scale) in frames:
+                            keep(j, g, predicted, f, scale)
+                        gated_run = 0
+                    elif can_start[i]:
                         g = priors[i] = _initial_state(zs[i], float(depth_cue[i]), k, config)
                         used[i] = starts[i] = True
+                        pred_means[i], pred_covs[i], fs[i] = np.nan, np.nan, 0.0
+                        means[i], covs[i] = g.mean, g.cov
                         gated_run = 0
             if g.mean[2] <= 0.05:  # the filter diverged behind the camera: start over
                 g = None
+                means[i], covs[i] = np.nan, np.nan
                 continue
         if used[i]:
             last_used_s = float(track.t_s[i])
-        means[i], covs[i] = g.mean, g.cov
     if config.method == "rts":
         means, covs = rts_smooth(means, covs, pred_means, pred_covs, fs, starts, in_place=True)
     return means, covs, used, priors, q_scale
+
+
+def _refiltered(
+    gated_from: int,
+    i: int,
+    can_start: np.ndarray,
+    config: RefineConfig,
+    valid: np.ndarray,
+    step: Callable[[Gaussian, int], tuple[Gaussian, Gaussian, np.ndarray, bool, float]],
+    zs: np.ndarray,
+    depth_cue: np.ndarray,
+    k: Intrinsics,
+) -> (
+    tuple[int, Gaussian, list[tuple[int, tuple[Gaussian, Gaussian, np.ndarray, bool, float]]]]
+    | None
+):
+    """A filter started at the first frame of the rejected run ``gated_from..i`` where one
+    can start, run to ``i``: its start, its prior and each later frame's :func:`step`; None
+    if the run's boxes do not agree with each other (that filter rejects any of them), or
+    RefineConfig.restart_at_first_gated is off."""
+    if not config.restart_at_first_gated:
+        return None
+    starts = np.flatnonzero(can_start[gated_from:i])
+    if not len(starts):
+        return None
+    first = gated_from + int(starts[0])
+    g0 = g = _initial_state(zs[first], float(depth_cue[first]), k, config)
+    frames = []
+    for j in range(first + 1, i + 1):
+        out = step(g, j)
+        if valid[j] and not out[3]:
+            return None
+        g = out[0]
+        if g.mean[2] <= 0.05:
+            return None
+        frames.append((j, out))
+    return first, g0, frames
 
 
 #: X, Y, VX and VY in the state: what a turn widens (see RefineConfig.manoeuvre_q_scale).

@@ -19,7 +19,7 @@ from skytrace.geometry.camera import (
 )
 from skytrace.labelling.depth import size_prior_m
 from skytrace.refine.config import RefineConfig
-from skytrace.refine.ekf import refine
+from skytrace.refine.ekf import near_measurement, refine
 from skytrace.refine.filter import (
     Gaussian,
     predict,
@@ -656,3 +656,21 @@ def test_boxes_rejected_after_a_gap_restart_the_filter_from_the_first_of_them():
     assert not late_used[: RefineConfig().max_gated_run].any()  # rejected until the restart
     assert first_used.all()  # every box after the gap, from the first one
     assert first_err < 0.5 * late_err
+
+
+def test_a_restart_supports_only_its_own_run():
+    """Frames 0-4 and 10-14 have used measurements, a new filter run starting at 10. At
+    a 0.1 s horizon (3 frames), frames 8 and 9 of the old run lie within reach of frame
+    10's measurement, but that one started the new run and says nothing of the old run's
+    guess: only frames 5-7 (3 frames after frame 4) stay supported."""
+    t = np.arange(15) / 30.0
+    used = np.isin(np.arange(15), [0, 1, 2, 3, 4, 10, 11, 12, 13, 14])
+    runs = np.where(np.arange(15) < 10, 0, 1)
+    assert near_measurement(t, used, 0.1).all()
+    own = near_measurement(t, used, 0.1, runs=runs)
+    np.testing.assert_array_equal(own, ~np.isin(np.arange(15), [8, 9]))
+    # A forward filter's states lean on earlier measurements only: the same either way.
+    np.testing.assert_array_equal(
+        near_measurement(t, used, 0.1, after_too=False, runs=runs),
+        near_measurement(t, used, 0.1, after_too=False),
+    )

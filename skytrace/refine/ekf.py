@@ -71,8 +71,9 @@ def refine(
                 break
             means, covs = again
     # The RTS smoother carries later measurements backwards; the forward filter does not.
+    runs = np.searchsorted(np.array(sorted(priors), dtype=np.int64), np.arange(len(track)), "right")
     unsupported = ~near_measurement(
-        track.t_s, used, config.report_horizon_s, after_too=config.method == "rts"
+        track.t_s, used, config.report_horizon_s, after_too=config.method == "rts", runs=runs
     )
     means[unsupported], covs[unsupported] = np.nan, np.nan
     scale = config.size_scale_sigma
@@ -414,21 +415,35 @@ def with_center_bias(
 
 
 def near_measurement(
-    t_s: np.ndarray, used: np.ndarray, horizon_s: float, *, after_too: bool = True
+    t_s: np.ndarray,
+    used: np.ndarray,
+    horizon_s: float,
+    *,
+    after_too: bool = True,
+    runs: np.ndarray | None = None,
 ) -> np.ndarray:
     """(T,) bool: frames at most ``horizon_s`` seconds after a frame whose measurement was
     used (or before one, with ``after_too``: a smoother's estimate leans on both sides).
+    With ``runs`` (T,) (which filter run each frame's state comes from), only a
+    measurement of the frame's own run counts: one that restarted the filter says nothing
+    of the old run's guess before it.
 
     Beyond that the filter only extrapolates its constant-velocity model, so its state is
     not reported (a drone that left the view must not appear to dive or drift).
     """
     t = np.asarray(t_s, dtype=np.float64)
-    times = t[used]
+    at = np.flatnonzero(used)
+    times = t[at]
     if len(times) == 0:
         return np.zeros(len(t), dtype=bool)
     i = np.searchsorted(times, t, side="right")  # times[i - 1] <= t < times[i]
-    since = np.where(i > 0, t - times[np.clip(i - 1, 0, None)], np.inf)
-    until = np.where(i < len(times), times[np.clip(i, None, len(times) - 1)] - t, np.inf)
+    before, after = at[np.clip(i - 1, 0, None)], at[np.clip(i, None, len(times) - 1)]
+    has_before, has_after = i > 0, i < len(times)
+    if runs is not None:
+        has_before &= runs[before] == runs
+        has_after &= runs[after] == runs
+    since = np.where(has_before, t - t[before], np.inf)
+    until = np.where(has_after, t[after] - t, np.inf)
     gap = np.minimum(since, until) if after_too else since
     return gap <= horizon_s + 1e-9
 

@@ -645,17 +645,19 @@ def test_boxes_rejected_after_a_gap_restart_the_filter_from_the_first_of_them():
     track = Track2D(np.arange(n), t, xyxy, np.ones(n), np.where(gap, 0, 2), uv, wh)
     after = np.flatnonzero((t >= 3.2) & (t < 4.2))  # the second crossing's first second
 
-    def run(flag: bool) -> tuple[np.ndarray, float]:
+    def run(flag: bool) -> tuple[np.ndarray, np.ndarray]:
         out = refine(
             track, K, "dji-mavic-3", fps, dataclasses.replace(cfg, restart_at_first_gated=flag)
         )
-        err = np.linalg.norm(out.state[after, :3] - pos[after], axis=1)
-        return out.measured[after], float(np.nanmean(err))
+        # NaN where no state is reported: past the old run's horizon, its guess is not.
+        return out.measured[after], np.linalg.norm(out.state[after, :3] - pos[after], axis=1)
 
     (late_used, late_err), (first_used, first_err) = run(False), run(True)
-    assert not late_used[: RefineConfig().max_gated_run].any()  # rejected until the restart
+    gated = RefineConfig().max_gated_run
+    assert not late_used[:gated].any()  # rejected until the restart
+    assert not (late_err[:gated] < 0.45).any()  # ... and not reported, or reported far off
     assert first_used.all()  # every box after the gap, from the first one
-    assert first_err < 0.5 * late_err
+    assert np.all(first_err < 0.45)  # all reported, within 3 % of the range (measured 0.24 m)
 
 
 def test_a_restart_supports_only_its_own_run():

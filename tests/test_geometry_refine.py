@@ -19,7 +19,7 @@ from skytrace.geometry.camera import (
 )
 from skytrace.labelling.depth import size_prior_m
 from skytrace.refine.config import RefineConfig
-from skytrace.refine.ekf import near_measurement, refine
+from skytrace.refine.ekf import _reach_back, near_measurement, refine
 from skytrace.refine.filter import (
     Gaussian,
     predict,
@@ -676,3 +676,27 @@ def test_a_restart_supports_only_its_own_run():
         near_measurement(t, used, 0.1, after_too=False, runs=runs),
         near_measurement(t, used, 0.1, after_too=False),
     )
+
+
+def test_a_frame_between_two_runs_takes_the_state_of_the_nearer_measurement():
+    """Run A uses frames 0-9 and coasts through 10-13; run B starts at frame 14. Frames 12
+    and 13 are nearer frame 14 than frame 9, so they get B's first state predicted back
+    (position minus velocity times the time between); 10 and 11 keep A's guess; a frame
+    with no state reported keeps none."""
+    fps = 30.0
+    t = np.arange(20) / fps
+    used = np.isin(np.arange(20), [*range(10), *range(14, 20)])
+    means = np.tile([0.0, 0.0, 10.0, 1.0, 0.0, 0.0], (20, 1))
+    means[14:] = [5.0, 1.0, 20.0, -2.0, 0.5, 3.0]
+    covs = np.tile(np.eye(6) * 0.01, (20, 1, 1))
+    means[10], covs[10] = np.nan, np.nan
+    before = means.copy()
+    _reach_back(means, covs, t, used, np.array([0, 14]), RefineConfig(), fps)
+    for f in (12, 13):
+        dt = t[14] - t[f]
+        np.testing.assert_allclose(means[f, :3], before[14, :3] - dt * before[14, 3:])
+        np.testing.assert_array_equal(means[f, 3:], before[14, 3:])
+        assert np.all(np.diag(covs[f]) > 0.01)  # wider than the start's: the time between
+    np.testing.assert_array_equal(means[11], before[11])
+    assert np.isnan(means[10]).all()
+    np.testing.assert_array_equal(means[:10], before[:10])

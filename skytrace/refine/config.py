@@ -117,6 +117,10 @@ class RefineConfig:
     # A 3D state is reported only within this many seconds of a measurement (ARCHITECTURE:
     # skytrace never reports a position that no measurement supports).
     report_horizon_s: float = 0.5
+    # A reported frame between two filter runs takes the state of the one whose measurement
+    # is nearer in time: before a restart, the new run's first smoothed state predicted
+    # back to it (RTS only) rather than the old run's coasting guess.
+    back_from_next_run: bool = True
 
     def __post_init__(self) -> None:
         check_fields(

@@ -71,11 +71,14 @@ def refine(
                 break
             means, covs = again
     # The RTS smoother carries later measurements backwards; the forward filter does not.
-    runs = np.searchsorted(np.array(sorted(priors), dtype=np.int64), np.arange(len(track)), "right")
+    starts = np.array(sorted(priors), dtype=np.int64)
+    runs = np.searchsorted(starts, np.arange(len(track)), "right")
     unsupported = ~near_measurement(
         track.t_s, used, config.report_horizon_s, after_too=config.method == "rts", runs=runs
     )
     means[unsupported], covs[unsupported] = np.nan, np.nan
+    if config.method == "rts" and config.back_from_next_run:
+        _reach_back(means, covs, track.t_s, used, starts, config, fps)
     scale = config.size_scale_sigma
     covs = with_scale_uncertainty(means, covs, model.scale_sigma if scale is None else scale)
     covs = with_center_bias(means, covs, k, config.center_bias_u_px, config.center_bias_v_px)
@@ -187,6 +190,36 @@ def _first_pass(
     if config.method == "rts":
         means, covs = rts_smooth(means, covs, pred_means, pred_covs, fs, starts, in_place=True)
     return means, covs, used, priors, q_scale
+
+
+def _reach_back(
+    means: np.ndarray,
+    covs: np.ndarray,
+    t_s: np.ndarray,
+    used: np.ndarray,
+    starts: np.ndarray,
+    config: RefineConfig,
+    fps: float,
+) -> None:
+    """In place: a reported frame before a filter run's start whose own run last used a
+    measurement longer ago than the start is ahead gets the start's smoothed state
+    predicted back to it (RefineConfig.back_from_next_run). A smoother leans on the
+    measurements after a frame as well as before, but a restart cuts it off from them:
+    such a frame held the old run's coasting guess, and the new run's first state, which
+    the boxes after it support, is nearer. Frames with no state reported keep none."""
+    last_used = np.maximum.accumulate(np.where(used, t_s, -np.inf))
+    for s in starts:
+        if s == 0 or not np.all(np.isfinite(means[s])):
+            continue
+        first = int(np.searchsorted(t_s, t_s[s] - config.report_horizon_s - 1e-9, "left"))
+        frames = np.arange(first, s)
+        ahead = t_s[s] - t_s[frames]
+        behind = t_s[frames] - last_used[frames]  # inf where no measurement came before
+        nearer = np.all(np.isfinite(means[frames]), axis=1) & (ahead < behind)
+        for f, dt in zip(frames[nearer], ahead[nearer], strict=True):
+            back = transition(-float(dt))
+            means[f] = back @ means[s]
+            covs[f] = back @ covs[s] @ back.T + process_noise(config, steps=float(dt) * fps)
 
 
 def _refiltered(

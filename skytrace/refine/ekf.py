@@ -139,16 +139,25 @@ def _first_pass(
         pred_means[i], pred_covs[i], fs[i], q_scale[i] = predicted.mean, predicted.cov, f, scale
         means[i], covs[i] = g.mean, g.cov
 
+    def prior(i: int) -> Gaussian:
+        return _initial_state(zs[i], float(depth_cue[i]), k, config)
+
+    def begin(i: int, g: Gaussian) -> Gaussian:
+        """A filter run starts at frame ``i`` from ``g``: no prediction leads into it."""
+        priors[i] = g
+        used[i] = starts[i] = True
+        pred_means[i], pred_covs[i], fs[i] = np.nan, np.nan, 0.0
+        means[i], covs[i] = g.mean, g.cov
+        return g
+
     for i in range(t_len):
         if g is not None and track.t_s[i] - last_used_s > config.restart_after_s:
             g = None  # a long guess gates the target out when it is seen again
         if g is None:
             if not can_start[i]:
                 continue
-            g = priors[i] = _initial_state(zs[i], float(depth_cue[i]), k, config)
-            used[i] = starts[i] = True
+            g = begin(i, prior(i))
             gated_run = 0
-            means[i], covs[i] = g.mean, g.cov
         else:
             g, predicted, f, used[i], scale = step(g, i)
             keep(i, g, predicted, f, scale)
@@ -160,26 +169,20 @@ def _first_pass(
                 if gated_run > config.max_gated_run:
                     # Tried once a run: a run it fails for restarts where it can.
                     retried = (
-                        _refiltered(gated_from, i, can_start, config, valid, step, zs, depth_cue, k)
-                        if gated_run == config.max_gated_run + 1
+                        _refiltered(gated_from, i, can_start, valid, step, prior)
+                        if config.restart_at_first_gated and gated_run == config.max_gated_run + 1
                         else None
                     )
                     if retried is not None:
                         # The rejected run's boxes agree with each other: they are the
                         # target from the first of them, and the old run ends before it.
                         first, g0, frames = retried
-                        g = priors[first] = g0
-                        used[first] = starts[first] = True
-                        pred_means[first], pred_covs[first], fs[first] = np.nan, np.nan, 0.0
-                        means[first], covs[first] = g0.mean, g0.cov
+                        g = begin(first, g0)
                         for j, (g, predicted, f, used[j], scale) in frames:
                             keep(j, g, predicted, f, scale)
                         gated_run = 0
                     elif can_start[i]:
-                        g = priors[i] = _initial_state(zs[i], float(depth_cue[i]), k, config)
-                        used[i] = starts[i] = True
-                        pred_means[i], pred_covs[i], fs[i] = np.nan, np.nan, 0.0
-                        means[i], covs[i] = g.mean, g.cov
+                        g = begin(i, prior(i))
                         gated_run = 0
             if g.mean[2] <= 0.05:  # the filter diverged behind the camera: start over
                 g = None
@@ -226,27 +229,22 @@ def _refiltered(
     gated_from: int,
     i: int,
     can_start: np.ndarray,
-    config: RefineConfig,
     valid: np.ndarray,
     step: Callable[[Gaussian, int], tuple[Gaussian, Gaussian, np.ndarray, bool, float]],
-    zs: np.ndarray,
-    depth_cue: np.ndarray,
-    k: Intrinsics,
+    prior: Callable[[int], Gaussian],
 ) -> (
     tuple[int, Gaussian, list[tuple[int, tuple[Gaussian, Gaussian, np.ndarray, bool, float]]]]
     | None
 ):
-    """A filter started at the first frame of the rejected run ``gated_from..i`` where one
-    can start, run to ``i``: its start, its prior and each later frame's :func:`step`; None
-    if the run's boxes do not agree with each other (that filter rejects any of them), or
-    RefineConfig.restart_at_first_gated is off."""
-    if not config.restart_at_first_gated:
-        return None
+    """A filter started (from ``prior``) at the first frame of the rejected run
+    ``gated_from..i`` where one can start, run to ``i``: its start, its prior and each later
+    frame's ``step``; None if the run's boxes do not agree with each other (that filter
+    rejects any of them)."""
     starts = np.flatnonzero(can_start[gated_from:i])
     if not len(starts):
         return None
     first = gated_from + int(starts[0])
-    g0 = g = _initial_state(zs[first], float(depth_cue[first]), k, config)
+    g0 = g = prior(first)
     frames = []
     for j in range(first + 1, i + 1):
         out = step(g, j)

@@ -301,26 +301,19 @@ class BoxShapeModel(_Pinhole):
         mean_wh = self._mean_sizes(positions.reshape(-1, 3)).reshape(m, 7, 2)
         j = np.zeros((m, 4, 6))
         j[:, :2, :3] = project_jacobian(xs[:, :3], self.k)
-        if not self.config.sizes_inform_velocity:
-            # The size rows' velocity columns stay 0, so only the position steps are sized:
-            # 7 states a linearisation instead of 13, the same numbers.
-            states = np.concatenate(
-                [xs[:, None] + dx[:, :3], xs[:, None] - dx[:, :3], xs[:, None]], axis=1
-            )
-            wh = self._sizes(states.reshape(-1, 6), mean_wh.reshape(-1, 2)).reshape(m, 7, 2)
-            log_wh = np.log(wh)
-            j[:, 2:, :3] = ((log_wh[:, :3] - log_wh[:, 3:6]) / (2 * steps[:, :3, None])).transpose(
-                0, 2, 1
-            )
-        else:
-            states = np.concatenate([xs[:, None] + dx, xs[:, None] - dx, xs[:, None]], axis=1)
-            wh = self._sizes(
-                states.reshape(-1, 6), mean_wh[:, _POSITION_OF_STEP].reshape(-1, 2)
-            ).reshape(m, 13, 2)
-            log_wh = np.log(wh)
-            j[:, 2:] = ((log_wh[:, :6] - log_wh[:, 6:12]) / (2 * steps[:, :, None])).transpose(
-                0, 2, 1
-            )
+        # With sizes_inform_velocity off the size rows' velocity columns stay 0, so only the
+        # position steps are sized: 7 states a linearisation instead of 13, the same numbers.
+        stepped = 6 if self.config.sizes_inform_velocity else 3
+        states = np.concatenate(
+            [xs[:, None] + dx[:, :stepped], xs[:, None] - dx[:, :stepped], xs[:, None]], axis=1
+        )
+        at = _POSITION_OF_STEP if stepped == 6 else slice(None)
+        wh = self._sizes(states.reshape(-1, 6), mean_wh[:, at].reshape(-1, 2)).reshape(m, -1, 2)
+        log_wh = np.log(wh)
+        slope = (log_wh[:, :stepped] - log_wh[:, stepped : 2 * stepped]) / (
+            2 * steps[:, :stepped, None]
+        )
+        j[:, 2:, :stepped] = slope.transpose(0, 2, 1)
         zhat = np.concatenate([project(xs[:, :3], self.k), log_wh[:, -1]], axis=1)
         return zhat, j, self._noise_of(wh[:, -1])
 

@@ -681,8 +681,8 @@ def test_a_restart_supports_only_its_own_run():
 def test_a_frame_between_two_runs_takes_the_state_of_the_nearer_measurement():
     """Run A uses frames 0-9 and coasts through 10-13; run B starts at frame 14. Frames 12
     and 13 are nearer frame 14 than frame 9, so they get B's first state predicted back
-    (position minus velocity times the time between); 10 and 11 keep A's guess; a frame
-    with no state reported keeps none."""
+    (position minus velocity times the time between); 11 keeps A's guess; frame 10, with
+    no state reported, keeps none."""
     fps = 30.0
     t = np.arange(20) / fps
     used = np.isin(np.arange(20), [*range(10), *range(14, 20)])

@@ -523,7 +523,8 @@ def _best_iou(found: np.ndarray, box: np.ndarray) -> float:
 def test_coarse_passes_see_a_large_drone_whole(rng):
     """At full resolution a 120 px drone is too large for either expert: motion sees only
     its moving edges, as fragments, and sky-contrast's 15 px element at 1/4 covers 60 px.
-    The 1/8 passes see it whole, in boxes that fuse (IoU >= 0.5 with the truth)."""
+    The 1/8 passes see it whole; measured again at full resolution, their boxes fit it to
+    about a pixel (IoU > 0.95 with the truth)."""
     frames, boxes = _large_drone(30, rng)
     late = range(16, 30)  # past the motion expert's history
 
@@ -535,7 +536,7 @@ def test_coarse_passes_see_a_large_drone_whole(rng):
         return float(np.mean(np.array(ious) >= 0.5))
 
     assert share(motion_ious(MotionConfig(coarse_factor=0))) == 0.0
-    assert share(motion_ious(MotionConfig(coarse_factor=8))) == 1.0
+    assert min(motion_ious(MotionConfig(coarse_factor=8))) > 0.95
 
     def sky_ious(cfg: SkyContrastConfig) -> list[float]:
         return [
@@ -544,7 +545,82 @@ def test_coarse_passes_see_a_large_drone_whole(rng):
         ]
 
     assert share(sky_ious(SkyContrastConfig(coarse_factor=0))) == 0.0
-    assert share(sky_ious(SkyContrastConfig(coarse_factor=8))) == 1.0
+    # Measured again at full resolution, not 8 px coarse: the 120x90 ellipse to a pixel.
+    assert min(sky_ious(SkyContrastConfig(coarse_factor=8))) > 0.95
+
+
+def _sky_with(
+    rng: np.random.Generator,
+    *,
+    soft: bool = False,
+    gradient: float = 0.0,
+    cloud_at: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A 640x360 noisy sky with a dark 100x60 px object at (250, 150) (sharp, or blurred
+    into a soft blob like a cloud's shadow), and the object's true box; ``gradient`` grey
+    levels a pixel across the sky; ``cloud_at``: a bright cloud bank from that column on."""
+    import cv2
+
+    img = rng.normal(170, 2.0, (360, 640)) + gradient * np.arange(640)[None, :]
+    shape = np.zeros((360, 640), np.float32)
+    cv2.ellipse(shape, (300, 180), (50, 30), 0, 0, 360, 1.0, -1)
+    if soft:
+        shape = cv2.GaussianBlur(shape, (0, 0), 12)
+        shape /= shape.max()
+    img -= 110 * shape
+    if cloud_at is not None:
+        img[:, cloud_at:] += 60
+    return np.clip(img, 0, 255).astype(np.uint8), np.array([250, 150, 351, 211], np.float32)
+
+
+def test_a_coarse_box_is_measured_again_to_the_pixel_in_clear_sky(rng):
+    """A 1/16 pass's box is 16 px coarse; measured again at full resolution it spans the
+    object to the pixel, on flat sky and on a sky with a gradient across it alike, and
+    from a box that holds only part of the object (motion's leading edge)."""
+    from skytrace.experts.base import remeasured
+
+    for gradient in (0.0, 0.08):
+        gray, truth = _sky_with(rng, gradient=gradient)
+        coarse = np.array([[240, 144, 352, 224], [304, 160, 352, 208]], np.float32)
+        boxes, found = remeasured(gray, coarse)
+        assert found.all()
+        np.testing.assert_allclose(boxes, [truth, truth], atol=1.0)
+
+
+def test_a_remeasured_box_spans_faint_rotor_discs_under_shaded_sky(rng):
+    """Sky shaded by 10 grey levels puts the object threshold at about 50 levels, over
+    the rotor discs (35 levels darker than the sky) beside a body 110 levels darker; the
+    box still spans the discs, which join the body on its side of the sky."""
+    import cv2
+
+    from skytrace.experts.base import remeasured
+
+    x = np.arange(640)[None, :]
+    img = rng.normal(170, 2.0, (360, 640)) + 10 * np.sin(2 * np.pi * x / 97.0)
+    discs = np.zeros((360, 640), np.float32)
+    for cx in (250, 390):
+        cv2.ellipse(discs, (cx, 180), (20, 8), 0, 0, 360, 1.0, -1)
+    img -= 35 * discs
+    body = np.zeros((360, 640), np.float32)
+    cv2.ellipse(body, (320, 180), (50, 20), 0, 0, 360, 1.0, -1)
+    img = np.where(body > 0, 60.0, img)
+    gray = np.clip(img, 0, 255).astype(np.uint8)
+    boxes, found = remeasured(gray, np.array([[272, 160, 368, 208]], np.float32))
+    assert found.tolist() == [True]
+    np.testing.assert_allclose(boxes[0], [230, 160, 411, 201], atol=1.0)
+
+
+def test_a_coarse_box_on_a_soft_blob_or_by_a_cloud_bank_is_dropped(rng):
+    """What a 1/16 pass boxes besides drones: soft blobs (a cloud's shadow, glare), whose
+    edge ramps over tens of pixels, and objects in broken cloud, where the sky around the
+    box is not clear. Neither is kept; the same sharp object in clear sky is."""
+    from skytrace.experts.base import remeasured
+
+    coarse = np.array([[240, 144, 352, 224]], np.float32)
+    assert remeasured(_sky_with(rng)[0], coarse)[1].tolist() == [True]
+    assert remeasured(_sky_with(rng, soft=True)[0], coarse)[1].tolist() == [False]
+    assert remeasured(_sky_with(rng, cloud_at=380)[0], coarse)[1].tolist() == [False]
+    assert remeasured(_sky_with(rng, cloud_at=450)[0], coarse)[1].tolist() == [True]
 
 
 def _merged_by_pairs(boxes: np.ndarray, scores: np.ndarray) -> list[tuple[float, ...]]:

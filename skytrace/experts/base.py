@@ -100,6 +100,11 @@ def _uint8_mad(sample: np.ndarray) -> float:
     return _weighted_median(np.abs(_LEVELS - med), counts)
 
 
+def _histogram(image: np.ndarray) -> np.ndarray:
+    """(256,) int64 counts of each grey level of a uint8 image."""
+    return cv2.calcHist([image], [0], None, [256], [0, 256]).reshape(-1).astype(np.int64)
+
+
 def _weighted_median(values: np.ndarray, counts: np.ndarray) -> float:
     """np.median of the multiset holding ``counts[i]`` copies of ``values[i]``."""
     order = np.argsort(values, kind="stable")
@@ -437,22 +442,151 @@ def add_coarse(
     coarse_conf: np.ndarray,
     factor: int,
     min_side_px: float,
+    gray: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A fine pass's boxes with a coarse pass's (found on frames shrunk by ``factor``, so in
-    their pixels) appended, scaled to full-resolution pixels. Coarse boxes smaller than
+    their pixels) appended, scaled to full-resolution pixels. With the full-resolution
+    frame ``gray``, each coarse box is first measured again on it (:func:`remeasured`) and
+    dropped where it is not a sharp object in clear sky. Coarse boxes smaller than
     ``min_side_px`` on their longer side, or matching a fine box (IoU >= 0.5), are dropped:
     the fine pass measures those better. They are not merged with the fine boxes: a drone in
     front of a cloud the coarse pass sees whole must keep its own box."""
     from skytrace.geometry.boxes import iou_matrix
 
     big = coarse.astype(np.float32) * np.float32(factor)
+    big_conf = coarse_conf.astype(np.float32)
+    if gray is not None and len(big):
+        large = np.maximum(big[:, 2] - big[:, 0], big[:, 3] - big[:, 1]) >= min_side_px
+        big, found = remeasured(gray, big[large])  # the small ones would be dropped anyway
+        big, big_conf = big[found], big_conf[large][found]
     keep = np.maximum(big[:, 2] - big[:, 0], big[:, 3] - big[:, 1]) >= min_side_px
     if len(boxes) and keep.any():
         keep &= iou_matrix(big, boxes).max(axis=1, initial=0.0) < 0.5
     return (
         np.concatenate([boxes, big[keep]]).astype(np.float32),
-        np.concatenate([conf, coarse_conf[keep]]).astype(np.float32),
+        np.concatenate([conf, big_conf[keep]]).astype(np.float32),
     )
+
+
+#: :func:`remeasured` looks for an object in its box enlarged by this share of its longer
+#: side on every side (and at least 8 px) ...
+REMEASURE_MARGIN = 0.5
+#: ... takes the sky from the outer quarter of that margin (at least 2 px) ...
+REMEASURE_RING = 0.25
+#: ... up to this many windows, each around what the last found of the object ...
+REMEASURE_TRIES = 4
+#: ... and spans what joins the object on its side of the sky (darker, or brighter) by this
+#: share of its contrast (the motion expert's ``extent_relative``) ...
+REMEASURE_EXTENT_RELATIVE = 0.15
+#: ... and keeps an object only where its contrast is reached within this many pixels of
+#: its edge: a drone's body and arms are sharp, even a few pixels blurred, while a cloud's
+#: or a haze patch's edge ramps over tens of pixels at 720p (on the `standard` renders'
+#: coarse boxes: 3 px on the drone, a median of 10 off it).
+REMEASURE_MAX_EDGE_PX = 8.0
+
+
+def remeasured(
+    gray: np.ndarray, boxes: np.ndarray, k_sigma: float = 5.0, min_abs_diff: float = 8.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """A coarse pass's boxes (N, 4) xyxy full-resolution pixels measured again on the
+    full-resolution frame ``gray``, and (N,) bool: whether each holds an object in clear
+    sky (False rows keep their box).
+
+    Around each box a window (:data:`REMEASURE_MARGIN`) is searched for pixels that differ
+    from the sky by more than ``k_sigma`` of its spread (and ``min_abs_diff`` grey levels),
+    the sky being the median and median absolute deviation of the window's outer ring
+    (:data:`REMEASURE_RING`). A linear gradient across the window stays within that spread.
+    The object is what of those pixels touches the box; the new box spans it, to the pixel,
+    and what joins it on its own side of the sky (:data:`REMEASURE_EXTENT_RELATIVE`). It
+    is kept only where no pixel of the ring is over the threshold (the object lies
+    in clear sky, not in broken cloud, on the horizon or in trees) and its edge is sharp
+    (:data:`REMEASURE_MAX_EDGE_PX`): a coarse pass at 1/16 also boxes the soft blobs of
+    cloud and glare it is blind to the edges of, and its boxes are 16 px coarse. A coarse
+    box that holds only part of its object (motion's leading edge of a slow drone, or its
+    ghost beside it) is searched again around what was found, up to
+    :data:`REMEASURE_TRIES` windows in all. Specks under 3 px are noise, not objects."""
+    out = boxes.astype(np.float32, copy=True)
+    found = np.zeros(len(boxes), bool)
+    for i, box in enumerate(boxes.tolist()):
+        for _ in range(REMEASURE_TRIES):
+            obj, clear, sharp = _object_around(gray, box, k_sigma, min_abs_diff)
+            if obj is None or clear:
+                break
+            box = obj  # the ring holds part of the object: look again around all of it
+        if obj is not None and clear and sharp:
+            out[i], found[i] = obj, True
+    return out, found
+
+
+def _object_around(
+    gray: np.ndarray, box: list[float], k_sigma: float, min_abs_diff: float
+) -> tuple[list[float] | None, bool, bool]:
+    """For :func:`remeasured`: the box (xyxy, whole pixels) of what stands out from the sky
+    and touches ``box``, or None; whether the window's ring is clear sky; and whether the
+    object's edge is sharp (measured only where the ring is clear)."""
+    h, w = gray.shape
+    x0, y0, x1, y1 = box
+    margin = max(REMEASURE_MARGIN * max(x1 - x0, y1 - y0), 8.0)
+    wx0, wy0 = int(max(math.floor(x0 - margin), 0)), int(max(math.floor(y0 - margin), 0))
+    wx1, wy1 = int(min(math.ceil(x1 + margin), w)), int(min(math.ceil(y1 + margin), h))
+    window = gray[wy0:wy1, wx0:wx1]
+    t = max(2, int(REMEASURE_RING * margin))
+    if window.shape[0] <= 2 * t or window.shape[1] <= 2 * t:
+        return None, False, False
+    inner = np.zeros(window.shape, bool)
+    inner[t:-t, t:-t] = True
+    # The ring's grey-level histogram (the window's less the inner part's): its median and
+    # spread without sorting its pixels.
+    ring = _histogram(window) - _histogram(window[t:-t, t:-t])
+    sky = int(_weighted_median(_LEVELS, ring))
+    spread = 1.4826 * _weighted_median(np.abs(_LEVELS - sky), ring)
+    thresh = max(k_sigma * spread, min_abs_diff)
+    off_sky = cv2.absdiff(window, np.full_like(window, sky))
+    over = off_sky > thresh
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(over.view(np.uint8), connectivity=8)
+    bx0, by0 = max(int(x0) - wx0, 0), max(int(y0) - wy0, 0)
+    bx1, by1 = math.ceil(x1) - wx0, math.ceil(y1) - wy0
+    solid = stats[1:, cv2.CC_STAT_AREA] >= 3  # a speck of noise over the threshold is no object
+    touching = solid & (np.bincount(labels[by0:by1, bx0:bx1].ravel(), minlength=n)[1:] > 0)
+    if not touching.any():
+        return None, False, False
+    st = stats[1:][touching]
+    ox0, oy0 = int(st[:, 0].min()), int(st[:, 1].min())
+    ox1, oy1 = int((st[:, 0] + st[:, 2]).max()), int((st[:, 1] + st[:, 3]).max())
+    obj_box = [float(ox0 + wx0), float(oy0 + wy0), float(ox1 + wx0), float(oy1 + wy0)]
+    if (solid & (np.bincount(labels[~inner], minlength=n)[1:] > 0)).any():
+        return obj_box, False, False
+    obj = np.isin(labels[oy0:oy1, ox0:ox1], np.flatnonzero(touching) + 1)
+    contrast = float(np.percentile(off_sky[oy0:oy1, ox0:ox1][obj], 90))
+    # The object's edge: its pixels with a neighbour off it. The ring is clear of it, so
+    # the patch a pixel around it lies inside the window.
+    patch = window[oy0 - 1 : oy1 + 1, ox0 - 1 : ox1 + 1].astype(np.float32)
+    held = np.pad(obj, 1).view(np.uint8)
+    edge = held > cv2.erode(held, np.ones((3, 3), np.uint8))
+    gx = cv2.Sobel(patch, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(patch, cv2.CV_32F, 0, 1, ksize=3)
+    slope = float(np.percentile(np.hypot(gx, gy)[edge], 75)) / 8.0  # grey levels a pixel
+    if contrast > REMEASURE_MAX_EDGE_PX * slope:
+        return obj_box, True, False
+    # Its extent: what joins it on its own side of the sky at a share of its contrast. Over
+    # broken cloud the ring's spread puts the first threshold high, and it left out faint
+    # parts (rotor discs at a fifth of the body's contrast: boxes 0.67 of the drone's width
+    # on the `standard` renders).
+    signed = window.astype(np.int16) - np.int16(sky)
+    side = -1 if np.median(signed[oy0:oy1, ox0:ox1][obj]) < 0 else 1
+    strength = np.clip(side * signed, 0, None)
+    peak = float(np.percentile(strength[oy0:oy1, ox0:ox1][obj], 99))
+    joined = (strength > max(REMEASURE_EXTENT_RELATIVE * peak, min_abs_diff)).view(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(joined, connectivity=8)
+    parts = np.unique(labels[oy0:oy1, ox0:ox1][obj & (joined[oy0:oy1, ox0:ox1] > 0)])
+    st = stats[parts[parts > 0]]
+    if len(st):
+        ex0, ey0 = int(st[:, 0].min()), int(st[:, 1].min())
+        ex1, ey1 = int((st[:, 0] + st[:, 2]).max()), int((st[:, 1] + st[:, 3]).max())
+        inside = ex0 >= t and ey0 >= t and ex1 <= window.shape[1] - t and ey1 <= window.shape[0] - t
+        if inside:  # one that runs into the ring has joined the sky's own shading: not kept
+            obj_box = [float(ex0 + wx0), float(ey0 + wy0), float(ex1 + wx0), float(ey1 + wy0)]
+    return obj_box, True, True
 
 
 def logistic(x: np.ndarray, midpoint: float, scale: float) -> np.ndarray:

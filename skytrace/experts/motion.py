@@ -169,7 +169,9 @@ class MotionExpert:
                     )
                 )
                 big_conf = logistic(big_score, cfg.confidence_mid_snr, cfg.confidence_scale_snr)
-                boxes, conf = add_coarse(boxes, conf, big, big_conf, f, cfg.coarse_min_side_px)
+                boxes, conf = add_coarse(
+                    boxes, conf, big, big_conf, f, cfg.coarse_min_side_px, gray=gray
+                )
             yield Detections.from_boxes(boxes, conf, self.name, frame.index, frame.t_s)
 
 

@@ -98,7 +98,9 @@ class SkyContrastExpert:
             big, big_conf = self._detect(
                 shrink(gray, f), (1,), cfg.coarse_max_area_frac, cfg.coarse_max_blobs
             )
-            boxes, conf = add_coarse(boxes, conf, big, big_conf, f, cfg.coarse_min_side_px)
+            boxes, conf = add_coarse(
+                boxes, conf, big, big_conf, f, cfg.coarse_min_side_px, gray=gray
+            )
         return boxes, conf
 
     def _detect(

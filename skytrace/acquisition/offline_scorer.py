@@ -94,9 +94,17 @@ class OfflineScorer:
 
         cfg = self.config
         lags = tuple(range(1, cfg.history_samples + 1))
-        sky = SkyContrastExpert(SkyContrastConfig(max_blobs=cfg.max_blobs, scales=cfg.sky_scales))
+        # Without the labeller's coarse pass: the filter's own large-scale pass is what finds
+        # large drones here, and its thresholds were measured with that alone.
+        sky = SkyContrastExpert(
+            SkyContrastConfig(max_blobs=cfg.max_blobs, scales=cfg.sky_scales, coarse_factor=0)
+        )
         sky_large = (
-            SkyContrastExpert(SkyContrastConfig(max_blobs=cfg.max_blobs, scales=(cfg.large_scale,)))
+            SkyContrastExpert(
+                SkyContrastConfig(
+                    max_blobs=cfg.max_blobs, scales=(cfg.large_scale,), coarse_factor=0
+                )
+            )
             if cfg.large_scale
             else None
         )

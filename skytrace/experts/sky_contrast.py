@@ -57,8 +57,10 @@ class SkyContrastConfig:
     # A second pass on the frame shrunk by this factor (0: off): the same element then covers
     # objects up to kernel_px * factor at full resolution (120 px at 8, 240 at 16), a close
     # M300 or a helicopter, which the fine pass sees as fragments or not at all. Its boxes
-    # are added to the fine ones (base.add_coarse).
-    coarse_factor: int = 0
+    # are added to the fine ones (base.add_coarse), each first measured again at full
+    # resolution around its box and dropped unless it is a sharp object in clear sky: unchecked,
+    # the 1/16 pass boxed cloud and glare ~13 times as often as a drone (`standard` renders).
+    coarse_factor: int = 16
     coarse_min_side_px: float = 48.0  # coarse boxes smaller than this (full-res px) are dropped
     coarse_max_blobs: int = 3
     coarse_max_area_frac: float = 0.0625  # up to a quarter of the frame's width and height

@@ -92,16 +92,15 @@ def _uint8_mad(sample: np.ndarray) -> float:
     """``median(|x - median(x)|)`` of uint8 values from their histogram: the same number as
     sorting (every value involved is a whole or half grey level, exact in float32), in one
     pass over the pixels instead of two partitions."""
-    # OpenCV's histogram: the same counts as np.bincount, in half the time (the sample
-    # is copied to be contiguous; counts stay exact in float32 below 2**24 pixels).
-    hist = cv2.calcHist([np.ascontiguousarray(sample).reshape(1, -1)], [0], None, [256], [0, 256])
-    counts = hist.reshape(-1).astype(np.int64)
+    # The sample is copied to be contiguous for OpenCV.
+    counts = _histogram(np.ascontiguousarray(sample).reshape(1, -1))
     med = _weighted_median(_LEVELS, counts)
     return _weighted_median(np.abs(_LEVELS - med), counts)
 
 
 def _histogram(image: np.ndarray) -> np.ndarray:
-    """(256,) int64 counts of each grey level of a uint8 image."""
+    """(256,) int64 counts of each grey level of a uint8 image: OpenCV's histogram, the
+    same counts as np.bincount in half the time (exact in float32 below 2**24 pixels)."""
     return cv2.calcHist([image], [0], None, [256], [0, 256]).reshape(-1).astype(np.int64)
 
 
@@ -451,15 +450,15 @@ def add_coarse(
     ``min_side_px`` on their longer side, or matching a fine box (IoU >= 0.5), are dropped:
     the fine pass measures those better. They are not merged with the fine boxes: a drone in
     front of a cloud the coarse pass sees whole must keep its own box."""
-    from skytrace.geometry.boxes import iou_matrix
+    from skytrace.geometry.boxes import iou_matrix, longest_side
 
     big = coarse.astype(np.float32) * np.float32(factor)
     big_conf = coarse_conf.astype(np.float32)
     if gray is not None and len(big):
-        large = np.maximum(big[:, 2] - big[:, 0], big[:, 3] - big[:, 1]) >= min_side_px
+        large = longest_side(big) >= min_side_px
         big, found = remeasured(gray, big[large])  # the small ones would be dropped anyway
         big, big_conf = big[found], big_conf[large][found]
-    keep = np.maximum(big[:, 2] - big[:, 0], big[:, 3] - big[:, 1]) >= min_side_px
+    keep = longest_side(big) >= min_side_px  # a remeasured box may have shrunk below it
     if len(boxes) and keep.any():
         keep &= iou_matrix(big, boxes).max(axis=1, initial=0.0) < 0.5
     return (
@@ -550,9 +549,7 @@ def _object_around(
     touching = solid & (np.bincount(labels[by0:by1, bx0:bx1].ravel(), minlength=n)[1:] > 0)
     if not touching.any():
         return None, False, False
-    st = stats[1:][touching]
-    ox0, oy0 = int(st[:, 0].min()), int(st[:, 1].min())
-    ox1, oy1 = int((st[:, 0] + st[:, 2]).max()), int((st[:, 1] + st[:, 3]).max())
+    ox0, oy0, ox1, oy1 = _span(stats[1:][touching])
     obj_box = [float(ox0 + wx0), float(oy0 + wy0), float(ox1 + wx0), float(oy1 + wy0)]
     if (solid & (np.bincount(labels[~inner], minlength=n)[1:] > 0)).any():
         return obj_box, False, False
@@ -581,12 +578,20 @@ def _object_around(
     parts = np.unique(labels[oy0:oy1, ox0:ox1][obj & (joined[oy0:oy1, ox0:ox1] > 0)])
     st = stats[parts[parts > 0]]
     if len(st):
-        ex0, ey0 = int(st[:, 0].min()), int(st[:, 1].min())
-        ex1, ey1 = int((st[:, 0] + st[:, 2]).max()), int((st[:, 1] + st[:, 3]).max())
+        ex0, ey0, ex1, ey1 = _span(st)
         inside = ex0 >= t and ey0 >= t and ex1 <= window.shape[1] - t and ey1 <= window.shape[0] - t
         if inside:  # one that runs into the ring has joined the sky's own shading: not kept
             obj_box = [float(ex0 + wx0), float(ey0 + wy0), float(ex1 + wx0), float(ey1 + wy0)]
     return obj_box, True, True
+
+
+def _span(stats: np.ndarray) -> tuple[int, int, int, int]:
+    """The box (x0, y0, x1, y1, whole pixels, x1 and y1 past the end) spanning connected
+    components given by their rows of ``cv2.connectedComponentsWithStats`` stats."""
+    x0, y0 = int(stats[:, cv2.CC_STAT_LEFT].min()), int(stats[:, cv2.CC_STAT_TOP].min())
+    x1 = int((stats[:, cv2.CC_STAT_LEFT] + stats[:, cv2.CC_STAT_WIDTH]).max())
+    y1 = int((stats[:, cv2.CC_STAT_TOP] + stats[:, cv2.CC_STAT_HEIGHT]).max())
+    return x0, y0, x1, y1
 
 
 def logistic(x: np.ndarray, midpoint: float, scale: float) -> np.ndarray:

@@ -210,6 +210,36 @@ def test_shrink_equals_opencvs_area_average(factor, rows, cols, seed, extremes):
     np.testing.assert_array_equal(shrink(image, factor), want)
 
 
+@settings(max_examples=40, deadline=None)
+@given(
+    st.sets(st.sampled_from([2, 3, 4, 8, 16]), min_size=1, max_size=4),
+    st.integers(1, 4),
+    st.integers(1, 4),
+    st.integers(0, 2**32 - 1),
+    st.booleans(),
+)
+def test_shrinking_to_several_factors_at_once_equals_each_alone(
+    factors, rows, cols, seed, extremes
+):
+    """The 1/16 image summed from the 1/4 image's block sums is the one from the frame."""
+    from skytrace.experts.base import shrink_many
+
+    rng = np.random.default_rng(seed)
+    shape = (rows * 16 + (seed % 2) * 4, cols * 16)  # some not divisible by 16, all by 4
+    image = rng.integers(0, 256, shape).astype(np.uint8)
+    if extremes:
+        image = (image > 127).astype(np.uint8) * 255
+    got = shrink_many(image, factors)
+    assert sorted(got) == sorted(factors)
+    for factor, small in got.items():
+        want = cv2.resize(
+            image,
+            (max(shape[1] // factor, 1), max(shape[0] // factor, 1)),
+            interpolation=cv2.INTER_AREA,
+        )
+        np.testing.assert_array_equal(small, want, err_msg=f"factor {factor}")
+
+
 def _rings() -> set[str]:
     from skytrace.experts.worker import _shared_dir
 
@@ -618,3 +648,43 @@ def test_box_model_linearize_equals_its_prediction_jacobian_and_noise(rng):
         np.testing.assert_allclose(zhat, model.h(x), rtol=1e-12, atol=1e-9)
         np.testing.assert_allclose(jac, model.jacobian(x), rtol=1e-12, atol=1e-9)
         np.testing.assert_allclose(noise, model.noise(x), rtol=1e-12, atol=1e-9)
+
+
+class _FrameSpy:
+    """An expert that finds nothing and notes each frame it is given in ``events``."""
+
+    name = "frame-spy"
+    events: list[str] = []
+
+    def detect(self, frames, consensus):
+        for frame in frames:
+            _FrameSpy.events.append(f"frame {frame.index}")
+            yield Detections.empty(frame.index, frame.t_s)
+
+
+def test_the_later_stages_are_imported_after_the_first_frame_not_during_the_head(monkeypatch):
+    """The background import of the refinement's scipy modules holds the interpreter lock
+    while the clip's head decodes and the expert processes start: it waits for the first
+    fused frame, and is done when labelling returns."""
+    import types
+
+    import skytrace.run.label as label
+    from skytrace import registry
+    from skytrace.labelling.classify import ClassifyConfig
+
+    events = _FrameSpy.events = []
+    monkeypatch.setitem(registry._BUILTIN["experts"], "frame-spy", f"{__name__}:_FrameSpy")
+    fake = types.SimpleNamespace(import_module=lambda name: events.append(f"import {name}"))
+    monkeypatch.setattr(label, "importlib", fake)
+    frames = [np.full((48, 64), 120, np.uint8) for _ in range(12)]
+    cfg = label.LabelConfig(
+        experts=("frame-spy", "sky-contrast"),
+        classify=ClassifyConfig(classifier=None),
+        expert_processes=0,
+        expert_threads=1,
+    )
+    label.label_frames(frames, 30.0, cfg)
+    imports = [i for i, e in enumerate(events) if e.startswith("import")]
+    assert [events[i] for i in imports] == [f"import {m}" for m in label.LATER_IMPORTS]
+    assert events.index("frame 0") < imports[0]
+    assert not [t for t in threading.enumerate() if t.name == "skytrace-imports"]

@@ -253,22 +253,37 @@ def _frame_shape(image: np.ndarray, index: int) -> tuple[int, ...]:
 LATER_IMPORTS = ("scipy.linalg", "scipy.spatial", "scipy.special")
 
 
-def _import_later_stages() -> threading.Thread:
-    """Import :data:`LATER_IMPORTS` in a background thread, started (the stage itself
-    imports what it needs too: a failure here is only reported there). The caller joins
-    it once detection is done, so it does not outlive a labelling call that succeeds (a
-    fork after could otherwise inherit a held import lock)."""
+class _LaterImports:
+    """Imports :data:`LATER_IMPORTS` in a background thread once :meth:`start` is called.
 
-    def load() -> None:
+    Started at the first fused frame, not with the clip: before it, this process decodes
+    the clip's head while its expert processes import, and an import holds the interpreter
+    lock most of its time, so it delayed the head's decoding, and with it every expert
+    (first fused box at 0.81 s against 0.45 s, the 60 s label_throughput clip). Past it,
+    this process mostly waits for its experts' answers. The stage itself imports what it
+    needs too: a failure here is only reported there. :meth:`join` (after detection) waits
+    for the thread, so it does not outlive a labelling call that succeeds (a fork after
+    could otherwise inherit a held import lock)."""
+
+    def __init__(self) -> None:
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._load, name="skytrace-imports", daemon=True)
+            self._thread.start()
+
+    @staticmethod
+    def _load() -> None:
         for name in LATER_IMPORTS:
             try:
                 importlib.import_module(name)
             except Exception:  # the stage that needs it raises, with context
                 continue
 
-    thread = threading.Thread(target=load, name="skytrace-imports", daemon=True)
-    thread.start()
-    return thread
+    def join(self) -> None:
+        if self._thread is not None:
+            self._thread.join()
 
 
 def _label(
@@ -281,7 +296,7 @@ def _label(
 ) -> LabelResult:
     seconds: dict[str, float] = {}
     reuse_freed_memory()
-    imports = _import_later_stages()
+    imports = _LaterImports()
     k = resolve_intrinsics(
         width_px=info.width,
         height_px=info.height,
@@ -303,6 +318,7 @@ def _label(
     raw = ExpertBoxesRecorder()
 
     def on_fused(frame: Frame, box: FusedBox) -> None:
+        imports.start()  # once: see _LaterImports
         camera(frame, box)
         if sampler is not None:
             sampler(frame, box)

@@ -404,34 +404,59 @@ COARSE_FACTOR: Rule = (
 
 def shrink(gray: np.ndarray, factor: int) -> np.ndarray:
     """``gray`` shrunk by a whole ``factor`` (area averaging), at least 1x1 pixel."""
+    return shrink_many(gray, (factor,))[factor]
+
+
+def shrink_many(gray: np.ndarray, factors: Iterable[int]) -> dict[int, np.ndarray]:
+    """``gray`` shrunk by each of ``factors`` (:func:`shrink`'s images), by factor.
+
+    Where a factor is a multiple of a smaller one that is summed (:data:`_SUMMED_FACTORS`),
+    its block sums are summed from that one's rather than from the frame: the same sums,
+    so the same images, for a sixteenth of the pixels read (the 1/16 pass from the 1/4
+    pass's sums took 0.02 ms a 720p frame against 0.25 ms from the frame)."""
     h, w = gray.shape
-    if factor in _SUMMED_FACTORS and h % factor == 0 and w % factor == 0:
-        return _shrunk_by_sums(gray, factor)
-    return cv2.resize(
-        gray, (max(w // factor, 1), max(h // factor, 1)), interpolation=cv2.INTER_AREA
-    )
+    out: dict[int, np.ndarray] = {}
+    sums: dict[int, np.ndarray] = {}  # the frame's block sums (uint16), by block side
+    for factor in sorted(set(factors)):
+        if factor in _SUMMED_FACTORS and h % factor == 0 and w % factor == 0:
+            base = max((f for f in sums if factor % f == 0), default=1)
+            src = gray if base == 1 else sums[base]
+            sums[factor] = _block_sums(src, factor // base)
+            out[factor] = _rounded_mean(sums[factor], factor)
+        else:
+            out[factor] = cv2.resize(
+                gray, (max(w // factor, 1), max(h // factor, 1)), interpolation=cv2.INTER_AREA
+            )
+    return out
 
 
-#: Factors whose area average :func:`_shrunk_by_sums` computes exactly as OpenCV does, in
+#: Factors whose area average :func:`_rounded_mean` computes exactly as OpenCV does, in
 #: half its time (0.23 against 0.42 ms a 720p frame at 4): OpenCV's own fast path covers 2.
+#: Their block sums fit 16 bits (16 x 16 x 255 = 65280).
 _SUMMED_FACTORS = frozenset({4, 8, 16})
 
 
-def _shrunk_by_sums(gray: np.ndarray, factor: int) -> np.ndarray:
-    """``cv2.resize(gray, INTER_AREA)`` by ``factor`` (a power of 2 up to 16, dividing both
-    sides): each block's 16-bit sum, divided by its size and rounded half to even, as
-    OpenCV rounds."""
-    h, w = gray.shape
-    rows = gray.reshape(h // factor, factor, w).sum(axis=1, dtype=np.uint16)
-    blocks = rows.reshape(h // factor, w // factor, factor)
+def _block_sums(image: np.ndarray, side: int) -> np.ndarray:
+    """The 16-bit sums of ``image``'s ``side`` x ``side`` blocks (``side`` dividing both of
+    its sides): uint8 pixels, or the uint16 block sums of a finer grid."""
+    h, w = image.shape
+    rows = image.reshape(h // side, side, w).sum(axis=1, dtype=np.uint16)
+    blocks = rows.reshape(h // side, w // side, side)
     sums = blocks[:, :, 0].copy()
-    for k in range(1, factor):
+    for k in range(1, side):
         sums += blocks[:, :, k]
+    return sums
+
+
+def _rounded_mean(sums: np.ndarray, factor: int) -> np.ndarray:
+    """``cv2.resize(gray, INTER_AREA)`` by ``factor`` (a power of 2 up to 16) from the 16-bit
+    sums of its ``factor`` x ``factor`` blocks: each divided by the block's size and rounded
+    half to even, as OpenCV rounds."""
     shift = factor.bit_length() * 2 - 2  # log2(factor ** 2)
     half = np.uint16((1 << (shift - 1)) - 1)
-    sums += half
-    sums += (sums - half >> shift) & 1  # ties go to the even quotient
-    return (sums >> shift).astype(np.uint8)
+    rounded = sums + half  # a new array: the sums may be summed again (shrink_many)
+    rounded += (rounded - half >> shift) & 1  # ties go to the even quotient
+    return (rounded >> shift).astype(np.uint8)
 
 
 def add_coarse(

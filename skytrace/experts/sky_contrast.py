@@ -29,7 +29,7 @@ from skytrace.experts.base import (
     logistic,
     merge_overlapping,
     robust_sigma,
-    shrink,
+    shrink_many,
 )
 from skytrace.geometry.boxes import centers, longest_side
 from skytrace.types import Detections, Frame, check_fields
@@ -70,14 +70,17 @@ class SkyContrastConfig:
 
 
 def _contrast(
-    gray: np.ndarray, factor: int, kernel: np.ndarray, bright_weight: float
+    img: np.ndarray, shape: tuple[int, ...], kernel: np.ndarray, bright_weight: float
 ) -> np.ndarray:
-    h, w = gray.shape
-    img = gray if factor == 1 else shrink(gray, factor)
+    """Dark and bright contrast of ``img`` (a frame, or one shrunk), at the frame's
+    ``shape`` (height, width)."""
+    h, w = shape[:2]
     dark = cv2.morphologyEx(img, cv2.MORPH_BLACKHAT, kernel)
     bright = cv2.morphologyEx(img, cv2.MORPH_TOPHAT, kernel)
     resp = cv2.max(dark, cv2.convertScaleAbs(bright, alpha=bright_weight))
-    return resp if factor == 1 else cv2.resize(resp, (w, h), interpolation=cv2.INTER_LINEAR)
+    return (
+        resp if resp.shape == (h, w) else cv2.resize(resp, (w, h), interpolation=cv2.INTER_LINEAR)
+    )
 
 
 #: Up to this many blobs, the mask pixels around each are counted window by window; more
@@ -94,11 +97,16 @@ class SkyContrastExpert:
     def detect_frame(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Boxes (N, 4) xyxy pixels and confidences (N,) in one grey frame."""
         cfg = self.config
-        boxes, conf = self._detect(gray, cfg.scales, cfg.max_area_frac, cfg.max_blobs)
-        if cfg.coarse_factor > 1:
+        coarse = (cfg.coarse_factor,) if cfg.coarse_factor > 1 else ()
+        shrunk = {1: gray, **shrink_many(gray, [f for f in cfg.scales if f > 1] + list(coarse))}
+        boxes, conf = self._detect(
+            [shrunk[f] for f in cfg.scales], gray.shape, cfg.max_area_frac, cfg.max_blobs
+        )
+        if coarse:
             f = cfg.coarse_factor
+            small = shrunk[f]
             big, big_conf = self._detect(
-                shrink(gray, f), (1,), cfg.coarse_max_area_frac, cfg.coarse_max_blobs
+                [small], small.shape, cfg.coarse_max_area_frac, cfg.coarse_max_blobs
             )
             boxes, conf = add_coarse(
                 boxes, conf, big, big_conf, f, cfg.coarse_min_side_px, gray=gray
@@ -106,11 +114,18 @@ class SkyContrastExpert:
         return boxes, conf
 
     def _detect(
-        self, gray: np.ndarray, scales: tuple[int, ...], max_area_frac: float, max_blobs: int
+        self,
+        images: list[np.ndarray],
+        shape: tuple[int, ...],
+        max_area_frac: float,
+        max_blobs: int,
     ) -> tuple[np.ndarray, np.ndarray]:
+        """Boxes in pixels of ``shape`` (height, width) from one view at the scales of
+        ``images`` (the view at ``shape``, or shrunk from it), their contrasts combined at
+        ``shape``."""
         cfg = self.config
         kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (cfg.kernel_px, cfg.kernel_px))
-        diffs = [_contrast(gray, f, kernel, cfg.bright_weight) for f in scales]
+        diffs = [_contrast(img, shape, kernel, cfg.bright_weight) for img in images]
         diff = diffs[0]
         for d in diffs[1:]:
             diff = cv2.max(diff, d)

@@ -777,3 +777,41 @@ def test_the_backfill_window_holds_no_more_images_than_its_byte_cap_newest_first
         unbounded.fused.append(FusedBox(t, t / 30.0, nan, 0.0, 0))
         unbounded.add(Frame(t, t / 30.0, np.zeros((8, 8), np.uint8)), Detections.empty(t, t / 30.0))
     assert sum(e.frame is not None for e in unbounded.kept) == 20
+
+
+def _thermal_horizon(rng: np.random.Generator, target_row: int) -> tuple[np.ndarray, np.ndarray]:
+    """A 320x256 thermal-like view: a sky that darkens towards a warm (bright) tree line at
+    row 150, and a hot 12x4 px drone whose top row is ``target_row``; the frame and the
+    drone's box."""
+    rows = np.arange(256, dtype=np.float64)[:, None]
+    sky = 100.0 - 60.0 * np.clip((rows - 60) / 90, 0, 1)  # 100 at the top, 40 above the trees
+    img = np.broadcast_to(sky, (256, 320)).copy()
+    img[150:] = 200.0  # the tree line and the ground, warm
+    img += rng.normal(0, 1.0, img.shape)  # a thermal sky is smooth
+    img[target_row : target_row + 4, 160:172] = 250.0
+    box = np.array([160, target_row, 172, target_row + 4], np.float32)
+    return np.clip(img, 0, 255).astype(np.uint8), box
+
+
+# Closer to the tree line (row 130 here) the fine scale's own response to the dark band
+# joins the drone too, and neither scale boxes it: not covered.
+@pytest.mark.parametrize("target_row", [100, 118])
+def test_a_small_target_by_a_large_dark_band_keeps_its_own_box(rng, target_row):
+    """The quarter scale sees the dark sky above a warm horizon as one region too large to
+    be a target, and a drone beside it joins it: that region was dropped with the drone in
+    it (a thermal F450 had no sky-contrast box for its first 12 frames). The fine scale
+    alone still separates it."""
+    from skytrace.geometry.boxes import iou_matrix
+
+    img, box = _thermal_horizon(rng, target_row)
+    expert = SkyContrastExpert()
+    boxes, conf = expert.detect_frame(img)
+    assert len(boxes), "no box at all"
+    best = iou_matrix(box[None], boxes)[0]
+    assert best.max() > 0.5, (boxes, conf)
+    assert conf[int(np.argmax(best))] > 0.3
+    # What the fine scale alone adds in such regions is the same detector's own boxes: the
+    # fine pass by itself finds the drone there too.
+    fine = SkyContrastExpert(SkyContrastConfig(scales=(1,), coarse_factor=0))
+    fb, _ = fine.detect_frame(img)
+    assert iou_matrix(box[None], fb)[0].max() > 0.5

@@ -196,7 +196,7 @@ def _cache_key(
             "experts": list(experts),
             "expert_options": [[n, [list(kv) for kv in o]] for n, o in options],
             "classifier": classifier_fingerprint(classify or ClassifyConfig()),
-            "v": 15,  # bumped whenever the renderer or the experts change what they give
+            "v": 16,  # bumped whenever the renderer or the experts change what they give
         },
         default=str,
         sort_keys=True,

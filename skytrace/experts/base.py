@@ -122,13 +122,15 @@ def blobs_from_mask(
     max_area_frac: float,
     max_blobs: int,
     score_divisor: float = 1.0,
+    oversized: list[tuple[int, int, int, int]] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Boxes (N, 4) xyxy, mean score and area of the connected components of ``mask``.
 
     ``score_image / score_divisor`` is any per-pixel strength (a contrast SNR); the mean
     over the component is returned (the division is done on the mask's pixels only). Components smaller than ``min_area_px`` or
     covering more than ``max_area_frac`` of the frame are dropped; at most
-    ``max_blobs`` of the strongest come back.
+    ``max_blobs`` of the strongest come back. With ``oversized``, the boxes (x0, y0, x1, y1,
+    whole pixels) of the components dropped for their area are appended to it.
     """
     h, w = mask.shape
     on = _set_pixels(mask)
@@ -139,6 +141,9 @@ def blobs_from_mask(
         return np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64)
     area = stats[:, cv2.CC_STAT_AREA]
     keep = (area >= min_area_px) & (area <= max_area_frac * mask.size)
+    if oversized is not None:
+        for x, y, bw, bh, _ in stats[area > max_area_frac * mask.size].tolist():
+            oversized.append((x, y, x + bw, y + bh))
     # Slivers along the frame edge are encoder and filter border effects, not targets.
     touches = (
         (stats[:, 0] == 0)

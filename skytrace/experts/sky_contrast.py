@@ -28,6 +28,7 @@ from skytrace.experts.base import (
     grow_boxes,
     logistic,
     merge_overlapping,
+    remeasured,
     robust_sigma,
     shrink_many,
 )
@@ -83,6 +84,8 @@ def _contrast(
     )
 
 
+_CLOSING = np.ones((3, 3), np.uint8)  # joins a seed's pixels across one-pixel gaps
+
 #: Up to this many blobs, the mask pixels around each are counted window by window; more
 #: (``rank_all`` on textured ground) take one integral image. The same counts either way.
 CLUTTER_WINDOWS_COUNTED = 64
@@ -135,15 +138,70 @@ class SkyContrastExpert:
         # OpenCV's 8-bit threshold tests, in one vector pass.
         _, above = cv2.threshold(diff, thresh, 1, cv2.THRESH_BINARY)
         # 0/1 in 8 bits, as blobs_from_mask scans fastest (OpenCV's, not numpy's, scan).
-        seeds = cv2.morphologyEx(above, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+        seeds = cv2.morphologyEx(above, cv2.MORPH_CLOSE, _CLOSING)
+        oversized: list[tuple[int, int, int, int]] | None = [] if len(diffs) > 1 else None
+        boxes, conf = self._blobs(seeds, diff, sigma, thresh, max_area_frac, max_blobs, oversized)
+        if oversized:
+            # The coarse scales respond to whole dark or bright masses (a tree line, a cloud
+            # bank, the dark sky just above a warm horizon in thermal footage), and a target
+            # beside one joins it in a region too large to be a target, which is dropped with
+            # the target in it (a thermal F450 at the top of such a band got no box from this
+            # expert for its first 12 frames). Inside those regions the fine scale alone
+            # still separates what is small: its own blobs, grown and judged on it.
+            finest = int(np.argmax([img.size for img in images]))
+            fine = diffs[finest]
+            fine_seeds = np.zeros_like(seeds)
+            for x0, y0, x1, y1 in oversized:
+                _, part = cv2.threshold(fine[y0:y1, x0:x1], thresh, 1, cv2.THRESH_BINARY)
+                closed = cv2.morphologyEx(part, cv2.MORPH_CLOSE, _CLOSING)
+                fine_seeds[y0:y1, x0:x1] = cv2.max(fine_seeds[y0:y1, x0:x1], closed)
+            more, more_conf = self._blobs(
+                fine_seeds, fine, sigma, thresh, max_area_frac, max_blobs, None
+            )
+            # Each is measured again on the frame (base.remeasured) and kept only where it
+            # stands in clear sky (nothing in the ring around it, a sharp edge) and is small:
+            # within twice the structuring element. To the fine scale a larger object is
+            # only edges and parts (an M300 beside a cloud came back as its halves and its
+            # motors, fused into boxes a third of its size that put it 8 m too far); measured
+            # again, a part spans the whole object, but one that large the 1/16 pass and
+            # the other experts measure better.
+            frame = images[finest]
+            if len(more) and frame.shape[:2] == tuple(shape[:2]):
+                more, found = remeasured(frame, more)
+                found &= longest_side(more) <= 2 * cfg.kernel_px
+                boxes = np.concatenate([boxes, more[found]])
+                conf = np.concatenate([conf, more_conf[found]])
+        if len(boxes) == 0:
+            return boxes.astype(np.float32), conf.astype(np.float32)
+        boxes, conf = merge_overlapping(boxes, conf)
+        order = np.argsort(-conf)[:max_blobs]
+        return boxes[order], conf[order].astype(np.float32)
+
+    def _blobs(
+        self,
+        seeds: np.ndarray,
+        strength: np.ndarray,
+        sigma: float,
+        thresh: float,
+        max_area_frac: float,
+        max_blobs: int,
+        oversized: list[tuple[int, int, int, int]] | None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The strongest blobs of the 0/1 mask ``seeds`` over the contrast ``strength``
+        (grey levels; noise ``sigma``, seed threshold ``thresh``), grown and weighed by the
+        clutter around them: boxes (N, 4) and confidences (N,), not merged. With
+        ``oversized``, the regions dropped as too large are appended to it (see
+        blobs_from_mask)."""
+        cfg = self.config
         pool = 4 * max_blobs
         boxes, score, area = blobs_from_mask(
             seeds,
-            diff,
+            strength,
             score_divisor=sigma,
             min_area_px=cfg.min_area_px,
             max_area_frac=max_area_frac,
             max_blobs=seeds.size if cfg.rank_all else pool,  # every blob, or the strongest
+            oversized=oversized,
         )
         if len(boxes) == 0:
             return boxes, score
@@ -157,13 +215,11 @@ class SkyContrastExpert:
             keep = np.sort(np.argsort(-first, kind="stable")[:pool])
             boxes, score, area = boxes[keep], score[keep], area[keep]
         boxes = grow_boxes(
-            boxes, diff, thresh * cfg.k_sigma_extent / cfg.k_sigma, relative=cfg.extent_relative
+            boxes, strength, thresh * cfg.k_sigma_extent / cfg.k_sigma, relative=cfg.extent_relative
         )
         clutter = self._clutter(seeds, boxes, area)
         conf = logistic(score, cfg.confidence_mid_snr, cfg.confidence_scale_snr) * (1.0 - clutter)
-        boxes, conf = merge_overlapping(boxes, conf)
-        order = np.argsort(-conf)[:max_blobs]
-        return boxes[order], conf[order].astype(np.float32)
+        return boxes, conf
 
     def _clutter(self, mask: np.ndarray, boxes: np.ndarray, area: np.ndarray) -> np.ndarray:
         """Fraction of above-threshold pixels around each blob that are not the blob itself."""

@@ -259,7 +259,8 @@ class _LaterImports:
     Started at the first fused frame, not with the clip: before it, this process decodes
     the clip's head while its expert processes import, and an import holds the interpreter
     lock most of its time, so it delayed the head's decoding, and with it every expert
-    (first fused box at 0.81 s against 0.45 s, the 60 s label_throughput clip). Past it,
+    (the head's 30 frames took 0.45 s against 0.23, and the first fused box came 0.61 s
+    after detection began against 0.51-0.56, the 60 s label_throughput clip). Past it,
     this process mostly waits for its experts' answers. The stage itself imports what it
     needs too: a failure here is only reported there. :meth:`join` (after detection) waits
     for the thread, so it does not outlive a labelling call that succeeds (a fork after

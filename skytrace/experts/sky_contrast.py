@@ -86,6 +86,16 @@ def _contrast(
 
 _CLOSING = np.ones((3, 3), np.uint8)  # joins a seed's pixels across one-pixel gaps
 
+
+def _seeds(strength: np.ndarray, thresh: float) -> np.ndarray:
+    """The 0/1 uint8 mask of ``strength`` (whole grey levels) over ``thresh``, closed over
+    one-pixel gaps: 8 bits, as blobs_from_mask scans fastest (OpenCV's, not numpy's, scan).
+    ``strength > thresh`` is ``strength > floor(thresh)``, what OpenCV's 8-bit threshold
+    tests, in one vector pass."""
+    _, above = cv2.threshold(strength, thresh, 1, cv2.THRESH_BINARY)
+    return cv2.morphologyEx(above, cv2.MORPH_CLOSE, _CLOSING)
+
+
 #: Up to this many blobs, the mask pixels around each are counted window by window; more
 #: (``rank_all`` on textured ground) take one integral image. The same counts either way.
 CLUTTER_WINDOWS_COUNTED = 64
@@ -134,11 +144,7 @@ class SkyContrastExpert:
             diff = cv2.max(diff, d)
         sigma = robust_sigma(diff)
         thresh = max(cfg.k_sigma * sigma, cfg.min_abs_diff)
-        # diff is whole grey levels, so diff > thresh is diff > floor(thresh): what
-        # OpenCV's 8-bit threshold tests, in one vector pass.
-        _, above = cv2.threshold(diff, thresh, 1, cv2.THRESH_BINARY)
-        # 0/1 in 8 bits, as blobs_from_mask scans fastest (OpenCV's, not numpy's, scan).
-        seeds = cv2.morphologyEx(above, cv2.MORPH_CLOSE, _CLOSING)
+        seeds = _seeds(diff, thresh)
         oversized: list[tuple[int, int, int, int]] | None = [] if len(diffs) > 1 else None
         boxes, conf = self._blobs(seeds, diff, sigma, thresh, max_area_frac, max_blobs, oversized)
         if oversized:
@@ -152,9 +158,8 @@ class SkyContrastExpert:
             fine = diffs[finest]
             fine_seeds = np.zeros_like(seeds)
             for x0, y0, x1, y1 in oversized:
-                _, part = cv2.threshold(fine[y0:y1, x0:x1], thresh, 1, cv2.THRESH_BINARY)
-                closed = cv2.morphologyEx(part, cv2.MORPH_CLOSE, _CLOSING)
-                fine_seeds[y0:y1, x0:x1] = cv2.max(fine_seeds[y0:y1, x0:x1], closed)
+                part = _seeds(fine[y0:y1, x0:x1], thresh)
+                fine_seeds[y0:y1, x0:x1] = cv2.max(fine_seeds[y0:y1, x0:x1], part)
             more, more_conf = self._blobs(
                 fine_seeds, fine, sigma, thresh, max_area_frac, max_blobs, None
             )

@@ -412,9 +412,12 @@ def clutter_candidates(
         cv2.convertScaleAbs(cv2.Sobel(background, cv2.CV_16S, 1, 0, ksize=3), alpha=k),
         cv2.convertScaleAbs(cv2.Sobel(background, cv2.CV_16S, 0, 1, ksize=3), alpha=k),
     )
-    # float32, as the exact test adds it; saturating, so a bound over 255 keeps diff 255 only
+    # float32, as the exact test adds it; saturating, so a bound over 255 keeps diff 255 only.
+    # An image of the offset, not a Python number: how OpenCV's bindings read a scalar
+    # operand has changed between releases.
     whole = math.ceil(float(np.float32(thresh))) - 1
-    limit = cv2.add(scaled, whole) if whole >= 0 else cv2.subtract(scaled, -whole)
+    offset = np.full_like(scaled, min(abs(whole), 255))
+    limit = cv2.add(scaled, offset) if whole >= 0 else cv2.subtract(scaled, offset)
     may_pass = cv2.compare(diff, limit, cv2.CMP_GE)
     return cv2.bitwise_and(may_pass, over)
 

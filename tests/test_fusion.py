@@ -242,3 +242,86 @@ def test_fusion_picks_what_the_plain_numpy_fusion_picks(rows):
     box, score, support = _reference_fused(d)
     np.testing.assert_array_equal(f.xyxy_px, box)
     assert (f.confidence, f.support) == (score, support)
+
+
+def _two_clusters():
+    """A cluster at (0, 0) of confidence 0.6 and one at (50, 50) of 0.5, two experts each."""
+    rows = [
+        (0, 0, 10, 10, 0.6, "a"),
+        (0, 0, 10, 10, 0.6, "b"),
+        (50, 50, 60, 60, 0.5, "a"),
+        (50, 50, 60, 60, 0.5, "b"),
+    ]
+    return dets(rows)
+
+
+def test_a_weighed_cluster_that_continues_the_last_box_is_preferred_by_the_continuity_weight():
+    """With a classifier's weights (0.5 each here), the cluster that overlaps the previous
+    frame's fused box counts ``continuity_weight`` times: it wins at 2 against a cluster
+    of a higher confidence, not at 1 (off), and a far stronger newcomer still wins."""
+    level = lambda boxes: np.full(len(boxes), 0.5)  # noqa: E731
+    last = np.array([48.0, 52.0, 58.0, 61.0])  # overlaps the (50, 50) cluster only
+    on, off = FusionConfig(continuity_weight=2.0), FusionConfig(continuity_weight=1.0)
+    np.testing.assert_allclose(
+        fuse_frame(_two_clusters(), on, level, previous=last).xyxy_px, [50, 50, 60, 60]
+    )
+    np.testing.assert_allclose(
+        fuse_frame(_two_clusters(), off, level, previous=last).xyxy_px, [0, 0, 10, 10]
+    )
+    np.testing.assert_allclose(fuse_frame(_two_clusters(), on, level).xyxy_px, [0, 0, 10, 10])
+    # The classifier calls the newcomer a drone (0.9) and the continuing one not (0.2).
+    says = lambda boxes: np.where(boxes[:, 0] < 25, 0.9, 0.2)  # noqa: E731
+    np.testing.assert_allclose(
+        fuse_frame(_two_clusters(), on, says, previous=last).xyxy_px, [0, 0, 10, 10]
+    )
+
+
+def test_the_continuity_weight_needs_competing_weighed_clusters():
+    """Without a classifier's weights (the paper's fusion), or with one cluster, the
+    previous box changes nothing."""
+    last = np.array([50.0, 50.0, 60.0, 60.0])
+    on = FusionConfig(continuity_weight=2.0)
+    np.testing.assert_allclose(
+        fuse_frame(_two_clusters(), on, previous=last).xyxy_px, [0, 0, 10, 10]
+    )
+    one = dets([(50, 50, 60, 60, 0.5, "a"), (50, 50, 60, 60, 0.5, "b")])
+    assert fuse_frame(one, on, lambda b: np.zeros(len(b)), previous=last).found
+
+
+def test_detect_and_fuse_weighs_each_frame_against_the_last_fused_box():
+    """Two experts see two objects in every frame; the classifier's weights favour the
+    object at (0, 0) on frame 0 only and are level after. With the continuity weight the
+    track stays on it; without, it goes to the more confident object at (50, 50)."""
+    from skytrace.labelling.track2d import detect_and_fuse
+    from skytrace.types import Frame
+
+    class Two:
+        def __init__(self, name):
+            self.name = name
+
+        def detect(self, frames, consensus):
+            for f in frames:
+                yield Detections(
+                    np.array([[0, 0, 10, 10], [50, 50, 60, 60]], np.float32),
+                    np.array([0.5, 0.6], np.float32),
+                    [self.name] * 2,
+                    f.index,
+                    f.t_s,
+                )
+
+    def prefer(frame, boxes):
+        near_origin = boxes[:, 0] < 25
+        if frame.index == 0:
+            return np.where(near_origin, 1.0, 0.1)
+        return np.full(len(boxes), 0.5)
+
+    frames = [Frame(i, i / 30, np.zeros((80, 80), np.uint8)) for i in range(6)]
+    for weight, x0 in ((2.0, 0.0), (1.0, 50.0)):
+        fused, _ = detect_and_fuse(
+            iter(frames),
+            [Two("a"), Two("b")],
+            FusionConfig(continuity_weight=weight),
+            prefer=prefer,
+        )
+        assert fused[0].xyxy_px[0] == 0.0
+        assert [f.xyxy_px[0] for f in fused[1:]] == [x0] * 5

@@ -38,9 +38,24 @@ class FusionConfig:
     # The paper's plain average, where a box whose expert carries its size over from the
     # consensus (the tracker) counts towards the fused size too (see the module docstring).
     average_carried_sizes: bool = False
+    # Where several clusters compete and a crop classifier weighs them (skytrace's fusion,
+    # not the paper's), the one that overlaps the last frame's fused box has its weight
+    # multiplied by this (1: off): a newcomer must then look that much more like a drone to
+    # take the track over. At 2 on the `standard` bench the classifier-fusion row went
+    # 2.58 -> 2.53 m (seed 1) and 3.14 -> 3.00 m (seed 0), the RTS row 5.00 -> 4.88 and
+    # 7.22 -> 7.19 m (a medium Avata's boxes on the drone 0.75 -> 0.95, not on a bird beside
+    # a cloud), but seed 0's no-type row 5.68 -> 5.98 m (one M300's type vote flipped, its
+    # boxes on the drone as before) and paper row 9.62 -> 9.87 m, so it is off by default.
+    continuity_weight: float = 1.0
 
     def __post_init__(self) -> None:
-        check_fields(self, iou_threshold=SHARE, min_support=AT_LEAST_ONE, min_match_px=NON_NEGATIVE)
+        check_fields(
+            self,
+            iou_threshold=SHARE,
+            min_support=AT_LEAST_ONE,
+            min_match_px=NON_NEGATIVE,
+            continuity_weight=NON_NEGATIVE,
+        )
 
 
 #: Frames with at most this many boxes are clustered in plain Python: a frame's handful of
@@ -135,6 +150,7 @@ def fuse_frame(
     config: FusionConfig = FusionConfig(),
     prefer: Callable[[np.ndarray], np.ndarray] | None = None,
     carried_size: Collection[str] = (),
+    previous: np.ndarray | None = None,
 ) -> FusedBox:
     """The fused box of one frame, or an empty ``FusedBox`` when no cluster has enough support.
 
@@ -144,6 +160,10 @@ def fuse_frame(
     clusters qualify and ``prefer`` is given, it maps their averaged boxes (C, 4) to
     weights (C,) in [0, 1] (a crop classifier's p(drone)) that multiply the clusters'
     confidences, so a confident bird loses to a drone.
+
+    ``previous`` is the last frame's fused box (xyxy pixels, None where it had none): with
+    ``prefer`` and ``config.continuity_weight``, a competing cluster that overlaps it is
+    weighed that many times.
 
     ``carried_size`` names the experts whose box size is carried over, not measured: the
     fused box is centred on the mean of every chosen box, and sized by the mean of the
@@ -188,6 +208,15 @@ def fuse_frame(
     weights = np.ones(len(candidates))
     if prefer is not None and len(candidates) > 1:
         weights = np.asarray(prefer(np.stack([c[0] for c in candidates])), np.float64)
+        if previous is not None and config.continuity_weight != 1.0:
+            boxes = np.stack([c[0] for c in candidates])
+            touch = (
+                (boxes[:, 0] < previous[2])
+                & (boxes[:, 2] > previous[0])
+                & (boxes[:, 1] < previous[3])
+                & (boxes[:, 3] > previous[1])
+            )
+            weights = np.where(touch, weights * config.continuity_weight, weights)
     best = max(
         range(len(candidates)),
         key=lambda i: (candidates[i][1] * weights[i], candidates[i][2], -candidates[i][3]),

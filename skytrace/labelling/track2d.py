@@ -232,6 +232,7 @@ def detect_and_fuse(
         if backward and backfill_frames > 0
         else None
     )
+    last_box: np.ndarray | None = None
     try:
         for n, (frame, parts) in enumerate(in_order(), start=1):
             if n == lookahead + 1:
@@ -244,7 +245,8 @@ def detect_and_fuse(
                 Detections.concat(parts), frame_index=frame.index, t_s=frame.t_s
             )
             consensus.raw = raw
-            box = _fused(frame, raw, fusion, prefer, carried)
+            box = _fused(frame, raw, fusion, prefer, carried, last_box)
+            last_box = box.xyxy_px if box.found else None
             if box.found:
                 consensus.box = box
             fused.append(box)
@@ -279,12 +281,13 @@ def _fused(
     fusion: FusionConfig,
     prefer: Callable[[Frame, np.ndarray], np.ndarray] | None,
     carried_size: frozenset[str] = frozenset(),
+    previous: np.ndarray | None = None,
 ) -> FusedBox:
     """The fused box of ``frame`` from its raw detections, stamped with the frame's index
     and time; ``prefer`` weighs competing clusters (see :func:`detect_and_fuse`), and the
     experts in ``carried_size`` do not size it (see :func:`fuse_frame`)."""
     rank = None if prefer is None else functools.partial(prefer, frame)
-    box = fuse_frame(raw, fusion, rank, carried_size)
+    box = fuse_frame(raw, fusion, rank, carried_size, previous)
     return FusedBox(frame.index, frame.t_s, box.xyxy_px, box.confidence, box.support)
 
 

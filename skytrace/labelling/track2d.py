@@ -94,7 +94,9 @@ def detect_and_fuse(
     so studies can re-fuse subsets of experts without running them again. ``on_fused``
     sees every frame with its fused box while the frame is still decoded (crops for the
     classifier are cut there, so no frame has to be kept). ``prefer(frame, boxes)`` weighs
-    competing clusters (see :func:`skytrace.labelling.fusion.fuse_frame`).
+    competing clusters (see :func:`skytrace.labelling.fusion.fuse_frame`), each frame's
+    against the last frame's fused box where ``fusion.continuity_weight`` asks (the frames
+    the backfill fuses again are weighed without it).
 
     With ``backfill_frames``, the last that many frames are kept (the images of those
     without a box, up to ``backfill_max_bytes`` of them), and where a box is fused

@@ -207,9 +207,9 @@ def fuse_frame(
         return none
     weights = np.ones(len(candidates))
     if prefer is not None and len(candidates) > 1:
-        weights = np.asarray(prefer(np.stack([c[0] for c in candidates])), np.float64)
+        boxes = np.stack([c[0] for c in candidates])
+        weights = np.asarray(prefer(boxes), np.float64)
         if previous is not None and config.continuity_weight != 1.0:
-            boxes = np.stack([c[0] for c in candidates])
             touch = (
                 (boxes[:, 0] < previous[2])
                 & (boxes[:, 2] > previous[0])

@@ -113,11 +113,19 @@ def test_studies_write_tables_json_and_figures(quick, tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     folder = tmp_path / "quick"
-    for name in ("experts", "refinement", "sensitivity", "intrinsics", "distance", "stages"):
+    for name in (
+        "experts",
+        "refinement",
+        "sensitivity",
+        "intrinsics",
+        "distance",
+        "stages",
+        "extents",
+    ):
         assert (folder / f"study_{name}.json").exists() and (
             folder / f"study_{name}.txt"
         ).exists(), name
-    for png in ("experts", "refinement", "sensitivity", "distance"):
+    for png in ("experts", "refinement", "sensitivity", "distance", "extents"):
         assert (folder / f"study_{png}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     sens = json.loads((folder / "study_sensitivity.json").read_text())
     assert (
@@ -133,6 +141,52 @@ def test_studies_write_tables_json_and_figures(quick, tmp_path):
     # sequences they are no better in depth than the fused boxes, 3.2 against 3.0 m.)
     assert all(np.isfinite(row["D_z_m"]) and row["D_z_m"] > 0 for row in stages.values())
     assert {"truth boxes", "fused boxes (as run)"} <= set(stages)
+    extents = json.loads((folder / "study_extents.json").read_text())
+    # Every expert that boxed the drone, both fusions and the box model have a row.
+    assert {"motion", "fused (paper)", "fused (label)", "box model at the truth"} <= set(extents)
+    assert extents["box model at the truth"]["all"]["frames"] > 0
+
+
+def test_extent_study_measures_each_expert_against_the_true_box():
+    from skytrace.eval.studies import (
+        expert_boxes_on_target,
+        extent_log_ratios,
+        fused_boxes_on_target,
+        summarise_log_ratios,
+    )
+    from skytrace.types import Detections, FusedBox
+
+    truth = np.array([[100, 100, 140, 120], [100, 100, 140, 120], [np.nan] * 4], float)
+    frames = []
+    for t in range(3):
+        exact = Detections.from_boxes([[100, 100, 140, 120]], [0.9], "a", t, t / 30)
+        # "b" boxes the drone at 80 % width, once less confidently at full size, and a bird
+        # far away more confidently than either.
+        narrow = Detections.from_boxes(
+            [[104, 100, 136, 120], [100, 100, 140, 120], [400, 50, 440, 70]],
+            [0.8, 0.2, 0.99],
+            "b",
+            t,
+            t / 30,
+        )
+        frames.append(Detections.concat([exact, narrow]))
+    on = expert_boxes_on_target(frames, truth)
+    assert set(on) == {"a", "b"}
+    ratios = {e: extent_log_ratios(b, truth) for e, b in on.items()}
+    np.testing.assert_allclose(ratios["a"][:2], 0.0, atol=1e-12)
+    np.testing.assert_allclose(ratios["b"][:2, 0], np.log(0.8), atol=1e-6)
+    np.testing.assert_allclose(ratios["b"][:2, 1], 0.0, atol=1e-12)
+    assert np.all(np.isnan(ratios["a"][2]))  # the drone is not visible there
+    s = summarise_log_ratios(ratios["b"])
+    assert s["frames"] == 2 and np.isclose(s["w_median"], np.log(0.8)) and s["w_sigma"] < 1e-6
+    # A fused box counts only where its centre lies in the true box.
+    fused = [
+        FusedBox(0, 0.0, np.array([102, 102, 142, 122], float), 0.9, 2),
+        FusedBox(1, 1 / 30, np.array([400, 50, 440, 70], float), 0.9, 2),
+        FusedBox(2, 2 / 30, np.full(4, np.nan), 0.0, 0),
+    ]
+    kept = fused_boxes_on_target(fused, truth)
+    assert np.all(np.isfinite(kept[0])) and np.all(np.isnan(kept[1:]))
 
 
 def test_suites_are_deterministic_and_cover_types_and_difficulties():

@@ -10,6 +10,10 @@
 - ``distance``: depth error against range and against box height, beside the
   Cramér–Rao bound of depth from box size, σ_Z ≥ Z·σ_h/h (one frame, σ_h measured).
 - ``stages``: where the error comes from: truth boxes, truth centres, truth sizes.
+- ``extents``: how wide and tall each expert's box on the drone is against the true box,
+  and the fused boxes and the box model's prediction at the true state beside them: the
+  log ratio per frame (a ratio of 0.9 reads −0.105, and moves the depth from that side
+  about 10 % too far), its median, robust spread and tails, per difficulty.
 """
 
 from __future__ import annotations
@@ -22,10 +26,21 @@ from typing import Any
 import numpy as np
 
 from skytrace.eval.bench import Method, SequenceRun, aggregate, score_method
+from skytrace.eval.metrics import center_in_box
+from skytrace.geometry.boxes import centers, iou_matrix
 from skytrace.refine.config import RefineConfig
 from skytrace.report import plots
+from skytrace.types import Detections, FusedBox
 
-STUDIES = ("experts", "refinement", "sensitivity", "intrinsics", "distance", "stages")
+STUDIES = (
+    "experts",
+    "refinement",
+    "sensitivity",
+    "intrinsics",
+    "distance",
+    "stages",
+    "extents",
+)
 
 
 def _rows(runs: list[SequenceRun], methods: list[Method]) -> dict[str, dict[str, Any]]:
@@ -217,6 +232,129 @@ def distance(runs: list[SequenceRun], out: Path) -> str:
     )
 
 
+#: An expert's box is on the drone where its IoU with the true box is at least this; of
+#: several, the most confident is the expert's measurement of the drone in that frame.
+EXTENT_MIN_IOU = 0.3
+
+
+def extent_log_ratios(xyxy_px: np.ndarray, truth_xyxy_px: np.ndarray) -> np.ndarray:
+    """(N, 2) log(w / w_true) and log(h / h_true) of boxes (N, 4) against true boxes (N, 4),
+    xyxy pixels; NaN rows where either box is missing or has no area."""
+    w = np.asarray(xyxy_px, float)
+    t = np.asarray(truth_xyxy_px, float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = (w[:, 2:] - w[:, :2]) / (t[:, 2:] - t[:, :2])
+        return np.where(ratio > 0, np.log(np.where(ratio > 0, ratio, 1.0)), np.nan)
+
+
+def expert_boxes_on_target(
+    raw: list[Detections], truth_xyxy_px: np.ndarray, min_iou: float = EXTENT_MIN_IOU
+) -> dict[str, np.ndarray]:
+    """Per expert, (T, 4) its most confident box per frame with IoU ≥ ``min_iou`` against
+    the true box (pixels); NaN rows where it has none there or the drone is not visible."""
+    names = sorted({str(e) for d in raw for e in d.expert})
+    out = {e: np.full((len(raw), 4), np.nan) for e in names}
+    for t, d in enumerate(raw):
+        truth = np.asarray(truth_xyxy_px[t], float)
+        if not len(d) or not np.all(np.isfinite(truth)):
+            continue
+        iou = iou_matrix(d.xyxy_px.astype(np.float64), truth[None])[:, 0]
+        for e in {str(x) for x in d.expert}:
+            rows = np.flatnonzero((d.expert == e) & (iou >= min_iou))
+            if len(rows):
+                out[e][t] = d.xyxy_px[rows[np.argmax(d.confidence[rows])]]
+    return out
+
+
+def fused_boxes_on_target(fused: list[FusedBox], truth_xyxy_px: np.ndarray) -> np.ndarray:
+    """(T, 4) the fused boxes whose centre lies inside the true box; NaN rows elsewhere."""
+    boxes = np.stack([b.xyxy_px for b in fused]).astype(float)
+    on = center_in_box(centers(boxes), truth_xyxy_px)
+    return np.where(on[:, None], boxes, np.nan)
+
+
+def summarise_log_ratios(ratios: np.ndarray) -> dict[str, float | int]:
+    """Frames, and per side the median, robust σ (1.4826 MAD) and the 10th and 90th
+    percentiles of (N, 2) log ratios (NaN rows left out)."""
+    r = np.asarray(ratios, float).reshape(-1, 2)
+    r = r[np.all(np.isfinite(r), axis=1)]
+    out: dict[str, float | int] = {"frames": len(r)}
+    for k, side in enumerate(("w", "h")):
+        v = r[:, k]
+        med = float(np.median(v)) if len(v) else float("nan")
+        out[f"{side}_median"] = med
+        out[f"{side}_sigma"] = float(1.4826 * np.median(np.abs(v - med))) if len(v) else med
+        out[f"{side}_p10"], out[f"{side}_p90"] = (
+            (float(np.percentile(v, 10)), float(np.percentile(v, 90))) if len(v) else (med, med)
+        )
+    return out
+
+
+def predicted_boxes(run: SequenceRun) -> np.ndarray:
+    """(T, 4) the box model's box at the true state (position, velocity, the scene's camera
+    pitch), centred on the true box: what it would predict if the filter knew the truth."""
+    from dataclasses import replace
+
+    from skytrace.refine.observation import BoxShapeModel
+
+    truth = run.truth
+    cfg = replace(RefineConfig(), camera_pitch_deg=truth.camera_pitch_deg)
+    model = BoxShapeModel(truth.intrinsics, run.seq.drone, cfg)
+    wh = model.sizes(np.column_stack([truth.position_cam_m, truth.velocity_cam_mps]))
+    c = centers(truth.box_xyxy_px)
+    return np.concatenate([c - wh / 2, c + wh / 2], axis=1)
+
+
+def extents(runs: list[SequenceRun], out: Path) -> str:
+    rows: dict[str, dict[str, list[np.ndarray]]] = {}
+
+    def add(name: str, difficulty: str, ratios: np.ndarray) -> None:
+        by = rows.setdefault(name, {})
+        by.setdefault(difficulty, []).append(ratios)
+        by.setdefault("all", []).append(ratios)
+
+    for r in runs:
+        truth = r.truth.box_xyxy_px
+        for e, b in expert_boxes_on_target(r.raw, truth).items():
+            add(e, r.seq.difficulty, extent_log_ratios(b, truth))
+        add(
+            "fused (paper)",
+            r.seq.difficulty,
+            extent_log_ratios(fused_boxes_on_target(r.fused, truth), truth),
+        )
+        add(
+            "fused (label)",
+            r.seq.difficulty,
+            extent_log_ratios(fused_boxes_on_target(r.ranked, truth), truth),
+        )
+        add(
+            "box model at the truth", r.seq.difficulty, extent_log_ratios(predicted_boxes(r), truth)
+        )
+    data = {
+        name: {diff: summarise_log_ratios(np.concatenate(parts)) for diff, parts in by.items()}
+        for name, by in rows.items()
+    }
+    order = ("all", "easy", "medium", "hard")
+    text = [
+        "box extents on the drone against the true box (the drawn pixels, coverage >= 10 %): "
+        "log(w/w_true), log(h/h_true); median, robust sigma, [p10, p90]"
+    ]
+    text.append(f"{'':24s} {'set':7s} {'frames':>7s} {'width':>32s} {'height':>32s}")
+    for name, by in data.items():
+        for diff in (d for d in order if d in by):
+            s = by[diff]
+            text.append(
+                f"{name:24s} {diff:7s} {s['frames']:7d} "
+                + " ".join(
+                    f"{s[f'{k}_median']:+7.3f} {s[f'{k}_sigma']:6.3f} "
+                    f"[{s[f'{k}_p10']:+6.3f}, {s[f'{k}_p90']:+6.3f}]"
+                    for k in ("w", "h")
+                )
+            )
+    plots.extent_spread(data, out / "study_extents.png")
+    return _save(out, "extents", data, "\n".join(text))
+
+
 def _save(out: Path, name: str, data: Any, text: str) -> str:
     out.mkdir(parents=True, exist_ok=True)
     (out / f"study_{name}.json").write_text(json.dumps(data, indent=2, default=float))
@@ -232,6 +370,7 @@ def run(name: str, runs: list[SequenceRun], out: Path) -> str:
         "intrinsics": intrinsics,
         "distance": distance,
         "stages": stages,
+        "extents": extents,
     }.get(name)
     if fn is None:
         from skytrace.types import SkytraceError

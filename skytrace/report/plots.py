@@ -92,6 +92,50 @@ def distance_curves(
     plt.close(fig)
 
 
+def extent_spread(data: dict[str, dict[str, dict[str, float]]], path: Path) -> None:
+    """Per box source (an expert, the fused boxes, the box model), the median log ratio of
+    its box's width and height to the true box's, with the 10th-90th percentile range,
+    per difficulty (``data[name][difficulty]``, as ``studies.summarise_log_ratios``)."""
+    plt = _pyplot()
+    names = list(data)
+    sets = [d for d in ("easy", "medium", "hard", "all") if any(d in data[n] for n in names)]
+    colours = dict(
+        zip(
+            ("easy", "medium", "hard", "all"),
+            ("#55a868", "#dd8452", "#c44e52", "#4c72b0"),
+            strict=True,
+        )
+    )
+    fig, axes = plt.subplots(1, 2, figsize=(11, 0.55 * len(names) + 1.6), sharey=True)
+    step = 0.8 / max(len(sets), 1)
+    for ax, side, title in ((axes[0], "w", "width"), (axes[1], "h", "height")):
+        for j, diff in enumerate(sets):
+            ys, med, lo, hi = [], [], [], []
+            for i, n in enumerate(names):
+                s = data[n].get(diff)
+                if not s or not s["frames"]:
+                    continue
+                ys.append(i - 0.4 + step * (j + 0.5))
+                med.append(s[f"{side}_median"])
+                lo.append(s[f"{side}_median"] - s[f"{side}_p10"])
+                hi.append(s[f"{side}_p90"] - s[f"{side}_median"])
+            ax.errorbar(
+                med, ys, xerr=[lo, hi], fmt="o", ms=4, capsize=2, color=colours[diff], label=diff
+            )
+        ax.axvline(0.0, color="black", lw=0.8)
+        ax.set_xlabel(f"log({title} / true {title}), median and 10-90 % range")
+        ax.grid(alpha=0.3, axis="x")
+    axes[0].set_yticks(range(len(names)), names)
+    axes[0].invert_yaxis()
+    axes[1].legend(fontsize=8)
+    fig.suptitle(
+        "Box extents on the drone against the true box (-0.1: 10 % too small, depth ~10 % too far)"
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 # -- trajectories ----------------------------------------------------------------------------
 
 #: Line styles of the trajectory series (matplotlib colours), the same in every figure.

@@ -1095,7 +1095,8 @@ def train_classifier(
 @app.command()
 def study(
     name: str = typer.Argument(
-        ..., help="experts | refinement | sensitivity | intrinsics | distance | stages | extents | all"
+        ...,
+        help="experts | refinement | sensitivity | intrinsics | distance | stages | extents | all",
     ),
     suite_name: str = typer.Option("quick", "--suite", help="quick | standard | hard"),
     out: Path = typer.Option(

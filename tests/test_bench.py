@@ -113,15 +113,10 @@ def test_studies_write_tables_json_and_figures(quick, tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     folder = tmp_path / "quick"
-    for name in (
-        "experts",
-        "refinement",
-        "sensitivity",
-        "intrinsics",
-        "distance",
-        "stages",
-        "extents",
-    ):
+    from skytrace.eval.studies import STUDIES
+
+    assert {"experts", "stages", "extents"} <= set(STUDIES)
+    for name in STUDIES:  # "all" runs each of them
         assert (folder / f"study_{name}.json").exists() and (
             folder / f"study_{name}.txt"
         ).exists(), name

@@ -268,7 +268,7 @@ def expert_boxes_on_target(
 
 def fused_boxes_on_target(fused: list[FusedBox], truth_xyxy_px: np.ndarray) -> np.ndarray:
     """(T, 4) the fused boxes whose centre lies inside the true box; NaN rows elsewhere."""
-    boxes = np.stack([b.xyxy_px for b in fused]).astype(float)
+    boxes = np.array([b.xyxy_px for b in fused], float).reshape(-1, 4)
     on = center_in_box(centers(boxes), truth_xyxy_px)
     return np.where(on[:, None], boxes, np.nan)
 

@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from skytrace.eval.bench import Method, SequenceRun, aggregate, score_method
+from skytrace.eval.bench import DIFFICULTIES, Method, SequenceRun, aggregate, score_method
 from skytrace.eval.metrics import center_in_box
-from skytrace.geometry.boxes import centers, iou_matrix
+from skytrace.geometry.boxes import centers, iou_matrix, sizes
 from skytrace.refine.config import RefineConfig
 from skytrace.report import plots
 from skytrace.types import Detections, FusedBox
@@ -163,9 +163,7 @@ def distance(runs: list[SequenceRun], out: Path) -> str:
     # The bound needs the noise of boxes that are on the drone; boxes on a bird are another failure.
     box_ok = ok & np.isfinite(he) & target
     dh = he[box_ok] - ht[box_ok]
-    sigma_h = (
-        float(1.4826 * np.median(np.abs(dh - np.median(dh)))) if box_ok.any() else float("nan")
-    )
+    sigma_h = _mad_sigma(dh) if box_ok.any() else float("nan")
     edges_z = np.quantile(zt[ok], np.linspace(0, 1, 9))
     edges_h = np.quantile(ht[ok], np.linspace(0, 1, 9))
 
@@ -232,6 +230,12 @@ def distance(runs: list[SequenceRun], out: Path) -> str:
     )
 
 
+def _mad_sigma(values: np.ndarray) -> float:
+    """The standard deviation a Gaussian with ``values``' median absolute deviation has
+    (1.4826 MAD): a spread that a few boxes on a bird do not inflate."""
+    return float(1.4826 * np.median(np.abs(values - np.median(values))))
+
+
 #: An expert's box is on the drone where its IoU with the true box is at least this; of
 #: several, the most confident is the expert's measurement of the drone in that frame.
 EXTENT_MIN_IOU = 0.3
@@ -240,10 +244,8 @@ EXTENT_MIN_IOU = 0.3
 def extent_log_ratios(xyxy_px: np.ndarray, truth_xyxy_px: np.ndarray) -> np.ndarray:
     """(N, 2) log(w / w_true) and log(h / h_true) of boxes (N, 4) against true boxes (N, 4),
     xyxy pixels; NaN rows where either box is missing or has no area."""
-    w = np.asarray(xyxy_px, float)
-    t = np.asarray(truth_xyxy_px, float)
     with np.errstate(invalid="ignore", divide="ignore"):
-        ratio = (w[:, 2:] - w[:, :2]) / (t[:, 2:] - t[:, :2])
+        ratio = sizes(np.asarray(xyxy_px, float)) / sizes(np.asarray(truth_xyxy_px, float))
         return np.where(ratio > 0, np.log(np.where(ratio > 0, ratio, 1.0)), np.nan)
 
 
@@ -283,7 +285,7 @@ def summarise_log_ratios(ratios: np.ndarray) -> dict[str, float | int]:
         v = r[:, k]
         med = float(np.median(v)) if len(v) else float("nan")
         out[f"{side}_median"] = med
-        out[f"{side}_sigma"] = float(1.4826 * np.median(np.abs(v - med))) if len(v) else med
+        out[f"{side}_sigma"] = _mad_sigma(v) if len(v) else med
         out[f"{side}_p10"], out[f"{side}_p90"] = (
             (float(np.percentile(v, 10)), float(np.percentile(v, 90))) if len(v) else (med, med)
         )
@@ -317,24 +319,17 @@ def extents(runs: list[SequenceRun], out: Path) -> str:
         truth = r.truth.box_xyxy_px
         for e, b in expert_boxes_on_target(r.raw, truth).items():
             add(e, r.seq.difficulty, extent_log_ratios(b, truth))
-        add(
-            "fused (paper)",
-            r.seq.difficulty,
-            extent_log_ratios(fused_boxes_on_target(r.fused, truth), truth),
-        )
-        add(
-            "fused (label)",
-            r.seq.difficulty,
-            extent_log_ratios(fused_boxes_on_target(r.ranked, truth), truth),
-        )
-        add(
-            "box model at the truth", r.seq.difficulty, extent_log_ratios(predicted_boxes(r), truth)
-        )
+        for name, b in (
+            ("fused (paper)", fused_boxes_on_target(r.fused, truth)),
+            ("fused (label)", fused_boxes_on_target(r.ranked, truth)),
+            ("box model at the truth", predicted_boxes(r)),
+        ):
+            add(name, r.seq.difficulty, extent_log_ratios(b, truth))
     data = {
         name: {diff: summarise_log_ratios(np.concatenate(parts)) for diff, parts in by.items()}
         for name, by in rows.items()
     }
-    order = ("all", "easy", "medium", "hard")
+    order = ("all", *DIFFICULTIES)
     text = [
         "box extents on the drone against the true box (the drawn pixels, coverage >= 10 %): "
         "log(w/w_true), log(h/h_true); median, robust sigma, [p10, p90]"

@@ -1092,6 +1092,114 @@ def train_classifier(
     typer.echo(f"wrote {tp.write_model_card(out, data, report, dev, report_on)}")
 
 
+@train_app.command("types")
+def train_types(
+    init: Path = typer.Option(
+        ..., "--init", help="The model folder whose type head to refit (skytrace/models/weights)."
+    ),
+    data: Path = typer.Option(
+        ..., "--data", help="The clips (Halmstad layout) those weights were trained on."
+    ),
+    out: Path = typer.Option(..., "--out", help="Folder for the refitted model and its card."),
+    renders: int = typer.Option(20, "--renders-per-type", help="New rendered clips per type."),
+    seed: int = typer.Option(1, "--seed", help="Seeds the renders, crops and render split."),
+    max_clips: int | None = typer.Option(None, "--max-clips", help="Use the first N clips."),
+    render_types: str | None = typer.Option(
+        None,
+        "--render-types",
+        help=_with_default("Catalog types to render", ",".join(TrainConfig().render_types)),
+    ),
+    report_on: Path | None = typer.Option(
+        None, "--report-on", help="Held-out clips (Halmstad layout) the model card reports on."
+    ),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
+    """Refit only the drone-type head of a patch classifier on frozen features: its
+    categories (drone, bird, ...) stay exactly the start's."""
+    import json
+    import tempfile
+    from dataclasses import replace
+
+    import numpy as np
+
+    from skytrace.eval.halmstad import read_clips
+    from skytrace.io.files import ensure_output_dir
+    from skytrace.labelling.classify import CATEGORIES, ClassifyConfig
+    from skytrace.models import train_patch as tp
+    from skytrace.models import type_head
+    from skytrace.models.patch import META, PatchClassifier
+
+    meta_file = init / META
+    if not meta_file.exists():
+        raise SkytraceError(f"--init {init}: no {META} (a trained model folder)")
+    start = json.loads(meta_file.read_text())
+    types = tuple(start["drone_types"])
+    cfg = replace(
+        tp.config_of(start),
+        seed=seed,
+        init_from=str(init),
+        renders_per_type=renders,
+        # Renders add drones of every type; birds and aircraft teach categories, which stay.
+        bird_renders_per_type=0,
+        render_aircraft=0,
+        max_clips=max_clips,
+    )
+    if render_types is not None:
+        cfg = replace(cfg, render_types=_names(render_types))
+    ensure_output_dir(out)
+    card = (init / "MODEL_CARD.md").read_text() if (init / "MODEL_CARD.md").exists() else ""
+    rows = read_clips(data)[:max_clips]
+    real = {r["clip"]: CATEGORIES.index(r["class"].lower()) for r in rows}
+    drones = {r["clip"] for r in rows if r["class"] == "DRONE"}
+    with _progress(quiet, "crops") as bar:
+        crops = tp.build_crops(
+            data, cfg, types, (lambda w, d, n: bar(d, n, w)) if bar else None, only=drones
+        )
+    if renders:
+        with tempfile.TemporaryDirectory() as work, _progress(quiet, "renders") as bar:
+            rendered = tp.render_crops(
+                replace(cfg, render_birds=0),
+                types,
+                Path(work),
+                (lambda w, d, n: bar(d, n, w)) if bar else None,
+            )
+        # Named apart from the start's own renders (render_<type>_<k>), which these are not.
+        names = np.array([f"render_refit{seed}_{c[len('render_') :]}" for c in rendered.clip])
+        crops = tp.concat(
+            [
+                crops,
+                tp.CropSet(
+                    rendered.crops, rendered.category, rendered.drone_type, names.astype(object)
+                ),
+            ]
+        )
+    with _progress(quiet, "fitting") as bar:
+        report = type_head.refit_types(
+            crops, types, cfg, out, (lambda w, d, n: bar(d, n, w)) if bar else None, real_clips=real
+        )
+    typer.echo(
+        f"type head refitted on {sum(report.crops.values())} drone crops from "
+        f"{report.fit_clips} clips (weight decay {report.weight_decay:g}); balanced type "
+        f"accuracy on {report.held_out_clips} held-out rendered clips "
+        f"{report.renders_before:.3f} -> {report.renders_after:.3f}, on the start's "
+        f"{report.start_validation_clips} validation clips {report.start_validation_before:.3f}"
+        f" -> {report.start_validation_after:.3f} ({report.seconds:.0f} s)"
+    )
+    dev = None
+    if report_on:
+        dev = tp.evaluate_clips(report_on, PatchClassifier(str(out)), ClassifyConfig())
+        typer.echo(
+            f"{report_on}: clip category accuracy {dev['category_accuracy']:.3f}, negatives "
+            f"voted drone {dev['negatives_called_drone']}/{dev['negatives']}, type accuracy "
+            f"{dev['type_accuracy']:.3f}"
+        )
+    command = (
+        f"skytrace train types --init {init} --data {data} --out {out} "
+        f"--renders-per-type {renders} --seed {seed}"
+    )
+    typer.echo(f"wrote {type_head.write_card(out, card, report, command, dev, report_on)}")
+
+
 @app.command()
 def study(
     name: str = typer.Argument(

@@ -1008,3 +1008,141 @@ def test_fine_tuning_validates_on_the_clips_its_start_held_out(tmp_path):
     mask = validation_mask(more, tuned)
     np.testing.assert_array_equal(mask[: len(data)], np.isin(data.clip.astype(str), list(expected)))
     np.testing.assert_array_equal(mask[len(data) :], split_by_clip(_renamed(data, 7), 0.5, seed))
+
+
+def _typed_crops(n_per_clip: int = 16) -> CropSet:
+    """Drones of two types (dark discs: type 0, dark crosses: type 1) in real and rendered
+    clips, and a bird clip (bright bars) and a clutter clip (noise) for the categories."""
+    rng = np.random.default_rng(5)
+    yy, xx = np.mgrid[:40, :40]
+    crops, cats, kinds, clips = [], [], [], []
+    plan = [("real", 0), ("real", 1), ("real", 0), ("real", 1)]
+    plan += [("render_refit_a", 0), ("render_refit_b", 1)] * 2
+    for c, (where, kind) in enumerate(plan):
+        for _ in range(n_per_clip):
+            img = rng.normal(128, 8, (3, 40, 40))
+            r = int(rng.integers(4, 9))
+            if kind == 0:
+                img[:, (yy - 20) ** 2 + (xx - 20) ** 2 < r * r] -= 80
+            else:
+                img[:, 18:22, 20 - r : 20 + r] -= 80
+                img[:, 20 - r : 20 + r, 18:22] -= 80
+            crops.append(img)
+            cats.append(0)
+            kinds.append(kind)
+            clips.append(f"{where}{c}")
+    for name, cat in (("bird0", 1), ("bird1", 1), ("clutter0", 4)):
+        for _ in range(n_per_clip):
+            img = rng.normal(128, 20, (3, 40, 40))
+            if cat == 1:
+                img[:, 18:22, 8:32] += 80
+            crops.append(img)
+            cats.append(cat)
+            kinds.append(-1)
+            clips.append(name)
+    return CropSet(
+        np.clip(np.stack(crops), 0, 255).astype(np.uint8),
+        np.array(cats),
+        np.array(kinds),
+        np.array(clips, dtype=object),
+    )
+
+
+def test_type_refit_changes_the_type_rows_only_and_fits_them(tmp_path):
+    torch = pytest.importorskip("torch")
+    from skytrace.models.train_patch import TrainConfig, build_network, train
+    from skytrace.models.type_head import balanced_type_accuracy, refit_types
+    from skytrace.types import SkytraceError
+
+    types = ("dji-f450", "dji-m300")
+    data = _typed_crops()
+    cfg = TrainConfig(epochs=1, batch_size=16, val_fraction=0.5, type_loss_weight=0.0)
+    train(data, types, cfg, tmp_path / "start")
+    refit = replace(cfg, init_from=str(tmp_path / "start"), seed=2)
+    report = refit_types(data, types, refit, tmp_path / "refit", weight_decays=(1e-3, 1e-2))
+    nets = {}
+    for name in ("start", "refit"):
+        nets[name] = build_network(len(CATEGORIES), len(types), 3)
+        nets[name].load_state_dict(torch.load(tmp_path / name / "patch_classifier.pt"))
+        nets[name].eval()
+    n_cat = len(CATEGORIES)
+    start, again = nets["start"].state_dict(), nets["refit"].state_dict()
+    last = [k for k in start if k.endswith("weight")][-1].rsplit(".", 1)[0]
+    for key, value in start.items():
+        if key.startswith(last + "."):
+            torch.testing.assert_close(again[key][:n_cat], value[:n_cat], rtol=0, atol=0)
+            assert not torch.equal(again[key][n_cat:], value[n_cat:])
+        else:
+            torch.testing.assert_close(again[key], value, rtol=0, atol=0)
+    x = torch.from_numpy(standardise(data.crops))
+    with torch.no_grad():
+        before, after = nets["start"](x).numpy(), nets["refit"](x).numpy()
+    # The categories answer exactly as before, in torch and in the exported model.
+    np.testing.assert_array_equal(after[:, :n_cat], before[:, :n_cat])
+    clf = PatchClassifier(str(tmp_path / "refit"))
+    np.testing.assert_allclose(clf.logits(data.crops), after, atol=1e-4)
+    np.testing.assert_allclose(
+        clf.logits(data.crops)[:, :n_cat],
+        PatchClassifier(str(tmp_path / "start")).logits(data.crops)[:, :n_cat],
+        atol=1e-5,
+    )
+    # The refit rows tell discs from crosses (a start trained without the type loss has
+    # only its random rows), on the held-out rendered clips and the start's validation
+    # clips alike, and at least as well as the start's rows.
+    typed = data.drone_type >= 0
+    assert balanced_type_accuracy(after[typed, n_cat:], data.drone_type[typed]) >= 0.9
+    assert report.renders_after >= max(report.renders_before, 0.9)
+    assert report.start_validation_after >= max(report.start_validation_before, 0.9)
+    assert report.held_out_clips >= 1 and report.start_validation_clips >= 1
+    meta = json.loads((tmp_path / "refit" / "patch_classifier.json").read_text())
+    start_meta = json.loads((tmp_path / "start" / "patch_classifier.json").read_text())
+    assert meta["training"] == start_meta["training"] and meta["type_refit"]["weight_decay"] in (
+        1e-3,
+        1e-2,
+    )
+    # The start's validation clips stay validation clips; the fitted ones are recorded.
+    assert set(start_meta["validation_clips"]) <= set(meta["validation_clips"])
+    assert not set(meta["validation_clips"]) & set(meta["training_clips"])
+    # Convex and solved from zero: the same data give the same rows.
+    refit_types(data, types, refit, tmp_path / "twice", weight_decays=(1e-3, 1e-2))
+    twice = torch.load(tmp_path / "twice" / "patch_classifier.pt")
+    for key, value in again.items():
+        torch.testing.assert_close(twice[key], value, rtol=0, atol=0)
+    with pytest.raises(SkytraceError, match="--init"):
+        refit_types(data, types, cfg, tmp_path / "none")
+
+
+def test_train_types_command_refits_the_type_head_and_writes_its_card(tmp_path):
+    pytest.importorskip("torch")
+    from typer.testing import CliRunner
+
+    from skytrace.cli import app
+
+    _tiny_dataset(tmp_path / "data")
+    data, base, out = str(tmp_path / "data"), tmp_path / "base", tmp_path / "refit"
+    common = ["--render-types", "dji-mavic-3", "--renders-per-type", "1", "--quiet"]
+    start = ["train", "classifier", "--data", data, "--out", str(base), "--epochs", "1"]
+    assert CliRunner().invoke(app, [*start, *common]).exit_code == 0
+    args = ["train", "types", "--init", str(base), "--data", data, "--out", str(out)]
+    result = CliRunner().invoke(app, [*args, *common, "--report-on", data])
+    assert result.exit_code == 0, result.output
+    assert "type head refitted on" in result.output
+    meta = json.loads((out / "patch_classifier.json").read_text())
+    assert (
+        meta["type_refit"]["fit_clips"] >= 1
+        and meta["drone_types"]
+        == json.loads((base / "patch_classifier.json").read_text())["drone_types"]
+    )
+    card = (out / "MODEL_CARD.md").read_text()
+    # The start's card, then one section on the refit with the command that rebuilds it.
+    assert card.startswith((base / "MODEL_CARD.md").read_text().rstrip())
+    assert card.count("skytrace train types") == 2 and "Licence" in card
+    # Refitting the refit replaces that section rather than adding a second.
+    again = CliRunner().invoke(app, [*args[:-1], str(tmp_path / "again"), *common])
+    assert again.exit_code == 0, again.output
+    args[3] = str(out)
+    twice = CliRunner().invoke(app, [*args[:-1], str(tmp_path / "twice"), *common])
+    assert twice.exit_code == 0, twice.output
+    assert (tmp_path / "twice" / "MODEL_CARD.md").read_text().count("## Drone-type head") == 1
+    bad = CliRunner().invoke(app, ["train", "types", "--init", data, "--data", data, "--out", data])
+    assert "no patch_classifier.json" in str(bad.exception)  # one line from `skytrace`

@@ -135,7 +135,10 @@ def refit_types(
 
     ``real_clips``: every real clip of the folder the start was trained on, with its
     category index, from which the start's split is rebuilt where its metadata does not
-    list it (default: ``data``'s real clips, enough when they are all of that folder's)."""
+    list it (default: ``data``'s real clips, enough when they are all of that folder's).
+    Rendered clips (names starting ``render_``) must be named apart from the start's own
+    renders, as ``skytrace train types`` names them: a clip of the start's validation split
+    is never fitted, whatever it holds."""
     if cfg.init_from is None:
         raise SkytraceError("refitting the type head needs the weights to start from (--init)")
     try:

@@ -347,6 +347,36 @@ def test_the_sequence_summary_names_the_sequence_with_the_fewest_boxes():
     assert len(both) == 6 and both[3] == f"per sequence ({bench.LABEL_ROW}), by difficulty:"
 
 
+def test_the_type_vote_line_counts_right_generic_and_wrong_priors_costliest_first():
+    def q(drone: str, prior: str, e3d: float) -> dict[str, object]:
+        return {
+            "difficulty": "easy",
+            "depth_rel": 0.1,
+            "box_rate": 1.0,
+            "drone": drone,
+            "size_prior": prior,
+            "e3d_mean_m": e3d,
+        }
+
+    voted = {
+        "a": q("dji-m300", "dji-m300", 1.0),
+        "b": q("dji-m300", "generic", 3.0),
+        "c": q("dji-mavic-2", "dji-m300", 22.4),
+        "d": q("dji-avata", "hubsan-h107d", 2.0),
+    }
+    line = bench.type_vote_summary("no type", voted)
+    assert line is not None and "the true type on 1, generic on 1, another on 2 of 4" in line
+    assert line.index("c (dji-mavic-2 as dji-m300, 22.4 m)") < line.index("d (dji-avata")
+    # A row given the true type, or one scored before the prior was recorded: no line.
+    given = {n: {**v, "size_prior": v["drone"]} for n, v in voted.items()}
+    assert bench.type_vote_summary("given", given) is None
+    assert bench.type_vote_summary("old", {"a": {"difficulty": "easy"}}) is None
+    lines = bench.sequence_summary(
+        {"m": {"per_sequence": given}, "no type": {"per_sequence": voted}}
+    )
+    assert lines[-1] == line
+
+
 def test_the_rows_that_fuse_as_label_does_check_boxes_as_the_config_says():
     from skytrace.labelling.classify import ClassifyConfig
 

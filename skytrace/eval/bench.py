@@ -521,8 +521,14 @@ def refine_run(run: SequenceRun, method: Method) -> tuple[Track2D, Track3D]:
     camera pitch, the method's intrinsics and size prior)."""
     track = _track2d(run, method)
     cfg = replace(method.refine, camera_pitch_deg=run.truth.camera_pitch_deg)
-    slug = run.seq.drone if method.size_prior == "truth" else voted_type(run)
+    slug = prior_type(run, method)
     return track, refine(track, _intrinsics(run, method), slug, run.seq.scene.fps, cfg)
+
+
+def prior_type(run: SequenceRun, method: Method) -> str:
+    """The catalog type whose size prior ``method`` gives ``run``'s depth: the true one, or
+    what the crop vote picked (``generic`` where it failed)."""
+    return run.seq.drone if method.size_prior == "truth" else voted_type(run)
 
 
 def score_method(run: SequenceRun, method: Method) -> dict[str, Any]:
@@ -556,6 +562,8 @@ def score_method(run: SequenceRun, method: Method) -> dict[str, Any]:
         "sigma_scored": scored,
         "sigma_coverage_on_target": covered_on,
         "sigma_scored_on_target": scored_on,
+        "drone": run.seq.drone,
+        "size_prior": prior_type(run, method),
     }
 
 
@@ -736,7 +744,36 @@ def sequence_summary(result: dict[str, Any]) -> list[str]:
                 f"  {diff:8s} {len(sel):2d} sequences: {depth}; frames with a box: least "
                 f"{sel[least]['box_rate']:.2f} ({least}), {blind} at zero"
             )
+    for name, entry in result.items():
+        line = type_vote_summary(name, entry.get("per_sequence", {}))
+        if line:
+            lines.append(line)
     return lines
+
+
+def type_vote_summary(name: str, per_sequence: dict[str, dict[str, Any]]) -> str | None:
+    """One line on a row whose size prior is the crop vote's: on how many sequences it named
+    the true type, fell back to the generic prior, or named another, the costliest of those
+    first (its e_3D); None for a row given the true type."""
+    voted = {n: q for n, q in per_sequence.items() if "size_prior" in q and "drone" in q}
+    if not voted or all(q["size_prior"] == q["drone"] for q in voted.values()):
+        return None
+    right = sum(q["size_prior"] == q["drone"] for q in voted.values())
+    generic = sum(q["size_prior"] == "generic" for q in voted.values())
+    wrong = sorted(
+        (n for n, q in voted.items() if q["size_prior"] not in (q["drone"], "generic")),
+        key=lambda n: -float(voted[n].get("e3d_mean_m", 0.0)),
+    )
+    named = ", ".join(
+        f"{n} ({voted[n]['drone']} as {voted[n]['size_prior']}, "
+        f"{float(voted[n].get('e3d_mean_m', float('nan'))):.1f} m)"
+        for n in wrong[:3]
+    )
+    return (
+        f"size prior from the type vote ({name}): the true type on {right}, generic on "
+        f"{generic}, another on {len(wrong)} of {len(voted)} sequences"
+        + (f"; costliest: {named}" if wrong else "")
+    )
 
 
 def format_table(result: dict[str, Any], title: str) -> str:

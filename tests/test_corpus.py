@@ -504,3 +504,20 @@ def test_process_pool_survives_a_worker_that_dies():
         pool.close()
     assert "worker process died" in str(out.pop(3))
     assert out == {0: 0, 1: 10, 2: 20, 4: 40, 5: 50}
+
+
+def test_a_split_of_two_or_more_videos_always_has_both_sides():
+    from skytrace.io.export import _assign_splits, _video_hash
+
+    names = [f"video-{i}" for i in range(200)]
+    low = [n for n in names if _video_hash(n) < 0.4][:2]  # both would go to val by hash
+    high = [n for n in names if _video_hash(n) >= 0.4][:2]  # both would go to train
+    for keys in (low, high, low[:1] + high[:1]):
+        clips = [{"clip_id": k, "source_key": key} for k, key in enumerate(keys)]
+        side = _assign_splits(clips, 0.4)
+        assert set(side.values()) == {"train", "val"}, keys
+    # Where the hashes already split them, nothing moves; one video alone stays where it is.
+    mixed = [{"clip_id": 0, "source_key": low[0]}, {"clip_id": 1, "source_key": high[0]}]
+    assert _assign_splits(mixed, 0.4) == {0: "val", 1: "train"}
+    assert _assign_splits([{"clip_id": 0, "source_key": low[0]}], 0.4) == {0: "val"}
+    assert set(_assign_splits(mixed[:1] + mixed[1:], 0.0).values()) == {"train"}

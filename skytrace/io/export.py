@@ -137,6 +137,10 @@ def _assign_splits(clips: Sequence[dict[str, Any]], val_fraction: float) -> dict
     if val_fraction > 0 and len(keys) >= 2 and "val" not in side.values():
         # Too few videos for the hash to pick one: the lowest hash goes to val.
         side[min(keys, key=_video_hash)] = "val"
+    if len(keys) >= 2 and "train" not in side.values():
+        # ... or to leave one for training (two videos at 0.4 both land in val 16 % of the
+        # time): the highest hash trains.
+        side[max(keys, key=_video_hash)] = "train"
     return {c["clip_id"]: side[c["source_key"]] for c in clips}
 
 

@@ -1165,17 +1165,10 @@ def train_types(
             )
         # Named apart from the start's own renders (render_<type>_<k>), which these are not.
         names = np.array([f"render_refit{seed}_{c[len('render_') :]}" for c in rendered.clip])
-        crops = tp.concat(
-            [
-                crops,
-                tp.CropSet(
-                    rendered.crops, rendered.category, rendered.drone_type, names.astype(object)
-                ),
-            ]
-        )
+        crops = tp.concat([crops, replace(rendered, clip=names.astype(object))])
     with _progress(quiet, "fitting") as bar:
         report = type_head.refit_types(
-            crops, types, cfg, out, (lambda w, d, n: bar(d, n, w)) if bar else None, real_clips=real
+            crops, types, cfg, out, (lambda w, d, n: bar(d, n, w)) if bar else None, clips=real
         )
     typer.echo(
         f"type head refitted on {sum(report.crops.values())} drone crops from "

@@ -519,9 +519,13 @@ def _intrinsics(run: SequenceRun, method: Method) -> Intrinsics:
 def refine_run(run: SequenceRun, method: Method) -> tuple[Track2D, Track3D]:
     """The 2D track ``method`` makes of a cached run, and its refinement (the scene's true
     camera pitch, the method's intrinsics and size prior)."""
+    return _refined(run, method, prior_type(run, method))
+
+
+def _refined(run: SequenceRun, method: Method, slug: str) -> tuple[Track2D, Track3D]:
+    """:func:`refine_run` with the size prior's type ``slug`` already chosen."""
     track = _track2d(run, method)
     cfg = replace(method.refine, camera_pitch_deg=run.truth.camera_pitch_deg)
-    slug = prior_type(run, method)
     return track, refine(track, _intrinsics(run, method), slug, run.seq.scene.fps, cfg)
 
 
@@ -532,8 +536,9 @@ def prior_type(run: SequenceRun, method: Method) -> str:
 
 
 def score_method(run: SequenceRun, method: Method) -> dict[str, Any]:
+    slug = prior_type(run, method)  # the crop vote, where the row takes its type: once
     t0 = time.perf_counter()
-    track, t3 = refine_run(run, method)
+    track, t3 = _refined(run, method, slug)
     traj_s = time.perf_counter() - t0
     err = trajectory_errors(t3.position_m, run.truth.position_cam_m)
     covered, scored = sigma_coverage(t3.position_m, t3.sigma_m, run.truth.position_cam_m)
@@ -563,7 +568,7 @@ def score_method(run: SequenceRun, method: Method) -> dict[str, Any]:
         "sigma_coverage_on_target": covered_on,
         "sigma_scored_on_target": scored_on,
         "drone": run.seq.drone,
-        "size_prior": prior_type(run, method),
+        "size_prior": slug,
     }
 
 

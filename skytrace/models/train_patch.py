@@ -475,13 +475,20 @@ def validation_mask(data: CropSet, cfg: TrainConfig) -> np.ndarray:
     return mask
 
 
-def weights_split(folder: Path, data: CropSet) -> tuple[set[str], set[str]]:
-    """The validation clips of the weights in ``folder`` and every clip they were trained or
-    validated on (see :func:`recorded_split`), over ``data``'s real clips."""
+def real_clips(data: CropSet) -> dict[str, int]:
+    """``data``'s real (not rendered) clips and each one's category index, from its first
+    crop that is not clutter: what a split by clip is drawn over."""
     real: dict[str, int] = {}
     for c, k in zip(data.clip.astype(str), data.category, strict=True):
         if not c.startswith("render_") and k != CATEGORIES.index("clutter"):
             real.setdefault(c, int(k))
+    return real
+
+
+def weights_split(folder: Path, data: CropSet) -> tuple[set[str], set[str]]:
+    """The validation clips of the weights in ``folder`` and every clip they were trained or
+    validated on (see :func:`recorded_split`), over ``data``'s real clips."""
+    real = real_clips(data)
     meta = json.loads((folder / META).read_text())
     return recorded_split(meta, list(real), list(real.values()))
 

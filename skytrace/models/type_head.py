@@ -36,6 +36,7 @@ from skytrace.models.train_patch import (
     _initial_state,
     build_network,
     export,
+    real_clips,
     recorded_split,
     split_by_clip,
 )
@@ -127,13 +128,13 @@ def refit_types(
     out: Path,
     progress: Progress | None = None,
     weight_decays: Sequence[float] = WEIGHT_DECAYS,
-    real_clips: Mapping[str, int] | None = None,
+    clips: Mapping[str, int] | None = None,
 ) -> TypeRefitReport:
     """The network of ``cfg.init_from`` with its drone-type rows refitted on ``data``'s typed
     drone crops (see the module docstring), exported into ``out`` with the start's
     metadata and a record of the refit.
 
-    ``real_clips``: every real clip of the folder the start was trained on, with its
+    ``clips``: every real clip of the folder the start was trained on, with its
     category index, from which the start's split is rebuilt where its metadata does not
     list it (default: ``data``'s real clips, enough when they are all of that folder's).
     Rendered clips (names starting ``render_``) must be named apart from the start's own
@@ -161,12 +162,8 @@ def refit_types(
     # The start's validation clips stay unseen; the other renders (made anew) are split by
     # clip, and those held out choose the weight decay.
     start_meta = json.loads((Path(cfg.init_from) / META).read_text())
-    if real_clips is None:
-        real_clips = {}
-        for c, k in zip(data.clip.astype(str), data.category, strict=True):
-            if not c.startswith(RENDERED) and k != CATEGORIES.index("clutter"):
-                real_clips.setdefault(c, int(k))
-    start_held, start_seen = recorded_split(start_meta, list(real_clips), list(real_clips.values()))
+    real = real_clips(data) if clips is None else clips
+    start_held, start_seen = recorded_split(start_meta, list(real), list(real.values()))
     start_val = np.isin(clip, sorted(start_held))
     render_val = np.zeros(len(drones), bool)
     new_renders = rendered & ~start_val

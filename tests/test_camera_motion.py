@@ -94,3 +94,55 @@ def test_measuring_leaves_the_frames_as_they_were(rng):
     camera_motion(a, b, 0.5, 300.0, StaticViewConfig())
     np.testing.assert_array_equal(a, a0)
     np.testing.assert_array_equal(b, b0)
+
+
+def _textured(rng, h=90, w=160):
+    import cv2
+
+    tex = cv2.GaussianBlur(rng.normal(0, 1, (h, w)).astype(np.float32), (0, 0), 2)
+    return (128 + tex / tex.std() * 30).astype(np.float32)
+
+
+def _moved(image: np.ndarray, dx: float, dy: float) -> np.ndarray:
+    """``image`` with its content moved by (dx, dy) pixels."""
+    import cv2
+
+    m = np.array([[1, 0, dx], [0, 1, dy]], np.float32)
+    size = (image.shape[1], image.shape[0])
+    return cv2.warpAffine(image, m, size, borderMode=cv2.BORDER_REFLECT)
+
+
+@pytest.mark.parametrize("shift", [(2.5, -1.5), (-6.0, 0.75), (0.0, 4.0)])
+def test_image_shift_measures_a_jerk_of_the_view(rng, shift):
+    from skytrace.labelling.camera_motion import ImageShiftConfig, image_shift
+
+    a = _textured(rng)
+    b = _moved(a, *shift) + rng.normal(0, 1.0, a.shape).astype(np.float32)
+    got = image_shift(a, b, ImageShiftConfig())
+    assert got == pytest.approx(shift, abs=0.15)
+
+
+def test_image_shift_keeps_none_for_a_still_view_noise_or_a_blank_sky(rng):
+    from skytrace.labelling.camera_motion import ImageShiftConfig, image_shift
+
+    cfg = ImageShiftConfig()
+    a = _textured(rng)
+    noisy = a + rng.normal(0, 2.0, a.shape).astype(np.float32)
+    assert image_shift(a, noisy, cfg) == (0.0, 0.0)
+    blank = np.full((90, 160), 200, np.float32)
+    assert image_shift(blank, blank + 0.2, cfg) == (0.0, 0.0)  # nothing to measure
+
+
+def test_image_shift_does_not_follow_a_masked_object_across_a_blank_sky(rng):
+    """A dark object moving 4 px on a noisy, otherwise empty sky: unmasked, the shift that
+    carries it explains most of the change; masked, nothing is left that moved."""
+    from skytrace.labelling.camera_motion import ImageShiftConfig, image_shift
+
+    cfg = ImageShiftConfig()
+    a = 200 + rng.normal(0, 2.0, (90, 160)).astype(np.float32)
+    b = 200 + rng.normal(0, 2.0, (90, 160)).astype(np.float32)
+    a[40:48, 50:58] = 40
+    b[40:48, 54:62] = 40
+    assert image_shift(a, b, cfg)[0] == pytest.approx(4.0, abs=0.3)  # what masks prevent
+    boxes = np.array([[50.0, 40.0, 58.0, 48.0], [54.0, 40.0, 62.0, 48.0]])
+    assert image_shift(a, b, cfg, boxes) == (0.0, 0.0)

@@ -64,6 +64,130 @@ def camera_motion(
     return float(min(p_rotation, p_residual)), speed
 
 
+@dataclass(frozen=True, kw_only=True)
+class ImageShiftConfig:
+    """How :func:`image_shift` measures the camera's turn between two nearby frames."""
+
+    analysis_width_px: int = 160  # the frames are compared at this width
+    min_texture: float = StaticViewConfig.min_texture
+    min_response: float = StaticViewConfig.min_response
+    # A shift below this (pixels at the analysis width) is taken as none: a still camera's
+    # frames measure 0.00-0.03 px apart at 320 px (halmstad-train), a jerk several pixels.
+    min_shift_px: float = 0.25
+    # The shift must explain at least this share of what changed between the frames (mean
+    # absolute change before and after aligning): a still view whose only change is a moving
+    # object, or noise on a blank sky, gains nothing from a shift and keeps none.
+    min_explained: float = 0.2
+    mask_margin: float = 1.0  # masked objects' boxes grown by this times their size, each side
+
+
+def image_shift(
+    a: np.ndarray,
+    b: np.ndarray,
+    cfg: ImageShiftConfig,
+    masks_xyxy: np.ndarray | None = None,
+) -> tuple[float, float]:
+    """How far the view moved from float32 grey frame ``a`` to ``b`` (same size), in their
+    pixels: content at (x, y) in ``a`` is at (x + dx, y + dy) in ``b``. (0, 0) where the
+    camera held still or nothing says otherwise (no texture, no coherent shift, a shift
+    that does not explain the change).
+
+    ``masks_xyxy`` (N, 4), in the same pixels: objects that move on their own (the fused
+    and candidate boxes), filled with the frame's median in both frames, so that a drone on
+    a blank sky is not taken for the sky moving.
+    """
+    import cv2
+
+    a, b = _filled(a, masks_xyxy, cfg.mask_margin), _filled(b, masks_xyxy, cfg.mask_margin)
+    texture = float(np.sqrt(np.mean(cv2.Laplacian(b, cv2.CV_32F) ** 2)))
+    if texture < cfg.min_texture:
+        return 0.0, 0.0
+    window = cv2.createHanningWindow((a.shape[1], a.shape[0]), cv2.CV_32F)
+    # Less the mean: the window times a bright sky is the same blob in both frames, and on
+    # smooth texture its peak at no shift outweighs the real one (a 5 px jump read as 0).
+    (dx, dy), response = cv2.phaseCorrelate(a - a.mean(), b - b.mean(), window)
+    if response < cfg.min_response:
+        return 0.0, 0.0
+    # Phase correlation finds the jump; its sub-pixel peak is off by up to half a pixel on
+    # smooth texture. Least squares on the gradients (Lucas-Kanade) from there is exact.
+    refined = _refined_shift(a, b, (dx, dy))
+    if refined is None or math.hypot(*refined) < cfg.min_shift_px:
+        return 0.0, 0.0
+    dx, dy = refined
+    inner = _inside_shift(a.shape, dx, dy)
+    if inner is None:
+        return 0.0, 0.0
+    before = float(np.mean(np.abs(a[inner] - b[inner])))
+    after = float(np.mean(np.abs(_moved(a, dx, dy)[inner] - b[inner])))
+    if after > (1.0 - cfg.min_explained) * before:
+        return 0.0, 0.0
+    return float(dx), float(dy)
+
+
+def _moved(image: np.ndarray, dx: float, dy: float) -> np.ndarray:
+    """``image`` with its content moved by (dx, dy) pixels (edges replicated)."""
+    import cv2
+
+    m = np.array([[1, 0, dx], [0, 1, dy]], np.float32)
+    size = (image.shape[1], image.shape[0])
+    return cv2.warpAffine(image, m, size, borderMode=cv2.BORDER_REPLICATE)
+
+
+def _inside_shift(shape: tuple[int, ...], dx: float, dy: float) -> tuple[slice, slice] | None:
+    """The part of a frame that a move by (dx, dy) does not fill from its replicated edge."""
+    my, mx = int(math.ceil(abs(dy))) + 2, int(math.ceil(abs(dx))) + 2
+    if 4 * my >= shape[0] or 4 * mx >= shape[1]:
+        return None  # a move over a quarter of the frame: not a jerk of the view
+    return slice(my, -my), slice(mx, -mx)
+
+
+def _refined_shift(
+    a: np.ndarray, b: np.ndarray, start: tuple[float, float], steps: int = 4
+) -> tuple[float, float] | None:
+    """The (dx, dy) near ``start`` that best moves ``a`` onto ``b`` (Gauss-Newton on the
+    image gradients); None where it runs off more than 1.5 px or the texture has no
+    gradient in some direction (a blank sky, parallel stripes)."""
+    import cv2
+
+    d = np.array(start, np.float64)
+    for _ in range(steps):
+        inner = _inside_shift(a.shape, *d)
+        if inner is None:
+            return None
+        moved = _moved(a, *d)
+        gx = cv2.Sobel(moved, cv2.CV_32F, 1, 0, ksize=3)[inner] / 8
+        gy = cv2.Sobel(moved, cv2.CV_32F, 0, 1, ksize=3)[inner] / 8
+        err = (b - moved)[inner]
+        h = np.array([[np.sum(gx * gx), np.sum(gx * gy)], [np.sum(gx * gy), np.sum(gy * gy)]])
+        if np.linalg.eigvalsh(h)[0] <= 1e-3 * gx.size:
+            return None
+        # b - a(x - d) ~ -grad . delta, so the step is -H^-1 (sum grad * err).
+        step = -np.linalg.solve(h, [np.sum(gx * err), np.sum(gy * err)])
+        d += step
+        if np.hypot(*(d - start)) > 1.5:
+            return None
+        if np.hypot(*step) < 0.01:
+            break
+    return float(d[0]), float(d[1])
+
+
+def _filled(image: np.ndarray, masks_xyxy: np.ndarray | None, margin: float) -> np.ndarray:
+    """A copy of ``image`` with each box (grown by ``margin`` times its size) set to the
+    image's median; ``image`` itself where there are none."""
+    if masks_xyxy is None or len(masks_xyxy) == 0:
+        return image
+    out = image.copy()
+    fill = float(np.median(image[::4, ::4]))
+    h, w = image.shape[:2]
+    boxes = np.asarray(masks_xyxy, np.float64).reshape(-1, 4)
+    grow = np.stack([boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]], axis=1) * margin + 1
+    lo = np.floor(boxes[:, :2] - grow).astype(int).clip(0, [w, h])
+    hi = np.ceil(boxes[:, 2:] + grow).astype(int).clip(0, [w, h])
+    for (x0, y0), (x1, y1) in zip(lo, hi, strict=True):  # a few boxes a frame
+        out[y0:y1, x0:x1] = fill
+    return out
+
+
 def small_grey(gray: np.ndarray, width_px: int) -> np.ndarray:
     """(h, ``width_px``) float32 copy of a grey frame, area-averaged: what is compared."""
     import cv2

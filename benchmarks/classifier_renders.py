@@ -73,7 +73,7 @@ def score_folder(work: Path, folder: str | None, cfg: ClassifyConfig) -> RenderS
         runs = np.load(cache)
         boxes, support = runs["ranked_xyxy"], runs["ranked_support"]
         truth = load_truth(video).box_xyxy_px  # (T, 4), NaN where the drone is not visible
-        sampler = CropSampler(classifier, cfg.sample_hz, every_box=check)
+        sampler = CropSampler(classifier, cfg.sample_hz, every_box=check, align=cfg.lag_alignment)
         fused: list[FusedBox] = []
         for frame in iter_frames(video, "gray"):
             i = frame.index

@@ -220,6 +220,61 @@ def test_frame_history_gives_the_frame_nearest_each_lag_and_holds_few():
     assert int(frame[0, 0]) == 99
 
 
+def _jerky_view(rng, offsets_px, h=180, w=320, margin=60):
+    """Frames of a still textured scene with a still dark object in it, filmed by a camera
+    whose view is moved by ``offsets_px`` (one (x, y) per frame, whole pixels), and the
+    object's box in each frame."""
+    import cv2
+
+    from skytrace.types import Frame
+
+    scene = cv2.GaussianBlur(rng.normal(0, 1, (h + 2 * margin, w + 2 * margin)), (0, 0), 3)
+    scene = np.clip(128 + scene / scene.std() * 30, 0, 255).astype(np.uint8)
+    scene[margin + 80 : margin + 90, margin + 150 : margin + 166] = 30  # the object
+    for i, (ox, oy) in enumerate(offsets_px):
+        image = scene[margin + oy : margin + oy + h, margin + ox : margin + ox + w].copy()
+        box = np.array([150.0 - ox, 80.0 - oy, 166.0 - ox, 90.0 - oy])
+        yield Frame(i, i / 25, image), box
+
+
+def test_frame_history_cuts_each_lag_where_the_background_was(rng):
+    """A camera that jerks: aligned, each lag frame's window shows the same still scene as
+    now; as cut before, the scene jumps across it. A still camera aligns to nothing."""
+    from skytrace.labelling.camera_motion import ImageShiftConfig
+    from skytrace.labelling.classify import FrameHistory
+
+    clf = PatchClassifier()
+    lags = clf.frame_lags_s
+    assert len(lags) > 1 and max(lags) > 0  # the shipped network looks back
+    jumps = {8: (6, -3), 13: (-5, 4), 20: (9, 2)}
+    offsets, at = [], np.zeros(2, int)
+    for i in range(30):
+        at = at + np.array(jumps.get(i, (0, 0)))
+        offsets.append(tuple(int(v) for v in at))
+    aligned = FrameHistory(lags, align=ImageShiftConfig())
+    plain = FrameHistory(lags)
+    steps = np.rint(np.array(lags) * 25).astype(int)  # lags in frames at 25 frames/s
+    worst_aligned = worst_plain = 0.0
+    for frame, box in _jerky_view(rng, offsets):
+        aligned.push(frame)
+        plain.push(frame)
+        i = frame.index
+        if i < steps.max():
+            continue
+        # The view moved by o_now - o_then, so its content by the opposite.
+        truth = -(np.array(offsets[i]) - np.array([offsets[i - n] for n in steps]))
+        np.testing.assert_allclose(aligned.lag_shifts(box[None]), truth, atol=0.3)
+        a, b = aligned.crop(clf, box).astype(float), plain.crop(clf, box).astype(float)
+        worst_aligned = max(worst_aligned, float(np.abs(a - a[-1]).mean()))
+        worst_plain = max(worst_plain, float(np.abs(b - b[-1]).mean()))
+    assert worst_aligned < 3.0 < 10.0 < worst_plain
+    still = FrameHistory(lags, align=ImageShiftConfig())
+    for frame, box in _jerky_view(rng, [(0, 0)] * 12):
+        still.push(frame)
+        assert not np.any(still.lag_shifts(box[None]))
+        np.testing.assert_array_equal(still.crop(clf, box), clf.crop(still.frames(), box))
+
+
 def test_a_stack_classifier_crops_one_window_in_every_frame():
     from skytrace.models.patch import crop_stack
 

@@ -260,7 +260,9 @@ def run_sequence(
     save_mmaud(truth, work / f"{seq.name}.mmaud")
     raw: list[Detections] = []
     label = LabelConfig()  # the window labelling follows gaps back through
-    every_frame = CropSampler(classifier, sample_hz=1e6)  # a crop of every fused box
+    every_frame = CropSampler(
+        classifier, sample_hz=1e6, align=classify.lag_alignment
+    )  # a crop of every fused box
     t0 = time.perf_counter()
     fused, _ = detect_and_fuse(
         iter_frames(video, "rgb24" if wants_rgb(experts, options) else "gray"),

@@ -22,6 +22,7 @@ import numpy as np
 
 from skytrace import registry
 from skytrace.labelling import drones
+from skytrace.labelling.camera_motion import ImageShiftConfig
 from skytrace.types import (
     AT_LEAST_ONE,
     NON_NEGATIVE,
@@ -76,6 +77,11 @@ class ClassifyConfig:
     # ... judged on the mean p(drone) of the boxes overlapping it within ± half this many
     # seconds (the same object), not on its crop alone (see without_non_drone_boxes).
     box_check_span_s: float = 0.2
+    # A classifier that looks back (the patch network's frames 0.12 and 0.24 s before) sees
+    # each earlier frame's window where the background under the box was then: a camera that
+    # turns or jerks otherwise shows the sky moving past a still drone, which the network
+    # never saw (jerked copies of halmstad-train's still clips lost 5 of 44 drone tracks).
+    align_lag_frames: bool = False
 
     def __post_init__(self) -> None:
         check_fields(
@@ -88,6 +94,11 @@ class ClassifyConfig:
             agreement=SHARE,
             other_flying_weight=SHARE,
         )
+
+    @property
+    def lag_alignment(self) -> ImageShiftConfig | None:
+        """How a :class:`FrameHistory` aligns lag frames, None where it does not."""
+        return ImageShiftConfig() if self.align_lag_frames else None
 
 
 @dataclass(frozen=True)
@@ -124,7 +135,9 @@ class CropClassifier(Protocol):
 
     A classifier may set ``frame_lags_s`` (seconds before the current frame, oldest first,
     the last 0.0): ``crop`` is then given one grey frame per lag (see :class:`FrameHistory`)
-    instead of the current frame alone. Without it, one frame.
+    instead of the current frame alone, and must take ``shifts_px`` (K, 2): each lag
+    frame's window moved back by that many pixels (the camera's turn since then, see
+    ``ClassifyConfig.align_lag_frames``). Without it, one frame.
     """
 
     name: str
@@ -159,11 +172,19 @@ class FrameHistory:
     ``max_frames``.
     """
 
-    def __init__(self, lags_s: Sequence[float], max_frames: int = 64) -> None:
+    def __init__(
+        self,
+        lags_s: Sequence[float],
+        max_frames: int = 64,
+        align: ImageShiftConfig | None = None,
+    ) -> None:
         self.lags_s = tuple(float(v) for v in lags_s)
         self.span_s = max(self.lags_s, default=0.0)
         self.max_frames = max_frames
+        self.align = align
         self._frames: list[tuple[int, float, np.ndarray]] = []
+        self._small: dict[int, np.ndarray] = {}  # frame index -> frame at the align width
+        self._shifts: tuple[int, np.ndarray] | None = None  # the newest frame's lag shifts
 
     def push(self, frame: Frame) -> None:
         if self._frames and self._frames[-1][0] == frame.index:
@@ -173,7 +194,7 @@ class FrameHistory:
         while len(self._frames) > self.max_frames or (
             len(self._frames) > 1 and self._frames[1][1] <= frame.t_s - self.span_s
         ):
-            self._frames.pop(0)
+            self._small.pop(self._frames.pop(0)[0], None)
 
     def __len__(self) -> int:
         return len(self._frames)
@@ -190,19 +211,66 @@ class FrameHistory:
     def latest(self) -> np.ndarray:
         return self._frames[-1][2]
 
-    def frames(self) -> list[np.ndarray]:
-        """One grey frame per lag (the oldest held where the stream is younger than a lag)."""
+    def _lag_rows(self) -> list[int]:
         t_now = self._frames[-1][1]
         times = np.array([t for _, t, _ in self._frames])
-        return [
-            self._frames[int(np.argmin(np.abs(times - (t_now - lag))))][2] for lag in self.lags_s
-        ]
+        return [int(np.argmin(np.abs(times - (t_now - lag)))) for lag in self.lags_s]
 
-    def crop(self, classifier: CropClassifier, xyxy_px: np.ndarray) -> np.ndarray:
-        """``classifier``'s crop of box ``xyxy_px`` in the newest frame (and its lags)."""
+    def frames(self) -> list[np.ndarray]:
+        """One grey frame per lag (the oldest held where the stream is younger than a lag)."""
+        return [self._frames[row][2] for row in self._lag_rows()]
+
+    def lag_shifts(self, masks_xyxy: np.ndarray | None = None) -> np.ndarray:
+        """(len(lags_s), 2) how far the view moved from each lag's frame to the newest, in
+        pixels of the frames (content at x then is at x + shift now; :func:`image_shift`),
+        zeros without ``align``. ``masks_xyxy``: boxes of objects that move on their own.
+        Measured once a frame: the first call's masks are the ones used."""
+        newest = self._frames[-1][0]
+        if self._shifts is not None and self._shifts[0] == newest:
+            return self._shifts[1]
+        shifts = np.zeros((len(self.lags_s), 2))
+        if self.align is not None:
+            from skytrace.labelling.camera_motion import image_shift
+
+            now = self._small_frame(len(self._frames) - 1)
+            scale = now.shape[1] / self._frames[-1][2].shape[1]
+            masks = None if masks_xyxy is None else np.asarray(masks_xyxy, np.float64) * scale
+            for k, row in enumerate(self._lag_rows()):
+                if self._frames[row][0] != newest:
+                    then = self._small_frame(row)
+                    shifts[k] = np.array(image_shift(then, now, self.align, masks)) / scale
+        self._shifts = (newest, shifts)
+        return shifts
+
+    def _small_frame(self, row: int) -> np.ndarray:
+        from skytrace.labelling.camera_motion import small_grey
+
+        assert self.align is not None
+        index, _, gray = self._frames[row]
+        if index not in self._small:
+            self._small[index] = small_grey(gray, self.align.analysis_width_px)
+        return self._small[index]
+
+    def crop(
+        self,
+        classifier: CropClassifier,
+        xyxy_px: np.ndarray,
+        masks_xyxy: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """``classifier``'s crop of box ``xyxy_px`` in the newest frame (and its lags).
+
+        With ``align``, each lag's window is cut where the background under the box was
+        then, so that a camera that turned does not show the sky moving past a still object
+        (``masks_xyxy``: what moves on its own, the box itself when not given)."""
         if self.lags_s == (0.0,):
             return classifier.crop(self.latest, xyxy_px)
-        return classifier.crop(self.frames(), xyxy_px)
+        frames = self.frames()
+        if self.align is not None:
+            box = np.asarray(xyxy_px, np.float64).reshape(1, 4)
+            shifts = self.lag_shifts(box if masks_xyxy is None else masks_xyxy)
+            if np.any(shifts):
+                return classifier.crop(frames, xyxy_px, shifts_px=shifts)  # type: ignore[call-arg]
+        return classifier.crop(frames, xyxy_px)
 
 
 @dataclass(frozen=True)
@@ -330,6 +398,7 @@ class CropSampler:
         batch: int = 64,
         *,
         every_box: bool = False,
+        align: ImageShiftConfig | None = None,
     ) -> None:
         self.classifier = classifier
         self.sample_hz = sample_hz
@@ -337,7 +406,7 @@ class CropSampler:
         self.period_s = 0.0 if every_box else 1.0 / sample_hz
         self.next_t_s = float("-inf")
         self.batch = batch
-        self.history = FrameHistory(frame_lags(classifier))
+        self.history = FrameHistory(frame_lags(classifier), align=align)
         # Frames whose crop stack lacked its older frames (the clip's first tenths of a
         # second): the network never saw such stacks in training.
         self.partial: set[int] = set()
@@ -568,7 +637,8 @@ def drone_preference(
 
     def prefer(frame: Frame, boxes: np.ndarray) -> np.ndarray:
         frames.push(frame)
-        cat_p, _ = classifier.predict(np.stack([frames.crop(classifier, b) for b in boxes]))
+        crops = [frames.crop(classifier, b, masks_xyxy=boxes) for b in boxes]
+        cat_p, _ = classifier.predict(np.stack(crops))
         return cat_p[:, drone] + other_flying * cat_p[:, others].sum(axis=1)
 
     return prefer

@@ -53,10 +53,21 @@ def crop_patch(gray: np.ndarray, xyxy_px: np.ndarray, size: int, context: float)
 
 
 def crop_stack(
-    frames: Sequence[np.ndarray], xyxy_px: np.ndarray, size: int, context: float
+    frames: Sequence[np.ndarray],
+    xyxy_px: np.ndarray,
+    size: int,
+    context: float,
+    shifts_px: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(K, size, size) uint8: :func:`crop_patch` of the same window in each of ``frames``."""
-    return np.stack([crop_patch(g, xyxy_px, size, context) for g in frames])
+    """(K, size, size) uint8: :func:`crop_patch` of the same window in each of ``frames``,
+    or, with ``shifts_px`` (K, 2), of the window moved back by frame k's shift (pixels)."""
+    if shifts_px is None:
+        return np.stack([crop_patch(g, xyxy_px, size, context) for g in frames])
+    box = np.asarray(xyxy_px, np.float64)
+    back = np.tile(np.asarray(shifts_px, np.float64), 2)  # (K, 4): dx, dy, dx, dy
+    return np.stack(
+        [crop_patch(g, box - d, size, context) for g, d in zip(frames, back, strict=True)]
+    )
 
 
 def standardise(crops: np.ndarray) -> np.ndarray:
@@ -136,10 +147,17 @@ class PatchClassifier:
         self._load()
         return tuple(float(v) for v in self._meta.get("frame_lags_s", (0.0,)))
 
-    def crop(self, frames: np.ndarray | Sequence[np.ndarray], xyxy_px: np.ndarray) -> np.ndarray:
+    def crop(
+        self,
+        frames: np.ndarray | Sequence[np.ndarray],
+        xyxy_px: np.ndarray,
+        shifts_px: np.ndarray | None = None,
+    ) -> np.ndarray:
         """(K, S, S) uint8, K = len(frame_lags_s): ``frames`` is one grey frame per lag, or
-        one grey (H, W) frame alone, then taken for every lag (an object that holds still)."""
-        return crop_stack(as_stack(frames, len(self.frame_lags_s)), xyxy_px, *self.crop_spec)
+        one grey (H, W) frame alone, then taken for every lag (an object that holds still);
+        ``shifts_px``: see :func:`crop_stack`."""
+        stack = as_stack(frames, len(self.frame_lags_s))
+        return crop_stack(stack, xyxy_px, *self.crop_spec, shifts_px=shifts_px)
 
     def logits(self, crops: np.ndarray) -> np.ndarray:
         """(N, C + T) raw network outputs: category logits, then drone-type logits."""

@@ -314,7 +314,11 @@ def _label(
     if classifier is None and cc.classifier:
         classifier = make_classifier(cc.classifier, **dict(cc.classifier_options))
     check_boxes = classifier is not None and checks_boxes(classifier, cc)
-    sampler = CropSampler(classifier, cc.sample_hz, every_box=check_boxes) if classifier else None
+    sampler = (
+        CropSampler(classifier, cc.sample_hz, every_box=check_boxes, align=cc.lag_alignment)
+        if classifier
+        else None
+    )
     camera = CameraMotionSampler(k.fx, info.width)
     raw = ExpertBoxesRecorder()
 

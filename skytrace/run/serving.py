@@ -113,14 +113,18 @@ class ServedClassifier:
             server, info["name"], info["drone_types"], info["crop_spec"], info["frame_lags_s"]
         )
 
-    def crop(self, gray: Any, xyxy_px: np.ndarray) -> np.ndarray:
-        """The served classifier's crop, cut here: one frame, or one per lag (a stack)."""
+    def crop(
+        self, gray: Any, xyxy_px: np.ndarray, shifts_px: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The served classifier's crop, cut here: one frame, or one per lag (a stack,
+        ``shifts_px`` as :func:`~skytrace.models.patch.crop_stack` takes them)."""
         from skytrace.models.patch import as_stack, crop_patch, crop_stack
 
         size, context = int(self.crop_spec[0]), float(self.crop_spec[1])
         if self.frame_lags_s == (0.0,) and isinstance(gray, np.ndarray):
             return crop_patch(gray, xyxy_px, size, context)
-        return crop_stack(as_stack(gray, len(self.frame_lags_s)), xyxy_px, size, context)
+        stack = as_stack(gray, len(self.frame_lags_s))
+        return crop_stack(stack, xyxy_px, size, context, shifts_px=shifts_px)
 
     def predict(self, crops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         import ray

@@ -815,3 +815,64 @@ def test_a_small_target_by_a_large_dark_band_keeps_its_own_box(rng, target_row):
     fine = SkyContrastExpert(SkyContrastConfig(scales=(1,), coarse_factor=0))
     fb, _ = fine.detect_frame(img)
     assert iou_matrix(box[None], fb)[0].max() > 0.5
+
+
+def _jerky_square(rng: np.random.Generator, offsets: list[tuple[int, int]]) -> list[Frame]:
+    """A dark 8 px square crossing a still scene (sky over 40 rows of blotchy ground) at
+    3 px a frame, filmed by a camera whose view moves by ``offsets`` (whole pixels)."""
+    import cv2
+
+    margin = 30
+    ground = cv2.GaussianBlur(rng.normal(0, 1, (40 + 2 * margin, W + 2 * margin)), (0, 0), 1.5)
+    ground = np.clip(120 + ground / ground.std() * 40, 0, 255).astype(np.uint8)
+    frames = []
+    for t, (ox, oy) in enumerate(offsets):
+        scene = np.clip(rng.normal(170, 2.0, (H + 2 * margin, W + 2 * margin)), 0, 255)
+        scene = scene.astype(np.uint8)
+        scene[H - 40 + margin :] = ground[: 40 + margin]
+        x, y = margin + 20 + 3 * t, margin + 40
+        scene[y : y + 8, x : x + 8] = 60
+        image = scene[margin + oy : margin + oy + H, margin + ox : margin + ox + W].copy()
+        frames.append(Frame(t, t / 30.0, image))
+    return frames
+
+
+def test_motion_aligned_to_a_jerking_camera_sees_the_target_and_not_the_ground(rng):
+    jumps = {20: (5, -3), 27: (-4, 2), 33: (6, 4)}
+    offsets, at = [], np.zeros(2, int)
+    for t in range(45):
+        at = at + np.array(jumps.get(t, (0, 0)))
+        offsets.append((int(at[0]), int(at[1])))
+    frames = _jerky_square(rng, offsets)
+
+    def run(frames: list[Frame], align: bool) -> list[Detections]:
+        record: list[Detections] = []
+        expert = MotionExpert(MotionConfig(align_camera=align))
+        detect_and_fuse(iter(frames), [expert], FusionConfig(min_support=1), record=record)
+        return record
+
+    def off_target(dets: list[Detections]) -> int:
+        """Boxes in frames 20-44 whose centre is more than 10 px from the square's."""
+        count = 0
+        for t in range(20, 45):
+            cx, cy = 20 + 3 * t + 4 - offsets[t][0], 44 - offsets[t][1]
+            d = dets[t].xyxy_px
+            far = np.hypot((d[:, 0] + d[:, 2]) / 2 - cx, (d[:, 1] + d[:, 3]) / 2 - cy) > 10
+            count += int(far.sum())
+        return count
+
+    plain, aligned = run(frames, False), run(frames, True)
+    assert off_target(plain) > 20  # each jump lights up the ground's edges for 15 frames
+    assert off_target(aligned) == 0
+    hits = []
+    for t in range(20, 45):
+        cx, cy = 20 + 3 * t + 4 - offsets[t][0], 44 - offsets[t][1]
+        d = aligned[t].xyxy_px
+        hits.append(
+            bool(np.any((d[:, 0] <= cx) & (cx <= d[:, 2]) & (d[:, 1] <= cy) & (cy <= d[:, 3])))
+        )
+    assert all(hits)
+    # A still camera measures no move: aligning changes nothing.
+    still = _jerky_square(rng, [(0, 0)] * 30)
+    a, b = ([d.xyxy_px for d in run(still, align)] for align in (False, True))
+    assert len(a) == len(b) == 30 and all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))

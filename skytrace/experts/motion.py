@@ -34,7 +34,7 @@ from __future__ import annotations
 import functools
 import math
 from collections import deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -85,6 +85,11 @@ class MotionConfig:
     trim_ghosts: bool = True
     confidence_mid_snr: float = 8.0  # SNR at which confidence is 0.5
     confidence_scale_snr: float = 2.0
+    # Move each earlier frame by the camera's measured turn since then (whole pixels, the
+    # part of the view it did not see taken from the current frame) before it serves as
+    # background: a hand-held or jerking camera otherwise shows every edge of the scene as
+    # change. A still camera measures no turn, and its frames are used as they are.
+    align_camera: bool = False
 
     def __post_init__(self) -> None:
         check_fields(self, coarse_factor=COARSE_FACTOR)
@@ -137,25 +142,36 @@ class MotionExpert:
                 return tuple(head[t + lag] for lag in lags)
             return None
 
+        view = _ViewTrack(longest, head) if cfg.align_camera else None
+
         for t, frame in enumerate(frames):
             gray = as_gray(frame.image)
             history.append(gray)
+            if view is not None:
+                view.push(t, gray)
             if len(history) > longest:
                 head = []  # the past suffices from here on
             recent = frames_at(t, cfg.lags_frames)
             if recent is None:
                 yield Detections.empty(frame.index, frame.t_s)
                 continue
+            if view is not None:
+                recent = view.aligned(t, gray, recent, cfg.lags_frames, len(history))
             background = median3(*recent)
+            older = frames_at(t, cfg.extent_lags_frames)
+            if view is not None and older is not None:
+                older = view.aligned(t, gray, older, cfg.extent_lags_frames, len(history))
             boxes, score = _changed(
                 gray,
                 background,
                 cfg,
                 cfg.max_blobs,
                 cfg.max_area_frac,
-                older=frames_at(t, cfg.extent_lags_frames),
+                older=older,
             )
             boxes, score = merge_overlapping(boxes, score)
+            if view is not None:
+                view.moving = boxes
             conf = logistic(score, cfg.confidence_mid_snr, cfg.confidence_scale_snr)
             if cfg.coarse_factor > 1:
                 f = cfg.coarse_factor
@@ -173,6 +189,80 @@ class MotionExpert:
                     boxes, conf, big, big_conf, f, cfg.coarse_min_side_px, gray=gray
                 )
             yield Detections.from_boxes(boxes, conf, self.name, frame.index, frame.t_s)
+
+
+class _ViewTrack:
+    """Where the view's content has moved to in each frame since the clip's first (pixels),
+    from :func:`~skytrace.labelling.camera_motion.image_shift` between consecutive frames,
+    and earlier frames moved onto the current one by it. Holds the positions of the
+    frames a background is made of, and one small frame."""
+
+    def __init__(self, longest_lag: int, head: Sequence[np.ndarray]) -> None:
+        from skytrace.labelling.camera_motion import ImageShiftConfig
+
+        self.config = ImageShiftConfig()
+        self.longest_lag = longest_lag
+        self.moving: np.ndarray = np.zeros((0, 4))  # the last frame's boxes: not the view
+        self._positions: dict[int, np.ndarray] = {}
+        self._last: tuple[int, np.ndarray] | None = None
+        # The clip's head is measured first, unmasked, so that frames before and after any
+        # t of the head are placed alike.
+        for t, gray in enumerate(head):
+            self._measure(t, gray, None)
+        self._head_len = len(head)
+
+    def _measure(self, t: int, gray: np.ndarray, masks: np.ndarray | None) -> None:
+        from skytrace.labelling.camera_motion import image_shift, small_grey
+
+        small = small_grey(gray, self.config.analysis_width_px)
+        scale = small.shape[1] / gray.shape[1]
+        if self._last is None or self._last[0] != t - 1:
+            self._positions[t] = np.zeros(2)
+        else:
+            m = None if masks is None or not len(masks) else masks * scale
+            shift = np.array(image_shift(self._last[1], small, self.config, m)) / scale
+            self._positions[t] = self._positions[t - 1] + shift
+        self._last = (t, small)
+
+    def push(self, t: int, gray: np.ndarray) -> None:
+        """Place frame t (frames of the head were placed at the start)."""
+        if t >= self._head_len:
+            self._measure(t, gray, self.moving)
+        for old in [k for k in self._positions if k < t - self.longest_lag]:
+            del self._positions[old]
+
+    def aligned(
+        self,
+        t: int,
+        gray: np.ndarray,
+        frames: tuple[np.ndarray, ...],
+        lags: tuple[int, ...],
+        held: int,
+    ) -> tuple[np.ndarray, ...]:
+        """``frames``, those ``lags`` before t (after it, in the clip's head, while fewer
+        than max(lags) + 1 frames are ``held``: see ``frames_at``), moved by the view's
+        move since then onto frame t."""
+        now = self._positions[t]
+        past = held > max(lags)
+        out = []
+        for frame, lag in zip(frames, lags, strict=True):
+            then = self._positions.get(t - lag if past else t + lag, now)
+            dx, dy = (int(v) for v in np.rint(now - then))
+            out.append(frame if dx == dy == 0 else _moved_onto(frame, gray, dx, dy))
+        return tuple(out)
+
+
+def _moved_onto(frame: np.ndarray, gray: np.ndarray, dx: int, dy: int) -> np.ndarray:
+    """``frame`` with its content moved by whole pixels (dx, dy); where it has nothing to
+    show, ``gray``'s pixels (no change there)."""
+    out = gray.copy()
+    h, w = frame.shape[:2]
+    if abs(dx) >= w or abs(dy) >= h:
+        return out
+    src_y, dst_y = slice(max(-dy, 0), h - max(dy, 0)), slice(max(dy, 0), h - max(-dy, 0))
+    src_x, dst_x = slice(max(-dx, 0), w - max(dx, 0)), slice(max(dx, 0), w - max(-dx, 0))
+    out[dst_y, dst_x] = frame[src_y, src_x]
+    return out
 
 
 def _changed(

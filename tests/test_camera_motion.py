@@ -4,6 +4,7 @@ one (noise, a moving target, drifting texture of its own) is not."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -133,9 +134,10 @@ def test_image_shift_keeps_none_for_a_still_view_noise_or_a_blank_sky(rng):
     assert image_shift(blank, blank + 0.2, cfg) == (0.0, 0.0)  # nothing to measure
 
 
-def test_image_shift_does_not_follow_a_masked_object_across_a_blank_sky(rng):
-    """A dark object moving 4 px on a noisy, otherwise empty sky: unmasked, the shift that
-    carries it explains most of the change; masked, nothing is left that moved."""
+def test_image_shift_does_not_follow_an_object_across_a_blank_sky(rng):
+    """A dark object moving 4 px on a noisy, otherwise empty sky: the shift that carries it
+    explains most of the frame's change, but only in its own cell of the grid; masked,
+    nothing is left that moved at all."""
     from skytrace.labelling.camera_motion import ImageShiftConfig, image_shift
 
     cfg = ImageShiftConfig()
@@ -143,6 +145,8 @@ def test_image_shift_does_not_follow_a_masked_object_across_a_blank_sky(rng):
     b = 200 + rng.normal(0, 2.0, (90, 160)).astype(np.float32)
     a[40:48, 50:58] = 40
     b[40:48, 54:62] = 40
-    assert image_shift(a, b, cfg)[0] == pytest.approx(4.0, abs=0.3)  # what masks prevent
+    assert image_shift(a, b, cfg) == (0.0, 0.0)
     boxes = np.array([[50.0, 40.0, 58.0, 48.0], [54.0, 40.0, 62.0, 48.0]])
     assert image_shift(a, b, cfg, boxes) == (0.0, 0.0)
+    # The same object with one cell enough, as before the grid: it is followed.
+    assert image_shift(a, b, replace(cfg, min_tiles=1))[0] == pytest.approx(4.0, abs=0.3)

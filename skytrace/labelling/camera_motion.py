@@ -6,6 +6,10 @@ assume a camera that does not turn. ``skytrace label`` on a clip of one's own ma
 have come through acquisition, so it measures what acquisition measures, the global
 image shift between frames 0.5 s apart (phase correlation at 320 px width), and says
 when the camera turned: the trajectory is then in a turning camera's frame.
+
+:func:`image_shift` measures the view's move between two nearby frames precisely enough
+to undo it, which the motion expert's background and the crop classifier's earlier frames
+do, so that boxes and categories hold up when the camera jerks.
 """
 
 from __future__ import annotations
@@ -78,6 +82,14 @@ class ImageShiftConfig:
     # absolute change before and after aligning): a still view whose only change is a moving
     # object, or noise on a blank sky, gains nothing from a shift and keeps none.
     min_explained: float = 0.2
+    # ... over the frame and in at least ``min_tiles`` cells of a ``tiles`` x ``tiles``
+    # grid: a turn of the camera moves all its texture, while an object alone on an empty
+    # sky, not masked (the clip's first frames, before any box), explains the change only
+    # where it is. On an empty sky the two look the same, and not aligning is then safe:
+    # there is no texture for a jerk to light up. (A 120 x 90 px drone at 640 x 360 spans
+    # at most 6 of the 64 cells.)
+    tiles: int = 8
+    min_tiles: int = 12
     mask_margin: float = 1.0  # masked objects' boxes grown by this times their size, each side
 
 
@@ -117,11 +129,21 @@ def image_shift(
     inner = _inside_shift(a.shape, dx, dy)
     if inner is None:
         return 0.0, 0.0
-    before = float(np.mean(np.abs(a[inner] - b[inner])))
-    after = float(np.mean(np.abs(_moved(a, dx, dy)[inner] - b[inner])))
-    if after > (1.0 - cfg.min_explained) * before:
+    before = _tile_means(np.abs(a[inner] - b[inner]), cfg.tiles)
+    after = _tile_means(np.abs(_moved(a, dx, dy)[inner] - b[inner]), cfg.tiles)
+    explains = after <= (1.0 - cfg.min_explained) * before
+    if after.sum() > (1.0 - cfg.min_explained) * before.sum() or explains.sum() < cfg.min_tiles:
         return 0.0, 0.0
     return float(dx), float(dy)
+
+
+def _tile_means(image: np.ndarray, tiles: int) -> np.ndarray:
+    """(tiles * tiles,) mean of ``image`` over each cell of a tiles x tiles grid."""
+    h, w = image.shape
+    ys = np.linspace(0, h, tiles + 1).astype(int)
+    xs = np.linspace(0, w, tiles + 1).astype(int)
+    sums = np.add.reduceat(np.add.reduceat(image, ys[:-1], axis=0), xs[:-1], axis=1)
+    return (sums / np.outer(np.diff(ys), np.diff(xs))).ravel()
 
 
 def _moved(image: np.ndarray, dx: float, dy: float) -> np.ndarray:

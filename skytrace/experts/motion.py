@@ -23,6 +23,13 @@ background's own texture could explain (|∇B|·shift): drifting clouds and
 swaying leaves move a pixel or two over the window and are suppressed. A
 hovering drone is not seen by this expert; the other two cover it.
 
+A camera that jerks or drifts (a hand, a pan-tilt head following in jumps) would light
+up every edge of the scene against frames a second old. Each earlier frame is moved onto
+the current one by the view's move since then (``align_camera``), measured between
+consecutive frames at small size with the last frame's boxes masked
+(:func:`skytrace.labelling.camera_motion.image_shift`); a still camera measures none, and
+its frames are used as they are.
+
 Labelling is offline, so the first frames of a clip, which have no past,
 take their background from the future: frames t+5, t+10, t+15 (the clip's
 head, see :func:`skytrace.experts.base.head_frames`). No frame is lost to the
@@ -170,8 +177,6 @@ class MotionExpert:
                 older=older,
             )
             boxes, score = merge_overlapping(boxes, score)
-            if view is not None:
-                view.moving = boxes
             conf = logistic(score, cfg.confidence_mid_snr, cfg.confidence_scale_snr)
             if cfg.coarse_factor > 1:
                 f = cfg.coarse_factor
@@ -188,6 +193,8 @@ class MotionExpert:
                 boxes, conf = add_coarse(
                     boxes, conf, big, big_conf, f, cfg.coarse_min_side_px, gray=gray
                 )
+            if view is not None:
+                view.moving = boxes
             yield Detections.from_boxes(boxes, conf, self.name, frame.index, frame.t_s)
 
 
@@ -212,9 +219,9 @@ class _ViewTrack:
         self._head_len = len(head)
 
     def _measure(self, t: int, gray: np.ndarray, masks: np.ndarray | None) -> None:
-        from skytrace.labelling.camera_motion import image_shift, small_grey
+        from skytrace.labelling.camera_motion import analysis_grey, image_shift
 
-        small = small_grey(gray, self.config.analysis_width_px)
+        small = analysis_grey(gray, self.config.analysis_width_px)
         scale = small.shape[1] / gray.shape[1]
         if self._last is None or self._last[0] != t - 1:
             self._positions[t] = np.zeros(2)

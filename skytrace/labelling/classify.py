@@ -184,6 +184,7 @@ class FrameHistory:
         self.align = align
         self._frames: list[tuple[int, float, np.ndarray]] = []
         self._small: dict[int, np.ndarray] = {}  # frame index -> frame at the align width
+        self._steps: dict[int, np.ndarray] = {}  # frame index -> the view's move since the last
         self._shifts: tuple[int, np.ndarray] | None = None  # the newest frame's lag shifts
 
     def push(self, frame: Frame) -> None:
@@ -194,7 +195,9 @@ class FrameHistory:
         while len(self._frames) > self.max_frames or (
             len(self._frames) > 1 and self._frames[1][1] <= frame.t_s - self.span_s
         ):
-            self._small.pop(self._frames.pop(0)[0], None)
+            gone = self._frames.pop(0)[0]
+            self._small.pop(gone, None)
+            self._steps.pop(gone, None)
 
     def __len__(self) -> int:
         return len(self._frames)
@@ -224,31 +227,41 @@ class FrameHistory:
         """(len(lags_s), 2) how far the view moved from each lag's frame to the newest, in
         pixels of the frames (content at x then is at x + shift now; :func:`image_shift`),
         zeros without ``align``. ``masks_xyxy``: boxes of objects that move on their own.
-        Measured once a frame: the first call's masks are the ones used."""
+        Each frame's move from the one before is measured once, with the masks of the first
+        call that needs it."""
         newest = self._frames[-1][0]
         if self._shifts is not None and self._shifts[0] == newest:
             return self._shifts[1]
         shifts = np.zeros((len(self.lags_s), 2))
-        if self.align is not None:
-            from skytrace.labelling.camera_motion import image_shift
-
-            now = self._small_frame(len(self._frames) - 1)
-            scale = now.shape[1] / self._frames[-1][2].shape[1]
-            masks = None if masks_xyxy is None else np.asarray(masks_xyxy, np.float64) * scale
-            for k, row in enumerate(self._lag_rows()):
-                if self._frames[row][0] != newest:
-                    then = self._small_frame(row)
-                    shifts[k] = np.array(image_shift(then, now, self.align, masks)) / scale
+        if self.align is not None and len(self._frames) > 1:
+            placed = self._placed(masks_xyxy)
+            shifts = placed[-1] - placed[self._lag_rows()]
         self._shifts = (newest, shifts)
         return shifts
 
+    def _placed(self, masks_xyxy: np.ndarray | None) -> np.ndarray:
+        """(frames held, 2) where each held frame's content is, relative to the oldest's
+        (pixels): the sum of the moves measured between consecutive frames."""
+        from skytrace.labelling.camera_motion import image_shift
+
+        assert self.align is not None
+        for row in range(1, len(self._frames)):
+            index = self._frames[row][0]
+            if index not in self._steps:
+                then, now = self._small_frame(row - 1), self._small_frame(row)
+                scale = now.shape[1] / self._frames[row][2].shape[1]
+                masks = None if masks_xyxy is None else np.asarray(masks_xyxy, np.float64) * scale
+                self._steps[index] = np.array(image_shift(then, now, self.align, masks)) / scale
+        steps = [self._steps[f[0]] for f in self._frames[1:]]
+        return np.cumsum(np.vstack([np.zeros((1, 2)), *steps]), axis=0)
+
     def _small_frame(self, row: int) -> np.ndarray:
-        from skytrace.labelling.camera_motion import small_grey
+        from skytrace.labelling.camera_motion import analysis_grey
 
         assert self.align is not None
         index, _, gray = self._frames[row]
         if index not in self._small:
-            self._small[index] = small_grey(gray, self.align.analysis_width_px)
+            self._small[index] = analysis_grey(gray, self.align.analysis_width_px)
         return self._small[index]
 
     def crop(

@@ -81,7 +81,7 @@ class ClassifyConfig:
     # each earlier frame's window where the background under the box was then: a camera that
     # turns or jerks otherwise shows the sky moving past a still drone, which the network
     # never saw (jerked copies of halmstad-train's still clips lost 5 of 44 drone tracks).
-    align_lag_frames: bool = False
+    align_lag_frames: bool = True
 
     def __post_init__(self) -> None:
         check_fields(

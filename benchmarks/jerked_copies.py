@@ -55,7 +55,9 @@ def jerk_clip(src: Path, dst: Path, name: str) -> None:
         for image, (dx, dy) in zip(frames, moves, strict=True):
             m = np.array([[1, 0, dx], [0, 1, dy]], np.float32)
             size = (image.shape[1], image.shape[0])
-            moved = cv2.warpAffine(image, m, size, borderMode=cv2.BORDER_REFLECT)
+            moved = np.asarray(
+                cv2.warpAffine(image, m, size, borderMode=cv2.BORDER_REFLECT), np.uint8
+            )
             for packet in enc.encode(av.VideoFrame.from_ndarray(moved, format="rgb24")):
                 out.mux(packet)
         for packet in enc.encode():

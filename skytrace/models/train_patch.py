@@ -592,7 +592,7 @@ class TrainReport:
     member_accuracy: list[float] = field(default_factory=list)
 
 
-def _balanced(truth: np.ndarray, pred: np.ndarray, n_cat: int) -> tuple[float, np.ndarray]:
+def balanced_accuracy(truth: np.ndarray, pred: np.ndarray, n_cat: int) -> tuple[float, np.ndarray]:
     """Mean per-category recall over the categories present, and the confusion matrix."""
     confusion = np.zeros((n_cat, n_cat), np.int64)
     np.add.at(confusion, (truth, pred), 1)
@@ -650,7 +650,7 @@ def train(
     net.eval()
     with torch.no_grad():
         pred = net(x_va)[:, :n_cat].argmax(1).numpy()
-    bal, confusion = _balanced(va.category, pred, n_cat)
+    bal, confusion = balanced_accuracy(va.category, pred, n_cat)
     clips = (sorted({str(c) for c in tr.clip}), sorted({str(c) for c in va.clip}))
     export(net, drone_types, cfg, out, clips)
     report = TrainReport(
@@ -725,7 +725,7 @@ def _train_member(
         net.eval()
         with torch.no_grad():
             pred = net(x_va)[:, :n_cat].argmax(1).numpy()
-        bal, _ = _balanced(va.category, pred, n_cat)
+        bal, _ = balanced_accuracy(va.category, pred, n_cat)
         log.info("seed %d, epoch %d: validation balanced accuracy %.3f", seed, epoch, bal)
         progress(f"epoch {epoch + 1}: val {bal:.3f}", epoch + 1, cfg.epochs)
         if best is None or bal > best[0]:

@@ -34,6 +34,7 @@ from skytrace.models.train_patch import (
     Progress,
     TrainConfig,
     _initial_state,
+    balanced_accuracy,
     build_network,
     export,
     real_clips,
@@ -117,8 +118,7 @@ def balanced_type_accuracy(logits: np.ndarray, types: np.ndarray) -> float:
     (NaN without crops)."""
     if not len(types):
         return float("nan")
-    hit = np.argmax(logits, axis=1) == types
-    return float(np.mean([hit[types == t].mean() for t in np.unique(types)]))
+    return balanced_accuracy(types, np.argmax(logits, axis=1), logits.shape[1])[0]
 
 
 def refit_types(

@@ -219,16 +219,15 @@ class _ViewTrack:
         self._head_len = len(head)
 
     def _measure(self, t: int, gray: np.ndarray, masks: np.ndarray | None) -> None:
-        from skytrace.labelling.camera_motion import analysis_grey, image_shift
+        from skytrace.labelling.camera_motion import analysis_grey, view_move
 
         small = analysis_grey(gray, self.config.analysis_width_px)
-        scale = small.shape[1] / gray.shape[1]
         if self._last is None or self._last[0] != t - 1:
             self._positions[t] = np.zeros(2)
         else:
-            m = None if masks is None or not len(masks) else masks * scale
-            shift = np.array(image_shift(self._last[1], small, self.config, m)) / scale
-            self._positions[t] = self._positions[t - 1] + shift
+            m = None if masks is None or not len(masks) else masks
+            move = view_move(self._last[1], small, gray.shape[1], self.config, m)
+            self._positions[t] = self._positions[t - 1] + move
         self._last = (t, small)
 
     def push(self, t: int, gray: np.ndarray) -> None:

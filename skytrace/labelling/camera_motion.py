@@ -146,6 +146,20 @@ def image_shift(
     return float(dx), float(dy)
 
 
+def view_move(
+    then: np.ndarray,
+    now: np.ndarray,
+    frame_width_px: int,
+    cfg: ImageShiftConfig,
+    masks_xyxy: np.ndarray | None = None,
+) -> np.ndarray:
+    """(2,) :func:`image_shift` between two :func:`analysis_grey` frames, in pixels of the
+    frames they were made from (``frame_width_px`` wide); ``masks_xyxy`` in those pixels."""
+    scale = now.shape[1] / frame_width_px
+    masks = None if masks_xyxy is None else np.asarray(masks_xyxy) * scale
+    return np.array(image_shift(then, now, cfg, masks)) / scale
+
+
 def _tile_means(image: np.ndarray, tiles: int) -> np.ndarray:
     """(tiles * tiles,) mean of ``image`` over each cell of a tiles x tiles grid."""
     h, w = image.shape

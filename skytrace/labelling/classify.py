@@ -242,16 +242,15 @@ class FrameHistory:
     def _placed(self, masks_xyxy: np.ndarray | None) -> np.ndarray:
         """(frames held, 2) where each held frame's content is, relative to the oldest's
         (pixels): the sum of the moves measured between consecutive frames."""
-        from skytrace.labelling.camera_motion import image_shift
+        from skytrace.labelling.camera_motion import view_move
 
         assert self.align is not None
+        masks = None if masks_xyxy is None else np.asarray(masks_xyxy, np.float64)
         for row in range(1, len(self._frames)):
-            index = self._frames[row][0]
+            index, _, gray = self._frames[row]
             if index not in self._steps:
                 then, now = self._small_frame(row - 1), self._small_frame(row)
-                scale = now.shape[1] / self._frames[row][2].shape[1]
-                masks = None if masks_xyxy is None else np.asarray(masks_xyxy, np.float64) * scale
-                self._steps[index] = np.array(image_shift(then, now, self.align, masks)) / scale
+                self._steps[index] = view_move(then, now, gray.shape[1], self.align, masks)
         steps = [self._steps[f[0]] for f in self._frames[1:]]
         return np.cumsum(np.vstack([np.zeros((1, 2)), *steps]), axis=0)
 

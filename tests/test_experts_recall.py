@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -156,7 +157,8 @@ def test_a_slow_large_target_is_boxed_without_its_ghost(rng):
     frames = _slow_large_target(rng)
 
     def boxes(trim: bool) -> list[Detections]:
-        cfg = MotionConfig(trim_ghosts=trim, extent_lags_frames=())
+        # The trim alone: the future's cut would remove the ghost too.
+        cfg = MotionConfig(trim_ghosts=trim, extent_lags_frames=(), cut_to_future=False)
         return list(MotionExpert(cfg).detect(iter(frames), NoConsensus()))
 
     trimmed, untrimmed = boxes(True), boxes(False)
@@ -178,6 +180,76 @@ def test_a_two_tone_target_is_not_cut_as_a_ghost(rng):
         x = 500 - 4 * t
         box = _box_on(dets[t], x)
         assert box[0] <= x + 1 and box[2] >= x + 69
+
+
+def _slow_target_over_cloud(rng: np.random.Generator) -> list[Frame]:
+    """The 70 x 30 px drone of :func:`_slow_large_target` at 4 px a frame over a sky of
+    cloud texture (grey levels 80-220): its ghost lies over cloud and sky alike, so it
+    does not look like the sky around the box."""
+    noise = cv2.GaussianBlur(rng.normal(0, 1, (720, 1280)).astype(np.float32), (0, 0), 12)
+    sky = 150 + 70 * np.clip(noise / noise.std(), -1.5, 1.5) / 1.5
+    frames = []
+    for t in range(60):
+        img = np.clip(sky + rng.normal(0, 2.0, sky.shape), 0, 255)
+        x = 500 - 4 * t
+        img[100:130, x + 12 : x + 58] = np.linspace(20, 100, 46)
+        img[104:112, x : x + 12] = 60
+        img[104:112, x + 58 : x + 70] = 60
+        frames.append(Frame(t, t / 30.0, img.astype(np.uint8)))
+    return frames
+
+
+def test_a_slow_target_over_cloud_is_cut_to_itself_by_the_future(rng):
+    """Over cloud the ghost trim cannot tell the ghost from sky; the future background
+    (frames t+5..t+15) can: the box is the drone's, to a pixel, wherever that future is in
+    the clip, and as before in the last 15 frames, which have none."""
+    frames = _slow_target_over_cloud(rng)
+
+    def boxes(cut: bool) -> list[Detections]:
+        cfg = MotionConfig(cut_to_future=cut, extent_lags_frames=())
+        return list(MotionExpert(cfg).detect(iter(frames), NoConsensus()))
+
+    plain, cut = boxes(False), boxes(True)
+    assert [d.frame_index for d in cut] == list(range(60))
+    ghosts = 0
+    for t in range(16, 45):
+        x = 500 - 4 * t
+        ghosts += _box_on(plain[t], x)[2] > x + 80  # the ghost, trailing behind
+        np.testing.assert_allclose(_box_on(cut[t], x), [x, 100, x + 70, 130], atol=1)
+    assert ghosts > 20  # of 29 frames: where the cloud behind it fooled the trim
+    for t in range(45, 60):
+        np.testing.assert_array_equal(cut[t].xyxy_px, plain[t].xyxy_px)
+        np.testing.assert_array_equal(cut[t].confidence, plain[t].confidence)
+
+
+def test_the_future_cut_reads_the_longest_lag_ahead_and_is_off_with_camera_alignment():
+    assert MotionExpert().delay_frames == 15
+    assert MotionExpert(MotionConfig(lags_frames=(3, 6, 9))).delay_frames == 9
+    assert MotionExpert(MotionConfig(cut_to_future=False)).delay_frames == 0
+    assert MotionExpert(MotionConfig(align_camera=True)).delay_frames == 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**31),
+    corners=st.lists(st.tuples(st.integers(0, 150), st.integers(0, 110)), min_size=1, max_size=8),
+)
+def test_the_future_cut_only_ever_shrinks_a_box(seed, corners):
+    from skytrace.experts.motion import _cut_to_future
+
+    rng = np.random.default_rng(seed)
+    gray = rng.integers(0, 256, (120, 160), dtype=np.uint8)
+    future = tuple(rng.integers(0, 256, (120, 160), dtype=np.uint8) for _ in range(3))
+    boxes = np.array(
+        [[x, y, x + 1 + (13 * x) % 60, y + 1 + (7 * y) % 50] for x, y in corners], np.float32
+    )
+    boxes[:, 2:] = np.minimum(boxes[:, 2:], [160, 120])
+    which = rng.random(len(boxes)) < 0.7
+    out = _cut_to_future(gray, future, boxes, which, 8.0, MotionConfig())
+    assert out.shape == boxes.shape
+    assert np.all(out[:, :2] >= boxes[:, :2]) and np.all(out[:, 2:] <= boxes[:, 2:])
+    assert np.all(out[:, 2:] > out[:, :2])
+    np.testing.assert_array_equal(out[~which], boxes[~which])
 
 
 @settings(max_examples=60, deadline=None)

@@ -275,6 +275,94 @@ def test_experts_in_child_processes_give_the_boxes_of_threads_and_leave_nothing(
     assert _rings() == before
 
 
+class _Late:
+    """An expert that answers frame t only after it has taken frame t + ``delay_frames``
+    (as the motion expert's future cut does), boxing each frame where its index says."""
+
+    runs_ahead = True
+
+    def __init__(self, delay: int) -> None:
+        self.name, self.delay_frames = "late", delay
+
+    def detect(self, frames, consensus):
+        waiting: list[Frame] = []
+        for f in frames:
+            waiting.append(f)
+            if len(waiting) > self.delay_frames:
+                yield self._found(waiting.pop(0))
+        for f in waiting:
+            yield self._found(f)
+
+    @staticmethod
+    def _found(f: Frame) -> Detections:
+        box = np.array([[f.index, 0, f.index + 4, 4]], np.float32)
+        return Detections.from_boxes(box, np.ones(1, np.float32), "late", f.index, f.t_s)
+
+
+def test_an_expert_that_answers_late_gets_every_frame_fused_in_order(rng):
+    """Lock-step (one thread) or not, each frame's detections are that frame's, the last
+    frames' included, with other experts beside it."""
+    frames = [Frame(i, i / 30, rng.integers(0, 255, (24, 32), dtype=np.uint8)) for i in range(30)]
+    for threads in (1, 2):
+        raw: list[Detections] = []
+        fused, counts = detect_and_fuse(
+            iter(frames),
+            [_Late(7), _Quiet("b")],
+            FusionConfig(min_support=1),
+            threads=threads,
+            record=raw,
+        )
+        assert counts["late"] == 30 and [d.frame_index for d in raw] == list(range(30))
+        for d in raw:
+            np.testing.assert_array_equal(d.xyxy_px[:, 0], [d.frame_index])
+
+
+def test_motions_future_cut_gives_the_same_boxes_in_lock_step_threads_and_alone(tmp_path):
+    """The motion expert that reads 15 frames ahead: the driver with one thread or more
+    gives the boxes the expert gives pulled alone over the same frames (and the clip's
+    head)."""
+    from skytrace.experts.motion import MotionConfig, MotionExpert
+
+    clip = render_small(tmp_path / "c.mp4", duration_s=3.0, birds=2, seed=12)
+    options = {"motion": {"cut_to_future": True}}
+
+    def run(threads, processes):
+        raw: list[Detections] = []
+        detect_and_fuse(
+            iter_frames(clip, "gray"),
+            build_experts(("motion", "sky-contrast", "tracker"), options),
+            FusionConfig(),
+            threads=threads,
+            record=raw,
+            processes=processes,
+        )
+        return [d[np.array([e == "motion" for e in d.expert], bool)] for d in raw]
+
+    class _Head:
+        def __init__(self, head):
+            self._head = head
+
+        def latest(self):
+            return None
+
+        def head(self):
+            return self._head
+
+    frames = list(iter_frames(clip, "gray"))
+    expert = MotionExpert(MotionConfig(cut_to_future=True))
+    alone = list(expert.detect(iter(frames), _Head(frames[: expert.lookahead_frames])))
+    assert sum(len(d) for d in alone) > 0
+    # In a child process too: test_experts_in_child_processes_give_the_boxes_of_threads_...
+    # runs the default motion (which cuts) there; one test making rings at a time.
+    for threads, processes in ((1, 0), (2, 0)):
+        driven = run(threads, processes)
+        assert len(driven) == len(alone)
+        for a, b in zip(alone, driven, strict=True):
+            assert a.frame_index == b.frame_index
+            np.testing.assert_array_equal(a.xyxy_px, b.xyxy_px)
+            np.testing.assert_array_equal(a.confidence, b.confidence)
+
+
 def test_label_moves_experts_into_processes_on_long_clips_only_with_the_same_result(
     tmp_path, monkeypatch
 ):
@@ -369,7 +457,9 @@ class _HeadSeen(_Quiet):
 def test_the_driver_lets_the_head_go_at_once_when_only_its_children_look_ahead(rng):
     from skytrace.experts.motion import MotionExpert
 
-    frames = [Frame(i, i / 30, rng.integers(0, 256, (48, 64), dtype=np.uint8)) for i in range(80)]
+    # Frames past the head and the window fed ahead (motion reads 15 frames ahead) are fed
+    # after the head is let go, whoever holds it.
+    frames = [Frame(i, i / 30, rng.integers(0, 256, (48, 64), dtype=np.uint8)) for i in range(120)]
     for processes, first_held in ((1, 0), (0, 60)):  # motion's head: 2 x 30 frames
         seen = _HeadSeen()
         detect_and_fuse(

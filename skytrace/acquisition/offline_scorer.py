@@ -135,6 +135,8 @@ class OfflineScorer:
                         lags_frames=lags,
                         clutter_shift_px=cfg.clutter_shift_px,
                         max_blobs=cfg.max_blobs,
+                        # The burst's newest frame is scored, and it has no future to cut with.
+                        cut_to_future=False,
                     )
                 )
                 seq = [as_frame(frame.index, t, g) for t, g, _ in history] + [current]

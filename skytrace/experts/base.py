@@ -18,6 +18,11 @@ An expert whose detections depend on the frames alone, never on the consensus, m
 ``runs_ahead = True``: the driver may then run it in a thread of its own, a few frames
 ahead of fusion, instead of in lock-step (same detections, less waiting).
 
+An expert may also read later frames before it answers: one with ``delay_frames = D``
+yields frame t's detections after it has taken frame t + D (still one per frame, in
+order; the clip's last D frames once its frames end). The driver always runs such an
+expert ahead of fusion, D frames further, so it must never read the consensus.
+
 An expert whose box size is carried over from the consensus rather than measured (a
 template tracker re-initialised from it) sets ``measures_extent = False``: fusion then
 centres on its box but sizes the fused box from the other experts' (a stale size averaged

@@ -112,13 +112,20 @@ class _TextPromptedDetector:
         device = pick_device(torch, self.config.device)
         model_id = self._model_id()
         transformers.utils.logging.disable_progress_bar()  # one bar per clip is noise
-        try:
-            processor = transformers.AutoProcessor.from_pretrained(model_id, local_files_only=True)
-            net = self._model_class(transformers).from_pretrained(model_id, local_files_only=True)
-        except (OSError, ValueError) as exc:
-            raise weights_error(self.name, model_id, exc, f"[experts.{self.name}]") from None
+        from skytrace.models import PRETRAINED_LOCK
+
         dtype = torch.float16 if self.config.half and device.startswith("cuda") else torch.float32
-        net = net.to(device=device, dtype=dtype).eval()
+        with PRETRAINED_LOCK:
+            try:
+                processor = transformers.AutoProcessor.from_pretrained(
+                    model_id, local_files_only=True
+                )
+                net = self._model_class(transformers).from_pretrained(
+                    model_id, local_files_only=True
+                )
+            except (OSError, ValueError) as exc:
+                raise weights_error(self.name, model_id, exc, f"[experts.{self.name}]") from None
+            net = net.to(device=device, dtype=dtype).eval()
         self._loaded = (torch, net, processor, device, dtype)
         return self._loaded
 

@@ -34,6 +34,15 @@ Labelling is offline, so the first frames of a clip, which have no past,
 take their background from the future: frames t+5, t+10, t+15 (the clip's
 head, see :func:`skytrace.experts.base.head_frames`). No frame is lost to the
 history.
+
+The future also cuts ghosts (``cut_to_future``). Against the past background a slow
+target's box spans it and where it was (it is still in that background); against a
+background of later frames (t+5, t+10, t+15) it spans the target and where it will be.
+Only the target is in both, so a box whose changed pixels have both signs (a target and
+its ghost) is cut to where it overlaps the box grown over the future's difference. The
+expert then answers frame t once frame t+15 has come (``delay_frames``); the clip's last
+frames, which have no such future, keep their boxes as they are. A ghost over a cloud
+escapes ``trim_ghosts``, which compares with the sky around the box; this cut does not.
 """
 
 from __future__ import annotations
@@ -41,7 +50,7 @@ from __future__ import annotations
 import functools
 import math
 from collections import deque
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -97,6 +106,13 @@ class MotionConfig:
     # background: a hand-held or jerking camera otherwise shows every edge of the scene as
     # change. A still camera measures no turn, and its frames are used as they are.
     align_camera: bool = False
+    # Cut each box of a target and its ghost to what also differs from the background of
+    # later frames (t + lags_frames), see the module docstring: answers come lags_frames'
+    # longest frames late. Not with align_camera (the future's frames are not aligned).
+    # On the standard bench it took the label row's box IoU from 0.742 to 0.755 (seed 1)
+    # and 0.720 to 0.730 (seed 0), easy scenes' depth error from 0.064 / 0.076 of range to
+    # 0.064 / 0.065; halmstad-train's recall 0.901 -> 0.902 (README).
+    cut_to_future: bool = True
 
     def __post_init__(self) -> None:
         check_fields(self, coarse_factor=COARSE_FACTOR)
@@ -129,6 +145,12 @@ class MotionExpert:
         return 2 * self._longest_lag if self.config.look_ahead else 0
 
     @property
+    def delay_frames(self) -> int:
+        """Frames after t it reads before it answers frame t (see ``cut_to_future``)."""
+        cfg = self.config
+        return max(cfg.lags_frames) if cfg.cut_to_future and not cfg.align_camera else 0
+
+    @property
     def _longest_lag(self) -> int:
         return max((*self.config.lags_frames, *self.config.extent_lags_frames))
 
@@ -150,6 +172,10 @@ class MotionExpert:
             return None
 
         view = _ViewTrack(longest, head) if cfg.align_camera else None
+        delay = self.delay_frames
+        # Frames answered late (cut_to_future): the boxes found against the past, waiting
+        # for the frames that make their future background (all held in ``history``).
+        pending: deque[_Pending] = deque()
 
         for t, frame in enumerate(frames):
             gray = as_gray(frame.image)
@@ -158,44 +184,185 @@ class MotionExpert:
                 view.push(t, gray)
             if len(history) > longest:
                 head = []  # the past suffices from here on
-            recent = frames_at(t, cfg.lags_frames)
-            if recent is None:
-                yield Detections.empty(frame.index, frame.t_s)
+            found = self._found_now(t, frame, gray, history, frames_at, view)
+            if delay == 0:
+                yield found.detections(self.name)
                 continue
-            if view is not None:
-                recent = view.aligned(t, gray, recent, cfg.lags_frames, len(history))
-            background = median3(*recent)
-            older = frames_at(t, cfg.extent_lags_frames)
-            if view is not None and older is not None:
-                older = view.aligned(t, gray, older, cfg.extent_lags_frames, len(history))
-            boxes, score = _changed(
-                gray,
-                background,
-                cfg,
-                cfg.max_blobs,
-                cfg.max_area_frac,
-                older=older,
+            pending.append(found)
+            if len(pending) > delay:
+                due = pending.popleft()
+                # Frame t is due + delay: its future frames are in the history's newest.
+                future = tuple(history[-1 - (delay - lag)] for lag in cfg.lags_frames)
+                yield due.cut(future, cfg).detections(self.name)
+        while pending:  # the clip's last frames: no future to cut with
+            yield pending.popleft().detections(self.name)
+
+    def _found_now(
+        self,
+        t: int,
+        frame: Frame,
+        gray: np.ndarray,
+        history: deque[np.ndarray],
+        frames_at: Callable[[int, tuple[int, ...]], tuple[np.ndarray, ...] | None],
+        view: _ViewTrack | None,
+    ) -> _Pending:
+        """Frame t's boxes against its past background (the head's future for the clip's
+        first frames)."""
+        cfg = self.config
+        recent = frames_at(t, cfg.lags_frames)
+        if recent is None:
+            return _Pending(frame, gray, np.zeros((0, 4), np.float32), np.zeros(0, np.float32))
+        if view is not None:
+            recent = view.aligned(t, gray, recent, cfg.lags_frames, len(history))
+        background = median3(*recent)
+        older = frames_at(t, cfg.extent_lags_frames)
+        if view is not None and older is not None:
+            older = view.aligned(t, gray, older, cfg.extent_lags_frames, len(history))
+        noise = _noise_threshold(gray, background, cfg)
+        boxes, score = _changed(
+            gray, background, cfg, cfg.max_blobs, cfg.max_area_frac, older=older, noise=noise
+        )
+        boxes, score = merge_overlapping(boxes, score)
+        conf = logistic(score, cfg.confidence_mid_snr, cfg.confidence_scale_snr)
+        if cfg.coarse_factor > 1:
+            f = cfg.coarse_factor
+            big, big_score = merge_overlapping(
+                *_changed(
+                    shrink(gray, f),
+                    shrink(background, f),
+                    cfg,
+                    cfg.coarse_max_blobs,
+                    cfg.coarse_max_area_frac,
+                )
             )
-            boxes, score = merge_overlapping(boxes, score)
-            conf = logistic(score, cfg.confidence_mid_snr, cfg.confidence_scale_snr)
-            if cfg.coarse_factor > 1:
-                f = cfg.coarse_factor
-                big, big_score = merge_overlapping(
-                    *_changed(
-                        shrink(gray, f),
-                        shrink(background, f),
-                        cfg,
-                        cfg.coarse_max_blobs,
-                        cfg.coarse_max_area_frac,
-                    )
-                )
-                big_conf = logistic(big_score, cfg.confidence_mid_snr, cfg.confidence_scale_snr)
-                boxes, conf = add_coarse(
-                    boxes, conf, big, big_conf, f, cfg.coarse_min_side_px, gray=gray
-                )
-            if view is not None:
-                view.moving = boxes
-            yield Detections.from_boxes(boxes, conf, self.name, frame.index, frame.t_s)
+            big_conf = logistic(big_score, cfg.confidence_mid_snr, cfg.confidence_scale_snr)
+            boxes, conf = add_coarse(
+                boxes, conf, big, big_conf, f, cfg.coarse_min_side_px, gray=gray
+            )
+        if view is not None:
+            view.moving = boxes
+        found = _Pending(frame, gray, boxes, conf)
+        # The clip's head takes its background from the future already: nothing to cut.
+        if self.delay_frames and len(history) > max(cfg.lags_frames) and len(boxes):
+            found.threshold = noise[2]
+            found.two_signed = _two_signed(gray, background, boxes, noise[2])
+        return found
+
+
+@dataclass
+class _Pending:
+    """A frame's boxes (xyxy, pixels) and confidences, and what cutting them to the future
+    needs: the noise threshold (grey levels) and which boxes hold both signs of change."""
+
+    frame: Frame
+    gray: np.ndarray
+    boxes: np.ndarray
+    conf: np.ndarray
+    threshold: float = 0.0
+    two_signed: np.ndarray | None = None
+
+    def detections(self, name: str) -> Detections:
+        return Detections.from_boxes(self.boxes, self.conf, name, self.frame.index, self.frame.t_s)
+
+    def cut(self, future: tuple[np.ndarray, ...], cfg: MotionConfig) -> _Pending:
+        """The boxes cut to what also differs from the median of ``future`` (see
+        :func:`_cut_to_future`)."""
+        if self.two_signed is None or not self.two_signed.any():
+            return self
+        self.boxes = _cut_to_future(
+            self.gray, future, self.boxes, self.two_signed, self.threshold, cfg
+        )
+        return self
+
+
+#: Boxes up to this side (pixels) are not cut to the future: a target that small moves
+#: off its own length within a lag, and leaves no ghost in the median background.
+FUTURE_CUT_MIN_SIDE_PX = 12.0
+#: A cut keeps at least this share of the box's area: less is another object in the future
+#: (a bird crossing), not the target's own ghost.
+FUTURE_CUT_MIN_KEEP = 0.3
+
+
+def _noise_threshold(
+    gray: np.ndarray, background: np.ndarray, cfg: MotionConfig
+) -> tuple[np.ndarray, float, float]:
+    """The absolute difference of ``gray`` from ``background``, its noise σ and the change
+    a pixel must exceed (``k_sigma`` σ, at least ``min_abs_diff``), grey levels."""
+    diff = cv2.absdiff(gray, background)
+    sigma = robust_sigma(diff)
+    return diff, sigma, max(cfg.k_sigma * sigma, cfg.min_abs_diff)
+
+
+def _two_signed(
+    gray: np.ndarray, background: np.ndarray, boxes: np.ndarray, thresh: float
+) -> np.ndarray:
+    """(N,) bool: boxes over :data:`FUTURE_CUT_MIN_SIDE_PX` whose pixels changed by more
+    than ``thresh`` both ways, each by ``GHOST_SHARE`` of them at least: a target (one
+    sign against the sky it covers) and its ghost (the other: the sky now, the target
+    then)."""
+    h, w = gray.shape
+    out = np.zeros(len(boxes), bool)
+    for i, (x0, y0, x1, y1) in enumerate(boxes.tolist()):
+        if max(x1 - x0, y1 - y0) <= FUTURE_CUT_MIN_SIDE_PX:
+            continue
+        window = np.s_[
+            max(int(y0), 0) : min(math.ceil(y1), h), max(int(x0), 0) : min(math.ceil(x1), w)
+        ]
+        signed = gray[window].astype(np.int16) - background[window].astype(np.int16)
+        n_bright, n_dark = int((signed > thresh).sum()), int((signed < -thresh).sum())
+        out[i] = n_bright + n_dark > 0 and min(n_bright, n_dark) >= GHOST_SHARE * (
+            n_bright + n_dark
+        )
+    return out
+
+
+def _cut_to_future(
+    gray: np.ndarray,
+    future: tuple[np.ndarray, ...],
+    boxes: np.ndarray,
+    which: np.ndarray,
+    thresh: float,
+    cfg: MotionConfig,
+) -> np.ndarray:
+    """``boxes`` with each of ``which`` cut to where it overlaps the box grown, from it,
+    over what differs from the median of the ``future`` frames.
+
+    A target moving slowly spans, against the past background, itself and where it was;
+    against the future one, itself and where it will be: their overlap is the target.
+    Where nothing in the future's difference touches a box (the target stopped, or the
+    future holds it where it is now), or the overlap keeps less than
+    :data:`FUTURE_CUT_MIN_KEEP` of the box, the box stays as it was. Computed in each
+    box's growth window only; ``thresh`` is the past difference's (the noise is the
+    frame's)."""
+    h, w = gray.shape
+    out = boxes.copy()
+    shift = float(cfg.clutter_shift_px)
+    floor_offset = thresh * cfg.k_sigma_extent / cfg.k_sigma
+    for i in np.flatnonzero(which):
+        box = boxes[i].tolist()
+        wx0, wy0, wx1, wy1 = growth_window(box, 1.0, h, w)
+        window = np.s_[wy0:wy1, wx0:wx1]
+        after = median3(*(f[window] for f in future))
+        offset = np.array([wx0, wy0, wx0, wy0], np.float32)
+        grown = grow_boxes(
+            boxes[i : i + 1] - offset,
+            cv2.absdiff(gray[window], after),
+            functools.partial(clutter_window, after, shift),
+            relative=cfg.extent_relative,
+            margin=1.0,
+            floor_offset=floor_offset,
+            unfound=np.full((1, 4), np.nan, np.float32),
+        )[0]
+        if not np.all(np.isfinite(grown)):
+            continue
+        grown = grown + offset
+        cut = np.concatenate(
+            [np.maximum(boxes[i, :2], grown[:2]), np.minimum(boxes[i, 2:], grown[2:])]
+        )
+        area = float(np.prod(np.maximum(cut[2:] - cut[:2], 0.0)))
+        if area >= FUTURE_CUT_MIN_KEEP * float(np.prod(boxes[i, 2:] - boxes[i, :2])) and area > 0:
+            out[i] = cut
+    return out
 
 
 class _ViewTrack:
@@ -278,14 +445,14 @@ def _changed(
     max_blobs: int,
     max_area_frac: float,
     older: tuple[np.ndarray, ...] | None = None,
+    noise: tuple[np.ndarray, float, float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Boxes (N, 4) xyxy in ``gray``'s pixels and SNR scores of what differs from
     ``background`` by more than noise and texture shift explain; with ``older`` (three
     older frames, whose median is an older background), each box also spans what of its
-    own polarity differs from that one."""
-    diff = cv2.absdiff(gray, background)
-    sigma = robust_sigma(diff)
-    thresh = max(cfg.k_sigma * sigma, cfg.min_abs_diff)
+    own polarity differs from that one. ``noise``: :func:`_noise_threshold`'s answer for
+    these frames, where the caller has it."""
+    diff, sigma, thresh = _noise_threshold(gray, background, cfg) if noise is None else noise
     shift = float(cfg.clutter_shift_px)
     # A pixel passes where diff > thresh + clutter, and clutter >= 0: only pixels over the
     # noise threshold alone can. Over open sky they are a few hundred, so the clutter term

@@ -70,19 +70,24 @@ class SamSegmenter:
             self._loaded = _SHARED[key]
             return self._loaded
         transformers.utils.logging.disable_progress_bar()  # one bar per clip is noise
-        try:
-            kind = transformers.AutoConfig.from_pretrained(model_id, local_files_only=True)
-            processor_class: Any
-            model_class: Any
-            if kind.model_type == "sam2":
-                processor_class, model_class = transformers.Sam2Processor, transformers.Sam2Model
-            else:
-                processor_class, model_class = transformers.SamProcessor, transformers.SamModel
-            processor = processor_class.from_pretrained(model_id, local_files_only=True)
-            net: Any = model_class.from_pretrained(model_id, local_files_only=True)
-        except (OSError, ValueError) as exc:
-            raise weights_error("sam", model_id, exc, "[experts.NAME.segment]") from None
-        net = net.to(device=device, dtype=dtype).eval()
+        from skytrace.models import PRETRAINED_LOCK
+
+        with PRETRAINED_LOCK:
+            try:
+                kind = transformers.AutoConfig.from_pretrained(model_id, local_files_only=True)
+                processor_class: Any
+                model_class: Any
+                if kind.model_type == "sam2":
+                    processor_class = transformers.Sam2Processor
+                    model_class = transformers.Sam2Model
+                else:
+                    processor_class = transformers.SamProcessor
+                    model_class = transformers.SamModel
+                processor = processor_class.from_pretrained(model_id, local_files_only=True)
+                net: Any = model_class.from_pretrained(model_id, local_files_only=True)
+            except (OSError, ValueError) as exc:
+                raise weights_error("sam", model_id, exc, "[experts.NAME.segment]") from None
+            net = net.to(device=device, dtype=dtype).eval()
         self._loaded = _SHARED[key] = (torch, net, processor, device, dtype)
         return self._loaded
 

@@ -74,6 +74,10 @@ class SegmentedExpert:
     def lookahead_frames(self) -> int:
         return int(getattr(self.inner, "lookahead_frames", 0))
 
+    @property
+    def delay_frames(self) -> int:
+        return int(getattr(self.inner, "delay_frames", 0))
+
     def detect(self, frames: Iterable[Frame], consensus: ConsensusFeed) -> Iterator[Detections]:
         seen: dict[int, Frame] = {}
 

@@ -174,6 +174,10 @@ class ExpertProcess:
             self._ring_sent = True
         self._send("frame", (frame.index, frame.t_s, slot))
 
+    def finish(self) -> None:
+        """The clip has no more frames: an expert that answers late answers the rest."""
+        self._send("end", None)
+
     def result(self, frame: Frame | None = None) -> Detections:
         """The next frame's detections (waits for them); the child's error, if it failed.
         With ``frame``, they must be that frame's."""
@@ -285,6 +289,8 @@ def _serve(requests: IO[bytes], answers: IO[bytes]) -> None:
                 replay = {f.index: f for f in value}
             elif kind == "ring":
                 ring = _Ring(value[1], value[2], value[0])
+            elif kind == "end":
+                return  # the clip has no more frames
             elif kind == "frame" and ring is not None:
                 index, t_s, slot = value
                 kept = replay.pop(index, None)

@@ -107,7 +107,10 @@ def detect_and_fuse(
 
     Up to ``processes`` of the experts that run ahead run each in a child process, given
     the frames through shared memory (:mod:`skytrace.experts.worker`): the same
-    detections, without their share of this process's interpreter lock.
+    detections, without their share of this process's interpreter lock. An expert with
+    ``delay_frames`` (it answers a frame once it has read that many later ones) always
+    runs ahead, in a thread where no child takes it, and is fed that many frames further
+    ahead: the frames held grow by as many.
     """
     slot = _Slot()
     # None: one thread per expert, at most as many as OpenCV's own threads (the cores; 1 in
@@ -124,16 +127,21 @@ def detect_and_fuse(
     # Experts that never read the consensus (``runs_ahead``) need not wait for fusion: with
     # threads to spare each runs in its own thread, up to RUN_AHEAD_FRAMES ahead, so a slow
     # one no longer holds every frame's fusion and the other experts back.
-    ahead_ix = (
-        [i for i, e in enumerate(experts) if i not in batched and getattr(e, "runs_ahead", False)]
-        if workers > 1
-        else []
-    )
+    # An expert that answers frame t only after later frames (``delay_frames``) cannot step
+    # in lock-step: it runs ahead whatever the threads, fed that many frames further ahead.
+    delays = {i: int(getattr(e, "delay_frames", 0)) for i, e in enumerate(experts)}
+    delay = max(delays.values(), default=0)
+    ahead_ix = [
+        i
+        for i, e in enumerate(experts)
+        if i not in batched and (delays[i] > 0 or (workers > 1 and getattr(e, "runs_ahead", False)))
+    ]
     # Checked (each pickled once) only where children are wanted.
     moved = [i for i in ahead_ix if can_move(experts[i])][:processes] if processes > 0 else []
     # A child's frame slot is written again this many frames later: after the frames fed
     # ahead of the one fused, and a batch pulled at once, have all been answered.
-    ring = FrameRing(RUN_AHEAD_FRAMES + chunk + 1)
+    fed_ahead = RUN_AHEAD_FRAMES + delay
+    ring = FrameRing(fed_ahead + chunk + 1)
     ahead: dict[int, _RunAhead | ExpertProcess] = {}
     children: dict[int, ExpertProcess] = {}
     try:
@@ -190,8 +198,11 @@ def detect_and_fuse(
             for a in ahead.values():
                 a.feed(frame)
             window.append(frame)
-            if len(window) > RUN_AHEAD_FRAMES:
+            if len(window) > fed_ahead:
                 yield window.popleft()
+        # No more frames: an expert that answers late answers its last frames now.
+        for a in ahead.values():
+            a.finish()
         yield from window
 
     def in_order() -> Iterator[tuple[Frame, list[Detections]]]:
@@ -295,6 +306,7 @@ def _fused(
 
 #: How many frames a run-ahead expert may be given before the frame being fused: enough
 #: to ride out one slow frame, few enough to hold little (a 720p frame is 0.9 MB grey).
+#: An expert with ``delay_frames`` is given that many more.
 RUN_AHEAD_FRAMES = 4
 
 
@@ -309,6 +321,7 @@ class _RunAhead:
     def __init__(self, expert: Expert, consensus: _LatestConsensus) -> None:
         self._frames: queue.SimpleQueue[object] = queue.SimpleQueue()
         self._found: queue.SimpleQueue[Detections | BaseException] = queue.SimpleQueue()
+        self._finished = False
         self._thread = threading.Thread(
             target=self._run, args=(expert, consensus), name=f"skytrace-{expert.name}", daemon=True
         )
@@ -338,8 +351,14 @@ class _RunAhead:
             raise found
         return found
 
+    def finish(self) -> None:
+        """The clip has no more frames (the expert's stream ends once it has taken these)."""
+        if not self._finished:
+            self._finished = True
+            self._frames.put(self._END)
+
     def close(self) -> None:
-        self._frames.put(self._END)
+        self.finish()
         self._thread.join()
 
 

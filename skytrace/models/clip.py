@@ -149,17 +149,20 @@ def load_clip(model: str, device: str = "cpu", local_files_only: bool = False) -
         from transformers import AutoImageProcessor, AutoModel, AutoTokenizer
     except ImportError:
         raise _missing("clip", "torch and transformers") from None
-    try:
-        net = AutoModel.from_pretrained(model, local_files_only=local_files_only)
-        tokenizer = AutoTokenizer.from_pretrained(model, local_files_only=local_files_only)
-        processor = AutoImageProcessor.from_pretrained(
-            model, local_files_only=local_files_only, backend="pil"
-        )
-    except (OSError, ValueError) as exc:
-        raise SkytraceError(
-            f"cannot load CLIP model {model!r}: {str(exc).splitlines()[0]}"
-        ) from None
-    net.eval().to(device)
+    from skytrace.models import PRETRAINED_LOCK
+
+    with PRETRAINED_LOCK:
+        try:
+            net = AutoModel.from_pretrained(model, local_files_only=local_files_only)
+            tokenizer = AutoTokenizer.from_pretrained(model, local_files_only=local_files_only)
+            processor = AutoImageProcessor.from_pretrained(
+                model, local_files_only=local_files_only, backend="pil"
+            )
+        except (OSError, ValueError) as exc:
+            raise SkytraceError(
+                f"cannot load CLIP model {model!r}: {str(exc).splitlines()[0]}"
+            ) from None
+        net.eval().to(device)
     return LoadedClip(torch, net, tokenizer, processor, device)
 
 

@@ -229,6 +229,22 @@ def test_the_future_cut_reads_the_longest_lag_ahead_and_is_off_with_camera_align
     assert MotionExpert(MotionConfig(align_camera=True)).delay_frames == 0
 
 
+def _boxes_at(corners: list[tuple[int, int]]) -> np.ndarray:
+    """Boxes (xyxy, pixels) of assorted sizes with these top-left corners, inside 160 x 120."""
+    boxes = np.array(
+        [[x, y, x + 1 + (13 * x) % 60, y + 1 + (7 * y) % 50] for x, y in corners], np.float32
+    )
+    boxes[:, 2:] = np.minimum(boxes[:, 2:], [160, 120])
+    return boxes
+
+
+def _assert_shrunk(out: np.ndarray, boxes: np.ndarray) -> None:
+    """Each of ``out`` lies inside its row of ``boxes`` and still has an area."""
+    assert out.shape == boxes.shape
+    assert np.all(out[:, :2] >= boxes[:, :2]) and np.all(out[:, 2:] <= boxes[:, 2:])
+    assert np.all(out[:, 2:] > out[:, :2])
+
+
 @settings(max_examples=60, deadline=None)
 @given(
     seed=st.integers(0, 2**31),
@@ -240,15 +256,10 @@ def test_the_future_cut_only_ever_shrinks_a_box(seed, corners):
     rng = np.random.default_rng(seed)
     gray = rng.integers(0, 256, (120, 160), dtype=np.uint8)
     future = tuple(rng.integers(0, 256, (120, 160), dtype=np.uint8) for _ in range(3))
-    boxes = np.array(
-        [[x, y, x + 1 + (13 * x) % 60, y + 1 + (7 * y) % 50] for x, y in corners], np.float32
-    )
-    boxes[:, 2:] = np.minimum(boxes[:, 2:], [160, 120])
+    boxes = _boxes_at(corners)
     which = rng.random(len(boxes)) < 0.7
     out = _cut_to_future(gray, future, boxes, which, 8.0, MotionConfig())
-    assert out.shape == boxes.shape
-    assert np.all(out[:, :2] >= boxes[:, :2]) and np.all(out[:, 2:] <= boxes[:, 2:])
-    assert np.all(out[:, 2:] > out[:, :2])
+    _assert_shrunk(out, boxes)
     np.testing.assert_array_equal(out[~which], boxes[~which])
 
 
@@ -263,14 +274,9 @@ def test_ghost_trimming_only_ever_shrinks_a_box(seed, corners):
     rng = np.random.default_rng(seed)
     gray = rng.integers(0, 256, (120, 160), dtype=np.uint8)
     background = rng.integers(0, 256, (120, 160), dtype=np.uint8)
-    boxes = np.array(
-        [[x, y, x + 1 + (13 * x) % 60, y + 1 + (7 * y) % 50] for x, y in corners], np.float32
-    )
-    boxes[:, 2:] = np.minimum(boxes[:, 2:], [160, 120])
+    boxes = _boxes_at(corners)
     out = _without_ghosts(gray, background, boxes, 8.0, 4.0, 0.15)
-    assert out.shape == boxes.shape
-    assert np.all(out[:, :2] >= boxes[:, :2]) and np.all(out[:, 2:] <= boxes[:, 2:])
-    assert np.all(out[:, 2:] > out[:, :2])
+    _assert_shrunk(out, boxes)
 
 
 class _HeadWatch:

@@ -6,7 +6,7 @@ Renders 1280x720 Mavic 3 clips of the given lengths (cached in the work
 folder), then for each runs, in a fresh process, (a) decode-only and (b)
 the full `label` pipeline with and without the crop classifier, (c) the same without
 decoding ahead in a thread, (d) with every expert in the labelling process (no expert
-processes), and (e) with the motion expert's future cut off (it answers 15 frames late, so
+processes), and (e) with the motion expert's future cut on (it answers 15 frames late, so
 the driver holds 15 more frames), and reports frames/s, their ratio and the peak resident memory of each run:
 VmHWM for decoding, and for labelling the peak of the labelling process and its expert
 processes together (sampled at 20 Hz). A longer render differs from a short one in what it
@@ -84,7 +84,7 @@ else:
     changed = {
         "label-serial": dict(prefetch_frames=0),
         "label-one-process": dict(expert_processes=0),
-        "label-no-future-cut": dict(expert_options=(("motion", (("cut_to_future", False),)),)),
+        "label-future-cut": dict(expert_options=(("motion", (("cut_to_future", True),)),)),
     }
     cfg = LabelConfig(drone_class="dji-mavic-3", classify=classify, **changed.get(mode, {}))
     t = time.perf_counter()
@@ -175,7 +175,7 @@ def main() -> None:
         bare = measure("label-no-classifier", clip)
         serial = measure("label-serial", clip)
         one = measure("label-one-process", clip)
-        uncut = measure("label-no-future-cut", clip)
+        cut = measure("label-future-cut", clip)
         stages = measure("stages", clip) if args.stages else None
         rows.append(
             {
@@ -186,7 +186,7 @@ def main() -> None:
                 "label_no_classifier": bare,
                 "label_serial": serial,
                 "label_one_process": one,
-                "label_no_future_cut": uncut,
+                "label_future_cut": cut,
                 "ratio": lab["fps"] / dec["fps"],
             }
         )
@@ -196,8 +196,8 @@ def main() -> None:
             f"processes), without the classifier {bare['fps']:6.1f} fps "
             f"({bare['peak_tree_rss_mb']:.0f} MB), no decode thread {serial['fps']:6.1f} fps, "
             f"experts in one process {one['fps']:6.1f} fps ({one['peak_tree_rss_mb']:.0f} MB), "
-            f"motion without its future cut {uncut['fps']:6.1f} fps "
-            f"({uncut['peak_tree_rss_mb']:.0f} MB)  label/decode {lab['fps'] / dec['fps']:.3f}",
+            f"motion with its future cut {cut['fps']:6.1f} fps "
+            f"({cut['peak_tree_rss_mb']:.0f} MB)  label/decode {lab['fps'] / dec['fps']:.3f}",
             flush=True,
         )
         if stages:

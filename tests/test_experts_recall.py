@@ -223,10 +223,10 @@ def test_a_slow_target_over_cloud_is_cut_to_itself_by_the_future(rng):
 
 
 def test_the_future_cut_reads_the_longest_lag_ahead_and_is_off_with_camera_alignment():
-    assert MotionExpert().delay_frames == 15
-    assert MotionExpert(MotionConfig(lags_frames=(3, 6, 9))).delay_frames == 9
-    assert MotionExpert(MotionConfig(cut_to_future=False)).delay_frames == 0
-    assert MotionExpert(MotionConfig(align_camera=True)).delay_frames == 0
+    assert MotionExpert().delay_frames == 0  # off by default
+    assert MotionExpert(MotionConfig(cut_to_future=True)).delay_frames == 15
+    assert MotionExpert(MotionConfig(cut_to_future=True, lags_frames=(3, 6, 9))).delay_frames == 9
+    assert MotionExpert(MotionConfig(cut_to_future=True, align_camera=True)).delay_frames == 0
 
 
 def _boxes_at(corners: list[tuple[int, int]]) -> np.ndarray:

@@ -243,7 +243,8 @@ def test_shrinking_to_several_factors_at_once_equals_each_alone(
 def _rings() -> set[str]:
     from skytrace.experts.worker import _shared_dir
 
-    return {p.name for p in Path(_shared_dir()).glob("skytrace-frames-*")}
+    # This process's rings only: other tests' labellers may map theirs meanwhile.
+    return {p.name for p in Path(_shared_dir()).glob(f"skytrace-frames-{os.getpid()}-*")}
 
 
 def test_experts_in_child_processes_give_the_boxes_of_threads_and_leave_nothing(tmp_path):
@@ -255,7 +256,8 @@ def test_experts_in_child_processes_give_the_boxes_of_threads_and_leave_nothing(
         raw = []
         fused, counts = detect_and_fuse(
             prefetch(iter_frames(clip, "gray"), 3),
-            build_experts(names),
+            # Motion reading 15 frames ahead (its future cut): a child answering late too.
+            build_experts(names, {"motion": {"cut_to_future": True}}),
             FusionConfig(),
             threads=2,
             record=raw,
@@ -353,7 +355,7 @@ def test_motions_future_cut_gives_the_same_boxes_in_lock_step_threads_and_alone(
     alone = list(expert.detect(iter(frames), _Head(frames[: expert.lookahead_frames])))
     assert sum(len(d) for d in alone) > 0
     # In a child process too: test_experts_in_child_processes_give_the_boxes_of_threads_...
-    # runs the default motion (which cuts) there; one test making rings at a time.
+    # runs it there (one test making rings at a time).
     for threads, processes in ((1, 0), (2, 0)):
         driven = run(threads, processes)
         assert len(driven) == len(alone)

@@ -135,7 +135,7 @@ class OfflineScorer:
                         lags_frames=lags,
                         clutter_shift_px=cfg.clutter_shift_px,
                         max_blobs=cfg.max_blobs,
-                        # The burst's newest frame is scored, and it has no future to cut with.
+                        # The burst's newest frame is scored: it has no future to cut with.
                         cut_to_future=False,
                     )
                 )

@@ -35,7 +35,7 @@ take their background from the future: frames t+5, t+10, t+15 (the clip's
 head, see :func:`skytrace.experts.base.head_frames`). No frame is lost to the
 history.
 
-The future also cuts ghosts (``cut_to_future``). Against the past background a slow
+The future can also cut ghosts (``cut_to_future``, off by default). Against the past background a slow
 target's box spans it and where it was (it is still in that background); against a
 background of later frames (t+5, t+10, t+15) it spans the target and where it will be.
 Only the target is in both, so a box whose changed pixels have both signs (a target and
@@ -111,8 +111,11 @@ class MotionConfig:
     # longest frames late. Not with align_camera (the future's frames are not aligned).
     # On the standard bench it took the label row's box IoU from 0.742 to 0.755 (seed 1)
     # and 0.720 to 0.730 (seed 0), easy scenes' depth error from 0.064 / 0.076 of range to
-    # 0.064 / 0.065; halmstad-train's recall 0.901 -> 0.902 (README).
-    cut_to_future: bool = True
+    # 0.064 / 0.065; halmstad-train's recall 0.901 -> 0.902. Off by default all the same:
+    # on the demo's tripod clip its boxes were better too (IoU 0.717 -> 0.724) but its
+    # depth worse (0.074 -> 0.090 of range), as the ghosts it removes had made up for
+    # widths that miss faint rotor discs (README, known limits).
+    cut_to_future: bool = False
 
     def __post_init__(self) -> None:
         check_fields(self, coarse_factor=COARSE_FACTOR)

@@ -61,7 +61,8 @@ class _Ring:
         self.shape, self.slots = tuple(shape), slots
         size = int(np.prod(self.shape)) * slots
         if path is None:
-            fd, path = tempfile.mkstemp(prefix="skytrace-frames-", dir=_shared_dir())
+            # The driver's pid in the name: whose ring a file left behind was.
+            fd, path = tempfile.mkstemp(prefix=f"skytrace-frames-{os.getpid()}-", dir=_shared_dir())
             os.ftruncate(fd, size)
         else:
             fd = os.open(path, os.O_RDWR)

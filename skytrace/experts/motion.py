@@ -187,7 +187,7 @@ class MotionExpert:
                 view.push(t, gray)
             if len(history) > longest:
                 head = []  # the past suffices from here on
-            found = self._found_now(t, frame, gray, history, frames_at, view)
+            found = self._found_now(t, frame, gray, history, frames_at, view, delay > 0)
             if delay == 0:
                 yield found.detections(self.name)
                 continue
@@ -208,9 +208,10 @@ class MotionExpert:
         history: deque[np.ndarray],
         frames_at: Callable[[int, tuple[int, ...]], tuple[np.ndarray, ...] | None],
         view: _ViewTrack | None,
+        cuts: bool,
     ) -> _Pending:
         """Frame t's boxes against its past background (the head's future for the clip's
-        first frames)."""
+        first frames), with what cutting them to the future needs where ``cuts``."""
         cfg = self.config
         recent = frames_at(t, cfg.lags_frames)
         if recent is None:
@@ -246,7 +247,7 @@ class MotionExpert:
             view.moving = boxes
         found = _Pending(frame, gray, boxes, conf)
         # The clip's head takes its background from the future already: nothing to cut.
-        if self.delay_frames and len(history) > max(cfg.lags_frames) and len(boxes):
+        if cuts and len(history) > max(cfg.lags_frames) and len(boxes):
             found.threshold = noise[2]
             found.two_signed = _two_signed(gray, background, boxes, noise[2])
         return found
@@ -300,9 +301,8 @@ def _two_signed(
     gray: np.ndarray, background: np.ndarray, boxes: np.ndarray, thresh: float
 ) -> np.ndarray:
     """(N,) bool: boxes over :data:`FUTURE_CUT_MIN_SIDE_PX` whose pixels changed by more
-    than ``thresh`` both ways, each by ``GHOST_SHARE`` of them at least: a target (one
-    sign against the sky it covers) and its ghost (the other: the sky now, the target
-    then)."""
+    than ``thresh`` both ways (:func:`_both_signs`): a target (one sign against the sky it
+    covers) and its ghost (the other: the sky now, the target then)."""
     h, w = gray.shape
     out = np.zeros(len(boxes), bool)
     for i, (x0, y0, x1, y1) in enumerate(boxes.tolist()):
@@ -312,11 +312,16 @@ def _two_signed(
             max(int(y0), 0) : min(math.ceil(y1), h), max(int(x0), 0) : min(math.ceil(x1), w)
         ]
         signed = gray[window].astype(np.int16) - background[window].astype(np.int16)
-        n_bright, n_dark = int((signed > thresh).sum()), int((signed < -thresh).sum())
-        out[i] = n_bright + n_dark > 0 and min(n_bright, n_dark) >= GHOST_SHARE * (
-            n_bright + n_dark
-        )
+        out[i] = _both_signs(signed > thresh, signed < -thresh)
     return out
+
+
+def _both_signs(brighter: np.ndarray, darker: np.ndarray) -> bool:
+    """Whether a box's changed pixels, ``brighter`` and ``darker`` than the background
+    (bool masks), hold each sign by ``GHOST_SHARE`` of them at least: a target and its
+    ghost, rather than a target alone."""
+    n_bright, n_dark = int(brighter.sum()), int(darker.sum())
+    return n_bright + n_dark > 0 and min(n_bright, n_dark) >= GHOST_SHARE * (n_bright + n_dark)
 
 
 def _cut_to_future(
@@ -560,8 +565,7 @@ def _without_ghosts(
         here = gray[iy0:iy1, ix0:ix1].astype(np.int16)
         signed = here - background[iy0:iy1, ix0:ix1].astype(np.int16)
         brighter, darker = signed > thresh, signed < -thresh
-        n_bright, n_dark = int(brighter.sum()), int(darker.sum())
-        if n_bright + n_dark == 0 or min(n_bright, n_dark) < GHOST_SHARE * (n_bright + n_dark):
+        if not _both_signs(brighter, darker):
             continue  # one sign only: no ghost joined
         rx0, ry0 = max(ix0 - ring_px, 0), max(iy0 - ring_px, 0)
         rx1, ry1 = min(ix1 + ring_px, w), min(iy1 + ring_px, h)

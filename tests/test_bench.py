@@ -135,11 +135,36 @@ def test_studies_write_tables_json_and_figures(quick, tmp_path):
     # up to 1.8 px wider and taller than the outline the box model predicts: on these three
     # sequences they are no better in depth than the fused boxes, 3.2 against 3.0 m.)
     assert all(np.isfinite(row["D_z_m"]) and row["D_z_m"] > 0 for row in stages.values())
-    assert {"truth boxes", "fused boxes (as run)"} <= set(stages)
+    assert {"truth boxes", "fused boxes (as run)", "truth boxes, model drawn"} <= set(stages)
     extents = json.loads((folder / "study_extents.json").read_text())
     # Every expert that boxed the drone, both fusions and the box model have a row.
     assert {"motion", "fused (paper)", "fused (label)", "box model at the truth"} <= set(extents)
     assert extents["box model at the truth"]["all"]["frames"] > 0
+    # The catalog silhouette at the renderer's own heading and tilt, drawn as the truth is,
+    # is the true box: the renderer's mesh and the box model's geometry agree (a motor that
+    # stood above the rotor discs once made boxes 10-16 % taller than predicted).
+    drawn = extents["true attitude, drawn"]["all"]
+    assert drawn["frames"] == extents["box model at the truth"]["all"]["frames"]
+    assert abs(drawn["w_median"]) < 0.03 and abs(drawn["h_median"]) < 0.03, drawn
+
+
+def test_drawn_growth_is_what_pixels_covered_at_least_c_add_to_an_outline():
+    from skytrace.eval.studies import DRAWN_GROWTH_PX
+    from skytrace.eval.synth.sky import TRUTH_BOX_MIN_COVER
+
+    # Outlines of random lengths at random places on a pixel grid; the drawn box spans the
+    # pixels each covers by at least TRUTH_BOX_MIN_COVER. Simulated here, not derived.
+    rng = np.random.default_rng(3)
+    start = rng.uniform(0.0, 100.0, 200_000)
+    length = rng.uniform(3.0, 40.0, start.size)
+    end = start + length
+    first_cover = np.ceil(start) - start  # the share of its first pixel an outline covers
+    last_cover = end - np.floor(end)
+    first = np.where(first_cover >= TRUTH_BOX_MIN_COVER, np.floor(start), np.ceil(start))
+    last = np.where(last_cover >= TRUTH_BOX_MIN_COVER, np.ceil(end), np.floor(end))
+    growth = (last - first) - length
+    assert abs(growth.mean() - DRAWN_GROWTH_PX) < 0.005
+    assert DRAWN_GROWTH_PX == pytest.approx(0.8)
 
 
 def test_extent_study_measures_each_expert_against_the_true_box():

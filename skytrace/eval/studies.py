@@ -9,17 +9,22 @@
 - ``intrinsics``: the true intrinsics vs the 65° field-of-view prior.
 - ``distance``: depth error against range and against box height, beside the
   Cramér–Rao bound of depth from box size, σ_Z ≥ Z·σ_h/h (one frame, σ_h measured).
-- ``stages``: where the error comes from: truth boxes, truth centres, truth sizes.
+- ``stages``: where the error comes from: truth boxes, truth centres, truth sizes, and the
+  truth boxes with the box model grown to the drawn pixels' box (:data:`DRAWN_GROWTH_PX`):
+  what the refinement alone leaves, given boxes exactly as the truth draws them.
 - ``extents``: how wide and tall each expert's box on the drone is against the true box,
   and the fused boxes and the box model's prediction at the true state beside them: the
   log ratio per frame (a ratio of 0.9 reads −0.105, and moves the depth from that side
-  about 10 % too far), its median, robust spread and tails, per difficulty.
+  about 10 % too far), its median, robust spread and tails, per difficulty. Beside the
+  box model's prediction, the silhouette at the true attitude (the renderer's heading and
+  tilt), drawn as the truth is: what of the model's error is the attitude it infers.
 """
 
 from __future__ import annotations
 
 import itertools
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +32,7 @@ import numpy as np
 
 from skytrace.eval.bench import DIFFICULTIES, Method, SequenceRun, aggregate, score_method
 from skytrace.eval.metrics import center_in_box
+from skytrace.eval.synth.sky import TRUTH_BOX_MIN_COVER
 from skytrace.geometry.boxes import centers, iou_matrix, sizes
 from skytrace.refine.config import RefineConfig
 from skytrace.report import plots
@@ -134,12 +140,26 @@ def intrinsics(runs: list[SequenceRun], out: Path) -> str:
     return _save(out, "intrinsics", rows, text)
 
 
+#: The true box spans the pixels the drone covers by at least ``TRUTH_BOX_MIN_COVER`` (c),
+#: so it is wider and taller than the outline it is drawn from. An edge at a uniformly
+#: random place in its pixel adds (1 - c)^2 / 2 where that pixel counts and takes c^2 / 2
+#: where it does not, 1/2 - c on average: 1 - 2c pixels a side pair, 0.8 px at c = 0.1.
+DRAWN_GROWTH_PX = 1.0 - 2.0 * TRUTH_BOX_MIN_COVER
+
+
+def _drawn(refine: RefineConfig) -> RefineConfig:
+    """``refine`` with the box model predicting the drawn pixels' box, not the outline."""
+    return replace(refine, box_offset_w_px=DRAWN_GROWTH_PX, box_offset_h_px=DRAWN_GROWTH_PX)
+
+
 def stages(runs: list[SequenceRun], out: Path) -> str:
     methods = [
         Method(name="fused boxes (as run)"),
         Method(name="truth centres, fused sizes", oracle="centres"),
         Method(name="fused centres, truth sizes", oracle="sizes"),
         Method(name="truth boxes", oracle="boxes"),
+        Method(name="truth boxes, model drawn", oracle="boxes", refine=_drawn(RefineConfig())),
+        Method(name="fused boxes, model drawn", refine=_drawn(RefineConfig())),
     ]
     rows = _rows(runs, methods)
     return _save(out, "stages", rows, _fmt(rows, "stage attribution (default refinement)"))
@@ -295,8 +315,6 @@ def summarise_log_ratios(ratios: np.ndarray) -> dict[str, float | int]:
 def predicted_boxes(run: SequenceRun) -> np.ndarray:
     """(T, 4) the box model's box at the true state (position, velocity, the scene's camera
     pitch), centred on the true box: what it would predict if the filter knew the truth."""
-    from dataclasses import replace
-
     from skytrace.refine.observation import BoxShapeModel
 
     truth = run.truth
@@ -305,6 +323,36 @@ def predicted_boxes(run: SequenceRun) -> np.ndarray:
     wh = model.sizes(np.column_stack([truth.position_cam_m, truth.velocity_cam_mps]))
     c = centers(truth.box_xyxy_px)
     return np.concatenate([c - wh / 2, c + wh / 2], axis=1)
+
+
+def true_attitude_boxes(run: SequenceRun) -> np.ndarray:
+    """(T, 4) the catalog silhouette at the true position and attitude (the heading the
+    renderer flew, tilted by its law from the true velocity), projected through the full
+    perspective model, grown by :data:`DRAWN_GROWTH_PX` and centred on the true box: the
+    true box as the box model's geometry draws it. NaN rows where the drone is not visible;
+    all NaN for a moving camera or an aircraft the catalog lacks."""
+    from skytrace.eval.synth.scene import attitude
+    from skytrace.geometry.camera import project
+    from skytrace.labelling import drones
+    from skytrace.types import SkytraceError
+
+    truth = run.truth
+    out = np.full((len(truth.frame), 4), np.nan)
+    try:
+        points = drones.silhouette_points(truth.drone)
+    except SkytraceError:  # an airplane or a helicopter: no catalog silhouette
+        return out
+    if not truth.camera_static:
+        return out
+    world_from_cam = truth.world_from_camera[:3, :3]
+    velocity_world = truth.velocity_cam_mps @ world_from_cam.T
+    for t in np.flatnonzero(truth.visible & np.all(np.isfinite(truth.box_xyxy_px), axis=1)):
+        body_to_cam = world_from_cam.T @ attitude(float(truth.yaw_rad[t]), velocity_world[t])
+        uv = project(points @ body_to_cam.T + truth.position_cam_m[t], truth.intrinsics)
+        half = (np.ptp(uv, axis=0) + DRAWN_GROWTH_PX) / 2
+        c = centers(truth.box_xyxy_px[t : t + 1])[0]
+        out[t] = [c[0] - half[0], c[1] - half[1], c[0] + half[0], c[1] + half[1]]
+    return out
 
 
 def extents(runs: list[SequenceRun], out: Path) -> str:
@@ -323,6 +371,7 @@ def extents(runs: list[SequenceRun], out: Path) -> str:
             ("fused (paper)", fused_boxes_on_target(r.fused, truth)),
             ("fused (label)", fused_boxes_on_target(r.ranked, truth)),
             ("box model at the truth", predicted_boxes(r)),
+            ("true attitude, drawn", true_attitude_boxes(r)),
         ):
             add(name, r.seq.difficulty, extent_log_ratios(b, truth))
     data = {

@@ -17,6 +17,9 @@ from skytrace.geometry.camera import (
 from skytrace.types import Intrinsics
 
 SUPERSAMPLE = 4
+#: A pixel belongs to the drone's true box where the drone covers at least this share of it
+#: (the box a labeller would draw around what shows).
+TRUTH_BOX_MIN_COVER = 0.10
 
 
 class SkyRenderer:
@@ -122,7 +125,7 @@ class SkyRenderer:
             c = np.where(a > 1e-6, color_px[sub][..., None] / np.maximum(a, 1e-6), 0.0)
         region = image[iy0:iy1, ix0:ix1]
         region[:] = region * (1 - a) + c * a
-        ys, xs = np.nonzero(sharp_cover[sub] >= 0.10)
+        ys, xs = np.nonzero(sharp_cover[sub] >= TRUTH_BOX_MIN_COVER)
         if len(xs) == 0:
             return None
         return np.array(

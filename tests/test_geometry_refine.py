@@ -203,6 +203,37 @@ def test_reported_covariance_adds_the_depth_scale_term(rng):
     )
 
 
+def test_a_given_type_leaves_a_smaller_depth_scale_spread_than_a_voted_one(rng):
+    from skytrace.refine.observation import BoxShapeModel, PaperHeightModel
+
+    track, *_ = _simulated_track(rng)
+    none = {"center_bias_u_px": 0.0, "center_bias_v_px": 0.0}
+
+    def scale_term(config: RefineConfig, **kw: bool) -> np.ndarray:
+        bare = refine(
+            track, K, "generic", 30.0, dataclasses.replace(config, size_scale_sigma=0.0), **kw
+        )
+        full = refine(track, K, "generic", 30.0, config, **kw)
+        np.testing.assert_array_equal(bare.state, full.state)  # only the σ differs
+        ok = np.all(np.isfinite(bare.state), axis=1)
+        x = bare.state[ok]
+        # The scale term is σ_s² x xᵀ: its (Z, Z) entry over Z² is σ_s².
+        return np.sqrt((full.covariance[ok, 2, 2] - bare.covariance[ok, 2, 2]) / x[:, 2] ** 2)
+
+    box = RefineConfig(**none)
+    np.testing.assert_allclose(scale_term(box), BoxShapeModel.scale_sigma, rtol=1e-6)
+    known = scale_term(box, type_given=True)
+    np.testing.assert_allclose(known, BoxShapeModel.given_type_scale_sigma, rtol=1e-6)
+    assert BoxShapeModel.given_type_scale_sigma < BoxShapeModel.scale_sigma
+    # A scale set in the config wins over either.
+    set_one = dataclasses.replace(box, size_scale_sigma=0.05)
+    np.testing.assert_allclose(scale_term(set_one, type_given=True), 0.05, rtol=1e-6)
+    paper = RefineConfig(observation="paper", **none)
+    np.testing.assert_allclose(
+        scale_term(paper, type_given=True), PaperHeightModel.given_type_scale_sigma, rtol=1e-6
+    )
+
+
 def test_one_stray_box_does_not_start_the_filter(rng):
     track, pos, *_ = _simulated_track(rng)
     xyxy = track.xyxy_px.copy()

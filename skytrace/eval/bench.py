@@ -528,7 +528,8 @@ def _refined(run: SequenceRun, method: Method, slug: str) -> tuple[Track2D, Trac
     """:func:`refine_run` with the size prior's type ``slug`` already chosen."""
     track = _track2d(run, method)
     cfg = replace(method.refine, camera_pitch_deg=run.truth.camera_pitch_deg)
-    return track, refine(track, _intrinsics(run, method), slug, run.seq.scene.fps, cfg)
+    given = method.size_prior == "truth"  # the true type, as a user's --drone-class
+    return track, refine(track, _intrinsics(run, method), slug, run.seq.scene.fps, cfg, given)
 
 
 def prior_type(run: SequenceRun, method: Method) -> str:

@@ -49,8 +49,14 @@ def refine(
     drone_slug: DroneSpec,
     fps: float,
     config: RefineConfig = RefineConfig(),
+    type_given: bool = False,
 ) -> Track3D:
-    """Estimate the 3D trajectory of a 2D track; see the module docstring."""
+    """Estimate the 3D trajectory of a 2D track; see the module docstring.
+
+    ``type_given``: the drone's type was given (``--drone-class``), not voted from crops or
+    the generic prior; the reported σ then holds the smaller spread of a clip's depth scale
+    that the observation model leaves with a known type (``given_type_scale_sigma``),
+    unless ``config.size_scale_sigma`` sets one."""
     depth_cue = raw_depth(track, k, drone_slug, model_class(config.observation).cue_side)
     if config.method == "none":
         return unfiltered(track, k, depth_cue, fps)
@@ -80,7 +86,9 @@ def refine(
     if config.method == "rts" and config.back_from_next_run:
         _reach_back(means, covs, track.t_s, used, starts, config, fps)
     scale = config.size_scale_sigma
-    covs = with_scale_uncertainty(means, covs, model.scale_sigma if scale is None else scale)
+    if scale is None:
+        scale = model.given_type_scale_sigma if type_given else model.scale_sigma
+    covs = with_scale_uncertainty(means, covs, scale)
     covs = with_center_bias(means, covs, k, config.center_bias_u_px, config.center_bias_v_px)
     return Track3D(track.frame_index.copy(), track.t_s.copy(), means, covs, used, depth_cue)
 

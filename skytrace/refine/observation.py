@@ -38,6 +38,7 @@ class MeasurementModel(Protocol):
     dim: int
     cue_side: ClassVar[SizeSide]
     scale_sigma: ClassVar[float]  # relative spread of a clip's depth scale it leaves
+    given_type_scale_sigma: ClassVar[float]  # ... where the drone's type was given
 
     def h(self, x: np.ndarray) -> np.ndarray: ...
 
@@ -102,6 +103,9 @@ class PaperHeightModel(_Pinhole):
     # Spread of a clip's depth scale with a fixed H_real, whatever the heading and view
     # (measured: benchmarks/refine_noise.py); see RefineConfig.size_scale_sigma.
     scale_sigma: ClassVar[float] = 0.30
+    # Not measured apart: with the true type the paper's rows cover 0.70 of the errors on
+    # the drone at 0.30 (standard suite seed 1), what the voted type's rows need too.
+    given_type_scale_sigma: ClassVar[float] = 0.30
 
     def __init__(self, k: Intrinsics, size_m: float, config: RefineConfig) -> None:
         super().__init__(k, config)
@@ -185,10 +189,14 @@ class BoxShapeModel(_Pinhole):
 
     dim = 4
     # The silhouette follows heading and view, so a clip's scale is known better than with a
-    # fixed H; 0.17 is what makes the RTS track's 1σ cover 0.68 of the errors on the drone
-    # (benchmarks/refine_noise.py, standard suite seed 1; the RMS of a clip's median
-    # log(Ẑ/Z) there is 0.11, but the errors are heavier-tailed than a Gaussian's).
+    # fixed H. Where the type is voted (or the generic prior), 0.17: the classifier-typed
+    # row's 1σ covers 0.68 of the errors on the drone (standard suite seed 1; 0.62 on seed
+    # 0). Where the type is given, the clip's scale is off by what its boxes are: the RMS
+    # over sequences of a clip's median log(Ẑ/Z) with the true type is 0.100 (RTS) and
+    # 0.062 (classifier fusion) on seed 1 (benchmarks/refine_noise.py), and at 0.17 that
+    # row's 1σ covered 0.86 (seed 0: 0.84); at 0.10 it covers 0.73 and 0.67.
     scale_sigma: ClassVar[float] = 0.17
+    given_type_scale_sigma: ClassVar[float] = 0.10
     _yaws = np.linspace(0.0, np.pi, 12, endpoint=False)
 
     def __init__(self, k: Intrinsics, drone_slug: drones.DroneSpec, config: RefineConfig) -> None:

@@ -366,7 +366,9 @@ def _label(
     else:
         label = ClipLabel("generic", 0.0, "prior")
     t3 = time.perf_counter()
-    track3d = refine(track2d, k, drones.prior_type(label), info.fps, config.refine)
+    track3d = refine(
+        track2d, k, drones.prior_type(label), info.fps, config.refine, label.source == "given"
+    )
     t4 = time.perf_counter()
     seconds.update(
         detect_fuse=t1 - t0, spline=t2 - t1, classify=t3 - t2, refine=t4 - t3, total=t4 - t0

@@ -204,12 +204,13 @@ def test_reported_covariance_adds_the_depth_scale_term(rng):
 
 
 def test_a_given_type_leaves_a_smaller_depth_scale_spread_than_a_voted_one(rng):
+    from skytrace.labelling import drones
     from skytrace.refine.observation import BoxShapeModel, PaperHeightModel
 
     track, *_ = _simulated_track(rng)
     none = {"center_bias_u_px": 0.0, "center_bias_v_px": 0.0}
 
-    def scale_term(config: RefineConfig, **kw: bool) -> np.ndarray:
+    def scale_term(config: RefineConfig, **kw: str) -> np.ndarray:
         bare = refine(
             track, K, "generic", 30.0, dataclasses.replace(config, size_scale_sigma=0.0), **kw
         )
@@ -222,15 +223,22 @@ def test_a_given_type_leaves_a_smaller_depth_scale_spread_than_a_voted_one(rng):
 
     box = RefineConfig(**none)
     np.testing.assert_allclose(scale_term(box), BoxShapeModel.scale_sigma, rtol=1e-6)
-    known = scale_term(box, type_given=True)
+    known = scale_term(box, type_source="given")
     np.testing.assert_allclose(known, BoxShapeModel.given_type_scale_sigma, rtol=1e-6)
     assert BoxShapeModel.given_type_scale_sigma < BoxShapeModel.scale_sigma
     # A scale set in the config wins over either.
     set_one = dataclasses.replace(box, size_scale_sigma=0.05)
-    np.testing.assert_allclose(scale_term(set_one, type_given=True), 0.05, rtol=1e-6)
+    np.testing.assert_allclose(scale_term(set_one, type_source="given"), 0.05, rtol=1e-6)
+    # An unknown type (the generic prior) adds the catalog's spread of sizes around it.
+    unknown = scale_term(box, type_source="generic")
+    spread = drones.generic_scale_spread()
+    np.testing.assert_allclose(
+        unknown, np.hypot(BoxShapeModel.given_type_scale_sigma, spread), rtol=1e-6
+    )
+    assert 0.3 < spread < 1.0  # the catalog spans a 0.3x to a 3x drone
     paper = RefineConfig(observation="paper", **none)
     np.testing.assert_allclose(
-        scale_term(paper, type_given=True), PaperHeightModel.given_type_scale_sigma, rtol=1e-6
+        scale_term(paper, type_source="given"), PaperHeightModel.given_type_scale_sigma, rtol=1e-6
     )
 
 
@@ -731,3 +739,15 @@ def test_a_frame_between_two_runs_takes_the_state_of_the_nearer_measurement():
     np.testing.assert_array_equal(means[11], before[11])
     assert np.isnan(means[10]).all()
     np.testing.assert_array_equal(means[:10], before[:10])
+
+
+def test_label_tells_the_refinement_where_its_type_came_from():
+    from skytrace.run.label import type_source
+    from skytrace.types import ClipLabel
+
+    assert type_source(ClipLabel("dji-mavic-3", 1.0, "given")) == "given"
+    assert type_source(ClipLabel("dji-mavic-3", 0.9, "classifier")) == "voted"
+    assert type_source(ClipLabel("generic", 0.0, "classifier")) == "generic"  # vote failed
+    assert type_source(ClipLabel("generic", 0.0, "prior")) == "generic"  # no classifier
+    sized = ClipLabel("generic", 0.7, "classifier", sized_type=("acme-x8", 1.2))
+    assert type_source(sized) == "voted"  # a type the classifier sized (g_size)

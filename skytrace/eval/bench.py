@@ -43,7 +43,7 @@ from skytrace.labelling.classify import (
 )
 from skytrace.labelling.fusion import FusionConfig, fuse_frame
 from skytrace.refine.config import RefineConfig
-from skytrace.refine.ekf import refine
+from skytrace.refine.ekf import TypeSource, refine
 from skytrace.types import Detections, FusedBox, Intrinsics, SkytraceError, Track2D, Track3D
 
 SUITES = ("quick", "standard", "hard")
@@ -528,8 +528,11 @@ def _refined(run: SequenceRun, method: Method, slug: str) -> tuple[Track2D, Trac
     """:func:`refine_run` with the size prior's type ``slug`` already chosen."""
     track = _track2d(run, method)
     cfg = replace(method.refine, camera_pitch_deg=run.truth.camera_pitch_deg)
-    given = method.size_prior == "truth"  # the true type, as a user's --drone-class
-    return track, refine(track, _intrinsics(run, method), slug, run.seq.scene.fps, cfg, given)
+    # The true type, as a user's --drone-class; or the vote's, generic where it failed.
+    source: TypeSource = (
+        "given" if method.size_prior == "truth" else "generic" if slug == "generic" else "voted"
+    )
+    return track, refine(track, _intrinsics(run, method), slug, run.seq.scene.fps, cfg, source)
 
 
 def prior_type(run: SequenceRun, method: Method) -> str:

@@ -241,6 +241,20 @@ def named_types() -> tuple[str, ...]:
     return tuple(d.slug for d in _CATALOG if d.slug != "generic")
 
 
+@cache
+def generic_scale_spread() -> float:
+    """The RMS over the catalog's named types of log(their apparent size / the generic
+    prior's), sizes the geometric mean of apparent width and height: how far off a clip's
+    depth scale is, on the order of, when its drone's type is unknown and the generic prior
+    stands for it (0.58 for this catalog, from a Hubsan H107D at 0.3x to an M300 at 3x)."""
+    gw, gh = apparent_size_m("generic")
+    logs = [
+        0.5 * math.log(w * h / (gw * gh))
+        for w, h in (apparent_size_m(slug) for slug in named_types())
+    ]
+    return math.sqrt(sum(v * v for v in logs) / len(logs))
+
+
 #: What a drone type is given as: a catalog slug, or a type built here (g_size, see
 #: :func:`scaled_type`).
 DroneSpec = str | DroneType

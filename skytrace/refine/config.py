@@ -58,7 +58,8 @@ class RefineConfig:
     # Relative spread of a whole clip's depth scale, added to the reported σ; None: the
     # observation model's own, measured as the RMS over sequences of a clip's median
     # log(Ẑ/Z) and checked against the σ's coverage: box 0.10 where the type is given
-    # (--drone-class) and 0.17 where it is voted or the generic prior; paper and width 0.30.
+    # (--drone-class), 0.17 where it is voted; paper and width 0.30; with the generic prior
+    # (type unknown) the catalog's spread of sizes is added (ekf.depth_scale_sigma).
     size_scale_sigma: float | None = None
     # A clip's box centre sits off the projected 3D centre by a steady few pixels (landing
     # gear, the silhouette's own asymmetry): added to the reported σ of X and Y.

@@ -11,12 +11,15 @@ observation model (:mod:`skytrace.refine.observation`) says what is measured.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Literal
 
 import numpy as np
 
 from skytrace.geometry.camera import backproject
+from skytrace.labelling import drones
 from skytrace.labelling.depth import raw_depth
 from skytrace.labelling.drones import DroneSpec
 from skytrace.refine.config import RefineConfig
@@ -49,14 +52,13 @@ def refine(
     drone_slug: DroneSpec,
     fps: float,
     config: RefineConfig = RefineConfig(),
-    type_given: bool = False,
+    type_source: TypeSource = "voted",
 ) -> Track3D:
     """Estimate the 3D trajectory of a 2D track; see the module docstring.
 
-    ``type_given``: the drone's type was given (``--drone-class``), not voted from crops or
-    the generic prior; the reported σ then holds the smaller spread of a clip's depth scale
-    that the observation model leaves with a known type (``given_type_scale_sigma``),
-    unless ``config.size_scale_sigma`` sets one."""
+    ``type_source`` says where the drone's type came from, and so how uncertain the clip's
+    depth scale is in the reported σ (unless ``config.size_scale_sigma`` sets it): see
+    :func:`depth_scale_sigma`."""
     depth_cue = raw_depth(track, k, drone_slug, model_class(config.observation).cue_side)
     if config.method == "none":
         return unfiltered(track, k, depth_cue, fps)
@@ -87,10 +89,28 @@ def refine(
         _reach_back(means, covs, track.t_s, used, starts, config, fps)
     scale = config.size_scale_sigma
     if scale is None:
-        scale = model.given_type_scale_sigma if type_given else model.scale_sigma
+        scale = depth_scale_sigma(model, type_source)
     covs = with_scale_uncertainty(means, covs, scale)
     covs = with_center_bias(means, covs, k, config.center_bias_u_px, config.center_bias_v_px)
     return Track3D(track.frame_index.copy(), track.t_s.copy(), means, covs, used, depth_cue)
+
+
+#: Where a clip's drone type came from: ``given`` (``--drone-class``), ``voted`` from its
+#: crops, or ``generic`` (unknown: the generic prior stands for it).
+TypeSource = Literal["given", "voted", "generic"]
+
+
+def depth_scale_sigma(model: MeasurementModel, type_source: TypeSource) -> float:
+    """The relative spread of a clip's depth scale that ``model`` leaves (the σ_s of
+    :func:`with_scale_uncertainty`). A given type leaves what its boxes do
+    (``given_type_scale_sigma``); a voted one may be the wrong type too (``scale_sigma``,
+    measured over votes right and wrong); an unknown type adds to its boxes' the spread of
+    the catalog's sizes around the generic prior (:func:`drones.generic_scale_spread`)."""
+    if type_source == "given":
+        return model.given_type_scale_sigma
+    if type_source == "generic":
+        return math.hypot(model.given_type_scale_sigma, drones.generic_scale_spread())
+    return model.scale_sigma
 
 
 def _first_pass(

@@ -41,7 +41,7 @@ from skytrace.labelling.fusion import FusionConfig
 from skytrace.labelling.spline import SplineConfig
 from skytrace.labelling.track2d import Progress, detect_and_fuse, track_from_fused, without_boxes
 from skytrace.refine.config import RefineConfig
-from skytrace.refine.ekf import refine
+from skytrace.refine.ekf import TypeSource, refine
 from skytrace.run.heap import reuse_freed_memory
 from skytrace.types import (
     NON_NEGATIVE,
@@ -287,6 +287,15 @@ class _LaterImports:
             self._thread.join()
 
 
+def type_source(label: ClipLabel) -> TypeSource:
+    """Where ``label``'s size prior came from, for the refinement's σ: the user's type
+    (``--drone-class``), the crop vote's (or a type the classifier sized), or none (the
+    generic prior)."""
+    if label.source == "given":
+        return "given"
+    return "generic" if label.drone_class == "generic" and not label.sized_type else "voted"
+
+
 def _label(
     frames: Iterator[Frame],
     info: VideoInfo,
@@ -367,7 +376,7 @@ def _label(
         label = ClipLabel("generic", 0.0, "prior")
     t3 = time.perf_counter()
     track3d = refine(
-        track2d, k, drones.prior_type(label), info.fps, config.refine, label.source == "given"
+        track2d, k, drones.prior_type(label), info.fps, config.refine, type_source(label)
     )
     t4 = time.perf_counter()
     seconds.update(

@@ -43,7 +43,7 @@ from skytrace.labelling.classify import (
 )
 from skytrace.labelling.fusion import FusionConfig, fuse_frame
 from skytrace.refine.config import RefineConfig
-from skytrace.refine.ekf import TypeSource, refine
+from skytrace.refine.ekf import refine, type_source_of
 from skytrace.types import Detections, FusedBox, Intrinsics, SkytraceError, Track2D, Track3D
 
 SUITES = ("quick", "standard", "hard")
@@ -528,10 +528,8 @@ def _refined(run: SequenceRun, method: Method, slug: str) -> tuple[Track2D, Trac
     """:func:`refine_run` with the size prior's type ``slug`` already chosen."""
     track = _track2d(run, method)
     cfg = replace(method.refine, camera_pitch_deg=run.truth.camera_pitch_deg)
-    # The true type, as a user's --drone-class; or the vote's, generic where it failed.
-    source: TypeSource = (
-        "given" if method.size_prior == "truth" else "generic" if slug == "generic" else "voted"
-    )
+    # The true type stands for a user's --drone-class; the vote's is generic where it failed.
+    source = type_source_of(slug, given=method.size_prior == "truth")
     return track, refine(track, _intrinsics(run, method), slug, run.seq.scene.fps, cfg, source)
 
 

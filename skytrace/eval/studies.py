@@ -346,12 +346,12 @@ def true_attitude_boxes(run: SequenceRun) -> np.ndarray:
         return out
     world_from_cam = truth.world_from_camera[:3, :3]
     velocity_world = truth.velocity_cam_mps @ world_from_cam.T
+    centre = centers(truth.box_xyxy_px)
     for t in np.flatnonzero(truth.visible & np.all(np.isfinite(truth.box_xyxy_px), axis=1)):
         body_to_cam = world_from_cam.T @ attitude(float(truth.yaw_rad[t]), velocity_world[t])
         uv = project(points @ body_to_cam.T + truth.position_cam_m[t], truth.intrinsics)
         half = (np.ptp(uv, axis=0) + DRAWN_GROWTH_PX) / 2
-        c = centers(truth.box_xyxy_px[t : t + 1])[0]
-        out[t] = [c[0] - half[0], c[1] - half[1], c[0] + half[0], c[1] + half[1]]
+        out[t] = np.concatenate([centre[t] - half, centre[t] + half])
     return out
 
 

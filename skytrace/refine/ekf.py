@@ -100,6 +100,15 @@ def refine(
 TypeSource = Literal["given", "voted", "generic"]
 
 
+def type_source_of(drone_class: str, given: bool, sized: bool = False) -> TypeSource:
+    """Where a clip's type ``drone_class`` came from: ``given`` by the user, else ``generic``
+    where it is the generic prior (not a type the classifier sized, ``sized``), else
+    ``voted``."""
+    if given:
+        return "given"
+    return "generic" if drone_class == "generic" and not sized else "voted"
+
+
 def depth_scale_sigma(model: MeasurementModel, type_source: TypeSource) -> float:
     """The relative spread of a clip's depth scale that ``model`` leaves (the σ_s of
     :func:`with_scale_uncertainty`). A given type leaves what its boxes do

@@ -105,7 +105,7 @@ class PaperHeightModel(_Pinhole):
     scale_sigma: ClassVar[float] = 0.30
     # Not measured apart: with the true type the paper's rows cover 0.70 of the errors on
     # the drone at 0.30 (standard suite seed 1), what the voted type's rows need too.
-    given_type_scale_sigma: ClassVar[float] = 0.30
+    given_type_scale_sigma: ClassVar[float] = scale_sigma
 
     def __init__(self, k: Intrinsics, size_m: float, config: RefineConfig) -> None:
         super().__init__(k, config)

@@ -41,7 +41,7 @@ from skytrace.labelling.fusion import FusionConfig
 from skytrace.labelling.spline import SplineConfig
 from skytrace.labelling.track2d import Progress, detect_and_fuse, track_from_fused, without_boxes
 from skytrace.refine.config import RefineConfig
-from skytrace.refine.ekf import TypeSource, refine
+from skytrace.refine.ekf import TypeSource, refine, type_source_of
 from skytrace.run.heap import reuse_freed_memory
 from skytrace.types import (
     NON_NEGATIVE,
@@ -291,9 +291,7 @@ def type_source(label: ClipLabel) -> TypeSource:
     """Where ``label``'s size prior came from, for the refinement's σ: the user's type
     (``--drone-class``), the crop vote's (or a type the classifier sized), or none (the
     generic prior)."""
-    if label.source == "given":
-        return "given"
-    return "generic" if label.drone_class == "generic" and not label.sized_type else "voted"
+    return type_source_of(label.drone_class, label.source == "given", bool(label.sized_type))
 
 
 def _label(

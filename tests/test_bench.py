@@ -14,6 +14,7 @@ from conftest import HALMSTAD
 
 from skytrace.eval import bench
 from skytrace.eval.metrics import trajectory_errors
+from skytrace.refine.config import RefineConfig
 from skytrace.types import SkytraceError
 
 TABLE_I_COLUMNS = (
@@ -146,6 +147,31 @@ def test_studies_write_tables_json_and_figures(quick, tmp_path):
     drawn = extents["true attitude, drawn"]["all"]
     assert drawn["frames"] == extents["box model at the truth"]["all"]["frames"]
     assert abs(drawn["w_median"]) < 0.03 and abs(drawn["h_median"]) < 0.03, drawn
+
+
+def test_a_model_that_does_not_know_the_heading_is_nearer_the_rendered_attitude(quick):
+    """The renderer turns a drone's nose to its course a second late, so at the true
+    states the default model (heading unknown: the mean over headings) predicts the
+    silhouette at the true attitude more closely than the same model flying nose first."""
+    from skytrace.eval.bench import load_run, suite
+    from skytrace.eval.studies import DRAWN_GROWTH_PX, predicted_boxes, true_attitude_boxes
+
+    work, _ = quick
+    errors: dict[str, list[np.ndarray]] = {"unknown": [], "travel": []}
+    for seq in suite("quick"):
+        run = load_run(seq, work / "cache")
+        attitude = true_attitude_boxes(run)
+        true_wh = attitude[:, 2:] - attitude[:, :2] - DRAWN_GROWTH_PX  # the outline's
+        for heading, out in errors.items():
+            box = predicted_boxes(run, RefineConfig(heading=heading))
+            out.append(np.log((box[:, 2:] - box[:, :2]) / true_wh))
+    rms = {}
+    for heading, parts in errors.items():
+        ratios = np.concatenate(parts)
+        ratios = ratios[np.all(np.isfinite(ratios), axis=1)]
+        assert len(ratios) > 100
+        rms[heading] = float(np.sqrt(np.mean(ratios**2)))
+    assert rms["unknown"] < 0.9 * rms["travel"], rms
 
 
 def test_drawn_growth_is_what_pixels_covered_at_least_c_add_to_an_outline():

@@ -285,15 +285,49 @@ def test_box_model_size_noise_is_relative_with_a_pixel_floor():
     np.testing.assert_allclose(np.exp(zhat[2:]), size_near, rtol=1e-12)
 
 
-def test_box_model_predicts_the_box_of_every_silhouette_point(rng):
-    """The model projects its silhouette's hull vertices, many states at once; the box must
-    be the one of all the silhouette's points projected state by state, turned to the
-    heading of the velocity, pitched nose down with speed as the renderer pitches its
-    drones, and blended with the heading average as the docstring says."""
+def test_box_model_with_unknown_heading_is_the_renderers_box_averaged_over_headings(rng):
+    """The default model (heading unknown) predicts the mean over headings of the box the
+    renderer draws: its own attitude law (scene.attitude: the rotor plane leant into the
+    velocity, the airframe turned to the heading about its thrust axis) through the
+    renderer's camera, here averaged over 360 headings against the model's 12, for every
+    silhouette point rather than its hull's vertices."""
+    from skytrace.eval.synth.scene import attitude, camera_rotation
     from skytrace.geometry.camera import image_offsets
     from skytrace.labelling import drones
 
-    cfg = RefineConfig(camera_pitch_deg=20.0, box_offset_w_px=0.0, box_offset_h_px=0.0)
+    pitch = 20.0
+    cfg = RefineConfig(camera_pitch_deg=pitch, box_offset_w_px=0.0, box_offset_h_px=0.0)
+    assert cfg.heading == "unknown"
+    cam_from_world = camera_rotation(pitch)
+    for slug in ("dji-mavic-3", "dji-m300", "dji-f450"):
+        model = BoxShapeModel(K, slug, cfg)
+        points = drones.silhouette_points(slug)
+        states = np.column_stack(
+            [rng.uniform([-4, -3, 4], [4, 3, 40], (12, 3)), rng.normal(0, 4, (12, 3))]
+        )
+        states[:2, 3:] = 0.0  # hovering, level
+        for x, wh in zip(states, model.sizes(states), strict=True):
+            velocity_world = cam_from_world.T @ x[3:]
+            drawn = []
+            for yaw in np.linspace(-np.pi, np.pi, 360, endpoint=False):
+                body_to_cam = cam_from_world @ attitude(yaw, velocity_world)
+                uv = image_offsets(points @ body_to_cam.T + x[:3], K, min_depth_m=1e-3)
+                drawn.append(uv.max(axis=0) - uv.min(axis=0))
+            np.testing.assert_allclose(wh, np.mean(drawn, axis=0), rtol=0.01)
+
+
+def test_box_model_flying_nose_first_predicts_the_box_of_every_silhouette_point(rng):
+    """With ``heading="travel"`` the model projects its silhouette's hull vertices, many
+    states at once; the box must be the one of all the silhouette's points projected state
+    by state, turned to the heading of the velocity, pitched nose down with speed as the
+    renderer pitches a drone flying nose first, and blended with the heading average as
+    the docstring says."""
+    from skytrace.geometry.camera import image_offsets
+    from skytrace.labelling import drones
+
+    cfg = RefineConfig(
+        camera_pitch_deg=20.0, box_offset_w_px=0.0, box_offset_h_px=0.0, heading="travel"
+    )
     model = BoxShapeModel(K, "dji-f450", cfg)
     points = drones.silhouette_points("dji-f450")
     assert len(model.points_body) < len(points)
@@ -650,18 +684,23 @@ def test_a_hard_turn_is_followed_rather_than_gated_out():
         wh,
     )
 
+    around_turn = (t >= 3.5) & (t < 5.0)
+
     def run(scale: float) -> tuple[float, float]:
         # Without the restart from the first rejected box, which would also recover.
         turn = dataclasses.replace(cfg, manoeuvre_q_scale=scale, restart_at_first_gated=False)
         out = refine(track, K, "dji-mavic-3", fps, turn)
-        return float(out.measured.mean()), float(
-            np.nanmean(np.linalg.norm(out.state[:, :3] - pos, axis=1))
-        )
+        error = np.linalg.norm(out.state[:, :3] - pos, axis=1)
+        return float(out.measured.mean()), float(np.nanmax(error[around_turn]))
 
-    (gated_used, gated_err), (kept_used, kept_err) = run(0.0), run(RefineConfig().manoeuvre_q_scale)
+    (gated_used, gated_worst), (kept_used, kept_worst) = (
+        run(0.0),
+        run(RefineConfig().manoeuvre_q_scale),
+    )
     assert gated_used < 0.98  # the turn's boxes rejected
     assert kept_used == 1.0
-    assert kept_err < 0.7 * gated_err
+    # The worst error of the turn (1.6 m gated, 0.65 m kept; nose first 3.3 and 0.39).
+    assert kept_worst < 0.5 * gated_worst
 
 
 def test_boxes_rejected_after_a_gap_restart_the_filter_from_the_first_of_them():

@@ -16,8 +16,10 @@
   and the fused boxes and the box model's prediction at the true state beside them: the
   log ratio per frame (a ratio of 0.9 reads −0.105, and moves the depth from that side
   about 10 % too far), its median, robust spread and tails, per difficulty. Beside the
-  box model's prediction, the silhouette at the true attitude (the renderer's heading and
-  tilt), drawn as the truth is: what of the model's error is the attitude it infers.
+  box model's prediction (heading unknown, its default) and the same model flying nose
+  first (``heading="travel"``), the silhouette at the true attitude (the renderer's
+  heading and tilt), drawn as the truth is: what of the model's error is the attitude it
+  infers.
 """
 
 from __future__ import annotations
@@ -312,13 +314,14 @@ def summarise_log_ratios(ratios: np.ndarray) -> dict[str, float | int]:
     return out
 
 
-def predicted_boxes(run: SequenceRun) -> np.ndarray:
+def predicted_boxes(run: SequenceRun, refine: RefineConfig = RefineConfig()) -> np.ndarray:
     """(T, 4) the box model's box at the true state (position, velocity, the scene's camera
-    pitch), centred on the true box: what it would predict if the filter knew the truth."""
+    pitch), centred on the true box: what it would predict if the filter knew the truth.
+    ``refine`` sets the model (its heading law, tilt and offsets)."""
     from skytrace.refine.observation import BoxShapeModel
 
     truth = run.truth
-    cfg = replace(RefineConfig(), camera_pitch_deg=truth.camera_pitch_deg)
+    cfg = replace(refine, camera_pitch_deg=truth.camera_pitch_deg)
     model = BoxShapeModel(truth.intrinsics, run.seq.drone, cfg)
     wh = model.sizes(np.column_stack([truth.position_cam_m, truth.velocity_cam_mps]))
     c = centers(truth.box_xyxy_px)
@@ -371,6 +374,7 @@ def extents(runs: list[SequenceRun], out: Path) -> str:
             ("fused (paper)", fused_boxes_on_target(r.fused, truth)),
             ("fused (label)", fused_boxes_on_target(r.ranked, truth)),
             ("box model at the truth", predicted_boxes(r)),
+            ("box model, nose first", predicted_boxes(r, RefineConfig(heading="travel"))),
             ("true attitude, drawn", true_attitude_boxes(r)),
         ):
             add(name, r.seq.difficulty, extent_log_ratios(b, truth))

@@ -26,6 +26,7 @@ from skytrace.types import AT_LEAST_ONE, NON_NEGATIVE, SHARE, Rule, check_fields
 
 ObservationName = Literal["paper", "width", "box"]
 RefineName = Literal["none", "ekf", "rts"]
+HeadingName = Literal["unknown", "travel"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -97,8 +98,16 @@ class RefineConfig:
     init_depth_rel_sigma: float = 0.3  # prior σ_Z as a fraction of the first depth cue
     init_velocity_sigma_mps: float = 3.0
     camera_pitch_deg: float = 0.0  # camera tilt above the horizon, for the box model
-    hover_speed_mps: float = 1.0  # below this, the box model averages over headings
-    # The box model's drone pitches nose down into its heading by this much per m/s of
+    # Where the box model's drone points its nose. "unknown" (default): anywhere, so the
+    # predicted box is the mean over headings of the airframe leaning into its velocity. A
+    # multirotor flies in any direction whatever its heading, and a heading follows the
+    # travel only where the pilot turns it so, late if at all; at the renderer's true
+    # states (heading 1 s behind the travel) the RMS of log(predicted / true width) was
+    # 0.086 nose first and 0.069 with it unknown. "travel": nose first along the
+    # horizontal velocity, averaged over headings below hover_speed_mps (FPV, racing).
+    heading: HeadingName = "unknown"
+    hover_speed_mps: float = 1.0  # heading "travel": below this, averaged over headings
+    # The box model's drone leans its rotor plane into its velocity by this much per m/s of
     # horizontal speed, up to max_tilt_deg (0: level). A tilted rotor plane spans more of
     # the image's height; a level model reads that as a closer drone. 2°/(m/s) is the
     # renderer's law; small DJI drones reach 25-35° at full speed.

@@ -6,7 +6,7 @@ Every model predicts the box centre (u, v) through the pinhole projection of
 - ``paper``: the paper's z = [u, v, h] with h = H_real·f_y/Z (eq. cross3);
 - ``width``: the same with the box width, w = W_real·f_x/Z;
 - ``box`` (the default): z = [u, v, log w, log h], both sizes predicted from the drone
-  type's 3D silhouette at the state's position and heading. Sizes are observed as their
+  type's 3D silhouette at the state's position and attitude. Sizes are observed as their
   logarithms because their errors are relative and skewed (a box merged with a neighbour
   is far too large, one that misses a part only somewhat too small): averaged in pixels,
   that tail makes the drone look larger on average, so closer than it is.
@@ -163,8 +163,8 @@ class PaperWidthModel(PaperHeightModel):
 MIN_BOX_PX = 0.5
 
 
-#: States linearised together: the heading averages of a block take 7 x 12 x 24 points a
-#: state, 4 MB at this size.
+#: States linearised together: the heading averages of a block take 7 (13 where sizes
+#: inform the velocity) x 12 x 24 points a state, 4-7 MB at this size.
 _BLOCK = 128
 
 #: Which of linearize's 7 positions (x + step 0..2, x - step 0..2, x) each of its 13 states
@@ -175,16 +175,18 @@ _POSITION_OF_STEP = np.array([0, 1, 2, 6, 6, 6, 3, 4, 5, 6, 6, 6, 6])
 class BoxShapeModel(_Pinhole):
     """z = [u, v, log w, log h] (pixels) with w and h predicted from the drone's 3D shape.
 
-    The catalog type's silhouette points are placed at the state's position,
-    turned to the heading implied by the horizontal velocity, pitched nose down
-    by ``tilt_per_mps_deg`` per m/s of that speed (up to ``max_tilt_deg``), and projected
-    through the full perspective model; the box of the projected points is
-    the prediction. The world vertical in the camera frame comes from
-    ``camera_pitch_deg`` (0: level camera). When the drone is slower than
-    ``hover_speed_mps`` the heading is unknown and the box is averaged over
-    headings, blended smoothly with the heading-aligned one. What the experts add
-    or miss at the hull's edges (``box_offset_w_px``, ``box_offset_h_px``) is added
-    to its sides. Its raw depth cue is the paper's (box height).
+    The catalog type's silhouette points are placed at the state's position, its rotor
+    plane leant into the horizontal velocity by ``tilt_per_mps_deg`` per m/s of that speed
+    (up to ``max_tilt_deg``), and projected through the full perspective model; the box of
+    the projected points is the prediction. The world vertical in the camera frame comes
+    from ``camera_pitch_deg`` (0: level camera). With ``heading="unknown"`` (the default)
+    the box is the mean over 12 headings of the leant airframe about its thrust axis (a
+    half turn suffices: every catalog silhouette is symmetric under a half turn about its
+    vertical axis). With ``"travel"`` the nose points along the velocity, and below
+    ``hover_speed_mps`` the box is blended smoothly into the mean over headings of the
+    level airframe. What the experts add or miss at the hull's edges
+    (``box_offset_w_px``, ``box_offset_h_px``) is added to its sides. Its raw depth cue is
+    the paper's (box height).
     """
 
     dim = 4
@@ -211,7 +213,9 @@ class BoxShapeModel(_Pinhole):
         rot = np.stack([drones.yaw_rotation(y) for y in self._yaws])
         # Points as (3, N) columns, here and in _sizes: see _box_size.
         self._points_t = np.ascontiguousarray(self.points_body.T)
-        self._avg_points = self.level_to_cam @ rot @ self._points_t  # (yaws, 3, N)
+        self._turned_points = rot @ self._points_t  # (yaws, 3, N), body frame
+        self._avg_points = self.level_to_cam @ self._turned_points  # ... level frame
+        self._heading_known = config.heading == "travel"
         self._offset = np.array([config.box_offset_w_px, config.box_offset_h_px])
 
     @classmethod
@@ -239,22 +243,23 @@ class BoxShapeModel(_Pinhole):
     def sizes(self, xs: np.ndarray) -> np.ndarray:
         """(M, 2) predicted (w, h) in pixels of M states (M, 6), in one pass: the filter
         needs 13 per update (the state and its central differences)."""
-        return self._sizes(xs, self._mean_sizes(xs[:, :3]))
+        mean_wh = self._mean_sizes(xs[:, :3]) if self._heading_known else None
+        return self._sizes(xs, mean_wh)
 
     def _mean_sizes(self, positions: np.ndarray) -> np.ndarray:
         """(M, 2) the box (w, h), pixels, averaged over headings, at M positions (M, 3), m."""
         return self._box_size(self._avg_points[None] + positions[:, None, :, None]).mean(axis=1)
 
-    def _sizes(self, xs: np.ndarray, mean_wh: np.ndarray) -> np.ndarray:
-        """:meth:`sizes` given the heading-averaged boxes of the states' positions, which
-        do not depend on velocity (:meth:`linearize` shares them)."""
+    def _sizes(self, xs: np.ndarray, mean_wh: np.ndarray | None) -> np.ndarray:
+        """:meth:`sizes` given, for heading "travel", the level airframe's heading-averaged
+        boxes at the states' positions, which do not depend on velocity (:meth:`linearize`
+        shares them); None for heading "unknown"."""
         vel_level = xs[:, 3:] @ self.level_to_cam
         speed2 = vel_level[:, 0] ** 2 + vel_level[:, 1] ** 2
-        weight = speed2 / (speed2 + self.config.hover_speed_mps**2)
         yaw = np.arctan2(vel_level[:, 1], vel_level[:, 0])
         c, s = np.cos(yaw), np.sin(yaw)
-        # A multirotor flies pitched into its heading, nose down, more the faster it goes:
-        # the yaw rotation times the nose-down pitch, multiplied out.
+        # A multirotor leans into its velocity, more the faster it goes: the yaw rotation to
+        # the travel times the pitch towards it, multiplied out.
         cfg = self.config
         tilt = np.radians(np.minimum(cfg.tilt_per_mps_deg * np.sqrt(speed2), cfg.max_tilt_deg))
         ct, st = np.cos(tilt), np.sin(tilt)
@@ -262,8 +267,17 @@ class BoxShapeModel(_Pinhole):
         attitude = np.stack(
             [c * ct, -s, -c * st, s * ct, c, -s * st, st, zero, ct], axis=-1
         ).reshape(-1, 3, 3)
-        pts = self.level_to_cam @ attitude @ self._points_t + xs[:, :3, None]
+        lean_to_cam = self.level_to_cam @ attitude  # (M, 3, 3)
+        if mean_wh is None:
+            # Heading unknown: the leant airframe turned about its thrust axis to each
+            # heading relative to the travel (the same as any heading about the vertical
+            # while the drone hovers level).
+            pts = lean_to_cam[:, None] @ self._turned_points + xs[:, None, :3, None]
+            hull_wh = self._box_size(pts).mean(axis=1)
+            return np.maximum(hull_wh + self._offset, MIN_BOX_PX)
+        pts = lean_to_cam @ self._points_t + xs[:, :3, None]
         heading_wh = self._box_size(pts)
+        weight = speed2 / (speed2 + cfg.hover_speed_mps**2)
         blended = weight[:, None] * heading_wh + (1.0 - weight[:, None]) * mean_wh
         # Below a thousandth the heading is noise: the heading-averaged box alone.
         hull_wh = np.where(weight[:, None] < 1e-3, mean_wh, blended)
@@ -300,13 +314,6 @@ class BoxShapeModel(_Pinhole):
         # extreme points switch); central differences are exact enough.
         steps = np.where(np.arange(6) < 3, 1e-4 * np.maximum(1.0, np.abs(xs)), 1e-3)
         dx = steps[:, :, None] * np.eye(6)  # (M, 6, 6): row k steps coordinate k
-        # The heading average depends on position alone: 7 distinct ones among the 13
-        # states (the velocity steps keep x's), so 7 averages, each over 12 headings.
-        positions = np.concatenate(
-            [xs[:, None, :3] + dx[:, :3, :3], xs[:, None, :3] - dx[:, :3, :3], xs[:, None, :3]],
-            axis=1,
-        )  # (M, 7, 3)
-        mean_wh = self._mean_sizes(positions.reshape(-1, 3)).reshape(m, 7, 2)
         j = np.zeros((m, 4, 6))
         j[:, :2, :3] = project_jacobian(xs[:, :3], self.k)
         # With sizes_inform_velocity off the size rows' velocity columns stay 0, so only the
@@ -315,8 +322,18 @@ class BoxShapeModel(_Pinhole):
         states = np.concatenate(
             [xs[:, None] + dx[:, :stepped], xs[:, None] - dx[:, :stepped], xs[:, None]], axis=1
         )
-        at = _POSITION_OF_STEP if stepped == 6 else slice(None)
-        wh = self._sizes(states.reshape(-1, 6), mean_wh[:, at].reshape(-1, 2)).reshape(m, -1, 2)
+        mean_wh: np.ndarray | None = None
+        if self._heading_known:
+            # The level heading average depends on position alone: 7 distinct ones among
+            # the 13 states (the velocity steps keep x's), so 7 averages of 12 headings.
+            positions = np.concatenate(
+                [xs[:, None, :3] + dx[:, :3, :3], xs[:, None, :3] - dx[:, :3, :3], xs[:, None, :3]],
+                axis=1,
+            )  # (M, 7, 3)
+            level_wh = self._mean_sizes(positions.reshape(-1, 3)).reshape(m, 7, 2)
+            at = _POSITION_OF_STEP if stepped == 6 else slice(None)
+            mean_wh = level_wh[:, at].reshape(-1, 2)
+        wh = self._sizes(states.reshape(-1, 6), mean_wh).reshape(m, -1, 2)
         log_wh = np.log(wh)
         slope = (log_wh[:, :stepped] - log_wh[:, stepped : 2 * stepped]) / (
             2 * steps[:, :stepped, None]

@@ -887,6 +887,61 @@ def test_a_box_is_no_drone_where_its_object_s_crops_say_so_not_one_crop_alone():
     assert all(out[i] is fused[i] for i in (18, 21, 22))
 
 
+def test_fused_boxes_are_grouped_into_objects_by_time_and_place():
+    from skytrace.labelling.classify import OBJECT_GAP_S, object_runs
+    from skytrace.types import FusedBox
+
+    def box(u: float, v: float, side: float = 10.0) -> np.ndarray:
+        return np.array([u - side / 2, v - side / 2, u + side / 2, v + side / 2])
+
+    # A drone flying right 2 px a frame at v = 100 and a bird at v = 300, fusion jumping
+    # between them; the drone unseen for a while, then seen again where it went.
+    fused = []
+    for i in range(30):
+        where = box(100 + 2 * i, 100) if i % 3 else box(400, 300 + i)
+        fused.append(FusedBox(i, i / 30, where, 0.8, 2))
+    fused.append(FusedBox(30, 1.0, np.full(4, np.nan), 0.0, 0))
+    late = 29 / 30 + OBJECT_GAP_S + 0.1
+    fused.append(FusedBox(31, late, box(160, 100), 0.8, 2))
+    runs = object_runs(fused)
+    drone = [i for i in range(30) if i % 3]
+    bird = [i for i in range(30) if not i % 3]
+    assert runs == [bird, drone, [31]]
+
+
+def test_an_object_far_less_drone_like_than_the_clips_drone_is_no_drone():
+    from skytrace.labelling.classify import CropPrediction, without_non_drone_boxes
+    from skytrace.types import FusedBox
+
+    # A drone (here) whose crops say drone only 0.4 sure, and a bird (there) at 0.06: above
+    # any fixed p(drone) check at 0.05, but seven times less drone-like than the drone.
+    here, there = np.array([10.0, 10.0, 20.0, 20.0]), np.array([200.0, 50.0, 210.0, 60.0])
+    where = [here] * 10 + [there] * 8 + [here] * 6
+    fused = [FusedBox(i, i / 30, b, 0.8, 2) for i, b in enumerate(where)]
+
+    def preds(drone_p: float, bird_p: float) -> list[CropPrediction]:
+        out = []
+        for i, b in enumerate(where):
+            cat = np.zeros(len(CATEGORIES))
+            cat[0] = drone_p if b is here else bird_p
+            cat[1] = 1.0 - cat[0]
+            out.append(CropPrediction(i, i / 30, cat, np.zeros(0)))
+        return out
+
+    out, emptied = without_non_drone_boxes(fused, preds(0.4, 0.06), 0.05, object_min_ratio=0.25)
+    assert emptied == 8 and [i for i, b in enumerate(out) if not b.found] == list(range(10, 18))
+    # Off, or a bird nearly as drone-like as the drone (0.06 against 0.2): all kept.
+    assert without_non_drone_boxes(fused, preds(0.4, 0.06), 0.05)[1] == 0
+    assert without_non_drone_boxes(fused, preds(0.2, 0.06), 0.05, object_min_ratio=0.25)[1] == 0
+    # No object is sure to be a drone (0.15 at best): there is no drone to compare with.
+    assert without_non_drone_boxes(fused, preds(0.15, 0.06), 0.05, object_min_ratio=0.25)[1] == 0
+    # Frames in ``keep`` keep their box.
+    kept, n = without_non_drone_boxes(
+        fused, preds(0.4, 0.06), 0.05, keep={10, 11}, object_min_ratio=0.25
+    )
+    assert n == 6 and kept[10].found and kept[11].found
+
+
 @pytest.mark.slow
 def test_label_leaves_the_frames_whose_box_is_no_drone_without_a_box(tmp_path, monkeypatch):
     from conftest import render_small

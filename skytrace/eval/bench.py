@@ -414,6 +414,9 @@ class Method:
     # judged over the boxes of the same object within this span (ClassifyConfig's)
     box_min_drone_p: float = 0.0
     box_check_span_s: float = field(default_factory=lambda: ClassifyConfig().box_check_span_s)
+    # ... and the boxes of an object far less drone-like than the clip's most drone-like one
+    # are none (ClassifyConfig.object_min_drone_ratio; 0: off)
+    object_min_drone_ratio: float = 0.0
     size_prior: str = "truth"  # truth | classifier (the type the crop vote chose)
 
 
@@ -439,11 +442,13 @@ TABLE_I_METHODS = (
         name=LABEL_ROW,
         rank_clusters=True,
         box_min_drone_p=ClassifyConfig().box_min_drone_p,
+        object_min_drone_ratio=ClassifyConfig().object_min_drone_ratio,
     ),
     Method(
         name="skytrace + classifier (no type given)",
         rank_clusters=True,
         box_min_drone_p=ClassifyConfig().box_min_drone_p,
+        object_min_drone_ratio=ClassifyConfig().object_min_drone_ratio,
         size_prior="classifier",
     ),
 )
@@ -459,6 +464,7 @@ def table_methods(classify: ClassifyConfig | None = None) -> tuple[Method, ...]:
             m,
             box_min_drone_p=classify.box_min_drone_p,
             box_check_span_s=classify.box_check_span_s,
+            object_min_drone_ratio=classify.object_min_drone_ratio,
         )
         if m.rank_clusters
         else m
@@ -471,11 +477,15 @@ def _track2d(run: SequenceRun, method: Method):
     from skytrace.labelling.track2d import track_from_fused
 
     fused = run.ranked if method.rank_clusters else run.fused
-    if method.rank_clusters and method.box_min_drone_p > 0:
+    if method.rank_clusters and (method.box_min_drone_p > 0 or method.object_min_drone_ratio > 0):
         # The cache holds the classifier's answer on every ranked box (but not which crops
         # lacked their older frames, which `label` exempts: a clip's first 0.24 s).
         fused, _ = without_non_drone_boxes(
-            fused, run.predictions, method.box_min_drone_p, method.box_check_span_s
+            fused,
+            run.predictions,
+            method.box_min_drone_p,
+            method.box_check_span_s,
+            object_min_ratio=method.object_min_drone_ratio,
         )
     if method.experts is not None:
         cfg = FusionConfig(min_support=min(2, len(method.experts)))

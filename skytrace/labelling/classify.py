@@ -13,6 +13,7 @@ default shipped with skytrace, :mod:`skytrace.models.patch`).
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import dataclass, replace
@@ -77,6 +78,14 @@ class ClassifyConfig:
     # ... judged on the mean p(drone) of the boxes overlapping it within ± half this many
     # seconds (the same object), not on its crop alone (see without_non_drone_boxes).
     box_check_span_s: float = 0.2
+    # The boxes of one object (fused boxes linked frame to frame, see object_runs) whose
+    # mean p(drone) is below this share of the most drone-like object's in the clip are no
+    # drone (0: off). What a drone's crops look like depends on the footage (a real F450 at
+    # medium range is called bird by the patch network), so no fixed p(drone) separates it
+    # from the birds it is confused with; the clip's own drone does (a bird beside it is
+    # called bird far more surely). Only where that object is a drone at least
+    # OBJECT_MIN_BEST_P, over OBJECT_MIN_CROPS crops or more.
+    object_min_drone_ratio: float = 0.25
     # A classifier that looks back (the patch network's frames 0.12 and 0.24 s before) sees
     # each earlier frame's window where the background under the box was then: a camera that
     # turns or jerks otherwise shows the sky moving past a still drone, which the network
@@ -88,6 +97,7 @@ class ClassifyConfig:
             self,
             box_min_drone_p=_BELOW_ONE,
             box_check_span_s=NON_NEGATIVE,
+            object_min_drone_ratio=SHARE,
             sample_hz=POSITIVE,
             window=AT_LEAST_ONE,
             smooth_s=NON_NEGATIVE,
@@ -478,7 +488,13 @@ class CropSampler:
         says, the crops that lacked their older frames exempt."""
         index, _, cat_p, _ = self.columns()
         return _without_no_drone(
-            fused, index, cat_p, cfg.box_min_drone_p, cfg.box_check_span_s, self.partial
+            fused,
+            index,
+            cat_p,
+            cfg.box_min_drone_p,
+            cfg.box_check_span_s,
+            self.partial,
+            cfg.object_min_drone_ratio,
         )
 
     def vote_samples(self) -> list[CropPrediction]:
@@ -510,6 +526,7 @@ def without_non_drone_boxes(
     min_drone_p: float,
     span_s: float = 0.2,
     keep: Collection[int] = (),
+    object_min_ratio: float = 0.0,
 ) -> tuple[list[FusedBox], int]:
     """``fused`` with the boxes that are no drone emptied, and how many were.
 
@@ -518,12 +535,69 @@ def without_non_drone_boxes(
     below ``min_drone_p``. One crop of a small drone now and then says bird as it turns (on
     halmstad-train's static drone clips, crops judged alone at 0.1 took recall from 0.910
     to 0.892; with their neighbours, 0.902); a bird's crops say bird frame after frame.
-    Boxes without a crop (``predictions`` holds none for their frame, or an unanswered
-    one), and frames in ``keep``, are kept.
+    With ``object_min_ratio``, the boxes of an object (:func:`object_runs`) whose mean
+    p(drone) is below that share of the most drone-like object's are no drone too (see
+    ``ClassifyConfig.object_min_drone_ratio``). Boxes without a crop (``predictions``
+    holds none for their frame, or an unanswered one), and frames in ``keep``, are kept.
     """
     index = np.array([p.frame_index for p in predictions], np.int64)
     category_p = np.array([p.category_p for p in predictions]).reshape(-1, len(CATEGORIES))
-    return _without_no_drone(fused, index, category_p, min_drone_p, span_s, keep)
+    return _without_no_drone(fused, index, category_p, min_drone_p, span_s, keep, object_min_ratio)
+
+
+#: An object whose boxes are to set what the clip's drone looks like must have at least
+#: this many crops, and a mean p(drone) of at least this (ClassifyConfig.object_min_drone_ratio).
+OBJECT_MIN_CROPS = 5
+OBJECT_MIN_BEST_P = 0.2
+#: Fused boxes are one object while each is within this many seconds of the last and its
+#: centre within the larger box's longest side plus OBJECT_LINK_PX of that one's.
+OBJECT_GAP_S = 0.3
+OBJECT_LINK_PX = 3.0
+
+
+def object_runs(fused: Sequence[FusedBox]) -> list[list[int]]:
+    """The fused boxes (indices into ``fused``, boxes found only) grouped by object: in time
+    order, each box joins the nearest object whose last box is at most ``OBJECT_GAP_S``
+    before it and whose centre is within the larger box's longest side plus
+    ``OBJECT_LINK_PX`` pixels; else it starts an object of its own. A drone and a bird a
+    few box sizes apart stay two objects, the frames that jump between them notwithstanding."""
+    runs: list[list[int]] = []
+    last: list[tuple[float, float, float, float]] = []  # t_s, centre u, v, longest side
+    for k, b in enumerate(fused):
+        if not b.found:
+            continue
+        x0, y0, x1, y1 = (float(v) for v in b.xyxy_px)
+        u, v, side = (x0 + x1) / 2, (y0 + y1) / 2, max(x1 - x0, y1 - y0)
+        nearest, nearest_d = -1, math.inf
+        for j, (t, uj, vj, sj) in enumerate(last):
+            if b.t_s - t > OBJECT_GAP_S + 1e-9:
+                continue
+            d = math.hypot(u - uj, v - vj)
+            if d <= max(side, sj) + OBJECT_LINK_PX and d < nearest_d:
+                nearest, nearest_d = j, d
+        if nearest < 0:
+            runs.append([k])
+            last.append((b.t_s, u, v, side))
+        else:
+            runs[nearest].append(k)
+            last[nearest] = (b.t_s, u, v, side)
+    return runs
+
+
+def _unlike_objects(
+    drone_p_of_box: dict[int, float], runs: list[list[int]], ratio: float
+) -> list[int]:
+    """The boxes (indices) of the objects whose mean p(drone) over their boxes with a crop
+    (``drone_p_of_box``: index -> p) is below ``ratio`` times the most drone-like object's,
+    of those with OBJECT_MIN_CROPS crops; none where that one is below OBJECT_MIN_BEST_P."""
+    means = []
+    for run in runs:
+        ps = [drone_p_of_box[k] for k in run if k in drone_p_of_box]
+        means.append((float(np.mean(ps)) if ps else math.nan, len(ps)))
+    best = max((m for m, n in means if n >= OBJECT_MIN_CROPS), default=math.nan)
+    if not best >= OBJECT_MIN_BEST_P:
+        return []
+    return [k for run, (m, _) in zip(runs, means, strict=True) if m < ratio * best for k in run]
 
 
 def _without_no_drone(
@@ -533,6 +607,7 @@ def _without_no_drone(
     min_drone_p: float,
     span_s: float,
     keep: Collection[int],
+    object_min_ratio: float = 0.0,
 ) -> tuple[list[FusedBox], int]:
     """:func:`without_non_drone_boxes` with the crops' answers as columns: ``frame_index``
     (N,) and ``category_p`` (N, len(CATEGORIES))."""
@@ -562,10 +637,20 @@ def _without_no_drone(
         count[d:] += linked
     no_drone = (total / count) < min_drone_p
     kept = set(keep)
+    gone = {k for k, g in zip(rows, no_drone, strict=True) if g}
+    if object_min_ratio > 0:
+        # Objects are formed from the boxes the p(drone) test left (a bird's boxes it took
+        # no longer link the drone's to a bird's further on).
+        left = [
+            b if k not in gone else replace(b, xyxy_px=np.full(4, np.nan), support=0)
+            for k, b in enumerate(fused)
+        ]
+        drone_p = dict(zip(rows, p.tolist(), strict=True))
+        gone.update(_unlike_objects(drone_p, object_runs(left), object_min_ratio))
     emptied = 0
-    for k, gone in zip(rows, no_drone, strict=True):
+    for k in sorted(gone):
         box = fused[k]
-        if gone and box.frame_index not in kept:
+        if box.frame_index not in kept:
             out[k] = FusedBox(box.frame_index, box.t_s, np.full(4, np.nan), 0.0, 0)
             emptied += 1
     return out, emptied
@@ -575,7 +660,8 @@ def checks_boxes(classifier: CropClassifier, cfg: ClassifyConfig) -> bool:
     """Whether the box check runs: ``cfg`` asks for it and ``classifier`` is cheap enough to
     classify every fused box (its ``checks_every_box``; a chat model or CLIP on a CPU is
     not)."""
-    return cfg.box_min_drone_p > 0 and bool(getattr(classifier, "checks_every_box", False))
+    asked = cfg.box_min_drone_p > 0 or cfg.object_min_drone_ratio > 0
+    return asked and bool(getattr(classifier, "checks_every_box", False))
 
 
 def drop_reason(label: ClipLabel, cfg: ClassifyConfig) -> str | None:

@@ -911,7 +911,7 @@ def test_fused_boxes_are_grouped_into_objects_by_time_and_place():
 
 def test_an_object_far_less_drone_like_than_the_clips_drone_is_no_drone():
     from skytrace.labelling.classify import CropPrediction, without_non_drone_boxes
-    from skytrace.types import FusedBox
+    from skytrace.types import FusedBox, SkytraceError
 
     # A drone (here) whose crops say drone only 0.4 sure, and a bird (there) at 0.06: above
     # any fixed p(drone) check at 0.05, but seven times less drone-like than the drone.
@@ -931,6 +931,9 @@ def test_an_object_far_less_drone_like_than_the_clips_drone_is_no_drone():
     out, emptied = without_non_drone_boxes(fused, preds(0.4, 0.06), 0.05, object_min_ratio=0.25)
     assert emptied == 8 and [i for i, b in enumerate(out) if not b.found] == list(range(10, 18))
     # Off, or a bird nearly as drone-like as the drone (0.06 against 0.2): all kept.
+    assert ClassifyConfig(object_min_drone_ratio=0.0).object_min_drone_ratio == 0.0
+    with pytest.raises(SkytraceError, match="object_min_drone_ratio"):
+        ClassifyConfig(object_min_drone_ratio=1.5)
     assert without_non_drone_boxes(fused, preds(0.4, 0.06), 0.05)[1] == 0
     assert without_non_drone_boxes(fused, preds(0.2, 0.06), 0.05, object_min_ratio=0.25)[1] == 0
     # No object is sure to be a drone (0.15 at best): there is no drone to compare with.

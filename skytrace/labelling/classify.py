@@ -43,6 +43,7 @@ UNCERTAIN = "uncertain"
 
 
 _BELOW_ONE: Rule = ("in [0, 1)", lambda v: 0 <= v < 1)
+_OFF_OR_SHARE: Rule = ("in [0, 1] (0: off)", lambda v: 0 <= v <= 1)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -97,7 +98,7 @@ class ClassifyConfig:
             self,
             box_min_drone_p=_BELOW_ONE,
             box_check_span_s=NON_NEGATIVE,
-            object_min_drone_ratio=SHARE,
+            object_min_drone_ratio=_OFF_OR_SHARE,
             sample_hz=POSITIVE,
             window=AT_LEAST_ONE,
             smooth_s=NON_NEGATIVE,

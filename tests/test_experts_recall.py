@@ -4,6 +4,7 @@ started by one expert's moving box, and a clean target not crowded out by clutte
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -633,10 +634,12 @@ def _sky_with(
     soft: bool = False,
     gradient: float = 0.0,
     cloud_at: int | None = None,
+    cloud_levels: float = 60.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A 640x360 noisy sky with a dark 100x60 px object at (250, 150) (sharp, or blurred
     into a soft blob like a cloud's shadow), and the object's true box; ``gradient`` grey
-    levels a pixel across the sky; ``cloud_at``: a bright cloud bank from that column on."""
+    levels a pixel across the sky; ``cloud_at``: a cloud bank from that column on,
+    ``cloud_levels`` brighter than the sky (negative: darker)."""
     import cv2
 
     img = rng.normal(170, 2.0, (360, 640)) + gradient * np.arange(640)[None, :]
@@ -647,7 +650,7 @@ def _sky_with(
         shape /= shape.max()
     img -= 110 * shape
     if cloud_at is not None:
-        img[:, cloud_at:] += 60
+        img[:, cloud_at:] += cloud_levels
     return np.clip(img, 0, 255).astype(np.uint8), np.array([250, 150, 351, 211], np.float32)
 
 
@@ -660,9 +663,10 @@ def test_a_coarse_box_is_measured_again_to_the_pixel_in_clear_sky(rng):
     for gradient in (0.0, 0.08):
         gray, truth = _sky_with(rng, gradient=gradient)
         coarse = np.array([[240, 144, 352, 224], [304, 160, 352, 208]], np.float32)
-        boxes, found = remeasured(gray, coarse)
-        assert found.all()
-        np.testing.assert_allclose(boxes, [truth, truth], atol=1.0)
+        for sky_plane in (False, True):
+            boxes, found = remeasured(gray, coarse, sky_plane=sky_plane)
+            assert found.all()
+            np.testing.assert_allclose(boxes, [truth, truth], atol=1.0)
 
 
 def test_a_remeasured_box_spans_faint_rotor_discs_under_shaded_sky(rng):
@@ -683,22 +687,40 @@ def test_a_remeasured_box_spans_faint_rotor_discs_under_shaded_sky(rng):
     cv2.ellipse(body, (320, 180), (50, 20), 0, 0, 360, 1.0, -1)
     img = np.where(body > 0, 60.0, img)
     gray = np.clip(img, 0, 255).astype(np.uint8)
-    boxes, found = remeasured(gray, np.array([[272, 160, 368, 208]], np.float32))
-    assert found.tolist() == [True]
-    np.testing.assert_allclose(boxes[0], [230, 160, 411, 201], atol=1.0)
+    for sky_plane in (False, True):
+        boxes, found = remeasured(
+            gray, np.array([[272, 160, 368, 208]], np.float32), sky_plane=sky_plane
+        )
+        assert found.tolist() == [True]
+        np.testing.assert_allclose(boxes[0], [230, 160, 411, 201], atol=1.0)
 
 
-def test_a_coarse_box_on_a_soft_blob_or_by_a_cloud_bank_is_dropped(rng):
+def test_a_coarse_box_on_a_soft_blob_or_by_a_bank_of_its_own_shade_is_dropped(rng):
     """What a 1/16 pass boxes besides drones: soft blobs (a cloud's shadow, glare), whose
-    edge ramps over tens of pixels, and objects in broken cloud, where the sky around the
-    box is not clear. Neither is kept; the same sharp object in clear sky is."""
+    edge ramps over tens of pixels, and objects by a bank as dark as they are (a dark
+    cloud, a tree line), where the sky around the box is not clear on their side. Neither
+    is kept; the same sharp object in clear sky is. With the sky a plane and each side
+    judged alone (``sky_plane``, what coarse boxes get), so is a dark object beside bright
+    cloud, the sky's other side (a close M300 over scattered cumulus); judged against one
+    grey level on both sides at once (a fine pass's small windows), it is not."""
     from skytrace.experts.base import remeasured
 
     coarse = np.array([[240, 144, 352, 224]], np.float32)
-    assert remeasured(_sky_with(rng)[0], coarse)[1].tolist() == [True]
-    assert remeasured(_sky_with(rng, soft=True)[0], coarse)[1].tolist() == [False]
-    assert remeasured(_sky_with(rng, cloud_at=380)[0], coarse)[1].tolist() == [False]
-    assert remeasured(_sky_with(rng, cloud_at=450)[0], coarse)[1].tolist() == [True]
+    truth = _sky_with(rng)[1]
+
+    def kept(sky_plane: bool, **scene: Any) -> bool:
+        return bool(remeasured(_sky_with(rng, **scene)[0], coarse, sky_plane=sky_plane)[1][0])
+
+    for plane in (False, True):
+        assert kept(plane)
+        assert not kept(plane, soft=True)
+        assert not kept(plane, cloud_at=380, cloud_levels=-60)
+        assert kept(plane, cloud_at=450, cloud_levels=-60)
+        assert kept(plane, cloud_at=450)
+    assert not kept(False, cloud_at=380)
+    box, found = remeasured(_sky_with(rng, cloud_at=380)[0], coarse, sky_plane=True)
+    assert found.tolist() == [True]
+    np.testing.assert_allclose(box[0], truth, atol=1.5)
 
 
 def _merged_by_pairs(boxes: np.ndarray, scores: np.ndarray) -> list[tuple[float, ...]]:

@@ -491,7 +491,8 @@ def add_coarse(
     big_conf = coarse_conf.astype(np.float32)
     if gray is not None and len(big):
         large = longest_side(big) >= min_side_px
-        big, found = remeasured(gray, big[large])  # the small ones would be dropped anyway
+        # The small ones would be dropped anyway.
+        big, found = remeasured(gray, big[large], sky_plane=True)
         big, big_conf = big[found], big_conf[large][found]
     keep = longest_side(big) >= min_side_px  # a remeasured box may have shrunk below it
     if len(boxes) and keep.any():
@@ -520,7 +521,11 @@ REMEASURE_MAX_EDGE_PX = 8.0
 
 
 def remeasured(
-    gray: np.ndarray, boxes: np.ndarray, k_sigma: float = 5.0, min_abs_diff: float = 8.0
+    gray: np.ndarray,
+    boxes: np.ndarray,
+    k_sigma: float = 5.0,
+    min_abs_diff: float = 8.0,
+    sky_plane: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A coarse pass's boxes (N, 4) xyxy full-resolution pixels measured again on the
     full-resolution frame ``gray``, and (N,) bool: whether each holds an object in clear
@@ -538,12 +543,18 @@ def remeasured(
     cloud and glare it is blind to the edges of, and its boxes are 16 px coarse. A coarse
     box that holds only part of its object (motion's leading edge of a slow drone, or its
     ghost beside it) is searched again around what was found, up to
-    :data:`REMEASURE_TRIES` windows in all. Specks under 3 px are noise, not objects."""
+    :data:`REMEASURE_TRIES` windows in all. Specks under 3 px are noise, not objects.
+
+    With ``sky_plane`` the sky is a plane fitted to the ring and each side of it (darker,
+    brighter) is judged on its own (:func:`_object_around_plane`): what a coarse pass's
+    large windows need, across the sky's gradient and beside bright cloud. It costs about
+    five times as much a window, so the small windows of a fine pass keep one level."""
     out = boxes.astype(np.float32, copy=True)
     found = np.zeros(len(boxes), bool)
+    around = _object_around_plane if sky_plane else _object_around_level
     for i, box in enumerate(boxes.tolist()):
         for _ in range(REMEASURE_TRIES):
-            obj, clear, sharp = _object_around(gray, box, k_sigma, min_abs_diff)
+            obj, clear, sharp = around(gray, box, k_sigma, min_abs_diff)
             if obj is None or clear:
                 break
             box = obj  # the ring holds part of the object: look again around all of it
@@ -552,12 +563,129 @@ def remeasured(
     return out, found
 
 
-def _object_around(
+def _object_around_plane(
     gray: np.ndarray, box: list[float], k_sigma: float, min_abs_diff: float
 ) -> tuple[list[float] | None, bool, bool]:
-    """For :func:`remeasured`: the box (xyxy, whole pixels) of what stands out from the sky
+    """For :func:`remeasured` with ``sky_plane``: the box (xyxy, whole pixels) of what stands out from the sky
     and touches ``box``, or None; whether the window's ring is clear sky; and whether the
-    object's edge is sharp (measured only where the ring is clear)."""
+    object's edge is sharp (measured only where the ring is clear).
+
+    The sky is the plane fitted to the window's ring (:func:`_sky_plane`), so a window
+    hundreds of pixels tall across the sky's gradient, with cloud in its ring, keeps a
+    threshold that the sky's noise sets. An object is darker than the sky or brighter, and
+    each side is judged on its own: clouds are brighter than the sky beside them, so a dark
+    drone in front of broken cloud stands in clear sky on the dark side. Of the sides whose
+    object is clear and sharp, the one with more of the box's pixels over the threshold
+    wins; where neither is, the answer is that of the side with more such pixels. Judged
+    on a single grey level for the sky and on both sides at once, the cloud and the gradient
+    in the ring set the threshold past the drone's own contrast (an M300 at 9 m over
+    scattered cumulus, 200 px wide, lost every box the 1/16 pass gave it)."""
+    h, w = gray.shape
+    x0, y0, x1, y1 = box
+    margin = max(REMEASURE_MARGIN * max(x1 - x0, y1 - y0), 8.0)
+    wx0, wy0 = int(max(math.floor(x0 - margin), 0)), int(max(math.floor(y0 - margin), 0))
+    wx1, wy1 = int(min(math.ceil(x1 + margin), w)), int(min(math.ceil(y1 + margin), h))
+    window = gray[wy0:wy1, wx0:wx1]
+    t = max(2, int(REMEASURE_RING * margin))
+    if window.shape[0] <= 2 * t or window.shape[1] <= 2 * t:
+        return None, False, False
+    inner = np.zeros(window.shape, bool)
+    inner[t:-t, t:-t] = True
+    sky, spread = _sky_plane(window, inner)
+    signed = window.astype(np.float32) - sky
+    thresh = max(k_sigma * spread, min_abs_diff)
+    inside_box = (
+        max(int(x0) - wx0, 0),
+        max(int(y0) - wy0, 0),
+        math.ceil(x1) - wx0,
+        math.ceil(y1) - wy0,
+    )
+    bx0, by0, bx1, by1 = inside_box
+    box_signed = signed[by0:by1, bx0:bx1]
+    n_dark = int(np.count_nonzero(box_signed < -thresh))
+    n_bright = int(np.count_nonzero(box_signed > thresh))
+    answers = []
+    # The side with more of the box over the threshold first: where it passes it wins, and
+    # the other side's components need not be counted.
+    for side in sorted((-1, 1), key=lambda s: -(n_dark if s < 0 else n_bright)):
+        if not (n_dark if side < 0 else n_bright):
+            continue
+        off_sky = np.clip(side * signed, 0, 255).astype(np.uint8)
+        answer = _object_on_side(window, off_sky, inner, inside_box, t, thresh, min_abs_diff)
+        if answer is not None:
+            answers.append(answer)
+            if answer[2] and answer[3]:
+                break
+    if not answers:
+        return None, False, False
+    passing = [a for a in answers if a[2] and a[3]]
+    n_over, obj_box, clear, sharp = max(passing or answers, key=lambda a: a[0])
+    return [obj_box[0] + wx0, obj_box[1] + wy0, obj_box[2] + wx0, obj_box[3] + wy0], clear, sharp
+
+
+def _object_on_side(
+    window: np.ndarray,
+    off_sky: np.ndarray,
+    inner: np.ndarray,
+    box: tuple[int, int, int, int],
+    t: int,
+    thresh: float,
+    min_abs_diff: float,
+) -> tuple[int, list[float], bool, bool] | None:
+    """:func:`_object_around` on one side of the sky: ``off_sky`` (uint8) how far each
+    pixel of ``window`` lies beyond the sky on that side. The number of the box's pixels
+    over ``thresh``, the object's box (window pixels), whether the ring is clear and whether
+    the edge is sharp; None where nothing over it touches the box."""
+    bx0, by0, bx1, by1 = box
+    over = off_sky > thresh
+    n_over = int(np.count_nonzero(over[by0:by1, bx0:bx1]))
+    if not n_over:
+        return None
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(over.view(np.uint8), connectivity=8)
+    solid = stats[1:, cv2.CC_STAT_AREA] >= 3  # a speck of noise over the threshold is no object
+    touching = solid & (np.bincount(labels[by0:by1, bx0:bx1].ravel(), minlength=n)[1:] > 0)
+    if not touching.any():
+        return None
+    ox0, oy0, ox1, oy1 = _span(stats[1:][touching])
+    obj_box = [float(ox0), float(oy0), float(ox1), float(oy1)]
+    if (solid & (np.bincount(labels[~inner], minlength=n)[1:] > 0)).any():
+        return n_over, obj_box, False, False
+    obj = np.isin(labels[oy0:oy1, ox0:ox1], np.flatnonzero(touching) + 1)
+    contrast = float(np.percentile(off_sky[oy0:oy1, ox0:ox1][obj], 90))
+    # The object's edge: its pixels with a neighbour off it. The ring is clear of it, so
+    # the patch a pixel around it lies inside the window.
+    patch = window[oy0 - 1 : oy1 + 1, ox0 - 1 : ox1 + 1].astype(np.float32)
+    held = np.pad(obj, 1).view(np.uint8)
+    edge = held > cv2.erode(held, np.ones((3, 3), np.uint8))
+    gx = cv2.Sobel(patch, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(patch, cv2.CV_32F, 0, 1, ksize=3)
+    slope = float(np.percentile(np.hypot(gx, gy)[edge], 75)) / 8.0  # grey levels a pixel
+    if contrast > REMEASURE_MAX_EDGE_PX * slope:
+        return n_over, obj_box, True, False
+    # Its extent: what joins it on its own side of the sky at a share of its contrast. Over
+    # broken cloud the ring's spread puts the first threshold high, and it left out faint
+    # parts (rotor discs at a fifth of the body's contrast: boxes 0.67 of the drone's width
+    # on the `standard` renders).
+    peak = float(np.percentile(off_sky[oy0:oy1, ox0:ox1][obj], 99))
+    joined = (off_sky > max(REMEASURE_EXTENT_RELATIVE * peak, min_abs_diff)).view(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(joined, connectivity=8)
+    parts = np.unique(labels[oy0:oy1, ox0:ox1][obj & (joined[oy0:oy1, ox0:ox1] > 0)])
+    st = stats[parts[parts > 0].astype(np.intp)]
+    if len(st):
+        ex0, ey0, ex1, ey1 = _span(st)
+        inside = ex0 >= t and ey0 >= t and ex1 <= window.shape[1] - t and ey1 <= window.shape[0] - t
+        if inside:  # one that runs into the ring has joined the sky's own shading: not kept
+            obj_box = [float(ex0), float(ey0), float(ex1), float(ey1)]
+    return n_over, obj_box, True, True
+
+
+def _object_around_level(
+    gray: np.ndarray, box: list[float], k_sigma: float, min_abs_diff: float
+) -> tuple[list[float] | None, bool, bool]:
+    """For :func:`remeasured` without ``sky_plane``: the box (xyxy, whole pixels) of what
+    stands out from the sky (one grey level, the ring's median) on either side and touches
+    ``box``, or None; whether the window's ring is clear sky; and whether the object's edge
+    is sharp (measured only where the ring is clear)."""
     h, w = gray.shape
     x0, y0, x1, y1 = box
     margin = max(REMEASURE_MARGIN * max(x1 - x0, y1 - y0), 8.0)
@@ -618,6 +746,50 @@ def _object_around(
         if inside:  # one that runs into the ring has joined the sky's own shading: not kept
             obj_box = [float(ex0 + wx0), float(ey0 + wy0), float(ex1 + wx0), float(ey1 + wy0)]
     return obj_box, True, True
+
+
+#: :func:`_sky_plane` fits the ring's pixels on a grid of about this many, and drops from
+#: each fit the pixels off the last by more than SKY_PLANE_CLIP of its robust spread.
+SKY_PLANE_POINTS = 1024
+SKY_PLANE_CLIP = 3.0
+
+
+def _sky_plane(window: np.ndarray, inner: np.ndarray) -> tuple[np.ndarray, float]:
+    """The sky of ``window`` (grey) as the plane a + b·x + c·y fitted to its pixels outside
+    ``inner`` (the ring), by least squares with those off the last fit by more than
+    :data:`SKY_PLANE_CLIP` robust spreads left out (clouds, other objects), three times:
+    the plane over the window (float32) and the spread of the ring's pixels kept about it
+    (1.4826 MAD, grey levels). A sky's brightness changes smoothly with elevation and
+    towards the sun, so across a window of a few hundred pixels it is a plane, not a
+    level."""
+    h, w = window.shape
+    ring = int(np.count_nonzero(~inner))
+    step = max(1, int(math.sqrt(ring / SKY_PLANE_POINTS)))
+    gy, gx = np.mgrid[0:h:step, 0:w:step]
+    on_ring = ~inner[0:h:step, 0:w:step]
+    ys, xs = gy[on_ring], gx[on_ring]
+    v = window[ys, xs].astype(np.float64)
+    # Coordinates scaled to about [-1/2, 1/2] keep the normal equations well conditioned.
+    a = np.column_stack([np.ones(len(v)), (xs - w / 2) / w, (ys - h / 2) / h])
+    coef = np.array([float(np.median(v)), 0.0, 0.0])
+    kept = np.ones(len(v), bool)
+    spread = 0.5
+    for _ in range(3):
+        res = v - a @ coef
+        centre = float(np.median(res[kept]))
+        spread = max(1.4826 * float(np.median(np.abs(res[kept] - centre))), 0.5)
+        kept = np.abs(res - centre) <= SKY_PLANE_CLIP * spread
+        if kept.sum() < 3:
+            break
+        ak = a[kept]
+        coef = np.linalg.solve(ak.T @ ak + 1e-9 * np.eye(3), ak.T @ v[kept])
+    res = v[kept] - a[kept] @ coef
+    if len(res):
+        spread = 1.4826 * float(np.median(np.abs(res - np.median(res))))
+    cols = ((np.arange(w, dtype=np.float32) - w / 2) / w)[None, :]
+    rows = ((np.arange(h, dtype=np.float32) - h / 2) / h)[:, None]
+    plane = np.float32(coef[0]) + np.float32(coef[1]) * cols + np.float32(coef[2]) * rows
+    return plane, spread
 
 
 def _span(stats: np.ndarray) -> tuple[int, int, int, int]:

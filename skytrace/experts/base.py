@@ -563,6 +563,33 @@ def remeasured(
     return out, found
 
 
+def _remeasure_window(
+    gray: np.ndarray, box: list[float]
+) -> tuple[np.ndarray, np.ndarray, tuple[int, int], int, tuple[int, int, int, int]] | None:
+    """The window :func:`remeasured` searches around ``box`` (xyxy pixels of ``gray``): the
+    grey window, the mask of its inner part (False on the ring), its corner (x0, y0) in the
+    frame, the ring's width and the box in window pixels; None where the window is too
+    small to hold a ring around an inner part."""
+    h, w = gray.shape
+    x0, y0, x1, y1 = box
+    margin = max(REMEASURE_MARGIN * max(x1 - x0, y1 - y0), 8.0)
+    wx0, wy0 = int(max(math.floor(x0 - margin), 0)), int(max(math.floor(y0 - margin), 0))
+    wx1, wy1 = int(min(math.ceil(x1 + margin), w)), int(min(math.ceil(y1 + margin), h))
+    window = gray[wy0:wy1, wx0:wx1]
+    t = max(2, int(REMEASURE_RING * margin))
+    if window.shape[0] <= 2 * t or window.shape[1] <= 2 * t:
+        return None
+    inner = np.zeros(window.shape, bool)
+    inner[t:-t, t:-t] = True
+    inside = (
+        max(int(x0) - wx0, 0),
+        max(int(y0) - wy0, 0),
+        math.ceil(x1) - wx0,
+        math.ceil(y1) - wy0,
+    )
+    return window, inner, (wx0, wy0), t, inside
+
+
 def _object_around_plane(
     gray: np.ndarray, box: list[float], k_sigma: float, min_abs_diff: float
 ) -> tuple[list[float] | None, bool, bool]:
@@ -580,26 +607,13 @@ def _object_around_plane(
     on a single grey level for the sky and on both sides at once, the cloud and the gradient
     in the ring set the threshold past the drone's own contrast (an M300 at 9 m over
     scattered cumulus, 200 px wide, lost every box the 1/16 pass gave it)."""
-    h, w = gray.shape
-    x0, y0, x1, y1 = box
-    margin = max(REMEASURE_MARGIN * max(x1 - x0, y1 - y0), 8.0)
-    wx0, wy0 = int(max(math.floor(x0 - margin), 0)), int(max(math.floor(y0 - margin), 0))
-    wx1, wy1 = int(min(math.ceil(x1 + margin), w)), int(min(math.ceil(y1 + margin), h))
-    window = gray[wy0:wy1, wx0:wx1]
-    t = max(2, int(REMEASURE_RING * margin))
-    if window.shape[0] <= 2 * t or window.shape[1] <= 2 * t:
+    around = _remeasure_window(gray, box)
+    if around is None:
         return None, False, False
-    inner = np.zeros(window.shape, bool)
-    inner[t:-t, t:-t] = True
+    window, inner, (wx0, wy0), t, inside_box = around
     sky, spread = _sky_plane(window, inner)
     signed = window.astype(np.float32) - sky
     thresh = max(k_sigma * spread, min_abs_diff)
-    inside_box = (
-        max(int(x0) - wx0, 0),
-        max(int(y0) - wy0, 0),
-        math.ceil(x1) - wx0,
-        math.ceil(y1) - wy0,
-    )
     bx0, by0, bx1, by1 = inside_box
     box_signed = signed[by0:by1, bx0:bx1]
     n_dark = int(np.count_nonzero(box_signed < -thresh))
@@ -631,11 +645,15 @@ def _object_on_side(
     t: int,
     thresh: float,
     min_abs_diff: float,
+    signed: np.ndarray | None = None,
 ) -> tuple[int, list[float], bool, bool] | None:
-    """:func:`_object_around` on one side of the sky: ``off_sky`` (uint8) how far each
-    pixel of ``window`` lies beyond the sky on that side. The number of the box's pixels
-    over ``thresh``, the object's box (window pixels), whether the ring is clear and whether
-    the edge is sharp; None where nothing over it touches the box."""
+    """The object of :func:`remeasured`'s window ``window`` (its ring where ``inner`` is
+    False, ``box`` its box in window pixels, ``t`` the ring's width): ``off_sky`` (uint8)
+    how far each pixel lies beyond the sky, on one side of it, or on both with ``signed``
+    (each pixel less the sky, whose sign then says on which side the object's extent is
+    measured). The number of the box's pixels over ``thresh``, the object's box (window
+    pixels), whether the ring is clear and whether the edge is sharp; None where nothing
+    over the threshold touches the box."""
     bx0, by0, bx1, by1 = box
     over = off_sky > thresh
     n_over = int(np.count_nonzero(over[by0:by1, bx0:bx1]))
@@ -666,8 +684,12 @@ def _object_on_side(
     # broken cloud the ring's spread puts the first threshold high, and it left out faint
     # parts (rotor discs at a fifth of the body's contrast: boxes 0.67 of the drone's width
     # on the `standard` renders).
-    peak = float(np.percentile(off_sky[oy0:oy1, ox0:ox1][obj], 99))
-    joined = (off_sky > max(REMEASURE_EXTENT_RELATIVE * peak, min_abs_diff)).view(np.uint8)
+    strength: np.ndarray = off_sky
+    if signed is not None:
+        side = -1 if np.median(signed[oy0:oy1, ox0:ox1][obj]) < 0 else 1
+        strength = np.clip(side * signed, 0, None)
+    peak = float(np.percentile(strength[oy0:oy1, ox0:ox1][obj], 99))
+    joined = (strength > max(REMEASURE_EXTENT_RELATIVE * peak, min_abs_diff)).view(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(joined, connectivity=8)
     parts = np.unique(labels[oy0:oy1, ox0:ox1][obj & (joined[oy0:oy1, ox0:ox1] > 0)])
     st = stats[parts[parts > 0].astype(np.intp)]
@@ -686,17 +708,10 @@ def _object_around_level(
     stands out from the sky (one grey level, the ring's median) on either side and touches
     ``box``, or None; whether the window's ring is clear sky; and whether the object's edge
     is sharp (measured only where the ring is clear)."""
-    h, w = gray.shape
-    x0, y0, x1, y1 = box
-    margin = max(REMEASURE_MARGIN * max(x1 - x0, y1 - y0), 8.0)
-    wx0, wy0 = int(max(math.floor(x0 - margin), 0)), int(max(math.floor(y0 - margin), 0))
-    wx1, wy1 = int(min(math.ceil(x1 + margin), w)), int(min(math.ceil(y1 + margin), h))
-    window = gray[wy0:wy1, wx0:wx1]
-    t = max(2, int(REMEASURE_RING * margin))
-    if window.shape[0] <= 2 * t or window.shape[1] <= 2 * t:
+    around = _remeasure_window(gray, box)
+    if around is None:
         return None, False, False
-    inner = np.zeros(window.shape, bool)
-    inner[t:-t, t:-t] = True
+    window, inner, (wx0, wy0), t, inside_box = around
     # The ring's grey-level histogram (the window's less the inner part's): its median and
     # spread without sorting its pixels.
     ring = _histogram(window) - _histogram(window[t:-t, t:-t])
@@ -704,48 +719,14 @@ def _object_around_level(
     spread = 1.4826 * _weighted_median(np.abs(_LEVELS - sky), ring)
     thresh = max(k_sigma * spread, min_abs_diff)
     off_sky = cv2.absdiff(window, np.full_like(window, sky))
-    over = off_sky > thresh
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(over.view(np.uint8), connectivity=8)
-    bx0, by0 = max(int(x0) - wx0, 0), max(int(y0) - wy0, 0)
-    bx1, by1 = math.ceil(x1) - wx0, math.ceil(y1) - wy0
-    solid = stats[1:, cv2.CC_STAT_AREA] >= 3  # a speck of noise over the threshold is no object
-    touching = solid & (np.bincount(labels[by0:by1, bx0:bx1].ravel(), minlength=n)[1:] > 0)
-    if not touching.any():
-        return None, False, False
-    ox0, oy0, ox1, oy1 = _span(stats[1:][touching])
-    obj_box = [float(ox0 + wx0), float(oy0 + wy0), float(ox1 + wx0), float(oy1 + wy0)]
-    if (solid & (np.bincount(labels[~inner], minlength=n)[1:] > 0)).any():
-        return obj_box, False, False
-    obj = np.isin(labels[oy0:oy1, ox0:ox1], np.flatnonzero(touching) + 1)
-    contrast = float(np.percentile(off_sky[oy0:oy1, ox0:ox1][obj], 90))
-    # The object's edge: its pixels with a neighbour off it. The ring is clear of it, so
-    # the patch a pixel around it lies inside the window.
-    patch = window[oy0 - 1 : oy1 + 1, ox0 - 1 : ox1 + 1].astype(np.float32)
-    held = np.pad(obj, 1).view(np.uint8)
-    edge = held > cv2.erode(held, np.ones((3, 3), np.uint8))
-    gx = cv2.Sobel(patch, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(patch, cv2.CV_32F, 0, 1, ksize=3)
-    slope = float(np.percentile(np.hypot(gx, gy)[edge], 75)) / 8.0  # grey levels a pixel
-    if contrast > REMEASURE_MAX_EDGE_PX * slope:
-        return obj_box, True, False
-    # Its extent: what joins it on its own side of the sky at a share of its contrast. Over
-    # broken cloud the ring's spread puts the first threshold high, and it left out faint
-    # parts (rotor discs at a fifth of the body's contrast: boxes 0.67 of the drone's width
-    # on the `standard` renders).
     signed = window.astype(np.int16) - np.int16(sky)
-    side = -1 if np.median(signed[oy0:oy1, ox0:ox1][obj]) < 0 else 1
-    strength = np.clip(side * signed, 0, None)
-    peak = float(np.percentile(strength[oy0:oy1, ox0:ox1][obj], 99))
-    joined = (strength > max(REMEASURE_EXTENT_RELATIVE * peak, min_abs_diff)).view(np.uint8)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(joined, connectivity=8)
-    parts = np.unique(labels[oy0:oy1, ox0:ox1][obj & (joined[oy0:oy1, ox0:ox1] > 0)])
-    st = stats[parts[parts > 0]]
-    if len(st):
-        ex0, ey0, ex1, ey1 = _span(st)
-        inside = ex0 >= t and ey0 >= t and ex1 <= window.shape[1] - t and ey1 <= window.shape[0] - t
-        if inside:  # one that runs into the ring has joined the sky's own shading: not kept
-            obj_box = [float(ex0 + wx0), float(ey0 + wy0), float(ex1 + wx0), float(ey1 + wy0)]
-    return obj_box, True, True
+    answer = _object_on_side(
+        window, off_sky, inner, inside_box, t, thresh, min_abs_diff, signed=signed
+    )
+    if answer is None:
+        return None, False, False
+    _, obj_box, clear, sharp = answer
+    return [obj_box[0] + wx0, obj_box[1] + wy0, obj_box[2] + wx0, obj_box[3] + wy0], clear, sharp
 
 
 #: :func:`_sky_plane` fits the ring's pixels on a grid of about this many, and drops from

@@ -593,9 +593,9 @@ def _remeasure_window(
 def _object_around_plane(
     gray: np.ndarray, box: list[float], k_sigma: float, min_abs_diff: float
 ) -> tuple[list[float] | None, bool, bool]:
-    """For :func:`remeasured` with ``sky_plane``: the box (xyxy, whole pixels) of what stands out from the sky
-    and touches ``box``, or None; whether the window's ring is clear sky; and whether the
-    object's edge is sharp (measured only where the ring is clear).
+    """For :func:`remeasured` with ``sky_plane``: the box (xyxy, whole pixels) of what
+    stands out from the sky and touches ``box``, or None; whether the window's ring is clear
+    sky; and whether the object's edge is sharp (measured only where the ring is clear).
 
     The sky is the plane fitted to the window's ring (:func:`_sky_plane`), so a window
     hundreds of pixels tall across the sky's gradient, with cloud in its ring, keeps a
@@ -616,25 +616,29 @@ def _object_around_plane(
     thresh = max(k_sigma * spread, min_abs_diff)
     bx0, by0, bx1, by1 = inside_box
     box_signed = signed[by0:by1, bx0:bx1]
-    n_dark = int(np.count_nonzero(box_signed < -thresh))
-    n_bright = int(np.count_nonzero(box_signed > thresh))
-    answers = []
-    # The side with more of the box over the threshold first: where it passes it wins, and
-    # the other side's components need not be counted.
-    for side in sorted((-1, 1), key=lambda s: -(n_dark if s < 0 else n_bright)):
-        if not (n_dark if side < 0 else n_bright):
+    over = {-1: np.count_nonzero(box_signed < -thresh), 1: np.count_nonzero(box_signed > thresh)}
+    # The side with more of the box over the threshold first (the darker on a tie): the
+    # first side that passes wins, and where none does, the first side's answer stands.
+    first = None
+    for side in sorted(over, key=over.__getitem__, reverse=True):
+        if not over[side]:
             continue
         off_sky = np.clip(side * signed, 0, 255).astype(np.uint8)
         answer = _object_on_side(window, off_sky, inner, inside_box, t, thresh, min_abs_diff)
-        if answer is not None:
-            answers.append(answer)
-            if answer[2] and answer[3]:
-                break
-    if not answers:
-        return None, False, False
-    passing = [a for a in answers if a[2] and a[3]]
-    n_over, obj_box, clear, sharp = max(passing or answers, key=lambda a: a[0])
-    return [obj_box[0] + wx0, obj_box[1] + wy0, obj_box[2] + wx0, obj_box[3] + wy0], clear, sharp
+        if answer is None:
+            continue
+        if answer[1] and answer[2]:
+            return _in_frame(answer, wx0, wy0)
+        first = first or answer
+    return (None, False, False) if first is None else _in_frame(first, wx0, wy0)
+
+
+def _in_frame(
+    answer: tuple[list[float], bool, bool], wx0: int, wy0: int
+) -> tuple[list[float] | None, bool, bool]:
+    """An :func:`_object_on_side` answer with its box moved from window to frame pixels."""
+    (x0, y0, x1, y1), clear, sharp = answer
+    return [x0 + wx0, y0 + wy0, x1 + wx0, y1 + wy0], clear, sharp
 
 
 def _object_on_side(
@@ -646,18 +650,16 @@ def _object_on_side(
     thresh: float,
     min_abs_diff: float,
     signed: np.ndarray | None = None,
-) -> tuple[int, list[float], bool, bool] | None:
+) -> tuple[list[float], bool, bool] | None:
     """The object of :func:`remeasured`'s window ``window`` (its ring where ``inner`` is
     False, ``box`` its box in window pixels, ``t`` the ring's width): ``off_sky`` (uint8)
     how far each pixel lies beyond the sky, on one side of it, or on both with ``signed``
     (each pixel less the sky, whose sign then says on which side the object's extent is
-    measured). The number of the box's pixels over ``thresh``, the object's box (window
-    pixels), whether the ring is clear and whether the edge is sharp; None where nothing
-    over the threshold touches the box."""
+    measured). The object's box (window pixels), whether the ring is clear and whether the
+    edge is sharp; None where nothing over ``thresh`` touches the box."""
     bx0, by0, bx1, by1 = box
     over = off_sky > thresh
-    n_over = int(np.count_nonzero(over[by0:by1, bx0:bx1]))
-    if not n_over:
+    if not over[by0:by1, bx0:bx1].any():
         return None
     n, labels, stats, _ = cv2.connectedComponentsWithStats(over.view(np.uint8), connectivity=8)
     solid = stats[1:, cv2.CC_STAT_AREA] >= 3  # a speck of noise over the threshold is no object
@@ -667,7 +669,7 @@ def _object_on_side(
     ox0, oy0, ox1, oy1 = _span(stats[1:][touching])
     obj_box = [float(ox0), float(oy0), float(ox1), float(oy1)]
     if (solid & (np.bincount(labels[~inner], minlength=n)[1:] > 0)).any():
-        return n_over, obj_box, False, False
+        return obj_box, False, False
     obj = np.isin(labels[oy0:oy1, ox0:ox1], np.flatnonzero(touching) + 1)
     contrast = float(np.percentile(off_sky[oy0:oy1, ox0:ox1][obj], 90))
     # The object's edge: its pixels with a neighbour off it. The ring is clear of it, so
@@ -679,7 +681,7 @@ def _object_on_side(
     gy = cv2.Sobel(patch, cv2.CV_32F, 0, 1, ksize=3)
     slope = float(np.percentile(np.hypot(gx, gy)[edge], 75)) / 8.0  # grey levels a pixel
     if contrast > REMEASURE_MAX_EDGE_PX * slope:
-        return n_over, obj_box, True, False
+        return obj_box, True, False
     # Its extent: what joins it on its own side of the sky at a share of its contrast. Over
     # broken cloud the ring's spread puts the first threshold high, and it left out faint
     # parts (rotor discs at a fifth of the body's contrast: boxes 0.67 of the drone's width
@@ -698,7 +700,7 @@ def _object_on_side(
         inside = ex0 >= t and ey0 >= t and ex1 <= window.shape[1] - t and ey1 <= window.shape[0] - t
         if inside:  # one that runs into the ring has joined the sky's own shading: not kept
             obj_box = [float(ex0), float(ey0), float(ex1), float(ey1)]
-    return n_over, obj_box, True, True
+    return obj_box, True, True
 
 
 def _object_around_level(
@@ -723,10 +725,7 @@ def _object_around_level(
     answer = _object_on_side(
         window, off_sky, inner, inside_box, t, thresh, min_abs_diff, signed=signed
     )
-    if answer is None:
-        return None, False, False
-    _, obj_box, clear, sharp = answer
-    return [obj_box[0] + wx0, obj_box[1] + wy0, obj_box[2] + wx0, obj_box[3] + wy0], clear, sharp
+    return (None, False, False) if answer is None else _in_frame(answer, wx0, wy0)
 
 
 #: :func:`_sky_plane` fits the ring's pixels on a grid of about this many, and drops from

@@ -556,16 +556,16 @@ OBJECT_GAP_S = 0.3
 OBJECT_LINK_PX = 3.0
 
 
-def object_runs(fused: Sequence[FusedBox]) -> list[list[int]]:
-    """The fused boxes (indices into ``fused``, boxes found only) grouped by object: in time
-    order, each box joins the nearest object whose last box is at most ``OBJECT_GAP_S``
+def object_runs(fused: Sequence[FusedBox], skip: Collection[int] = ()) -> list[list[int]]:
+    """The fused boxes (indices into ``fused``; boxes found only, and not in ``skip``)
+    grouped by object: in time order, each box joins the nearest object whose last box is at most ``OBJECT_GAP_S``
     before it and whose centre is within the larger box's longest side plus
     ``OBJECT_LINK_PX`` pixels; else it starts an object of its own. A drone and a bird a
     few box sizes apart stay two objects, the frames that jump between them notwithstanding."""
     runs: list[list[int]] = []
     last: list[tuple[float, float, float, float]] = []  # t_s, centre u, v, longest side
     for k, b in enumerate(fused):
-        if not b.found:
+        if not b.found or k in skip:
             continue
         x0, y0, x1, y1 = (float(v) for v in b.xyxy_px)
         u, v, side = (x0 + x1) / 2, (y0 + y1) / 2, max(x1 - x0, y1 - y0)
@@ -642,12 +642,8 @@ def _without_no_drone(
     if object_min_ratio > 0:
         # Objects are formed from the boxes the p(drone) test left (a bird's boxes it took
         # no longer link the drone's to a bird's further on).
-        left = [
-            b if k not in gone else replace(b, xyxy_px=np.full(4, np.nan), support=0)
-            for k, b in enumerate(fused)
-        ]
         drone_p = dict(zip(rows, p.tolist(), strict=True))
-        gone.update(_unlike_objects(drone_p, object_runs(left), object_min_ratio))
+        gone.update(_unlike_objects(drone_p, object_runs(fused, skip=gone), object_min_ratio))
     emptied = 0
     for k in sorted(gone):
         box = fused[k]

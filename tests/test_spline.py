@@ -7,6 +7,7 @@ from skytrace.labelling.spline import (
     SplineConfig,
     clamped_knots,
     fit_lsq_spline,
+    jumps,
     segments,
     smooth_track,
 )
@@ -41,6 +42,42 @@ def test_segments_split_at_long_gaps_only():
     valid[20:25] = False  # 5 missing: bridged
     valid[50:80] = False  # 30 missing: split
     assert segments(valid, 15) == [(0, 50), (80, 100)]
+
+
+def test_a_jump_to_another_object_starts_a_segment_and_a_fast_drone_does_not():
+    t = np.arange(12)
+    # A 10 px drone flying 25 px a frame (2.5 sides), missing frame 5, then two frames on a
+    # second object 200 px away, then the drone again (4 frames on, 100 px further).
+    boxes = np.column_stack([100 + 25.0 * t, np.full(12, 300.0), np.full(12, 10.0), np.full(12, 10.0)])
+    boxes[[7, 8], :2] = [[600.0, 100.0], [601.0, 101.0]]
+    valid = np.ones(12, bool)
+    valid[5] = False
+    moved = jumps(t, boxes, valid, 3.0)
+    assert np.flatnonzero(moved).tolist() == [7, 9]  # the gap at 5 allows two frames' travel
+    assert not jumps(t, boxes, valid, 0.0).any()  # off
+    assert segments(valid, 15, moved) == [(0, 7), (7, 9), (9, 12)]
+
+
+def test_smoothing_never_draws_a_box_between_two_objects_the_track_alternates_on(rng):
+    # Fusion's box alternates between two drones 200 px apart, a few frames each.
+    from skytrace.labelling.track2d import track_from_fused
+    from skytrace.types import FusedBox
+
+    t = np.arange(90)
+    a = np.column_stack([300 + 1.5 * t, 200 + 0.5 * t])
+    b = np.column_stack([500 - 1.0 * t, 300 + 0.2 * t])
+    on_b = (t // 7) % 3 == 2
+    centre = np.where(on_b[:, None], b, a) + rng.normal(0, 0.5, (90, 2))
+    fused = [
+        FusedBox(int(k), k / 30, np.concatenate([c - 6, c + 6]), 0.8, 2)
+        for k, c in zip(t, centre, strict=True)
+    ]
+    track = track_from_fused(fused, SplineConfig())
+    truth = np.where(on_b[:, None], b, a)
+    assert np.abs(track.center_px - truth).max() < 3.0
+    # One spline through both (the old behaviour) puts the box tens of pixels off either.
+    blended = track_from_fused(fused, SplineConfig(max_jump_sides=0.0))
+    assert np.abs(blended.center_px - truth).max() > 30.0
 
 
 def test_smoothing_reduces_jitter_and_leaves_long_gaps_empty(rng):

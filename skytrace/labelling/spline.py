@@ -21,6 +21,13 @@ class SplineConfig:
     knot_spacing_frames: int = 5  # η
     max_gap_frames: int = 15  # longer runs of missing boxes split the track
     min_segment_frames: int = 4  # shorter segments keep their raw centres
+    # A box whose centre lies more than this many of the larger box's longest sides per
+    # elapsed frame from the last one starts a new segment (0: never): the fused box moved
+    # to another object (a second drone, a bird), and one spline through both draws a box
+    # in the empty sky between them (halmstad-train's V_DRONE_107, two drones, had its
+    # smoothed centre in neither drone's box in 0.8 of its frames). Rendered drones move
+    # at most 2.7 sides a frame (`standard` suite's truth, seed 1; 99th percentile 1.6).
+    max_jump_sides: float = 3.0
 
 
 def clamped_knots(x0: float, x1: float, spacing: float, degree: int) -> np.ndarray:
@@ -118,27 +125,54 @@ def evaluate(x: np.ndarray, knots: np.ndarray, degree: int, coef: np.ndarray) ->
     return np.einsum("nk,nkd->nd", values, coef[idx])
 
 
-def segments(valid: np.ndarray, max_gap: int) -> list[tuple[int, int]]:
-    """[start, stop) index ranges of valid samples, split where more than ``max_gap`` are missing."""
+def segments(
+    valid: np.ndarray, max_gap: int, starts_anew: np.ndarray | None = None
+) -> list[tuple[int, int]]:
+    """[start, stop) index ranges of valid samples, split where more than ``max_gap`` are
+    missing, and before every valid sample that ``starts_anew`` (bool, like ``valid``) marks."""
     idx = np.flatnonzero(valid)
     if len(idx) == 0:
         return []
-    breaks = np.flatnonzero(np.diff(idx) > max_gap + 1)
+    cut = np.diff(idx) > max_gap + 1
+    if starts_anew is not None:
+        cut |= np.asarray(starts_anew, bool)[idx[1:]]
+    breaks = np.flatnonzero(cut)
     starts = np.concatenate([[idx[0]], idx[breaks + 1]])
     stops = np.concatenate([idx[breaks], [idx[-1]]]) + 1
     return list(zip(starts.tolist(), stops.tolist(), strict=True))
 
 
+def jumps(frames: np.ndarray, cxcywh: np.ndarray, valid: np.ndarray, max_sides: float) -> np.ndarray:
+    """(T,) bool: the valid boxes (centre x, y, width, height in pixels) whose centre lies
+    more than ``max_sides`` of the larger longest side per elapsed frame from the previous
+    valid box's; all False where ``max_sides`` is 0."""
+    out = np.zeros(len(valid), bool)
+    idx = np.flatnonzero(valid)
+    if max_sides <= 0 or len(idx) < 2:
+        return out
+    b = np.asarray(cxcywh, np.float64)[idx]
+    step = np.hypot(*np.diff(b[:, :2], axis=0).T)
+    side = np.max(b[:, 2:], axis=1)
+    elapsed = np.diff(np.asarray(frames, np.float64)[idx])
+    out[idx[1:]] = step > max_sides * np.maximum(side[1:], side[:-1]) * elapsed
+    return out
+
+
 def smooth_track(
-    frames: np.ndarray, values: np.ndarray, valid: np.ndarray, config: SplineConfig = SplineConfig()
+    frames: np.ndarray,
+    values: np.ndarray,
+    valid: np.ndarray,
+    config: SplineConfig = SplineConfig(),
+    starts_anew: np.ndarray | None = None,
 ) -> np.ndarray:
     """Smooth (T, D) ``values`` over ``frames`` where ``valid``; NaN outside every segment.
 
     Inside a segment, missing frames (a gap up to ``max_gap_frames``) get the
-    spline's value, so short dropouts are bridged and long ones are not.
+    spline's value, so short dropouts are bridged and long ones are not. A valid frame
+    that ``starts_anew`` marks begins a segment of its own.
     """
     out = np.full(np.shape(values), np.nan, dtype=np.float64)
-    for start, stop in segments(valid, config.max_gap_frames):
+    for start, stop in segments(valid, config.max_gap_frames, starts_anew):
         sel = slice(start, stop)
         x = frames[sel].astype(np.float64)
         ok = valid[sel]

@@ -27,7 +27,7 @@ from skytrace.experts.worker import ExpertProcess, FrameRing, can_move
 from skytrace.geometry import boxes
 from skytrace.io.video import replayed
 from skytrace.labelling.fusion import FusionConfig, carried_size_experts, fuse_frame
-from skytrace.labelling.spline import SplineConfig, smooth_track
+from skytrace.labelling.spline import SplineConfig, jumps, smooth_track
 from skytrace.run.heap import release_freed_memory
 from skytrace.types import Detections, Frame, FusedBox, SkytraceError, Track2D
 
@@ -499,5 +499,7 @@ def track_from_fused(fused: Sequence[FusedBox], spline: SplineConfig) -> Track2D
     conf = np.array([b.confidence for b in fused], dtype=np.float64)
     support = np.array([b.support for b in fused], dtype=np.int64)
     valid = support > 0
-    both = smooth_track(frame_index, boxes.to_cxcywh(xyxy), valid, spline)
+    cxcywh = boxes.to_cxcywh(xyxy)
+    moved = jumps(frame_index, cxcywh, valid, spline.max_jump_sides)
+    both = smooth_track(frame_index, cxcywh, valid, spline, starts_anew=moved)
     return Track2D(frame_index, t_s, xyxy, conf, support, both[:, :2], both[:, 2:])

@@ -627,6 +627,39 @@ def test_iterating_the_smoother_removes_the_depth_bias_of_an_accelerating_drone(
     assert once < 0.03
 
 
+def test_only_the_smoothers_passes_lean_the_box_model_by_the_velocity(rng):
+    """A forward filter's velocity at an update is its own prediction (3 m/s uncertain at
+    the start, late through a turn), so the forward pass predicts boxes of a level drone;
+    the smoother's relinearised passes lean it by the smoothed velocity."""
+    n, fps = 150, 30.0
+    t = np.arange(n) / fps
+    pos = np.column_stack([-4.0 + 5.0 * t, 0.5 + 0.2 * t, 14.0 - 1.5 * t])  # 5 m/s across
+    vel = np.gradient(pos, axis=0) * fps
+    cfg = RefineConfig(camera_pitch_deg=5.0)
+    wh = BoxShapeModel(K, "dji-mavic-3", cfg).sizes(np.column_stack([pos, vel]))
+    uv = project(pos, K) + rng.normal(0, 0.3, (n, 2))
+    wh = wh * np.exp(rng.normal(0, 0.03, wh.shape))
+    xyxy = np.column_stack([uv - wh / 2, uv + wh / 2])
+    track = Track2D(np.arange(n), t, xyxy, np.ones(n), np.full(n, 2), uv, wh)
+
+    def states(**changes) -> np.ndarray:
+        return refine(track, K, "dji-mavic-3", fps, dataclasses.replace(cfg, **changes)).state
+
+    level = {"tilt_per_mps_deg": 0.0}
+    np.testing.assert_array_equal(states(method="ekf"), states(method="ekf", **level))
+    np.testing.assert_array_equal(
+        states(smoother_iterations=0), states(smoother_iterations=0, **level)
+    )
+    leaning_forward = states(method="ekf", lean_forward=True)
+    assert np.nanmax(np.abs(leaning_forward - states(method="ekf"))) > 0.05
+
+    # The relinearised pass leans: nearer the truth than a level model throughout.
+    def depth_error(z: np.ndarray) -> float:
+        return float(np.nanmean(np.abs(z[:, 2] / pos[:, 2] - 1)))
+
+    assert depth_error(states()) < 0.7 * depth_error(states(**level))
+
+
 def test_the_smoother_in_place_gives_what_it_gives_on_copies(rng):
     n = 40
     means = rng.normal(size=(n, 6))
@@ -664,14 +697,16 @@ def test_a_hard_turn_is_followed_rather_than_gated_out():
     """A drone that reverses at 3 m/s within a tenth of a second, boxed as the box model
     predicts (0.5 px centre noise), with a filter that trusts centres to 1 px: the boxes
     of the turn leave the constant-velocity prediction and the gate rejects them, unless
-    a rejected box is tried again against a prediction with wider process noise."""
+    a rejected box is tried again against a prediction with wider process noise. The
+    forward pass leans its box model here as the boxes were made (lean_forward), so that
+    the gate, not the model, is what the two runs differ in."""
     n, fps = 240, 30.0
     t = np.arange(n) / fps
     vx = 3.0 * np.tanh((4.0 - t) / 0.05)
     x = np.cumsum(vx) / fps
     pos = np.column_stack([x - x.mean(), np.full(n, 0.5), 15.0 + 2.0 * np.sin(t / 2)])
     vel = np.gradient(pos, axis=0) * fps
-    cfg = RefineConfig(camera_pitch_deg=10.0, r_center_box_px=1.0)
+    cfg = RefineConfig(camera_pitch_deg=10.0, r_center_box_px=1.0, lean_forward=True)
     wh = BoxShapeModel(K, "dji-mavic-3", cfg).sizes(np.column_stack([pos, vel]))
     uv = project(pos, K) + np.random.default_rng(0).normal(0, 0.5, (n, 2))
     track = Track2D(

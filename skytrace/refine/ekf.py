@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import replace
 from typing import Literal
 
 import numpy as np
@@ -69,8 +70,15 @@ def refine(
     from scipy.special import chdtri
 
     gate = float(chdtri(model.dim, 1.0 - config.gate_probability))
+    # The forward pass predicts a level drone unless told otherwise (see lean_forward); the
+    # smoother's relinearised passes lean it by the smoothed velocity.
+    forward = model
+    if not config.lean_forward and config.tilt_per_mps_deg > 0:
+        forward = make_model(
+            config.observation, k, drone_slug, replace(config, tilt_per_mps_deg=0.0)
+        )
     means, covs, used, priors, q_scale = _first_pass(
-        track, zs, depth_cue, model, k, fps, config, gate
+        track, zs, depth_cue, forward, k, fps, config, gate
     )
     if config.method == "rts":
         for _ in range(config.smoother_iterations):

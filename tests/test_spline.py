@@ -48,7 +48,9 @@ def test_a_jump_to_another_object_starts_a_segment_and_a_fast_drone_does_not():
     t = np.arange(12)
     # A 10 px drone flying 25 px a frame (2.5 sides), missing frame 5, then two frames on a
     # second object 200 px away, then the drone again (4 frames on, 100 px further).
-    boxes = np.column_stack([100 + 25.0 * t, np.full(12, 300.0), np.full(12, 10.0), np.full(12, 10.0)])
+    boxes = np.column_stack(
+        [100 + 25.0 * t, np.full(12, 300.0), np.full(12, 10.0), np.full(12, 10.0)]
+    )
     boxes[[7, 8], :2] = [[600.0, 100.0], [601.0, 101.0]]
     valid = np.ones(12, bool)
     valid[5] = False

@@ -142,7 +142,9 @@ def segments(
     return list(zip(starts.tolist(), stops.tolist(), strict=True))
 
 
-def jumps(frames: np.ndarray, cxcywh: np.ndarray, valid: np.ndarray, max_sides: float) -> np.ndarray:
+def jumps(
+    frames: np.ndarray, cxcywh: np.ndarray, valid: np.ndarray, max_sides: float
+) -> np.ndarray:
     """(T,) bool: the valid boxes (centre x, y, width, height in pixels) whose centre lies
     more than ``max_sides`` of the larger longest side per elapsed frame from the previous
     valid box's; all False where ``max_sides`` is 0."""

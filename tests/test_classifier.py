@@ -945,6 +945,33 @@ def test_an_object_far_less_drone_like_than_the_clips_drone_is_no_drone():
     assert n == 6 and kept[10].found and kept[11].found
 
 
+def test_the_fragment_of_a_bird_that_the_box_check_leaves_goes_with_the_bird():
+    from skytrace.labelling.classify import CropPrediction, without_non_drone_boxes
+    from skytrace.types import FusedBox
+
+    # A drone at p(drone) 0.6 for 12 frames, then a bird for 30 whose crops say 0.01 but for
+    # five in a row at 0.4 (it turned): the box check (0.05, over ±3 frames) leaves those
+    # five and three either side, at 0.19 together, a third as drone-like as the drone; the
+    # bird as a whole is 0.075, an eighth.
+    here, there = np.array([10.0, 10.0, 20.0, 20.0]), np.array([200.0, 50.0, 210.0, 60.0])
+    where = [here] * 12 + [there] * 30
+    bird_p = np.full(30, 0.01)
+    bird_p[12:17] = 0.4
+    drone_p = np.concatenate([np.full(12, 0.6), bird_p])
+    fused = [FusedBox(i, i / 30, b, 0.8, 2) for i, b in enumerate(where)]
+    preds = []
+    for i, p in enumerate(drone_p):
+        cat = np.zeros(len(CATEGORIES))
+        cat[0], cat[1] = p, 1.0 - p
+        preds.append(CropPrediction(i, i / 30, cat, np.zeros(0)))
+    checked, _ = without_non_drone_boxes(fused, preds, 0.05)
+    fragment = [i for i, b in enumerate(checked) if b.found and i >= 12]
+    assert fragment == list(range(21, 32))  # the check alone leaves them
+    out, emptied = without_non_drone_boxes(fused, preds, 0.05, object_min_ratio=0.25)
+    assert [i for i, b in enumerate(out) if b.found] == list(range(12))
+    assert emptied == 30
+
+
 @pytest.mark.slow
 def test_label_leaves_the_frames_whose_box_is_no_drone_without_a_box(tmp_path, monkeypatch):
     from conftest import render_small

@@ -641,9 +641,14 @@ def _without_no_drone(
     gone = {k for k, g in zip(rows, no_drone, strict=True) if g}
     if object_min_ratio > 0:
         # Objects are formed from the boxes the p(drone) test left (a bird's boxes it took
-        # no longer link the drone's to a bird's further on).
+        # no longer link the drone's to a bird's further on), and from every box: the
+        # boxes of a bird that the test left are fragments of it, whose crops, chosen by
+        # that test, look more like a drone than the bird's did (on a rendered hard scene,
+        # fragments of 4-6 boxes at mean p(drone) 0.15-0.35 of birds at 0.00-0.04, beside
+        # a drone at 0.54), and judged on the whole bird they go too.
         drone_p = dict(zip(rows, p.tolist(), strict=True))
-        gone.update(_unlike_objects(drone_p, object_runs(fused, skip=gone), object_min_ratio))
+        for runs in (object_runs(fused, skip=gone), object_runs(fused)):
+            gone.update(_unlike_objects(drone_p, runs, object_min_ratio))
     emptied = 0
     for k in sorted(gone):
         box = fused[k]

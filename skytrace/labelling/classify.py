@@ -647,7 +647,9 @@ def _without_no_drone(
         # fragments of 4-6 boxes at mean p(drone) 0.15-0.35 of birds at 0.00-0.04, beside
         # a drone at 0.54), and judged on the whole bird they go too.
         drone_p = dict(zip(rows, p.tolist(), strict=True))
-        for runs in (object_runs(fused, skip=gone), object_runs(fused)):
+        every = object_runs(fused)
+        # Where the test took no box, the two groupings are one.
+        for runs in (object_runs(fused, skip=gone), every) if gone else (every,):
             gone.update(_unlike_objects(drone_p, runs, object_min_ratio))
     emptied = 0
     for k in sorted(gone):

@@ -119,9 +119,9 @@ class RefineConfig:
     # the forward pass predicts a level drone, and only the smoother's relinearised passes
     # (method "rts", smoother_iterations >= 1) lean it, by the smoothed velocity. The
     # forward-only EKF then leans nowhere. On the `standard` suite (seeds 1 / 0 / 2), label
-    # row e_3D (mean over sequences) 2.37 -> 2.36 / 2.96 -> 2.74 / 4.95 -> 4.89 m, easy |ΔZ|/Z 0.064 -> 0.061 /
-    # 0.060 -> 0.060 / 0.089 -> 0.085, EKF row 6.08 -> 5.41 / 7.88 -> 7.59 / 10.09 ->
-    # 9.24 m, RTS row 4.48 -> 4.43 / 6.62 -> 6.81 / 8.73 -> 8.58 m.
+    # row e_3D (mean over sequences) 2.37 -> 2.36 / 2.96 -> 2.74 / 4.95 -> 4.89 m, easy
+    # |ΔZ|/Z 0.064 -> 0.061 / 0.060 -> 0.060 / 0.089 -> 0.085, EKF row 6.08 -> 5.41 /
+    # 7.88 -> 7.59 / 10.09 -> 9.24 m, RTS row 4.48 -> 4.43 / 6.62 -> 6.81 / 8.73 -> 8.58 m.
     lean_forward: bool = False
     # Whether a box's measured size may correct the velocity, through the tilt and heading
     # the box model derives from it. It may not by default: the silhouette depends on the
